@@ -1,0 +1,262 @@
+"""The one validated configuration of the whole system.
+
+Every robot parameter, rate, noise level and hyperparameter lives here, with the paper's values
+as defaults (Table I for the robot). Services and the core library receive the sub-models they
+need; nothing reads a constant from anywhere else.
+
+Sources, later ones win:
+
+1. the defaults in this file,
+2. a YAML file (``--config FILE`` or ``MFRPINP_CONFIG``),
+3. environment variables ``MFRPINP__SECTION__FIELD=value`` (``__`` separates levels; values
+   are parsed as YAML scalars, so ``1e-3``, ``true`` and ``[1, 2]`` work),
+4. ``--set section.field=value`` options on the command line.
+
+An invalid value fails at start with a :class:`ConfigError` that names the field.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+ENV_PREFIX = "MFRPINP__"
+
+
+class ConfigError(ValueError):
+    """Raised for any invalid configuration; the message names the offending field."""
+
+
+class _Section(BaseModel):
+    # Unknown keys are almost always typos ("wheel_raduis"); refuse them.
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+class RobotParams(_Section):
+    """Physical parameters used by the physics priors g1/g2 (paper Table I defaults)."""
+
+    m: float = Field(10.7, gt=0, description="mass [kg]")
+    r_w: float = Field(0.034, gt=0, description="wheel radius [m]")
+    L: float = Field(0.288, gt=0, description="track width, wheel to wheel [m]")
+    I_z: float = Field(4.35, gt=0, description="yaw moment of inertia [kg m^2]")
+    C_t: float = Field(15.0, gt=0, description="longitudinal traction gain [N s/m]")
+    C_alpha: float = Field(11.5, gt=0, description="lateral slip gain [N s/m]")
+    g2_substeps: int = Field(
+        4, ge=1, le=100, description="explicit sub-steps per g2 step (stability for large dt)"
+    )
+
+
+class RatesConfig(_Section):
+    """Nominal sensor rates [Hz]."""
+
+    wheels_hz: float = Field(50.0, gt=0, le=2000)
+    imu_hz: float = Field(50.0, gt=0, le=2000)
+    icp_hz: float = Field(10.0, gt=0, le=200)
+    vo_hz: float = Field(5.0, gt=0, le=200)
+    health_hz: float = Field(1.0, gt=0, le=50)
+
+
+class TerrainSegment(_Section):
+    """One stretch of simulated ground: friction scales the true plant's tyre forces."""
+
+    duration_s: float = Field(gt=0)
+    friction: float = Field(gt=0, le=5, description="multiplier on traction/lateral grip")
+
+
+class PlantConfig(_Section):
+    """The simulator's *true* robot: deliberately richer than, and different from, g2."""
+
+    param_scale: float = Field(
+        1.0, gt=0, description="true mass/inertia = nominal x this (model mismatch)"
+    )
+    traction_scale: float = Field(1.4, gt=0, description="true C_t = nominal C_t x this")
+    lateral_scale: float = Field(3.0, gt=0, description="true C_alpha = nominal x this")
+    slip_saturation_m_s: float = Field(
+        0.15, gt=0, description="slip speed at which tyre force saturates (tanh law)"
+    )
+    motor_time_constant_s: float = Field(0.08, ge=0, description="first-order wheel lag")
+    max_wheel_speed_rad_s: float = Field(30.0, gt=0)
+    push_rate_hz: float = Field(0.05, ge=0, description="mean rate of external pushes")
+    push_force_n: float = Field(15.0, ge=0, description="peak external push force")
+    push_duration_s: float = Field(0.3, gt=0)
+    terrain: tuple[TerrainSegment, ...] = (
+        TerrainSegment(duration_s=60.0, friction=1.0),
+        TerrainSegment(duration_s=60.0, friction=0.6),
+    )
+    integration_hz: float = Field(500.0, ge=50, le=10000, description="true-plant step rate")
+
+
+class TeleopConfig(_Section):
+    """Teleop-like command generator (piecewise manoeuvres with smooth transitions)."""
+
+    max_linear_m_s: float = Field(0.8, gt=0)
+    max_angular_rad_s: float = Field(1.5, gt=0)
+    mean_segment_s: float = Field(4.0, gt=0, description="mean duration of one manoeuvre")
+    stop_probability: float = Field(0.1, ge=0, le=1)
+
+
+class SensorNoiseConfig(_Section):
+    """Noise and fault models of the simulated sensors (all stds are 1-sigma)."""
+
+    encoder_noise_rad_s: float = Field(0.05, ge=0)
+    encoder_ticks_per_rev: int = Field(1024, ge=8)
+    gyro_noise_rad_s: float = Field(0.01, ge=0)
+    gyro_bias_rw_rad_s2: float = Field(5e-4, ge=0, description="bias random walk [rad/s/sqrt(s)]")
+    accel_noise_m_s2: float = Field(0.05, ge=0)
+    mag_noise: float = Field(0.02, ge=0, description="unit-field noise")
+    mag_hard_iron: tuple[float, float] = (0.08, -0.05)
+    timing_jitter_s: float = Field(0.001, ge=0, description="std of stamp jitter on 50 Hz streams")
+    icp_pos_noise_m: float = Field(0.02, ge=0)
+    icp_yaw_noise_rad: float = Field(0.005, ge=0)
+    icp_drift_m_per_m: float = Field(0.002, ge=0)
+    icp_dropout_prob: float = Field(0.02, ge=0, le=1)
+    icp_outlier_prob: float = Field(0.005, ge=0, le=1)
+    vo_pos_noise_m: float = Field(0.04, ge=0)
+    vo_yaw_noise_rad: float = Field(0.01, ge=0)
+    vo_drift_m_per_m: float = Field(0.01, ge=0)
+    vo_dropout_prob: float = Field(0.05, ge=0, le=1)
+    vo_outlier_prob: float = Field(0.01, ge=0, le=1)
+    outlier_scale_m: float = Field(1.0, ge=0)
+
+
+class SimConfig(_Section):
+    seed: int = 0
+    plant: PlantConfig = PlantConfig()
+    teleop: TeleopConfig = TeleopConfig()
+    noise: SensorNoiseConfig = SensorNoiseConfig()
+
+
+class ZenohConfig(_Section):
+    """How a service joins the bus. Default: everyone meets at Zenoh's standard port."""
+
+    mode: Literal["peer", "client", "router"] = "client"
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    listen: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    max_payload_bytes: int = Field(64 * 1024 * 1024, ge=1024)
+
+    @model_validator(mode="after")
+    def _endpoints_make_sense(self) -> ZenohConfig:
+        for ep in (*self.connect, *self.listen):
+            proto, _, rest = ep.partition("/")
+            if not rest or proto not in {"tcp", "udp", "tls", "quic", "unixsock-stream", "ws"}:
+                raise ValueError(f"endpoint {ep!r} is not of the form proto/address (tcp/host:port)")
+        if self.mode == "client" and not self.connect:
+            raise ValueError("client mode needs at least one connect endpoint")
+        return self
+
+
+class Config(_Section):
+    """Root of the configuration tree."""
+
+    robot_id: str = Field("sim0", pattern=r"^[A-Za-z0-9_\-]{1,64}$")
+    key_prefix: str = Field("mfrpinp", pattern=r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")
+    robot: RobotParams = RobotParams()
+    rates: RatesConfig = RatesConfig()
+    sim: SimConfig = SimConfig()
+    zenoh: ZenohConfig = ZenohConfig()
+
+    def fingerprint(self, *sections: str) -> str:
+        """Short stable hash of the named sections (all of them by default).
+
+        Used to tie weights to the robot and model configuration that produced them.
+        """
+        data = self.model_dump(mode="json")
+        if sections:
+            data = {s: data[s] for s in sections}
+        blob = json.dumps(data, sort_keys=True, separators=(",", ":")).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def _set_path(tree: dict[str, Any], dotted: str, value: Any) -> None:
+    parts = [p for p in dotted.split(".") if p]
+    if not parts:
+        raise ConfigError(f"empty config key in override {dotted!r}")
+    node = tree
+    for p in parts[:-1]:
+        child = node.setdefault(p, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"config key {dotted!r}: {p!r} is not a section")
+        node = child
+    node[parts[-1]] = value
+
+
+def _canonical_key(dotted: str) -> str:
+    """Map a dotted key to the fields' real spelling, case-insensitively (env vars are upper)."""
+    model: type[BaseModel] | None = Config
+    out = []
+    for part in dotted.split("."):
+        name = part
+        if model is not None:
+            by_lower = {f.lower(): f for f in model.model_fields}
+            name = by_lower.get(part.lower(), part)
+            ann = model.model_fields[name].annotation if name in model.model_fields else None
+            model = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+        out.append(name)
+    return ".".join(out)
+
+
+def _parse_scalar(text: str) -> Any:
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+
+
+def _format_validation_error(err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "<root>"
+        lines.append(f"  {loc}: {e['msg']} (got {e.get('input')!r})")
+    return "invalid configuration:\n" + "\n".join(lines)
+
+
+def load_config(
+    path: str | os.PathLike[str] | None = None,
+    overrides: Sequence[str] = (),
+    env: Mapping[str, str] | None = None,
+) -> Config:
+    """Build the configuration from defaults, a YAML file, the environment and overrides.
+
+    Args:
+        path: YAML file; ``None`` uses ``$MFRPINP_CONFIG`` when set, else defaults only.
+        overrides: ``"section.field=value"`` strings (CLI ``--set``).
+        env: environment mapping (defaults to ``os.environ``).
+
+    Raises:
+        ConfigError: unreadable file, bad YAML, unknown or invalid field (the field is named).
+    """
+    env = os.environ if env is None else env
+    tree: dict[str, Any] = {}
+    path = path if path is not None else env.get("MFRPINP_CONFIG") or None
+    if path is not None:
+        p = Path(path)
+        try:
+            loaded = yaml.safe_load(p.read_text()) or {}
+        except OSError as exc:
+            raise ConfigError(f"cannot read config file {p}: {exc.strerror}") from exc
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"config file {p} is not valid YAML: {exc}") from exc
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"config file {p} must hold a mapping at the top level")
+        tree = loaded
+    for key, value in env.items():
+        if key.startswith(ENV_PREFIX):
+            dotted = _canonical_key(key[len(ENV_PREFIX) :].replace("__", "."))
+            _set_path(tree, dotted, _parse_scalar(value))
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"override {item!r} must look like section.field=value")
+        _set_path(tree, _canonical_key(key.strip()), _parse_scalar(value.strip()))
+    try:
+        return Config.model_validate(tree)
+    except ValidationError as exc:
+        raise ConfigError(_format_validation_error(exc)) from None

@@ -1,0 +1,103 @@
+"""In-memory sensor streams: what the simulator produces, what logs hold, what replay publishes.
+
+Every stream is a set of equal-length numpy arrays with an ``int64`` ``stamp_ns`` (measurement
+time, strictly increasing within a stream). Units: rad/s, m/s², m, rad. Planar poses are
+``[x, y, θ]`` with θ wrapped to (−π, π].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+def _check(name: str, stamp_ns: np.ndarray, **arrays: np.ndarray | None) -> None:
+    if stamp_ns.ndim != 1 or stamp_ns.dtype != np.int64:
+        raise ValueError(f"{name}.stamp_ns must be a 1-D int64 array")
+    if stamp_ns.size > 1 and np.any(np.diff(stamp_ns) <= 0):
+        raise ValueError(f"{name}.stamp_ns must be strictly increasing")
+    for key, a in arrays.items():
+        if a is None:
+            continue
+        if a.shape[0] != stamp_ns.shape[0]:
+            raise ValueError(f"{name}.{key} has {a.shape[0]} rows, stamps have {stamp_ns.shape[0]}")
+
+
+@dataclass(frozen=True)
+class WheelStream:
+    stamp_ns: np.ndarray  # [N] int64
+    omega: np.ndarray  # [N, 2] float64, [ω_L, ω_R] rad/s (measured by the encoders)
+
+    def __post_init__(self) -> None:
+        _check("wheels", self.stamp_ns, omega=self.omega)
+
+
+@dataclass(frozen=True)
+class ImuStream:
+    stamp_ns: np.ndarray  # [N] int64
+    gyro: np.ndarray  # [N, 3] rad/s, body frame
+    accel: np.ndarray  # [N, 3] m/s², specific force (gravity included, z ≈ +9.81 at rest)
+    mag: np.ndarray | None = None  # [N, 3] normalised field, body frame; None when absent
+
+    def __post_init__(self) -> None:
+        _check("imu", self.stamp_ns, gyro=self.gyro, accel=self.accel, mag=self.mag)
+
+
+@dataclass(frozen=True)
+class OdomStream:
+    """A high-fidelity odometry source (LiDAR ICP or visual odometry)."""
+
+    source: str  # "icp" | "vo"
+    stamp_ns: np.ndarray  # [N] int64
+    pose: np.ndarray  # [N, 3] [x, y, θ] in the odometry frame
+    pose_cov: np.ndarray  # [N, 3, 3]
+    twist: np.ndarray | None = None  # [N, 3] body [u, v, θ̇], or None
+    twist_cov: np.ndarray | None = None  # [N, 3, 3], or None
+
+    def __post_init__(self) -> None:
+        _check(
+            self.source,
+            self.stamp_ns,
+            pose=self.pose,
+            pose_cov=self.pose_cov,
+            twist=self.twist,
+            twist_cov=self.twist_cov,
+        )
+
+
+@dataclass(frozen=True)
+class TruthStream:
+    stamp_ns: np.ndarray  # [N] int64
+    state: np.ndarray  # [N, 6] true [x, y, θ, ẋ, ẏ, θ̇] in the inertial frame
+    friction: np.ndarray | None = None  # [N] terrain friction multiplier (simulator only)
+
+    def __post_init__(self) -> None:
+        _check("truth", self.stamp_ns, state=self.state, friction=self.friction)
+
+
+@dataclass(frozen=True)
+class SensorLog:
+    """A whole recording: sensor streams, optional truth and free-form metadata."""
+
+    wheels: WheelStream
+    imu: ImuStream
+    icp: OdomStream | None = None
+    vo: OdomStream | None = None
+    truth: TruthStream | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def counts(self) -> dict[str, int]:
+        """Number of samples per present stream."""
+        out = {"wheels": len(self.wheels.stamp_ns), "imu": len(self.imu.stamp_ns)}
+        for name in ("icp", "vo", "truth"):
+            s = getattr(self, name)
+            if s is not None:
+                out[name] = len(s.stamp_ns)
+        return out
+
+    def duration_s(self) -> float:
+        t0 = min(int(self.wheels.stamp_ns[0]), int(self.imu.stamp_ns[0]))
+        t1 = max(int(self.wheels.stamp_ns[-1]), int(self.imu.stamp_ns[-1]))
+        return (t1 - t0) * 1e-9
