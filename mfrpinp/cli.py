@@ -1,1 +1,260 @@
-app = None
+"""``mfrpinp``: the one command-line entry point; each subcommand is a thin shell over a library."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from mfrpinp import __version__
+from mfrpinp.config import Config, ConfigError, load_config
+
+app = typer.Typer(
+    help=(
+        "MFR-PINP: a learned, calibrated state estimator for ground robots, over Zenoh.\n\n"
+        "Start here: `mfrpinp up` runs the whole system on this machine with a simulated robot."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+service_app = typer.Typer(
+    help="Run one service of the system as its own process (what `up` and compose start).",
+    no_args_is_help=True,
+)
+app.add_typer(service_app, name="service")
+
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--config",
+        "-c",
+        help="YAML config file (default: $MFRPINP_CONFIG, else built-in defaults).",
+        envvar="MFRPINP_CONFIG",
+        show_default=False,
+    ),
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set",
+        help="Override one config field, e.g. --set robot.m=12.5 (repeatable).",
+        show_default=False,
+    ),
+]
+LogLevelOpt = Annotated[
+    str, typer.Option("--log-level", help="debug, info, warning or error.", case_sensitive=False)
+]
+
+
+def _setup(config: Path | None, sets: list[str] | None, log_level: str, name: str) -> Config:
+    level = getattr(logging, log_level.upper(), None)
+    if not isinstance(level, int):
+        raise typer.BadParameter(f"unknown log level {log_level!r}", param_hint="--log-level")
+    logging.basicConfig(
+        level=level, format=f"%(asctime)s {name} %(levelname)s %(message)s", stream=sys.stderr
+    )
+    try:
+        # config=None lets load_config apply $MFRPINP_CONFIG itself; typer already did that.
+        return load_config(config, sets or ())
+    except ConfigError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"mfrpinp {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print version.")
+    ] = False,
+) -> None:
+    """Global options."""
+
+
+@app.command()
+def sim(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Log file to write (.npz).")],
+    duration: Annotated[float, typer.Option(help="Simulated seconds.", min=0.1)] = 60.0,
+    seed: Annotated[int | None, typer.Option(help="Random seed (default: sim.seed).")] = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_level: LogLevelOpt = "info",
+) -> None:
+    """Simulate the robot faster than real time and write a log (truth + all sensor streams).
+
+    The format is documented in docs/log-formats.md; replay it with
+    `mfrpinp service sensors --source FILE`.
+    """
+    cfg = _setup(config, set_, log_level, "sim")
+    from mfrpinp.core.sim import simulate
+    from mfrpinp.io.simlog import save_log
+
+    t0 = time.perf_counter()
+    log = simulate(cfg, duration, seed)
+    save_log(log, out)
+    counts = ", ".join(f"{k} {v}" for k, v in log.counts().items())
+    typer.echo(
+        f"wrote {out}: {duration:g} s simulated in {time.perf_counter() - t0:.2f} s ({counts})"
+    )
+
+
+@service_app.command("sensors")
+def service_sensors(
+    source: Annotated[
+        str,
+        typer.Option(help="'sim' for the simulated robot, or a log file (sim .npz, Warthog CSV)."),
+    ] = "sim",
+    speed: Annotated[float, typer.Option(help="Playback speed (1 = real time).", min=0.01)] = 1.0,
+    duration: Annotated[
+        float, typer.Option(help="Seconds to simulate (with --source sim).", min=0.1)
+    ] = 600.0,
+    seed: Annotated[int | None, typer.Option(help="Simulator seed (default: sim.seed).")] = None,
+    loop: Annotated[bool, typer.Option(help="Start again at the end of the log.")] = False,
+    restamp: Annotated[
+        bool | None,
+        typer.Option(
+            "--restamp/--keep-stamps",
+            help="Shift stamps to now (default: restamp the simulator, keep a log's stamps).",
+            show_default=False,
+        ),
+    ] = None,
+    lossless: Annotated[
+        bool | None,
+        typer.Option(
+            "--lossless/--lossy",
+            help="Block instead of dropping under congestion (default: lossless for logs only).",
+            show_default=False,
+        ),
+    ] = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_level: LogLevelOpt = "info",
+) -> None:
+    """Publish wheels, IMU, ICP and VO streams (simulated or replayed) on the bus."""
+    cfg = _setup(config, set_, log_level, "sensors")
+    from mfrpinp.io.warthog import LogFormatError
+    from mfrpinp.services.sensors.service import run
+
+    if source != "sim" and not Path(source).is_file():
+        typer.echo(f"error: --source {source!r}: no such file (use 'sim' or a log path)", err=True)
+        raise typer.Exit(2)
+    try:
+        code = run(cfg, source, speed, duration, seed, loop, restamp, lossless)
+    except LogFormatError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    raise typer.Exit(code)
+
+
+@app.command()
+def router(
+    listen: Annotated[
+        list[str] | None,
+        typer.Option(help="Endpoint(s) to listen on (default: the config's connect endpoints)."),
+    ] = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_level: LogLevelOpt = "info",
+) -> None:
+    """Run a Zenoh router in this process (zenohd does the same job in production)."""
+    cfg = _setup(config, set_, log_level, "router")
+    from mfrpinp.bus.router import run_router
+
+    raise typer.Exit(run_router(cfg, listen or list(cfg.zenoh.connect)))
+
+
+@app.command()
+def topics(
+    duration: Annotated[
+        float, typer.Option(help="Stop after this many seconds (0: until Ctrl-C).", min=0)
+    ] = 0.0,
+    window: Annotated[float, typer.Option(help="Rate window [s].", min=0.2)] = 2.0,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print one JSON summary at the end instead of a table.")
+    ] = False,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_level: LogLevelOpt = "warning",
+) -> None:
+    """Show the keys being published, their rates and the services alive (like `ros2 topic hz`)."""
+    cfg = _setup(config, set_, log_level, "topics")
+    from mfrpinp.monitor import TopicMonitor, render_table
+
+    mon = TopicMonitor(cfg.zenoh, cfg.key_prefix, window)
+    t0 = time.monotonic()
+    try:
+        if as_json:
+            _wait(duration)
+        else:
+            from rich.live import Live
+
+            with Live(render_table([], [], 0.0), refresh_per_second=2) as live:
+                while duration == 0 or time.monotonic() - t0 < duration:
+                    time.sleep(0.5)  # display refresh cadence, not synchronisation
+                    live.update(render_table(mon.rows(), mon.alive(), time.monotonic() - t0))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        rows, alive = mon.rows(), mon.alive()
+        mon.close()
+    if as_json:
+        typer.echo(
+            json.dumps(
+                {
+                    "elapsed_s": time.monotonic() - t0,
+                    "alive": alive,
+                    "topics": [r.__dict__ for r in rows],
+                },
+                indent=2,
+            )
+        )
+
+
+def _wait(duration: float) -> None:
+    import threading
+
+    threading.Event().wait(duration if duration > 0 else None)
+
+
+@app.command()
+def up(
+    speed: Annotated[float, typer.Option(help="Simulation speed (1 = real time).", min=0.01)] = 1.0,
+    duration: Annotated[float, typer.Option(help="Seconds of robot to simulate.", min=1)] = 600.0,
+    router_: Annotated[
+        bool,
+        typer.Option("--router/--no-router", help="Start a local router (off: use one running)."),
+    ] = True,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_level: LogLevelOpt = "warning",
+) -> None:
+    """Run the whole system on this machine with a simulated robot, with a live dashboard.
+
+    Every part is its own process on loopback, meeting at the config's connect endpoint
+    (tcp/127.0.0.1:7447 by default). Ctrl-C stops everything.
+    """
+    cfg = _setup(config, set_, log_level, "up")
+    from mfrpinp.launcher import run_up
+
+    raise typer.Exit(run_up(cfg, config, set_ or [], speed, duration, router_, log_level))
+
+
+@app.command("config")
+def show_config(config: ConfigOpt = None, set_: SetOpt = None) -> None:
+    """Print the effective configuration (defaults + file + env + --set) as YAML."""
+    import yaml
+
+    cfg = _setup(config, set_, "warning", "config")
+    typer.echo(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+    typer.echo(f"# fingerprint: {cfg.fingerprint()}")

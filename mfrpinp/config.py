@@ -76,10 +76,15 @@ class PlantConfig(_Section):
     param_scale: float = Field(
         1.0, gt=0, description="true mass/inertia = nominal x this (model mismatch)"
     )
+    # Table I's I_z = 4.35 kg m^2 is ~20x what a 10.7 kg robot of 0.288 m track has (a uniform
+    # 0.4 x 0.35 m box: 0.25); with it the true robot needs ~10 s to follow a turn command.
+    yaw_inertia_scale: float = Field(
+        0.05, gt=0, description="true I_z = nominal I_z x param_scale x this"
+    )
     traction_scale: float = Field(1.4, gt=0, description="true C_t = nominal C_t x this")
     lateral_scale: float = Field(3.0, gt=0, description="true C_alpha = nominal x this")
     slip_saturation_m_s: float = Field(
-        0.15, gt=0, description="slip speed at which tyre force saturates (tanh law)"
+        0.3, gt=0, description="slip speed at which tyre force saturates (tanh law)"
     )
     motor_time_constant_s: float = Field(0.08, ge=0, description="first-order wheel lag")
     max_wheel_speed_rad_s: float = Field(30.0, gt=0)
@@ -100,6 +105,10 @@ class TeleopConfig(_Section):
     max_angular_rad_s: float = Field(1.5, gt=0)
     mean_segment_s: float = Field(4.0, gt=0, description="mean duration of one manoeuvre")
     stop_probability: float = Field(0.1, ge=0, le=1)
+    reverse_probability: float = Field(
+        0.1, ge=0, le=1, description="chance that a straight or arc is driven backwards"
+    )
+    transition_s: float = Field(0.8, gt=0, description="smooth blend time between manoeuvres")
 
 
 class SensorNoiseConfig(_Section):
@@ -109,6 +118,7 @@ class SensorNoiseConfig(_Section):
     encoder_ticks_per_rev: int = Field(1024, ge=8)
     gyro_noise_rad_s: float = Field(0.01, ge=0)
     gyro_bias_rw_rad_s2: float = Field(5e-4, ge=0, description="bias random walk [rad/s/sqrt(s)]")
+    gyro_bias_init_rad_s: float = Field(0.002, ge=0, description="std of the turn-on gyro bias")
     accel_noise_m_s2: float = Field(0.05, ge=0)
     mag_noise: float = Field(0.02, ge=0, description="unit-field noise")
     mag_hard_iron: tuple[float, float] = (0.08, -0.05)
@@ -116,14 +126,19 @@ class SensorNoiseConfig(_Section):
     icp_pos_noise_m: float = Field(0.02, ge=0)
     icp_yaw_noise_rad: float = Field(0.005, ge=0)
     icp_drift_m_per_m: float = Field(0.002, ge=0)
+    icp_yaw_drift_rad_per_m: float = Field(0.0005, ge=0)
     icp_dropout_prob: float = Field(0.02, ge=0, le=1)
     icp_outlier_prob: float = Field(0.005, ge=0, le=1)
     vo_pos_noise_m: float = Field(0.04, ge=0)
     vo_yaw_noise_rad: float = Field(0.01, ge=0)
     vo_drift_m_per_m: float = Field(0.01, ge=0)
+    vo_yaw_drift_rad_per_m: float = Field(0.002, ge=0)
+    vo_vel_noise_m_s: float = Field(0.02, ge=0, description="std of VO body-velocity noise")
+    vo_yaw_rate_noise_rad_s: float = Field(0.01, ge=0, description="std of VO yaw-rate noise")
     vo_dropout_prob: float = Field(0.05, ge=0, le=1)
     vo_outlier_prob: float = Field(0.01, ge=0, le=1)
-    outlier_scale_m: float = Field(1.0, ge=0)
+    outlier_scale_m: float = Field(1.0, ge=0, description="std of an outlier's position jump")
+    outlier_yaw_rad: float = Field(0.3, ge=0, description="std of an outlier's yaw jump")
 
 
 class SimConfig(_Section):
@@ -131,6 +146,16 @@ class SimConfig(_Section):
     plant: PlantConfig = PlantConfig()
     teleop: TeleopConfig = TeleopConfig()
     noise: SensorNoiseConfig = SensorNoiseConfig()
+
+
+class ReplayConfig(_Section):
+    """How recorded logs are turned back into sensor streams."""
+
+    icp_pos_std_m: float = Field(
+        0.05, gt=0, description="ICP position std to report when the log has no covariance"
+    )
+    icp_yaw_std_rad: float = Field(0.02, gt=0, description="ICP yaw std when the log has none")
+    max_file_bytes: int = Field(2 * 1024**3, ge=1024, description="refuse larger log files")
 
 
 class ZenohConfig(_Section):
@@ -147,7 +172,9 @@ class ZenohConfig(_Section):
         for ep in (*self.connect, *self.listen):
             proto, _, rest = ep.partition("/")
             if not rest or proto not in {"tcp", "udp", "tls", "quic", "unixsock-stream", "ws"}:
-                raise ValueError(f"endpoint {ep!r} is not of the form proto/address (tcp/host:port)")
+                raise ValueError(
+                    f"endpoint {ep!r} is not of the form proto/address (tcp/host:port)"
+                )
         if self.mode == "client" and not self.connect:
             raise ValueError("client mode needs at least one connect endpoint")
         return self
@@ -161,6 +188,7 @@ class Config(_Section):
     robot: RobotParams = RobotParams()
     rates: RatesConfig = RatesConfig()
     sim: SimConfig = SimConfig()
+    replay: ReplayConfig = ReplayConfig()
     zenoh: ZenohConfig = ZenohConfig()
 
     def fingerprint(self, *sections: str) -> str:

@@ -1,0 +1,56 @@
+"""The one wire contract: message models, the msgpack codec and the key expressions.
+
+Import as ``from mfrpinp.schemas import Wheels, Keys, encode, decode, DecodeError``.
+See :mod:`.messages` (fields, units, shapes), :mod:`.codec` (wire format, error kinds) and
+:mod:`.keys` (key layout).
+"""
+
+from .codec import DEFAULT_MAX_BYTES, DecodeError, DecodeErrorKind, decode, encode
+from .keys import MESSAGE_FOR_KEY, Keys, message_type_for_suffix
+from .messages import (
+    MESSAGE_TYPES,
+    ODOM_SOURCES,
+    SCHEMA_VERSION,
+    SUPPORTED_VERSIONS,
+    DType,
+    Estimate,
+    FusedState,
+    Health,
+    Imu,
+    Message,
+    NamedArray,
+    Odometry,
+    OdomSource,
+    Quantile,
+    Weights,
+    Wheels,
+    weights_sha256,
+)
+
+__all__ = [
+    "DEFAULT_MAX_BYTES",
+    "DType",
+    "DecodeError",
+    "DecodeErrorKind",
+    "Estimate",
+    "FusedState",
+    "Health",
+    "Imu",
+    "Keys",
+    "MESSAGE_FOR_KEY",
+    "MESSAGE_TYPES",
+    "Message",
+    "NamedArray",
+    "ODOM_SOURCES",
+    "OdomSource",
+    "Odometry",
+    "Quantile",
+    "SCHEMA_VERSION",
+    "SUPPORTED_VERSIONS",
+    "Weights",
+    "Wheels",
+    "decode",
+    "encode",
+    "message_type_for_suffix",
+    "weights_sha256",
+]

@@ -1,0 +1,3 @@
+from mfrpinp.cli import app
+
+app(prog_name="mfrpinp")

@@ -1,0 +1,161 @@
+"""``mfrpinp up``: the whole system as separate local processes, with a live dashboard.
+
+:func:`process_specs` is the single description of what runs; later the compose file is checked
+against it so the laptop and docker deployments cannot drift apart.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from mfrpinp.config import Config
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    name: str
+    args: tuple[str, ...]  # arguments after `mfrpinp`
+
+
+def process_specs(
+    speed: float, duration: float, with_router: bool, listen: str
+) -> list[ProcessSpec]:
+    """The processes of a local run, in start order."""
+    specs = []
+    if with_router:
+        specs.append(ProcessSpec("router", ("router", "--listen", listen)))
+    specs.append(
+        ProcessSpec(
+            "sensors",
+            (
+                "service",
+                "sensors",
+                "--source",
+                "sim",
+                "--speed",
+                f"{speed:g}",
+                "--duration",
+                f"{duration:g}",
+            ),
+        )
+    )
+    return specs
+
+
+def tcp_host_port(endpoint: str) -> tuple[str, int]:
+    """``tcp/127.0.0.1:7447`` → ``("127.0.0.1", 7447)``."""
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    if proto != "tcp" or not port.isdigit():
+        raise ValueError(f"`up` needs a tcp/host:port endpoint, got {endpoint!r}")
+    return host.strip("[]"), int(port)
+
+
+def port_open(host: str, port: int) -> bool:
+    with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_STREAM)) as s:
+        s.settimeout(0.2)
+        return s.connect_ex((host, port)) == 0
+
+
+def wait_port(host: str, port: int, timeout_s: float, proc: subprocess.Popen | None = None) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if port_open(host, port):
+            return True
+        if proc is not None and proc.poll() is not None:
+            return False
+        time.sleep(0.05)  # polling a TCP port: there is no event to wait on
+    return False
+
+
+def _spawn(spec: ProcessSpec, common: list[str]) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "mfrpinp", *spec.args, *common])
+
+
+def stop_all(procs: dict[str, subprocess.Popen], timeout_s: float = 3.0) -> dict[str, int | None]:
+    """SIGTERM every child (reverse start order), then SIGKILL what is left after the timeout."""
+    for p in reversed(list(procs.values())):
+        if p.poll() is None:
+            p.terminate()
+    deadline = time.monotonic() + timeout_s
+    for p in procs.values():
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            p.wait(max(0.0, deadline - time.monotonic()))
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    return {name: p.returncode for name, p in procs.items()}
+
+
+def run_up(
+    cfg: Config,
+    config_path: Path | None,
+    sets: list[str],
+    speed: float,
+    duration: float,
+    with_router: bool,
+    log_level: str,
+) -> int:
+    from rich.console import Console, Group
+    from rich.live import Live
+    from rich.text import Text
+
+    from mfrpinp.monitor import TopicMonitor, render_table
+
+    console = Console()
+    endpoint = cfg.zenoh.connect[0]
+    host, port = tcp_host_port(endpoint)
+    if with_router and port_open(host, port):
+        console.print(
+            f"[red]error:[/] something already listens on {endpoint} (another `mfrpinp up`?). "
+            "Stop it, use --no-router to join it, or pick another port with "
+            f"--set 'zenoh.connect=[\"tcp/127.0.0.1:{port + 1}\"]'."
+        )
+        return 2
+    common = ["--log-level", log_level]
+    if config_path is not None:
+        common += ["--config", str(config_path)]
+    for s in sets:
+        common += ["--set", s]
+    procs: dict[str, subprocess.Popen] = {}
+    mon = None
+    try:
+        for spec in process_specs(speed, duration, with_router, endpoint):
+            procs[spec.name] = _spawn(spec, common)
+            if spec.name == "router" and not wait_port(host, port, 10.0, procs["router"]):
+                console.print(f"[red]error:[/] the router did not start on {endpoint}")
+                return 1
+        mon = TopicMonitor(cfg.zenoh, cfg.key_prefix)
+        t0 = time.monotonic()
+        console.print(f"mfrpinp up: {', '.join(procs)} on {endpoint} — Ctrl-C to stop")
+        with Live(console=console, refresh_per_second=2) as live:
+            while True:
+                time.sleep(0.5)  # dashboard refresh cadence
+                states = "  ".join(
+                    f"{n}: {'running' if p.poll() is None else f'exited {p.returncode}'}"
+                    for n, p in procs.items()
+                )
+                live.update(
+                    Group(
+                        render_table(mon.rows(), mon.alive(), time.monotonic() - t0),
+                        Text(states),
+                    )
+                )
+                if all(p.poll() is not None for n, p in procs.items() if n != "router"):
+                    break
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if mon is not None:
+            mon.close()
+        codes = stop_all(procs)
+    bad = {n: c for n, c in codes.items() if c not in (0, None)}
+    if bad:
+        console.print(f"[yellow]exit codes:[/] {bad}")
+    return 0 if not bad else 1

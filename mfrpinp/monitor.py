@@ -1,0 +1,153 @@
+"""Watch the bus: which keys are published, at what rate, and which services are alive.
+
+The ``mfrpinp topics`` command and the ``up`` dashboard are thin views over :class:`TopicMonitor`.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from mfrpinp.bus.bus import Bus
+from mfrpinp.config import ZenohConfig
+
+
+@dataclass
+class KeyStats:
+    key: str
+    count: int = 0
+    invalid: int = 0
+    bytes: int = 0
+    last_stamp_ns: int | None = None
+    first_stamp_ns: int | None = None
+
+
+@dataclass(frozen=True)
+class TopicRow:
+    key: str
+    count: int
+    hz_wall: float  # arrivals per second over the recent window (like `ros2 topic hz`)
+    hz_stamp: float  # messages per second of *measurement* time (differs under --speed)
+    invalid: int
+    mean_bytes: float
+
+
+class TopicMonitor:
+    """Counts every sample under ``<prefix>/**`` and tracks liveliness tokens.
+
+    Rates are computed over the last ``window_s`` seconds of arrivals.
+    """
+
+    def __init__(self, zc: ZenohConfig, prefix: str = "mfrpinp", window_s: float = 2.0) -> None:
+        self.prefix, self.window_s = prefix, window_s
+        self._lock = threading.Lock()
+        self._stats: dict[str, KeyStats] = {}
+        self._arrivals: dict[str, collections.deque[tuple[float, int | None]]] = {}
+        self._alive: set[str] = set()
+        self._pending: collections.deque[tuple[float, str, bytes]] = collections.deque(
+            maxlen=200_000
+        )
+        self._bus = Bus(zc, name="monitor")
+        self._bus.session.declare_subscriber(f"{prefix}/**", self._on_sample)
+        self._live_sub = self._bus.session.liveliness().declare_subscriber(
+            f"{prefix}/**", self._on_liveliness, history=True
+        )
+        self._t0 = time.monotonic()
+
+    # Zenoh callbacks only copy and enqueue; decoding happens in rows(), on the caller's thread.
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        item = (time.monotonic(), str(sample.key_expr), sample.payload.to_bytes())
+        with self._lock:
+            self._pending.append(item)
+
+    def _drain(self) -> None:
+        with self._lock:
+            items, self._pending = self._pending, collections.deque(maxlen=self._pending.maxlen)
+        for now, key, payload in items:
+            stamp = _peek_stamp(payload)
+            st = self._stats.setdefault(key, KeyStats(key))
+            st.count += 1
+            st.bytes += len(payload)
+            if stamp is None:
+                st.invalid += 1
+            else:
+                st.first_stamp_ns = stamp if st.first_stamp_ns is None else st.first_stamp_ns
+                st.last_stamp_ns = stamp
+            self._arrivals.setdefault(key, collections.deque()).append((now, stamp))
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(key)
+            else:
+                self._alive.discard(key)
+
+    def rows(self) -> list[TopicRow]:
+        self._drain()
+        now = time.monotonic()
+        out = []
+        for key in sorted(self._stats):
+            st, arr = self._stats[key], self._arrivals[key]
+            while arr and now - arr[0][0] > self.window_s:
+                arr.popleft()
+            span = min(self.window_s, now - self._t0)
+            hz_wall = len(arr) / span if span > 0 else 0.0
+            stamps = [s for _, s in arr if s is not None]
+            hz_stamp = 0.0
+            if len(stamps) >= 2 and stamps[-1] > stamps[0]:
+                hz_stamp = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) * 1e-9)
+            mean_b = st.bytes / st.count if st.count else 0.0
+            out.append(TopicRow(key, st.count, hz_wall, hz_stamp, st.invalid, mean_b))
+        return out
+
+    def alive(self) -> list[str]:
+        with self._lock:
+            return sorted(self._alive)
+
+    def close(self) -> None:
+        self._live_sub.undeclare()
+        self._bus.close()
+
+
+def _peek_stamp(payload: bytes) -> int | None:
+    """The message stamp, or None when the payload is not a valid schema message."""
+    from mfrpinp.schemas import DecodeError, decode
+
+    try:
+        return int(decode(payload).stamp_ns)
+    except DecodeError:
+        return None
+
+
+def render_table(rows: list[TopicRow], alive: list[str], elapsed_s: float):
+    """A rich renderable of the monitor's state."""
+    from rich.console import Group
+    from rich.table import Table
+    from rich.text import Text
+
+    table = Table(title=f"mfrpinp bus — {elapsed_s:5.1f} s", expand=False)
+    for col, just in (
+        ("key", "left"),
+        ("msgs", "right"),
+        ("Hz (wall)", "right"),
+        ("Hz (stamps)", "right"),
+        ("invalid", "right"),
+        ("bytes/msg", "right"),
+    ):
+        table.add_column(col, justify=just)
+    for r in rows:
+        table.add_row(
+            r.key,
+            str(r.count),
+            f"{r.hz_wall:7.2f}",
+            f"{r.hz_stamp:7.2f}",
+            str(r.invalid),
+            f"{r.mean_bytes:7.0f}",
+        )
+    services = ", ".join(k.rsplit("/", 1)[-1] for k in alive) or "none"
+    return Group(table, Text(f"alive: {services}"))

@@ -1,0 +1,84 @@
+"""Turn a :class:`SensorLog` into a time-ordered sequence of wire messages.
+
+Pure: no Zenoh, no clock. The service paces these events against wall time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from mfrpinp.schemas import Imu, Keys, Odometry, Wheels
+
+from mfrpinp.core.streams import SensorLog
+
+STREAMS = ("wheels", "imu", "icp", "vo")
+
+
+@dataclass(frozen=True)
+class Event:
+    stamp_ns: int
+    stream: str  # one of STREAMS
+    index: int  # row in that stream
+
+
+def events(log: SensorLog) -> list[Event]:
+    """All sensor samples of ``log`` merged by stamp (ties keep the STREAMS order)."""
+    stamps, names, idx = [], [], []
+    for order, name in enumerate(STREAMS):
+        s = getattr(log, name)
+        if s is None:
+            continue
+        n = len(s.stamp_ns)
+        stamps.append(s.stamp_ns)
+        names.append(np.full(n, order))
+        idx.append(np.arange(n))
+    t, o, i = (np.concatenate(a) for a in (stamps, names, idx))
+    perm = np.lexsort((o, t))
+    return [Event(int(t[k]), STREAMS[int(o[k])], int(i[k])) for k in perm]
+
+
+def message(log: SensorLog, ev: Event, seq: int, stamp_offset_ns: int = 0) -> Any:
+    """The schema message for one event (``seq`` is the per-stream sequence number)."""
+    t = ev.stamp_ns + stamp_offset_ns
+    i = ev.index
+    if ev.stream == "wheels":
+        return Wheels(stamp_ns=t, seq=seq, omega=tuple(log.wheels.omega[i]))
+    if ev.stream == "imu":
+        imu = log.imu
+        mag = None if imu.mag is None else imu.mag[i]
+        return Imu(stamp_ns=t, seq=seq, gyro=imu.gyro[i], accel=imu.accel[i], mag=mag)
+    odom = getattr(log, ev.stream)
+    return Odometry(
+        stamp_ns=t,
+        seq=seq,
+        source=odom.source,
+        pose=odom.pose[i],
+        pose_cov=odom.pose_cov[i],
+        twist=None if odom.twist is None else odom.twist[i],
+        twist_cov=None if odom.twist_cov is None else odom.twist_cov[i],
+    )
+
+
+def key_for(keys: Keys, stream: str) -> str:
+    if stream == "wheels":
+        return keys.wheels
+    if stream == "imu":
+        return keys.imu
+    return keys.odom(stream)
+
+
+def iter_messages(
+    log: SensorLog, keys: Keys, stamp_offset_ns: int = 0
+) -> Iterator[tuple[int, str, Any]]:
+    """Yield ``(stamp_ns, key, message)`` in stamp order, with per-stream sequence numbers."""
+    seqs = dict.fromkeys(STREAMS, 0)
+    for ev in events(log):
+        yield (
+            ev.stamp_ns + stamp_offset_ns,
+            key_for(keys, ev.stream),
+            message(log, ev, seqs[ev.stream], stamp_offset_ns),
+        )
+        seqs[ev.stream] += 1
