@@ -202,7 +202,9 @@ def topics(
             with Live(render_table([], [], 0.0), refresh_per_second=2) as live:
                 while duration == 0 or time.monotonic() - t0 < duration:
                     time.sleep(0.5)  # display refresh cadence, not synchronisation
-                    live.update(render_table(mon.rows(), mon.alive(), time.monotonic() - t0))
+                    live.update(
+                        render_table(mon.rows(), mon.alive(), time.monotonic() - t0, cfg.key_prefix)
+                    )
     except KeyboardInterrupt:
         pass
     finally:

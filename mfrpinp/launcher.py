@@ -143,7 +143,9 @@ def run_up(
                 )
                 live.update(
                     Group(
-                        render_table(mon.rows(), mon.alive(), time.monotonic() - t0),
+                        render_table(
+                            mon.rows(), mon.alive(), time.monotonic() - t0, cfg.key_prefix
+                        ),
                         Text(states),
                     )
                 )

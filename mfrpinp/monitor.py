@@ -124,15 +124,15 @@ def _peek_stamp(payload: bytes) -> int | None:
         return None
 
 
-def render_table(rows: list[TopicRow], alive: list[str], elapsed_s: float):
-    """A rich renderable of the monitor's state."""
+def render_table(rows: list[TopicRow], alive: list[str], elapsed_s: float, prefix: str = ""):
+    """A rich renderable of the monitor's state (keys shown relative to ``prefix``)."""
     from rich.console import Group
     from rich.table import Table
     from rich.text import Text
 
-    table = Table(title=f"mfrpinp bus — {elapsed_s:5.1f} s", expand=False)
+    table = Table(title=f"{prefix or 'mfrpinp'} bus — {elapsed_s:5.1f} s", expand=False)
+    table.add_column("key", justify="left", no_wrap=True, min_width=24)
     for col, just in (
-        ("key", "left"),
         ("msgs", "right"),
         ("Hz (wall)", "right"),
         ("Hz (stamps)", "right"),
@@ -142,12 +142,12 @@ def render_table(rows: list[TopicRow], alive: list[str], elapsed_s: float):
         table.add_column(col, justify=just)
     for r in rows:
         table.add_row(
-            r.key,
+            r.key.removeprefix(prefix + "/") if prefix else r.key,
             str(r.count),
             f"{r.hz_wall:7.2f}",
             f"{r.hz_stamp:7.2f}",
             str(r.invalid),
             f"{r.mean_bytes:7.0f}",
         )
-    services = ", ".join(k.rsplit("/", 1)[-1] for k in alive) or "none"
+    services = ", ".join(k.removeprefix(prefix + "/") if prefix else k for k in alive) or "none"
     return Group(table, Text(f"alive: {services}"))

@@ -9,6 +9,8 @@ import time
 import msgpack
 import numpy as np
 import pytest
+from pydantic import ValidationError
+
 from mfrpinp.schemas import (
     MESSAGE_FOR_KEY,
     MESSAGE_TYPES,
@@ -30,7 +32,6 @@ from mfrpinp.schemas import (
     encode,
     message_type_for_suffix,
 )
-from pydantic import ValidationError
 
 NAN, INF = float("nan"), float("inf")
 

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+
 from conftest import WARTHOG_HEAD, wait_for
 from mfrpinp.schemas import Imu, Keys, Odometry, Wheels
 

@@ -27,6 +27,16 @@ from mfrpinp.core.ukf import (
 )
 
 SIGMA_PARAMS = [(1e-3, 2.0, 0.0), (0.5, 2.0, 1.0), (1.0, 2.0, -1.0)]
+# FilterPy agreement: 1e-9 wherever float64 allows it. With robot_localization's alpha = 1e-3 the
+# weights are about ±1e5..1e6 and *any* implementation's mean carries a rounding error of about
+# eps·|x|/alpha² ≈ 1e-9·|x| per step (the same bound holds against the exact Kalman filter), so
+# there the two implementations can only agree to ~1e-8.
+ORACLE_PARAMS = [
+    (0.1, 2.0, 0.0, 1e-9),
+    (0.5, 2.0, 1.0, 1e-9),
+    (1.0, 2.0, -1.0, 1e-9),
+    (1e-3, 2.0, 0.0, 1e-7),
+]
 S = 1_000_000_000  # ns per second
 MS = 1_000_000
 
@@ -96,8 +106,8 @@ def test_weights_match_filterpy():
         )
 
 
-@pytest.mark.parametrize("alpha,beta,kappa", SIGMA_PARAMS)
-def test_linear_model_matches_filterpy(alpha, beta, kappa):
+@pytest.mark.parametrize("alpha,beta,kappa,tol", ORACLE_PARAMS)
+def test_linear_model_matches_filterpy(alpha, beta, kappa, tol):
     def fx(x, dt):
         F = np.array([[1, dt, 0, 0], [0, 1, 0, 0], [0, 0, 1, dt], [0, 0, 0, 1.0]])
         return F @ x
@@ -119,6 +129,7 @@ def test_linear_model_matches_filterpy(alpha, beta, kappa):
         np.diag([0.04, 0.09]),
         zs,
         dts,
+        tol=tol,
     )
 
 
@@ -134,8 +145,8 @@ def _range_bearing(x):
     return np.array([math.hypot(dx, dy), wrap_angle(math.atan2(dy, dx) - x[3])])
 
 
-@pytest.mark.parametrize("alpha,beta,kappa", SIGMA_PARAMS)
-def test_nonlinear_model_matches_filterpy(alpha, beta, kappa):
+@pytest.mark.parametrize("alpha,beta,kappa,tol", ORACLE_PARAMS)
+def test_nonlinear_model_matches_filterpy(alpha, beta, kappa, tol):
     rng = np.random.default_rng(2)
     ours, fp = _pair(5, 2, _ctrv, alpha, beta, kappa)
     n = 10
@@ -150,11 +161,12 @@ def test_nonlinear_model_matches_filterpy(alpha, beta, kappa):
         np.diag([0.01, 0.002]),
         zs,
         rng.uniform(0.05, 0.2, n),
+        tol=tol,
     )
 
 
-@pytest.mark.parametrize("alpha,beta,kappa", SIGMA_PARAMS)
-def test_nonlinear_with_angles_across_pi_matches_filterpy(alpha, beta, kappa):
+@pytest.mark.parametrize("alpha,beta,kappa,tol", ORACLE_PARAMS)
+def test_nonlinear_with_angles_across_pi_matches_filterpy(alpha, beta, kappa, tol):
     """Same engine plumbing with angle-aware mean/residual/add on both sides, θ crossing ±π."""
     rng = np.random.default_rng(3)
     ours, fp = _pair(5, 2, _ctrv, alpha, beta, kappa, angle_x=(3,), angle_z=(1,))
@@ -176,13 +188,14 @@ def test_nonlinear_with_angles_across_pi_matches_filterpy(alpha, beta, kappa):
         np.full(n, 0.1),
         angle_x=(3,),
         angle_z=(1,),
+        tol=tol,
     )
 
 
-def test_planar_motion_model_matches_filterpy():
+@pytest.mark.parametrize("alpha,beta,kappa,tol", ORACLE_PARAMS)
+def test_planar_motion_model_matches_filterpy(alpha, beta, kappa, tol):
     """The planar robot model through the engine vs FilterPy, pose updates, yaw through ±π."""
     pf = PlanarUkf()
-    alpha, beta, kappa = 1e-3, 2.0, 0.0
 
     def fx_point(x, dt):
         return pf._fx(x[None, :], dt)[0]
@@ -209,6 +222,7 @@ def test_planar_motion_model_matches_filterpy():
         np.full(10, 0.1),
         angle_x=(2,),
         angle_z=(2,),
+        tol=tol,
     )
 
 
@@ -251,18 +265,24 @@ def test_yaw_mean_straddling_pi_with_negative_central_weight():
     ukf.x, ukf.P = np.array([math.pi - 5e-5]), np.array([[0.01]])
     sig = ukf.sigma_points()[:, 0]
     assert sig.max() > 3.14 and sig.min() < -3.14  # the sigma points really straddle ±π
-    naive = float(ukf.Wm @ sig)  # plain weighted mean of the wrapped points: garbage
-    assert abs(wrap_angle(naive - (math.pi - 5e-5))) > 1.0
+    naive = float(ukf.Wm @ sig)  # plain weighted mean of the wrapped points: off by 2π·W_i
+    assert abs(naive - (math.pi - 5e-5)) > 1e3
     ukf.predict(1.0)
     assert _wrapdiff(ukf.x, [math.pi - 5e-5], [0])[0] < 1e-9
     assert ukf.P[0, 0] == pytest.approx(0.01, rel=1e-6)
 
 
-def test_sincos_mean_flips_but_ours_does_not():
-    """With a negative central weight and a wide spread, atan2(Σ W sin, Σ W cos) flips by π."""
-    ukf = _angle_filter(alpha=1.0, kappa=-0.9)  # n=1: Wm0 = −9, W_i = 5
+@pytest.mark.parametrize("alpha,kappa,var", [(1e-3, 0.0, 4.0), (1.0, -0.9, 1.5**2)])
+def test_sincos_mean_flips_but_ours_does_not(alpha, kappa, var):
+    """With a negative central weight, atan2(Σ W sin, Σ W cos) can point the opposite way.
+
+    For tight sigma points the resultant Σ W e^{iθ} ≈ e^{iθ̄}(1 − P_θθ/2): with positive weights
+    that cannot happen, with W₀ < 0 it flips once P_θθ > 2 (an uninitialised heading).
+    """
+    ukf = _angle_filter(alpha=alpha, kappa=kappa)
+    assert ukf.Wm[0] < 0
     theta = math.pi - 0.2
-    ukf.x, ukf.P = np.array([theta]), np.array([[1.5**2]])
+    ukf.x, ukf.P = np.array([theta]), np.array([[var]])
     sig = ukf.sigma_points()[:, 0]
     sincos = math.atan2(ukf.Wm @ np.sin(sig), ukf.Wm @ np.cos(sig))
     assert abs(wrap_angle(sincos - theta)) > 3.0  # points the opposite way
@@ -294,7 +314,8 @@ def test_planar_yaw_straddling_pi_predict_and_update():
     assert sig.max() > 3.14 and sig.min() < -3.14
     est = f.predict_to(20 * MS)
     assert _wrapdiff(est.mean[2], math.pi - 1e-5)[()] < 1e-6
-    assert est.mean[3] == pytest.approx(-0.5, abs=1e-3)  # ẋ = u cos θ
+    # ẋ = E[u cos θ] = u cos θ̄ · exp(−σ_θ²/2) for Gaussian θ (the UT keeps that term)
+    assert est.mean[3] == pytest.approx(-0.5 * math.exp(-0.005), abs=1e-4)
     out = f.update_pose("icp", 20 * MS, [1.0 - 0.01, 2.0, -math.pi + 0.01], [1e-4, 1e-4, 1e-4])
     assert out.status == "fused"
     yaw = f.x[2]
@@ -422,13 +443,13 @@ def test_zero_variance_is_clamped_and_used():
 
 def test_out_of_order_duplicate_and_too_old_stamps():
     f = _ready_filter()
-    t_last = 183 * MS  # last icp stamp in _ready_filter
+    t_last = 103 * MS  # last icp stamp in _ready_filter
     dup = f.update_pose("icp", t_last, GOOD_POSE, GOOD_VAR)
     assert (dup.status, dup.reason) == ("rejected", "duplicate_stamp")
     ooo = f.update_pose("icp", t_last - 50 * MS, GOOD_POSE, GOOD_VAR)
     assert (ooo.status, ooo.reason) == ("rejected", "out_of_order")
     # newer than icp's last stamp, but older than the filter time (200 ms) by > tolerance
-    old = f.update_pose("icp", 185 * MS, GOOD_POSE, GOOD_VAR)
+    old = f.update_pose("icp", 150 * MS, GOOD_POSE, GOOD_VAR)
     assert (old.status, old.reason) == ("rejected", "too_old")
     c = f.counters()["icp"]
     assert c["rejected"]["duplicate_stamp"] == 1
@@ -595,7 +616,8 @@ def test_inertial_output_rotates_body_velocity():
     f.set_state([0, 0, math.pi / 2, 2.0, 0.0, 0.0, 0, 0], np.eye(8) * 1e-6, t_ns=0)
     e = f.estimate()
     assert e.mean.shape == (6,) and e.cov.shape == (6, 6)
-    np.testing.assert_allclose(e.mean, [0, 0, math.pi / 2, 0.0, 2.0, 0.0], atol=1e-9)
+    # E[u sin θ] = u sin θ̄ (1 − σ_θ²/2) to the UT's second order
+    np.testing.assert_allclose(e.mean, [0, 0, math.pi / 2, 0.0, 2.0 - 1e-6, 0.0], atol=1e-11)
     # var(ẋ) = u² var(θ) + var(v) ≈ 4e-6 + 1e-6; var(ẏ) ≈ var(u)
     assert e.cov[3, 3] == pytest.approx(5e-6, rel=1e-3)
     assert e.cov[4, 4] == pytest.approx(1e-6, rel=1e-3)

@@ -59,7 +59,7 @@ def plan_manoeuvres(
         kind = kinds[int(rng.choice(len(kinds), p=weights))]
         dur = max(float(rng.gamma(4.0, cfg.mean_segment_s / 4.0)), cfg.transition_s)
         a, b, reverse, turn_sign = rng.random(4).tolist()
-        sign_v = 1.0
+        sign_v = -1.0 if reverse < cfg.reverse_probability else 1.0
         sign_w = -1.0 if turn_sign < 0.5 else 1.0
         if kind == "straight":
             v, w = sign_v * cfg.max_linear_m_s * (0.3 + 0.7 * a), 0.0

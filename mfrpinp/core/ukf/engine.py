@@ -50,6 +50,11 @@ class CovarianceError(FloatingPointError):
 # --------------------------------------------------------------------------- angle helpers
 
 
+def _linear_mean(sigmas: np.ndarray, Wm: np.ndarray) -> np.ndarray:
+    ref = sigmas[0]
+    return ref + Wm @ (sigmas - ref)
+
+
 def angle_mean_fn(angle_idx: Sequence[int], ref: int = 0) -> MeanFn:
     """Weighted mean that treats components ``angle_idx`` as angles [rad], wrapped to (−π, π].
 
@@ -60,10 +65,10 @@ def angle_mean_fn(angle_idx: Sequence[int], ref: int = 0) -> MeanFn:
     idx = np.asarray(list(angle_idx), dtype=int)
 
     def mean_fn(sigmas: np.ndarray, Wm: np.ndarray) -> np.ndarray:
-        m = Wm @ sigmas
+        r = sigmas[ref]
+        m = r + Wm @ (sigmas - r)  # = Σ W_i χ_i, with less cancellation error
         if idx.size:
-            r = sigmas[ref, idx]
-            m[idx] = wrap_angle(r + Wm @ wrap_angle(sigmas[:, idx] - r))
+            m[idx] = wrap_angle(r[idx] + Wm @ wrap_angle(sigmas[:, idx] - r[idx]))
         return m
 
     return mean_fn
@@ -175,8 +180,12 @@ def unscented_transform(
     mean_fn: MeanFn | None = None,
     residual_fn: ResidualFn | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Mean ``[d]`` and covariance ``[d, d]`` of transformed sigma points ``[N, d]``."""
-    m = Wm @ sigmas if mean_fn is None else mean_fn(sigmas, Wm)
+    """Mean ``[d]`` and covariance ``[d, d]`` of transformed sigma points ``[N, d]``.
+
+    The default mean is ``χ₀ + Σ W_i (χ_i − χ₀)`` — equal to ``Σ W_i χ_i`` since ``Σ W_i = 1``,
+    but without the cancellation error of huge ± weights (α = 1e-3) times large values.
+    """
+    m = _linear_mean(sigmas, Wm) if mean_fn is None else mean_fn(sigmas, Wm)
     r = sigmas - m if residual_fn is None else residual_fn(sigmas, m)
     C = (r.T * Wc) @ r
     if noise_cov is not None:

@@ -1,0 +1,83 @@
+"""The command line as a user meets it: help, clear errors, deterministic sim, `up` end to end."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+
+import numpy as np
+import pytest
+
+from conftest import free_port, mfrpinp_cmd, wait_for
+from mfrpinp.io.simlog import load_log
+
+
+def run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run(mfrpinp_cmd(*args), capture_output=True, text=True, timeout=timeout)
+
+
+def test_help_lists_commands():
+    out = run("--help")
+    assert out.returncode == 0
+    for cmd in ("up", "sim", "topics", "service", "router", "config"):
+        assert cmd in out.stdout
+    out = run("service", "sensors", "--help")
+    assert out.returncode == 0 and "--speed" in out.stdout and "--source" in out.stdout
+
+
+def test_invalid_config_fails_at_start_naming_the_field(tmp_path):
+    out = run("config", "--set", "robot.r_w=-0.1")
+    assert out.returncode == 2
+    assert "robot.r_w" in out.stderr
+    bad = tmp_path / "c.yaml"
+    bad.write_text("rates:\n  imu_hz: fast\n")
+    out = run("sim", "--out", str(tmp_path / "x.npz"), "--config", str(bad))
+    assert out.returncode == 2 and "rates.imu_hz" in out.stderr
+    assert not (tmp_path / "x.npz").exists()
+
+
+def test_config_command_prints_effective_values():
+    out = run("config", "--set", "robot.m=12.5")
+    assert out.returncode == 0 and "m: 12.5" in out.stdout and "fingerprint" in out.stdout
+
+
+def test_sim_command_is_deterministic(tmp_path):
+    a, b = tmp_path / "a.npz", tmp_path / "b.npz"
+    for p in (a, b):
+        out = run("sim", "--duration", "5", "--seed", "11", "--out", str(p))
+        assert out.returncode == 0, out.stderr
+        assert "wheels 250" in out.stdout
+    la, lb = load_log(a), load_log(b)
+    np.testing.assert_array_equal(la.imu.gyro, lb.imu.gyro)
+    np.testing.assert_array_equal(la.truth.state, lb.truth.state)
+
+
+@pytest.mark.slow
+def test_up_runs_the_system_and_stops_cleanly():
+    port = free_port()
+    ep = f'zenoh.connect=["tcp/127.0.0.1:{port}"]'
+    up = subprocess.Popen(
+        mfrpinp_cmd("up", "--set", ep, "--duration", "60"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        seen: dict = {}
+
+        def wheels_flowing() -> bool:
+            out = run("topics", "--duration", "1.5", "--json", "--set", ep)
+            seen.update(json.loads(out.stdout))
+            return any(
+                t["key"].endswith("sensors/wheels") and t["hz_wall"] > 40 for t in seen["topics"]
+            )
+
+        wait_for(wheels_flowing, 40, "wheels published through the router started by `up`")
+        assert "mfrpinp/sim0/alive/sensors" in seen["alive"]
+        # A second `up` on the same port refuses clearly instead of fighting over it.
+        second = run("up", "--set", ep, timeout=30)
+        assert second.returncode == 2 and "already listens" in second.stdout
+    finally:
+        up.send_signal(signal.SIGINT)
+        code = up.wait(10)
+    assert code == 0, up.stdout.read().decode()[-2000:]

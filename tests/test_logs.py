@@ -1,0 +1,121 @@
+"""Log files: sim .npz round trip, Warthog CSV de-duplication, clear errors on bad files."""
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+from conftest import WARTHOG_HEAD
+from mfrpinp.config import Config
+from mfrpinp.core.sim import simulate
+from mfrpinp.io.logs import open_log
+from mfrpinp.io.simlog import load_log, save_log
+from mfrpinp.io.warthog import LogFormatError, read_warthog_csv, yaw_from_quaternion
+
+
+def test_sim_log_round_trip(tmp_path):
+    log = simulate(Config(), 10.0, seed=3)
+    path = save_log(log, tmp_path / "run.npz")
+    back = open_log(path)
+    for name in ("wheels", "imu", "icp", "vo", "truth"):
+        a, b = getattr(log, name), getattr(back, name)
+        np.testing.assert_array_equal(a.stamp_ns, b.stamp_ns)
+    np.testing.assert_array_equal(log.truth.state, back.truth.state)
+    np.testing.assert_array_equal(log.vo.twist_cov, back.vo.twist_cov)
+    assert back.icp.source == "icp" and back.vo.source == "vo"
+    assert back.meta["seed"] == 3
+    assert not list(tmp_path.glob("*.tmp"))  # atomic write leaves nothing behind
+
+
+def test_object_arrays_are_refused_not_unpickled(tmp_path):
+    p = tmp_path / "evil.npz"
+    np.savez(p, **{"format.version": np.array([1]), "wheels.stamp_ns": np.array([object()])})
+    with pytest.raises(LogFormatError):
+        load_log(p)
+
+
+def test_non_finite_and_garbage_logs_are_refused(tmp_path):
+    log = simulate(Config(), 5.0, seed=1)
+    p = save_log(log, tmp_path / "a.npz")
+    with np.load(p) as z:
+        data = {k: z[k] for k in z.files}
+    data["imu.gyro"] = data["imu.gyro"].copy()
+    data["imu.gyro"][3, 2] = np.nan
+    np.savez(tmp_path / "nan.npz", **data)
+    with pytest.raises(LogFormatError, match="imu.gyro holds non-finite"):
+        open_log(tmp_path / "nan.npz")
+    (tmp_path / "junk.npz").write_bytes(b"PK\x03\x04 not really a zip")
+    with pytest.raises(LogFormatError, match="not a readable"):
+        open_log(tmp_path / "junk.npz")
+    with pytest.raises(LogFormatError, match="no such file"):
+        open_log(tmp_path / "missing.csv")
+
+
+def test_warthog_dedup_matches_rows():
+    log = read_warthog_csv(WARTHOG_HEAD)
+    with open(WARTHOG_HEAD, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    # every wheel sample is a row where a value changed, stamped at that row
+    stamps = {int(r["stamp_ns"]): r for r in rows}
+    for t, (wl, wr) in zip(log.wheels.stamp_ns, log.wheels.omega, strict=True):
+        r = stamps[int(t)]
+        assert (float(r["wheel_left_rad_s"]), float(r["wheel_right_rad_s"])) == (wl, wr)
+    assert np.all(np.any(np.diff(log.wheels.omega, axis=0) != 0, axis=1))
+    # stamps are exact integers (float64 would round ROS ns stamps)
+    assert int(log.imu.stamp_ns[0]) == int(rows[0]["stamp_ns"])
+    # no ICP before the first real pose, then one per index change
+    first_icp = next(r for r in rows if float(r["icp_index"]) != 0)
+    assert int(log.icp.stamp_ns[0]) == int(first_icp["stamp_ns"])
+    assert log.icp.pose[0, 2] == pytest.approx(
+        yaw_from_quaternion(*(float(first_icp[f"icp_quat_{a}"]) for a in "xyzw"))
+    )
+    assert log.meta["format"] == "warthog-csv"
+
+
+def test_quaternion_yaw():
+    h = math.sqrt(0.5)
+    assert yaw_from_quaternion(0.0, 0.0, h, h) == pytest.approx(math.pi / 2)
+    assert yaw_from_quaternion(0.0, 0.0, 0.0, 1.0) == pytest.approx(0.0)
+    assert yaw_from_quaternion(0.0, 0.0, 1.0, 0.0) == pytest.approx(math.pi)
+
+
+def _set_field(line: str, column: str, header: str, value: str) -> str:
+    fields = line.split(",")
+    fields[header.split(",").index(column)] = value
+    return ",".join(fields)
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (lambda h, rows: [h.replace("gyro_z", "gyro_q"), *rows], "missing column"),
+        (
+            lambda h, rows: [h, _set_field(rows[0], "wheel_left_rad_s", h, "abc"), *rows[1:]],
+            "column wheel_left_rad_s: 'abc' is not a number",
+        ),
+        (lambda h, rows: [h, _set_field(rows[0], "stamp_ns", h, "1.5e18"), *rows[1:]], "integer"),
+        (lambda h, rows: [h, rows[1], rows[0], *rows[2:]], "strictly increasing"),
+        (
+            lambda h, rows: [h, *rows[:3], _set_field(rows[3], "gyro_z", h, "nan"), *rows[4:]],
+            ":5: column gyro_z is not finite",
+        ),
+        (lambda h, rows: [h, rows[0] + ",1", *rows[1:]], "fields"),
+    ],
+)
+def test_bad_warthog_csv_names_line_and_column(tmp_path, mutate, message):
+    lines = WARTHOG_HEAD.read_text().splitlines()[:50]
+    p = tmp_path / "bad.csv"
+    p.write_text("\n".join(mutate(lines[0], lines[1:])) + "\n")
+    with pytest.raises(LogFormatError, match=message) as e:
+        read_warthog_csv(p)
+    assert str(p) in str(e.value)
+
+
+def test_meta_is_json(tmp_path):
+    log = simulate(Config(), 3.0, seed=2)
+    p = save_log(log, tmp_path / "m.npz")
+    with np.load(p) as z:
+        meta = json.loads(bytes(z["meta.json"]).decode())
+    assert meta["config_fingerprint"] == Config().fingerprint()
