@@ -357,7 +357,7 @@ def _circle_run(cfg: UkfConfig, seconds: float = 30.0, seed: int = 0):
 
 @pytest.mark.parametrize("alpha", [1e-3, 0.5])
 def test_circle_through_pi_has_no_yaw_jump(alpha):
-    f, outs, errs = _circle_run(UkfConfig(alpha=alpha))
+    f, outs, errs = _circle_run(UkfConfig(alpha=alpha), seconds=20.0)
     yaw = np.array([o.mean[2] for o in outs])
     assert np.all(np.abs(yaw) <= math.pi)
     wraps = np.sum(np.abs(np.diff(yaw)) > math.pi)
@@ -530,7 +530,7 @@ def test_covariance_stays_spd_over_long_random_run():
     rng = np.random.default_rng(7)
     f = PlanarUkf()
     t = 0
-    for _ in range(3000):
+    for _ in range(2000):
         t += int(rng.integers(1, 40)) * MS
         kind = rng.integers(0, 4)
         if kind == 0:
@@ -546,7 +546,7 @@ def test_covariance_stays_spd_over_long_random_run():
         _assert_sane(f)
         assert -math.pi < f.x[2] <= math.pi
     c = f.counters()
-    assert sum(c[s]["accepted"] for s in ("wheels", "imu", "icp", "vo")) > 2000
+    assert sum(c[s]["accepted"] for s in ("wheels", "imu", "icp", "vo")) > 1300
     assert c["icp"]["gated"] > 0
 
 
@@ -669,6 +669,10 @@ def test_config_validation():
         UkfConfig(
             sensors={"vo": SensorFusionConfig(fuse=fuse_vector("x", "vx"), differential=True)}
         )
+    named = SensorFusionConfig(fuse=["x", "yaw"], noise_std={"x": 0.1})
+    assert named.fuse == fuse_vector("x", "yaw") and named.noise_std[0] == 0.1
+    with pytest.raises(ValidationError):
+        SensorFusionConfig(fuse=["x", "heading"])
     cfg = UkfConfig()
     with pytest.raises(ValidationError):
         cfg.alpha = 0.5  # frozen

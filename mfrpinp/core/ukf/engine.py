@@ -343,6 +343,10 @@ class UnscentedKalmanFilter:
         dz = res_z(sig_z, zp)
         Pxz = (dx.T * self.Wc) @ dz
         y = res_z(z, zp)
+        # S = Pzz + R ⪰ R in exact arithmetic; a negative central weight can still leave Pzz
+        # indefinite enough to break that, so S gets the same PD hygiene as P.
+        S, repaired = ensure_pd(S, self.eig_floor, self.pd_policy)
+        self.pd_repairs += int(repaired)
         try:
             Sinv_y = np.linalg.solve(S, y)
             K = np.linalg.solve(S, Pxz.T).T  # S is symmetric

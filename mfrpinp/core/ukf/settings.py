@@ -91,11 +91,13 @@ class SensorFusionConfig(_Section):
     """
 
     fuse: tuple[bool, ...] = Field(
-        description="15 booleans: x y z roll pitch yaw vx vy vz vroll vpitch vyaw ax ay az"
+        description="15 booleans: x y z roll pitch yaw vx vy vz vroll vpitch vyaw ax ay az "
+        "(or a list of those names)"
     )
     noise_std: tuple[float, ...] = Field(
         _std_vector(),
-        description="15 1-sigma noises used when a measurement has no covariance [SI units]",
+        description="15 1-sigma noises used when a measurement has no covariance [SI units] "
+        "(or a mapping name -> std; others 1.0)",
     )
     covariance_scale: float = Field(1.0, gt=0, description="multiplier on supplied covariances")
     min_variance: float = Field(1e-6, gt=0, description="variance floor [unit^2]")
@@ -121,6 +123,25 @@ class SensorFusionConfig(_Section):
         description="pose sensors: consecutive poses are differenced into a body twist; the "
         "x/y/yaw flags then select vx/vy/vyaw",
     )
+
+    @field_validator("fuse", mode="before")
+    @classmethod
+    def _names_to_flags(cls, v: object) -> object:
+        # YAML convenience: ``fuse: [x, y, yaw]`` means those components.
+        if isinstance(v, list | tuple) and v and all(isinstance(c, str) for c in v):
+            return fuse_vector(*v)
+        return v
+
+    @field_validator("noise_std", mode="before")
+    @classmethod
+    def _mapping_to_stds(cls, v: object) -> object:
+        # YAML convenience: ``noise_std: {x: 0.05, yaw: 0.02}``; unnamed components get 1.0.
+        if isinstance(v, dict):
+            unknown = set(v) - set(RL_COMPONENTS)
+            if unknown:
+                raise ValueError(f"unknown components {sorted(unknown)}")
+            return _std_vector(**v)
+        return v
 
     @field_validator("fuse")
     @classmethod
@@ -192,9 +213,11 @@ def _default_sensors() -> dict[str, SensorFusionConfig]:
 class UkfConfig(_Section):
     """The ground-truth UKF: sigma points, motion model noise, timing policy and sensors.
 
-    ``alpha, beta, kappa`` are the Merwe scaled sigma-point parameters (robot_localization's
-    defaults: 1e-3, 2, 0 — whose central weight is about −1e6 for 8 states; the filter's angle
-    mean is built to be correct with it).
+    ``alpha, beta, kappa`` are the Merwe scaled sigma-point parameters. The defaults are
+    robot_localization's (1e-3, 2, 0) so results compare directly; their central weight is
+    about −1e6 for 8 states, which our angle mean handles. The price of a tiny alpha is float64
+    precision: means carry a rounding error of about eps·|x|/alpha² (≈ 1e-9 relative), harmless
+    for a robot but a reason to choose alpha ≈ 0.1–1 where that matters.
     """
 
     alpha: float = Field(1e-3, gt=0, le=1, description="sigma-point spread")
