@@ -27,6 +27,8 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from mfrpinp.core.ukf.settings import UkfConfig
+
 ENV_PREFIX = "MFRPINP__"
 
 
@@ -189,6 +191,7 @@ class Config(_Section):
     rates: RatesConfig = RatesConfig()
     sim: SimConfig = SimConfig()
     replay: ReplayConfig = ReplayConfig()
+    ukf: UkfConfig = UkfConfig()
     zenoh: ZenohConfig = ZenohConfig()
 
     def fingerprint(self, *sections: str) -> str:

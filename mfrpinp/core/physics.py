@@ -31,11 +31,12 @@ Integration is semi-implicit Euler with ``RobotParams.g2_substeps`` equal sub-st
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from mfrpinp.config import RobotParams
+if TYPE_CHECKING:  # annotation only: mfrpinp.config imports core modules' settings
+    from mfrpinp.config import RobotParams
 
 Array = Any  # numpy.ndarray or torch.Tensor
 

@@ -10,9 +10,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from mfrpinp.schemas import Imu, Keys, Odometry, Wheels
 
 from mfrpinp.core.streams import SensorLog
+from mfrpinp.schemas import Imu, Keys, Odometry, Wheels
 
 STREAMS = ("wheels", "imu", "icp", "vo")
 

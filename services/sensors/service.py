@@ -10,12 +10,11 @@ import logging
 import time
 from pathlib import Path
 
-from mfrpinp.services.sensors.playback import STREAMS, iter_messages, key_for
-
 from mfrpinp.bus.qos import SENSOR, SENSOR_LOSSLESS
 from mfrpinp.bus.service import ServiceRuntime
 from mfrpinp.config import Config
 from mfrpinp.core.streams import SensorLog
+from mfrpinp.services.sensors.playback import STREAMS, iter_messages, key_for
 
 log = logging.getLogger(__name__)
 
