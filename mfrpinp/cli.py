@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import typer
 
 from mfrpinp import __version__
@@ -155,6 +156,70 @@ def service_sensors(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     raise typer.Exit(code)
+
+
+@service_app.command("groundtruth")
+def service_groundtruth(
+    lf_only: Annotated[
+        bool, typer.Option("--lf-only", help="Fuse encoders + IMU only (groundtruth.sources).")
+    ] = False,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_level: LogLevelOpt = "info",
+) -> None:
+    """Fuse the sensor streams with the UKF and publish state/groundtruth at a fixed rate."""
+    cfg = _setup(config, [*(set_ or []), *_lf_only(lf_only)], log_level, "groundtruth")
+    from mfrpinp.services.groundtruth.service import run
+
+    raise typer.Exit(run(cfg))
+
+
+def _lf_only(flag: bool) -> list[str]:
+    return ["groundtruth.sources=[wheels, imu]"] if flag else []
+
+
+@app.command()
+def groundtruth(
+    log: Annotated[Path, typer.Option("--log", help="Sim .npz log or Warthog CSV.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Fused trajectory (.npz or .csv).")],
+    lf_only: Annotated[
+        bool, typer.Option("--lf-only", help="Fuse encoders + IMU only (the GPS-denied baseline).")
+    ] = False,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_level: LogLevelOpt = "info",
+) -> None:
+    """Run the ground-truth UKF offline over a log and write the fused trajectory."""
+    cfg = _setup(config, [*(set_ or []), *_lf_only(lf_only)], log_level, "groundtruth")
+    from mfrpinp.core.groundtruth import fuse_log
+    from mfrpinp.io.fused import save_fused
+    from mfrpinp.io.logs import open_log
+    from mfrpinp.io.warthog import LogFormatError
+
+    if out.suffix.lower() not in (".npz", ".csv"):
+        typer.echo(f"error: --out {out}: must end in .npz or .csv", err=True)
+        raise typer.Exit(2)
+    try:
+        data = open_log(log, cfg.replay)
+    except LogFormatError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    t0 = time.perf_counter()
+    fused = fuse_log(data, cfg)
+    save_fused(fused, out)
+    span = (fused.stamp_ns[-1] - fused.stamp_ns[0]) * 1e-9
+    msg = f"wrote {out}: {len(fused.stamp_ns)} states over {span:.1f} s"
+    if data.truth is not None:
+        from mfrpinp.core.physics import wrap_angle
+
+        idx = np.searchsorted(data.truth.stamp_ns, fused.stamp_ns).clip(
+            0, len(data.truth.stamp_ns) - 1
+        )
+        ref = data.truth.state[idx]
+        pos = float(np.sqrt(np.mean(np.sum((fused.state[:, :2] - ref[:, :2]) ** 2, axis=1))))
+        yaw = float(np.sqrt(np.mean(wrap_angle(fused.state[:, 2] - ref[:, 2]) ** 2)))
+        msg += f"; vs truth: position RMSE {pos:.3f} m, yaw RMSE {yaw:.3f} rad"
+    typer.echo(msg + f" ({time.perf_counter() - t0:.1f} s)")
 
 
 @app.command()

@@ -160,6 +160,83 @@ class ReplayConfig(_Section):
     max_file_bytes: int = Field(2 * 1024**3, ge=1024, description="refuse larger log files")
 
 
+class GroundTruthConfig(_Section):
+    """The ground-truth service around the UKF (the filter itself is the ``ukf`` section)."""
+
+    output_hz: float = Field(50.0, gt=0, le=1000, description="fixed output rate [Hz]")
+    sources: tuple[Literal["wheels", "imu", "icp", "vo"], ...] = Field(
+        ("wheels", "imu", "icp", "vo"),
+        min_length=1,
+        description="streams fused; [wheels, imu] is the LF-only (GPS-denied) comparator",
+    )
+    max_output_gap_s: float = Field(
+        1.0, gt=0, description="no output is extrapolated further than this past the last data"
+    )
+
+
+class ModelConfig(_Section):
+    """MFR-PINP architecture and feature settings (part of the weights' fingerprint).
+
+    Sizes default to the public reference (128 wide, 4 heads); the semantics of each field are
+    in :mod:`mfrpinp.core.model` and :mod:`mfrpinp.core.features`.
+    """
+
+    context_len: int = Field(
+        10, ge=1, le=200, description="context window: transitions j-1 -> j, j = k-N+1 .. k"
+    )
+    hidden: int = Field(128, ge=4, le=2048, description="width of every MLP and attention layer")
+    heads: int = Field(4, ge=1, le=64, description="attention heads (must divide hidden)")
+    latent_dim: int = Field(32, ge=1, le=1024, description="size of z_low and of z_high")
+    embed_layers: int = Field(2, ge=1, le=8, description="hidden layers of the embedding MLPs")
+    decoder_layers: int = Field(2, ge=1, le=8, description="hidden layers of the decoders")
+    sigma_floor: float = Field(
+        0.1,
+        gt=0,
+        lt=1,
+        description="sigma = s*(floor + (1-floor)*softplus(raw)), s = FeatureStats.out_scale",
+    )
+    latent_sigma_floor: float = Field(
+        0.1, gt=0, lt=1, description="latent std = floor + (1-floor)*sigmoid(raw)"
+    )
+    kl_weight: float = Field(1.0, ge=0, description="weight on each ELBO's KL term")
+    lf_target: Literal["g1", "hf"] = Field(
+        "g1",
+        description="LF NP label: g1(x_k, u_k, dk) (paper: learn g1 from LF data) or the HF state",
+    )
+    residual_skip: bool = Field(
+        True, description="residual mean = alpha * r_hat + learned correction (alpha learned)"
+    )
+    hf_max_age_s: float = Field(
+        0.05, gt=0, le=10, description="oldest HF state (before a wheel stamp) used as its anchor"
+    )
+
+    @model_validator(mode="after")
+    def _heads_divide_width(self) -> ModelConfig:
+        if self.hidden % self.heads:
+            raise ValueError(f"hidden ({self.hidden}) must be a multiple of heads ({self.heads})")
+        return self
+
+
+class TrainConfig(_Section):
+    """Training loop settings (paper defaults: Adam 1e-3, weight decay 5e-7, batch 2000)."""
+
+    batch_size: int = Field(2000, ge=1, le=1_000_000)
+    lr: float = Field(1e-3, gt=0, le=1)
+    weight_decay: float = Field(5e-7, ge=0, le=1)
+    freeze_every: int = Field(
+        100, ge=1, description="iterations between refreshes of the frozen LF decoder copy"
+    )
+    buffer_size: int = Field(100_000, ge=1, description="replay buffer capacity (FIFO) per fidelity")
+    iterations: int = Field(2000, ge=0, le=10_000_000, description="offline training iterations")
+    eval_every: int = Field(50, ge=1, description="held-out evaluation period [iterations]")
+    heldout_fraction: float = Field(
+        0.2, gt=0, lt=1, description="final fraction of each log held out for evaluation"
+    )
+    max_eval_samples: int = Field(5000, ge=1, description="held-out samples per evaluation")
+    grad_clip: float = Field(0.0, ge=0, description="max global gradient norm (0: no clipping)")
+    seed: int = Field(0, ge=0)
+
+
 class ZenohConfig(_Section):
     """How a service joins the bus. Default: everyone meets at Zenoh's standard port."""
 
@@ -192,7 +269,10 @@ class Config(_Section):
     sim: SimConfig = SimConfig()
     replay: ReplayConfig = ReplayConfig()
     ukf: UkfConfig = UkfConfig()
+    groundtruth: GroundTruthConfig = GroundTruthConfig()
     zenoh: ZenohConfig = ZenohConfig()
+    model: ModelConfig = ModelConfig()
+    train: TrainConfig = TrainConfig()
 
     def fingerprint(self, *sections: str) -> str:
         """Short stable hash of the named sections (all of them by default).

@@ -97,7 +97,7 @@ class _Subscription:
     key: str
     msg_type: type | None
     handler: Callable[[Any, str], None]
-    inbox: collections.deque[tuple[str, bytes]]
+    inbox: collections.deque[tuple[int, str, bytes]]  # (arrival number, key, payload)
     zsub: Any = None
     dropped: int = 0
 
@@ -128,6 +128,7 @@ class Bus:
         self._publishers: list[TypedPublisher[Any]] = []
         self._cv = threading.Condition()
         self._closed = False
+        self._arrivals = 0  # global arrival counter: the dispatcher keeps arrival order
         self._rlog = RateLimitedLog(log)
         self._thread = threading.Thread(target=self._dispatch, name=f"{name}-dispatch", daemon=True)
         self._thread.start()
@@ -161,8 +162,10 @@ class Bus:
         def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: copy, enqueue, return.
             if sample.kind != zenoh.SampleKind.PUT:
                 return
-            item = (str(sample.key_expr), sample.payload.to_bytes())
+            key, payload = str(sample.key_expr), sample.payload.to_bytes()
             with self._cv:
+                self._arrivals += 1
+                item = (self._arrivals, key, payload)
                 if len(sub.inbox) == sub.inbox.maxlen:
                     sub.dropped += 1
                 sub.inbox.append(item)
@@ -207,10 +210,14 @@ class Bus:
         for server in self._servers:
             if server.queries:
                 return ("query", server, server.queries.popleft())
-        for sub in self._subs:
-            if sub.inbox:
-                return ("sample", sub, sub.inbox.popleft())
-        return None
+        # Oldest arrival first across all subscriptions, so a handler sees samples of different
+        # keys in the order they arrived (the UKF rejects data older than its filter time).
+        heads = [s for s in self._subs if s.inbox]
+        if not heads:
+            return None
+        sub = min(heads, key=lambda s: s.inbox[0][0])
+        _, key, payload = sub.inbox.popleft()
+        return ("sample", sub, (key, payload))
 
     def _dispatch(self) -> None:
         while True:

@@ -8,7 +8,7 @@ time, strictly increasing within a stream). Units: rad/s, m/s², m, rad. Planar 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -77,6 +77,26 @@ class TruthStream:
         _check("truth", self.stamp_ns, state=self.state, friction=self.friction)
 
 
+class FusedStream(NamedTuple):
+    """Fused (ground-truth filter) states: unpacks as ``stamp_ns, state, cov``."""
+
+    stamp_ns: np.ndarray  # [N] int64
+    state: np.ndarray  # [N, 6] [x, y, θ, ẋ, ẏ, θ̇] inertial
+    cov: np.ndarray  # [N, 6, 6]
+
+
+SENSOR_STREAMS = ("wheels", "imu", "icp", "vo")
+
+
+@dataclass(frozen=True)
+class Event:
+    """One sensor sample of a log: its stamp, stream name and row index in that stream."""
+
+    stamp_ns: int
+    stream: str  # one of SENSOR_STREAMS
+    index: int
+
+
 @dataclass(frozen=True)
 class SensorLog:
     """A whole recording: sensor streams, optional truth and free-form metadata."""
@@ -101,3 +121,19 @@ class SensorLog:
         t0 = min(int(self.wheels.stamp_ns[0]), int(self.imu.stamp_ns[0]))
         t1 = max(int(self.wheels.stamp_ns[-1]), int(self.imu.stamp_ns[-1]))
         return (t1 - t0) * 1e-9
+
+
+def merged_events(log: SensorLog) -> list[Event]:
+    """All sensor samples of ``log`` in stamp order (ties keep the SENSOR_STREAMS order)."""
+    stamps, order, idx = [], [], []
+    for k, name in enumerate(SENSOR_STREAMS):
+        s = getattr(log, name)
+        if s is None:
+            continue
+        n = len(s.stamp_ns)
+        stamps.append(s.stamp_ns)
+        order.append(np.full(n, k))
+        idx.append(np.arange(n))
+    t, o, i = (np.concatenate(a) for a in (stamps, order, idx))
+    perm = np.lexsort((o, t))
+    return [Event(int(t[j]), SENSOR_STREAMS[int(o[j])], int(i[j])) for j in perm]

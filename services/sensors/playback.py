@@ -6,38 +6,11 @@ Pure: no Zenoh, no clock. The service paces these events against wall time.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
-from mfrpinp.core.streams import SensorLog
+from mfrpinp.core.streams import SENSOR_STREAMS as STREAMS
+from mfrpinp.core.streams import Event, SensorLog, merged_events
 from mfrpinp.schemas import Imu, Keys, Odometry, Wheels
-
-STREAMS = ("wheels", "imu", "icp", "vo")
-
-
-@dataclass(frozen=True)
-class Event:
-    stamp_ns: int
-    stream: str  # one of STREAMS
-    index: int  # row in that stream
-
-
-def events(log: SensorLog) -> list[Event]:
-    """All sensor samples of ``log`` merged by stamp (ties keep the STREAMS order)."""
-    stamps, names, idx = [], [], []
-    for order, name in enumerate(STREAMS):
-        s = getattr(log, name)
-        if s is None:
-            continue
-        n = len(s.stamp_ns)
-        stamps.append(s.stamp_ns)
-        names.append(np.full(n, order))
-        idx.append(np.arange(n))
-    t, o, i = (np.concatenate(a) for a in (stamps, names, idx))
-    perm = np.lexsort((o, t))
-    return [Event(int(t[k]), STREAMS[int(o[k])], int(i[k])) for k in perm]
 
 
 def message(log: SensorLog, ev: Event, seq: int, stamp_offset_ns: int = 0) -> Any:
@@ -75,7 +48,7 @@ def iter_messages(
 ) -> Iterator[tuple[int, str, Any]]:
     """Yield ``(stamp_ns, key, message)`` in stamp order, with per-stream sequence numbers."""
     seqs = dict.fromkeys(STREAMS, 0)
-    for ev in events(log):
+    for ev in merged_events(log):
         yield (
             ev.stamp_ns + stamp_offset_ns,
             key_for(keys, ev.stream),

@@ -178,10 +178,14 @@ def _default_sensors() -> dict[str, SensorFusionConfig]:
     # Defaults for the simulated 50 Hz skid-steer robot (sensors/wheels, imu, odom/icp, odom/vo).
     return {
         # Wheel twist: forward speed and yaw rate from the encoders, plus the nonholonomic
-        # pseudo-measurement vy = 0. Skid-steer slip makes the wheel yaw rate poor: large std.
+        # pseudo-measurement vy = 0. Skid-steer slip makes all three poor: wheel speed is not
+        # ground speed, and pushes slide the robot sideways. With tight stds (0.05 m/s) the
+        # filter grew overconfident, gated good ICP poses after a push and drifted 0.5 m; on
+        # two 120 s sim logs vx 0.4 / vy 0.5 gave the lowest error (position RMSE 0.105 ->
+        # 0.034 m, velocity 0.09 -> 0.04 m/s).
         "wheels": SensorFusionConfig(
             fuse=fuse_vector("vx", "vy", "vyaw"),
-            noise_std=_std_vector(vx=0.05, vy=0.05, vyaw=0.2),
+            noise_std=_std_vector(vx=0.4, vy=0.5, vyaw=0.2),
             timeout_s=0.1,
         ),
         # IMU: gyro yaw rate and planar accelerations (level ground, gravity on z). The

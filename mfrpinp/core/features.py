@@ -1,0 +1,556 @@
+"""The one feature builder: raw streams → MFR-PINP samples (training now, inference later).
+
+Both the offline trainer (:func:`build_samples`, a whole log at once) and the online estimator
+(:class:`FeatureStream`, a ring of recent steps) call the same per-step functions below, so
+training and serving cannot drift apart; a test checks that they agree bit for bit.
+
+Time and indices
+----------------
+Steps ``k`` are the wheel-encoder samples, stamps ``t_k`` [ns] strictly increasing, inputs
+``u_k = [ω_L, ω_R]`` (rad/s). An encoder sample stamped ``t_k`` measures the wheels over the period
+*before* ``t_k``; to predict ``k → k+1`` we hold ``u_k`` (the latest measurement stamped ≤ t_k)
+over the step — ``u_{k+1}`` is stamped ``t_{k+1}`` and would be future data. The step
+``Δk = t_{k+1} − t_k`` [s] is the *query*: the time the estimate is asked for (at inference the
+caller passes it, e.g. the nominal period). It is not sensor data.
+
+Anchors ``x̂_k`` ([x, y, θ, ẋ, ẏ, θ̇], inertial): in training the high-fidelity (HF, fused) state
+at ``t_k``; at inference the previous estimate, or an HF state when a fresh one exists.
+**HF alignment rule** (:func:`align_states`): ``x̂_k`` is the HF sample with the latest stamp
+``s ≤ t_k``, moved to ``t_k`` by its own velocities (constant-velocity over ``t_k − s``; exact
+when the stamps coincide, as for the simulator's truth); it is missing when ``t_k − s`` exceeds
+``max_age``. No HF sample stamped after ``t_k`` is ever read, so no interpolation.
+
+The sample for k+1 (HARD RULE: inputs stamped ≤ t_k only)
+--------------------------------------------------------
+Everything learned is expressed as an *increment in the body frame of the anchor*
+(:func:`to_increment`): for a state ``x`` and anchor ``a`` with heading ``θ_a``,
+``[Rᵀ(p − p_a), wrap(θ − θ_a), Rᵀ v, θ̇]`` with ``R = R(θ_a)``. It is invariant to the absolute
+position and heading; θ differences are wrapped. The context window holds the ``N`` transitions
+``j−1 → j`` for ``j = k−N+1 … k`` (so ``N+1`` steps ``k−N … k`` are needed):
+
+* ``ctx_x``   ``[N, 3]``  ``[ω_L, ω_R, Δ]`` of transition ``j−1→j`` (``u_{j−1}``, ``t_j − t_{j−1}``)
+* ``ctx_f``   ``[N, 3]``  g2 slip forces ``[F_x, F_y, M_z]`` at ``(x̂_{j−1}, u_{j−1})``
+* ``ctx_lf``  ``[N, 6]``  LF state ``x^low_j = g1(x̂_{j−1}, u_{j−1}, Δ)`` as increment from ``x̂_{j−1}``
+* ``ctx_res`` ``[N, 12]`` observed residuals ``[inc(x̂_j) − inc(g1_j), inc(x̂_j) − inc(g2_j)]``
+
+and the target (query) point:
+
+* ``tgt_x`` ``[3]`` ``[ω_L, ω_R, Δk]`` (``u_k``), ``tgt_f`` ``[3]`` forces at ``(x̂_k, u_k)``
+* ``prior_g1`` / ``prior_g2`` ``[6]``: increments of ``g1/g2(x̂_k, u_k, Δk)`` from ``x̂_k``
+  (``x^low_{k+1} = g1(x̂_k, u_k, Δk)`` is also the LF target ``y_T^low``)
+* ``anchor`` ``[6]``: ``x̂_k`` itself (to turn increments back into states)
+
+The label (not an input) is ``label = inc(x^HF_{k+1})`` from ``x̂_k`` with ``has_label``.
+Features are raw physical quantities (float64); normalisation is :class:`FeatureStats`, computed
+from training samples only and stored with the model's checkpoint.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+
+from mfrpinp.config import RobotParams
+from mfrpinp.core.physics import g1, g2, g2_forces, wrap_angle
+
+NS = 1_000_000_000
+STATE_DIM = 6
+X_DIM = 3  # [ω_L, ω_R, Δ]
+F_DIM = 3  # [F_x, F_y, M_z]
+RES_DIM = 12  # residuals w.r.t. g1 and g2
+INCREMENT_NAMES = ("dx_b", "dy_b", "dtheta", "vx_b", "vy_b", "theta_dot")
+
+Array = Any  # numpy.ndarray or torch.Tensor
+
+
+def _xp(a: Array) -> Any:
+    if type(a).__module__.startswith("torch"):
+        import torch
+
+        return torch
+    return np
+
+
+def to_increment(state: Array, anchor: Array) -> Array:
+    """Body-frame increment ``[..., 6]`` of ``state`` relative to ``anchor`` (both ``[..., 6]``).
+
+    ``[Rᵀ(p − p_a), wrap(θ − θ_a), Rᵀ[ẋ, ẏ], θ̇]`` with ``R`` the rotation by the anchor's θ.
+    Works on numpy arrays and torch tensors.
+    """
+    xp = _xp(state)
+    c, s = xp.cos(anchor[..., 2]), xp.sin(anchor[..., 2])
+    dx, dy = state[..., 0] - anchor[..., 0], state[..., 1] - anchor[..., 1]
+    vx, vy = state[..., 3], state[..., 4]
+    parts = [
+        c * dx + s * dy,
+        -s * dx + c * dy,
+        wrap_angle(state[..., 2] - anchor[..., 2]),
+        c * vx + s * vy,
+        -s * vx + c * vy,
+        state[..., 5],
+    ]
+    return xp.stack(parts, -1)
+
+
+def from_increment(inc: Array, anchor: Array) -> Array:
+    """Inverse of :func:`to_increment`: inertial state ``[..., 6]``, θ wrapped."""
+    xp = _xp(inc)
+    c, s = xp.cos(anchor[..., 2]), xp.sin(anchor[..., 2])
+    parts = [
+        anchor[..., 0] + c * inc[..., 0] - s * inc[..., 1],
+        anchor[..., 1] + s * inc[..., 0] + c * inc[..., 1],
+        wrap_angle(anchor[..., 2] + inc[..., 2]),
+        c * inc[..., 3] - s * inc[..., 4],
+        s * inc[..., 3] + c * inc[..., 4],
+        inc[..., 5],
+    ]
+    return xp.stack(parts, -1)
+
+
+def std_from_increment(std_inc: Array, anchor: Array) -> Array:
+    """Per-state inertial std ``[..., 6]`` of a diagonal Gaussian given in increment space.
+
+    The body-frame pairs (dx_b, dy_b) and (vx_b, vy_b) are rotated by θ_a, so the inertial
+    marginal variances are ``c²σ_a² + s²σ_b²`` and ``s²σ_a² + c²σ_b²`` (exact marginals; the
+    cross-covariance the rotation creates is not representable per state and is dropped).
+    Linear in the variances, so ``σ²_high = σ²_low + σ²_R`` holds in both spaces.
+    """
+    xp = _xp(std_inc)
+    c2, s2 = xp.cos(anchor[..., 2]) ** 2, xp.sin(anchor[..., 2]) ** 2
+    v = std_inc**2
+    parts = [
+        c2 * v[..., 0] + s2 * v[..., 1],
+        s2 * v[..., 0] + c2 * v[..., 1],
+        v[..., 2],
+        c2 * v[..., 3] + s2 * v[..., 4],
+        s2 * v[..., 3] + c2 * v[..., 4],
+        v[..., 5],
+    ]
+    out = xp.stack(parts, -1)
+    return xp.sqrt(out)
+
+
+# -- alignment -------------------------------------------------------------------------------
+
+
+def align_states(
+    query_ns: np.ndarray, hf_ns: np.ndarray, hf_state: np.ndarray, max_age_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """HF states at the ``query_ns`` instants by the alignment rule (module docstring).
+
+    Args:
+        query_ns: ``[K]`` int64 instants (wheel stamps), increasing.
+        hf_ns: ``[M]`` int64 HF stamps, strictly increasing.
+        hf_state: ``[M, 6]`` HF states; non-finite rows count as missing.
+        max_age_s: largest allowed ``t − s`` [s] between a query and the HF sample used.
+
+    Returns:
+        ``(states [K, 6], valid [K] bool)``; invalid rows are NaN.
+    """
+    query_ns = np.asarray(query_ns, dtype=np.int64)
+    hf_ns = np.asarray(hf_ns, dtype=np.int64)
+    hf_state = np.asarray(hf_state, dtype=np.float64)
+    finite = np.all(np.isfinite(hf_state), axis=1)
+    hf_ns, hf_state = hf_ns[finite], hf_state[finite]
+    out = np.full((query_ns.shape[0], STATE_DIM), np.nan)
+    if hf_ns.size == 0:
+        return out, np.zeros(query_ns.shape[0], dtype=bool)
+    idx = np.searchsorted(hf_ns, query_ns, side="right") - 1  # latest stamp <= query
+    has = idx >= 0
+    idx_c = np.clip(idx, 0, None)
+    age_s = (query_ns - hf_ns[idx_c]).astype(np.float64) / NS
+    valid = has & (age_s <= max_age_s)
+    s = hf_state[idx_c]
+    moved = s.copy()
+    moved[:, 0] += s[:, 3] * age_s
+    moved[:, 1] += s[:, 4] * age_s
+    moved[:, 2] = wrap_angle(s[:, 2] + s[:, 5] * age_s)
+    out[valid] = moved[valid]
+    return out, valid
+
+
+# -- per-step quantities (shared by the batch and streaming builders) -----------------------
+
+
+def _transition(
+    anchor: np.ndarray, omega: np.ndarray, dt_s: np.ndarray, robot: RobotParams
+) -> dict[str, np.ndarray]:
+    """Inputs of the step from ``anchor`` [..., 6] under ``omega`` [..., 2] for ``dt_s`` [...]."""
+    p1 = g1(anchor, omega, dt_s, robot)
+    p2 = g2(anchor, omega, dt_s, robot)
+    return {
+        "x": np.concatenate([omega, dt_s[..., None]], axis=-1),
+        "f": g2_forces(anchor, omega, robot),
+        "g1": to_increment(p1, anchor),
+        "g2": to_increment(p2, anchor),
+    }
+
+
+def _observed(step: dict[str, np.ndarray], anchor: np.ndarray, nxt: np.ndarray) -> np.ndarray:
+    """Observed residuals ``[..., 12]`` of a step whose end state is ``nxt``."""
+    inc = to_increment(nxt, anchor)
+    r1, r2 = inc - step["g1"], inc - step["g2"]
+    r1[..., 2] = wrap_angle(r1[..., 2])
+    r2[..., 2] = wrap_angle(r2[..., 2])
+    return np.concatenate([r1, r2], axis=-1)
+
+
+# -- samples ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Samples:
+    """A batch of B samples (float64 unless noted; shapes in the module docstring).
+
+    Attributes:
+        ctx_x: ``[B, N, 3]``; ctx_f: ``[B, N, 3]``; ctx_lf: ``[B, N, 6]``; ctx_res: ``[B, N, 12]``.
+        tgt_x: ``[B, 3]``; tgt_f: ``[B, 3]``; prior_g1, prior_g2, anchor: ``[B, 6]``.
+        label: ``[B, 6]`` HF increment at k+1 (NaN where ``has_label`` is false).
+        has_label: ``[B]`` bool. stamp_ns: ``[B]`` int64, the target instant ``t_{k+1}``.
+        index: ``[B]`` int64, ``k`` (row of the wheel stream the sample is anchored at).
+    """
+
+    ctx_x: np.ndarray
+    ctx_f: np.ndarray
+    ctx_lf: np.ndarray
+    ctx_res: np.ndarray
+    tgt_x: np.ndarray
+    tgt_f: np.ndarray
+    prior_g1: np.ndarray
+    prior_g2: np.ndarray
+    anchor: np.ndarray
+    label: np.ndarray
+    has_label: np.ndarray
+    stamp_ns: np.ndarray
+    index: np.ndarray
+
+    INPUTS = ("ctx_x", "ctx_f", "ctx_lf", "ctx_res", "tgt_x", "tgt_f", "prior_g1", "prior_g2")
+
+    def __len__(self) -> int:
+        return int(self.anchor.shape[0])
+
+    @property
+    def context_len(self) -> int:
+        return int(self.ctx_x.shape[1])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def select(self, idx: np.ndarray | slice) -> Samples:
+        """Rows ``idx`` (an index array, boolean mask or slice)."""
+        return Samples(**{k: v[idx] for k, v in self.arrays().items()})
+
+    def label_state(self) -> np.ndarray:
+        """``[B, 6]`` inertial HF state at k+1 (NaN rows where there is no label)."""
+        return from_increment(self.label, self.anchor)
+
+    def check_finite(self, need_label: bool = False) -> None:
+        """Raise :class:`ValueError` naming the first non-finite input (or label) array."""
+        names = (*self.INPUTS, "anchor") + (("label",) if need_label else ())
+        for name in names:
+            a = getattr(self, name)
+            if need_label and name == "label":
+                a = a[self.has_label]
+            if not np.all(np.isfinite(a)):
+                bad = int(np.argwhere(~np.isfinite(a.reshape(a.shape[0], -1)).any(1))[0, 0])
+                raise ValueError(f"non-finite value in samples.{name} (row {bad}); refusing it")
+
+    @staticmethod
+    def concat(parts: list[Samples]) -> Samples:
+        if not parts:
+            raise ValueError("no samples to concatenate")
+        keys = parts[0].arrays().keys()
+        return Samples(**{k: np.concatenate([p.arrays()[k] for p in parts]) for k in keys})
+
+
+def build_samples(
+    wheel_ns: np.ndarray,
+    omega: np.ndarray,
+    anchors: np.ndarray,
+    anchor_valid: np.ndarray,
+    robot: RobotParams,
+    context_len: int,
+    labels: np.ndarray | None = None,
+    label_valid: np.ndarray | None = None,
+) -> Samples:
+    """Every sample of a log at once (vectorised; identical to :class:`FeatureStream`).
+
+    Args:
+        wheel_ns: ``[K]`` int64 strictly increasing wheel stamps.
+        omega: ``[K, 2]`` wheel speeds ``[ω_L, ω_R]`` [rad/s].
+        anchors: ``[K, 6]`` anchor states at the wheel stamps (:func:`align_states` output).
+        anchor_valid: ``[K]`` bool.
+        robot: physics parameters for g1/g2.
+        context_len: ``N ≥ 1`` transitions in the context.
+        labels / label_valid: HF states ``[K, 6]`` / ``[K]`` at the wheel stamps used as labels
+            (default: the anchors). The label for k+1 is row k+1.
+
+    Returns:
+        One sample for every ``k`` in ``[N, K−2]`` whose steps ``k−N … k`` have valid anchors
+        and finite wheel speeds; ``has_label`` tells where row k+1 has a valid label.
+    """
+    wheel_ns = np.asarray(wheel_ns, dtype=np.int64)
+    omega = np.asarray(omega, dtype=np.float64)
+    anchors = np.asarray(anchors, dtype=np.float64)
+    K, N = wheel_ns.shape[0], int(context_len)
+    if N < 1:
+        raise ValueError(f"context_len must be >= 1, got {N}")
+    if omega.shape != (K, 2) or anchors.shape != (K, STATE_DIM) or anchor_valid.shape != (K,):
+        raise ValueError("wheel_ns [K], omega [K, 2], anchors [K, 6], anchor_valid [K] expected")
+    if K > 1 and np.any(np.diff(wheel_ns) <= 0):
+        raise ValueError("wheel stamps must be strictly increasing")
+    labels = anchors if labels is None else np.asarray(labels, dtype=np.float64)
+    label_valid = anchor_valid if label_valid is None else np.asarray(label_valid, dtype=bool)
+    ks = np.arange(N, K - 1)
+    if ks.size == 0:
+        return _empty(N)
+    dt = np.diff(wheel_ns).astype(np.float64) / NS  # dt[j] = t_{j+1} − t_j
+    step_ok = anchor_valid & np.all(np.isfinite(omega), axis=1) & np.all(np.isfinite(anchors), 1)
+    safe_a = np.where(step_ok[:, None], anchors, 0.0)
+    safe_u = np.where(step_ok[:, None], omega, 0.0)
+    # Transition j → j+1 for j = 0 … K−2, driven by u_j over dt_j.
+    tr = _transition(safe_a[:-1], safe_u[:-1], dt, robot)
+    obs = _observed(tr, safe_a[:-1], safe_a[1:])
+    # Window of sample k: transitions j−1 → j for j = k−N+1 … k, i.e. rows k−N … k−1.
+    win = ks[:, None] + np.arange(-N, 0)[None, :]
+    ok = np.ones(ks.size, dtype=bool)
+    for off in range(-N, 1):
+        ok &= step_ok[ks + off]
+    ks, win = ks[ok], win[ok]
+    lab_ok = label_valid[ks + 1] & np.all(np.isfinite(labels[ks + 1]), axis=1)
+    lab = np.full((ks.size, STATE_DIM), np.nan)
+    lab[lab_ok] = to_increment(labels[ks + 1][lab_ok], anchors[ks][lab_ok])
+    return Samples(
+        ctx_x=tr["x"][win],
+        ctx_f=tr["f"][win],
+        ctx_lf=tr["g1"][win],
+        ctx_res=obs[win],
+        tgt_x=tr["x"][ks],
+        tgt_f=tr["f"][ks],
+        prior_g1=tr["g1"][ks],
+        prior_g2=tr["g2"][ks],
+        anchor=anchors[ks],
+        label=lab,
+        has_label=lab_ok,
+        stamp_ns=wheel_ns[ks + 1],
+        index=ks.astype(np.int64),
+    )
+
+
+def _empty(N: int) -> Samples:
+    z = np.zeros
+    return Samples(
+        ctx_x=z((0, N, X_DIM)),
+        ctx_f=z((0, N, F_DIM)),
+        ctx_lf=z((0, N, STATE_DIM)),
+        ctx_res=z((0, N, RES_DIM)),
+        tgt_x=z((0, X_DIM)),
+        tgt_f=z((0, F_DIM)),
+        prior_g1=z((0, STATE_DIM)),
+        prior_g2=z((0, STATE_DIM)),
+        anchor=z((0, STATE_DIM)),
+        label=z((0, STATE_DIM)),
+        has_label=z(0, dtype=bool),
+        stamp_ns=z(0, dtype=np.int64),
+        index=z(0, dtype=np.int64),
+    )
+
+
+def samples_from_hf(
+    wheel_ns: np.ndarray,
+    omega: np.ndarray,
+    hf_ns: np.ndarray,
+    hf_state: np.ndarray,
+    robot: RobotParams,
+    context_len: int,
+    max_age_s: float,
+) -> Samples:
+    """Training samples of one log: anchors and labels are the aligned HF states."""
+    anchors, valid = align_states(wheel_ns, hf_ns, hf_state, max_age_s)
+    return build_samples(wheel_ns, omega, anchors, valid, robot, context_len)
+
+
+class FeatureStream:
+    """Streaming builder: a ring of the last ``N+1`` steps → the sample for the next step.
+
+    Usage at inference: after each wheel sample ``k``, :meth:`push` ``(t_k, u_k, x̂_k)`` where
+    ``x̂_k`` is the anchor (previous estimate, or a fresh HF state); then :meth:`sample` with
+    the query instant ``t_{k+1}`` gives the one-row :class:`Samples` for k+1. Nothing pushed
+    later can change a sample already returned (it only reads the ring).
+    """
+
+    def __init__(self, robot: RobotParams, context_len: int) -> None:
+        if context_len < 1:
+            raise ValueError(f"context_len must be >= 1, got {context_len}")
+        self.robot, self.N = robot, int(context_len)
+        self._t: list[int] = []
+        self._u: list[np.ndarray] = []
+        self._a: list[np.ndarray] = []
+
+    def reset(self) -> None:
+        """Forget all steps (e.g. after a gap or an invalid input)."""
+        self._t.clear()
+        self._u.clear()
+        self._a.clear()
+
+    def push(self, stamp_ns: int, omega: np.ndarray, anchor: np.ndarray) -> None:
+        """Append step k. A non-increasing stamp or a non-finite value resets the ring first."""
+        omega = np.asarray(omega, dtype=np.float64).reshape(2)
+        anchor = np.asarray(anchor, dtype=np.float64).reshape(STATE_DIM)
+        if (self._t and int(stamp_ns) <= self._t[-1]) or not (
+            np.all(np.isfinite(omega)) and np.all(np.isfinite(anchor))
+        ):
+            self.reset()
+            if not (np.all(np.isfinite(omega)) and np.all(np.isfinite(anchor))):
+                return
+        self._t.append(int(stamp_ns))
+        self._u.append(omega)
+        self._a.append(anchor)
+        if len(self._t) > self.N + 1:
+            del self._t[0], self._u[0], self._a[0]
+
+    def replace_anchor(self, anchor: np.ndarray) -> None:
+        """Replace the newest step's anchor (e.g. re-anchor on a fresh HF state)."""
+        if not self._a:
+            raise RuntimeError("no step to re-anchor")
+        self._a[-1] = np.asarray(anchor, dtype=np.float64).reshape(STATE_DIM)
+
+    @property
+    def ready(self) -> bool:
+        return len(self._t) == self.N + 1
+
+    def sample(self, next_stamp_ns: int) -> Samples:
+        """The one-row sample for the step ``t_k → next_stamp_ns`` (no label)."""
+        if not self.ready:
+            raise RuntimeError(f"need {self.N + 1} steps, have {len(self._t)}")
+        if int(next_stamp_ns) <= self._t[-1]:
+            raise ValueError("the query instant must be after the newest step")
+        t = np.array([*self._t, int(next_stamp_ns)], dtype=np.int64)
+        u, a = np.stack(self._u), np.stack(self._a)
+        dt = np.diff(t).astype(np.float64) / NS  # N+1 steps
+        tr = _transition(a, u, dt, self.robot)  # rows 0..N: transitions j → j+1
+        obs = _observed({k: v[:-1] for k, v in tr.items()}, a[:-1], a[1:])
+        N = self.N
+        return Samples(
+            ctx_x=tr["x"][None, :N],
+            ctx_f=tr["f"][None, :N],
+            ctx_lf=tr["g1"][None, :N],
+            ctx_res=obs[None],
+            tgt_x=tr["x"][None, N],
+            tgt_f=tr["f"][None, N],
+            prior_g1=tr["g1"][None, N],
+            prior_g2=tr["g2"][None, N],
+            anchor=a[None, N],
+            label=np.full((1, STATE_DIM), np.nan),
+            has_label=np.zeros(1, dtype=bool),
+            stamp_ns=np.array([int(next_stamp_ns)], dtype=np.int64),
+            index=np.array([-1], dtype=np.int64),
+        )
+
+
+# -- normalisation ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FeatureStats:
+    """Normalisation statistics, from training samples only; saved with the checkpoint.
+
+    ``*_mean``/``*_std`` standardise the model inputs. ``out_scale`` ``[6]`` is the unit in which
+    both NPs express their corrections and σ: the per-increment RMS one-step error of the g2
+    prior on the training data (the error scale the residual NP has to beat), floored at
+    ``1e-6``. σ floors (``ModelConfig.sigma_floor``) are fractions of it.
+    """
+
+    x_mean: np.ndarray
+    x_std: np.ndarray
+    f_mean: np.ndarray
+    f_std: np.ndarray
+    lf_mean: np.ndarray
+    lf_std: np.ndarray
+    res_mean: np.ndarray
+    res_std: np.ndarray
+    rhat_mean: np.ndarray
+    rhat_std: np.ndarray
+    out_scale: np.ndarray
+
+    @staticmethod
+    def fit(s: Samples) -> FeatureStats:
+        """Statistics of ``s`` (the training split); needs at least 2 labelled samples."""
+        lab = s.has_label
+        if len(s) < 2 or lab.sum() < 2:
+            raise ValueError(f"need >= 2 labelled training samples, got {int(lab.sum())}")
+
+        def ms(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            a = a.reshape(-1, a.shape[-1])
+            return a.mean(0), np.maximum(a.std(0), 1e-6)
+
+        xm, xs = ms(np.concatenate([s.ctx_x, s.tgt_x[:, None]], axis=1))
+        fm, fs = ms(np.concatenate([s.ctx_f, s.tgt_f[:, None]], axis=1))
+        lm, ls = ms(s.prior_g1)
+        rm, rs = ms(s.ctx_res)
+        hm, hs = ms(s.prior_g2 - s.prior_g1)
+        e2 = s.label[lab] - s.prior_g2[lab]
+        e2[:, 2] = wrap_angle(e2[:, 2])
+        scale = np.maximum(np.sqrt(np.mean(e2**2, axis=0)), 1e-6)
+        return FeatureStats(xm, xs, fm, fs, lm, ls, rm, rs, hm, hs, scale)
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {f.name: [float(v) for v in getattr(self, f.name)] for f in fields(self)}
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> FeatureStats:
+        sizes = {"x": X_DIM, "f": F_DIM, "lf": STATE_DIM, "res": RES_DIM, "rhat": STATE_DIM}
+        out = {}
+        for f in fields(FeatureStats):
+            if f.name not in d:
+                raise ValueError(f"feature statistics lack {f.name!r}")
+            a = np.asarray(d[f.name], dtype=np.float64)
+            n = STATE_DIM if f.name == "out_scale" else sizes[f.name.rsplit("_", 1)[0]]
+            if a.shape != (n,) or not np.all(np.isfinite(a)):
+                raise ValueError(f"feature statistic {f.name!r} must be {n} finite numbers")
+            if (f.name.endswith("_std") or f.name == "out_scale") and np.any(a <= 0):
+                raise ValueError(f"feature statistic {f.name!r} must be positive")
+            out[f.name] = a
+        return FeatureStats(**out)
+
+
+def rmse_by_state(err: np.ndarray) -> np.ndarray:
+    """Per-state RMSE ``[6]`` of errors ``[B, 6]``."""
+    return np.sqrt(np.mean(err**2, axis=0))
+
+
+def state_error(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """``pred − truth`` ``[B, 6]`` with the θ column wrapped."""
+    e = np.asarray(pred, dtype=np.float64) - np.asarray(truth, dtype=np.float64)
+    e[..., 2] = wrap_angle(e[..., 2])
+    return e
+
+
+def paper_rmse(err: np.ndarray) -> float:
+    """The paper's RMSE: ``sqrt(mean_i Σ_j e_ij²)`` over the six states."""
+    return float(math.sqrt(np.mean(np.sum(err**2, axis=1)))) if err.size else float("nan")
+
+
+def gaussian_nll(err: np.ndarray, std: np.ndarray) -> float:
+    """The paper's NLL: ``(1/2N) Σ_i Σ_j [log(2π σ²) + e²/σ²]``."""
+    v = np.asarray(std, dtype=np.float64) ** 2
+    return float(np.mean(np.sum(np.log(2 * math.pi * v) + err**2 / v, axis=1)) / 2)
+
+
+def split_heldout(samples: Samples, fraction: float) -> tuple[Samples, Samples]:
+    """Time split of one log's samples: the final ``fraction`` (by anchor index) is held out.
+
+    Training samples end ``N + 1`` steps before the first held-out anchor, so no held-out
+    window (steps ``k−N … k``) and no held-out label is ever a training label.
+    """
+    if not 0 < fraction < 1:
+        raise ValueError(f"fraction must be in (0, 1), got {fraction}")
+    if len(samples) == 0:
+        return samples, samples
+    lo, hi = int(samples.index.min()), int(samples.index.max())
+    cut = hi - int(round((hi - lo + 1) * fraction)) + 1
+    gap = samples.context_len + 1
+    return samples.select(samples.index < cut - gap), samples.select(samples.index >= cut)

@@ -1,0 +1,173 @@
+"""Ground-truth fusion: raw sensor samples in, fused states on a fixed output grid out.
+
+Pure (no I/O, no clock): the groundtruth service and ``mfrpinp groundtruth --log`` both drive
+:class:`GroundTruthFuser`, so online and offline fusion are the same code.
+
+Output timing follows measurement stamps, never the wall clock: outputs are due on a fixed grid
+of period ``1 / output_hz`` (the first tick at the first fused stamp rounded up to the grid). A
+tick is emitted when the first sample stamped after it arrives, *before* that sample is fused:
+the output is the filter state predicted to the tick from every sample stamped ≤ tick. It is
+*peeked* (filter time does not move), so the next sample is fused at its own stamp. A sample
+arriving late for a tick already emitted is still fused (within the UKF's late tolerance) and
+counts from the next tick on. No output is extrapolated more than ``max_output_gap_s`` past the
+last fused data: during a total sensor blackout the output stops instead of inventing states.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from mfrpinp.config import Config
+from mfrpinp.core.physics import wheel_twist
+from mfrpinp.core.streams import FusedStream, SensorLog, merged_events
+from mfrpinp.core.ukf import FusionOutcome, InertialEstimate, PlanarUkf
+
+_NS = 1_000_000_000
+
+
+def mag_heading(mag: Sequence[float]) -> float:
+    """Heading [rad] from a body-frame magnetometer reading, for a world field along +x.
+
+    A level robot with yaw θ sees ``m_b = [cos θ, −sin θ, ·]``, so ``θ = atan2(−m_y, m_x)``.
+    """
+    return math.atan2(-float(mag[1]), float(mag[0]))
+
+
+class GroundTruthFuser:
+    """Feeds a :class:`PlanarUkf` with wheel, IMU and odometry samples; emits grid outputs.
+
+    Each ``feed_*`` returns the outputs that became due, as ``InertialEstimate`` (stamp,
+    mean [6], cov [6, 6]). Streams not in ``cfg.groundtruth.sources`` are counted and ignored.
+    """
+
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        self.ukf = PlanarUkf(cfg.ukf)
+        self.sources = set(cfg.groundtruth.sources)
+        self.period_ns = int(round(_NS / cfg.groundtruth.output_hz))
+        self.max_gap_ns = int(cfg.groundtruth.max_output_gap_s * _NS)
+        self._next_tick: int | None = None
+        self._last_used_ns: int | None = None
+        self.skipped: dict[str, int] = {}
+
+    # -- inputs --------------------------------------------------------------------------
+    def feed_wheels(self, t_ns: int, omega: Sequence[float]) -> list[InertialEstimate]:
+        """``omega`` = [ω_L, ω_R] rad/s, converted to (v, θ̇) with the robot's g1 kinematics."""
+        if not self._wanted("wheels"):
+            return []
+        v, w = wheel_twist(np.asarray(omega, dtype=float), self.cfg.robot)
+        outs = self.due_before(t_ns)
+        self._used(t_ns, self.ukf.update_wheel_twist("wheels", t_ns, float(v), float(w)))
+        return outs
+
+    def feed_imu(
+        self,
+        t_ns: int,
+        gyro: Sequence[float],
+        accel: Sequence[float],
+        mag: Sequence[float] | None = None,
+    ) -> list[InertialEstimate]:
+        if not self._wanted("imu"):
+            return []
+        yaw = None if mag is None else mag_heading(mag)
+        outs = self.due_before(t_ns)
+        self._used(t_ns, self.ukf.update_imu("imu", t_ns, gyro=gyro, accel=accel, yaw=yaw))
+        return outs
+
+    def feed_odom(
+        self,
+        source: str,
+        t_ns: int,
+        pose: Sequence[float],
+        pose_cov: np.ndarray | Sequence[Sequence[float]],
+    ) -> list[InertialEstimate]:
+        """A pose ``[x, y, θ]`` with its ``[3, 3]`` covariance from ICP or VO."""
+        if not self._wanted(source):
+            return []
+        outs = self.due_before(t_ns)
+        self._used(t_ns, self.ukf.update_pose(source, t_ns, pose, np.asarray(pose_cov)))
+        return outs
+
+    # -- outputs -------------------------------------------------------------------------
+    def _wanted(self, source: str) -> bool:
+        if source in self.sources:
+            return True
+        self.skipped[source] = self.skipped.get(source, 0) + 1
+        return False
+
+    def _used(self, t_ns: int, outcome: FusionOutcome) -> None:
+        if not (outcome.used or outcome.status == "seeded"):
+            return
+        self._last_used_ns = max(t_ns, self._last_used_ns or t_ns)
+        if self._next_tick is None:
+            self._next_tick = -(-t_ns // self.period_ns) * self.period_ns
+
+    def due_before(self, t_ns: int) -> list[InertialEstimate]:
+        """Outputs for every grid tick strictly before ``t_ns`` not yet emitted.
+
+        Called before a sample stamped ``t_ns`` is fused, so each output is the filter state
+        predicted (without moving filter time) from data stamped ≤ its tick. Ticks more than
+        ``max_output_gap_s`` past the last used measurement are skipped, not invented.
+        """
+        out: list[InertialEstimate] = []
+        if self._next_tick is None or self._last_used_ns is None or self.ukf.time_ns is None:
+            return out
+        while self._next_tick < t_ns:
+            tick = self._next_tick
+            self._next_tick += self.period_ns
+            if tick - self._last_used_ns > self.max_gap_ns or tick < self.ukf.time_ns:
+                continue
+            out.append(self.ukf.peek(tick))
+        return out
+
+    def counters(self) -> dict[str, int]:
+        """Flat health counters: accepted, gated, rejected, out_of_order (total and per sensor)."""
+        flat: dict[str, int] = {}
+        totals = {"accepted": 0, "gated": 0, "rejected": 0, "out_of_order": 0}
+        for name, c in self.ukf.counters().items():
+            if name.startswith("_") or not isinstance(c, dict):
+                continue
+            vals = {
+                "accepted": int(c.get("accepted", 0)),
+                "gated": int(c.get("gated", 0)),
+                "rejected": int(c.get("rejected_total", 0)),
+                "out_of_order": int(c.get("out_of_order", 0)),
+            }
+            for k, v in vals.items():
+                flat[f"{name}.{k}"] = v
+                totals[k] += v
+        flat.update(totals)
+        for name, n in self.skipped.items():
+            flat[f"{name}.not_fused"] = n
+        return flat
+
+
+def fuse_log(log: SensorLog, cfg: Config) -> FusedStream:
+    """Run the ground-truth filter over a whole log, in stamp order.
+
+    Returns the fused states on the output grid (``cfg.groundtruth.output_hz``).
+    """
+    fuser = GroundTruthFuser(cfg)
+    stamps: list[int] = []
+    means: list[np.ndarray] = []
+    covs: list[np.ndarray] = []
+    for ev in merged_events(log):
+        i, t = ev.index, ev.stamp_ns
+        if ev.stream == "wheels":
+            outs = fuser.feed_wheels(t, log.wheels.omega[i])
+        elif ev.stream == "imu":
+            mag = None if log.imu.mag is None else log.imu.mag[i]
+            outs = fuser.feed_imu(t, log.imu.gyro[i], log.imu.accel[i], mag)
+        else:
+            odom = getattr(log, ev.stream)
+            outs = fuser.feed_odom(ev.stream, t, odom.pose[i], odom.pose_cov[i])
+        for o in outs:
+            stamps.append(o.stamp_ns)
+            means.append(o.mean)
+            covs.append(o.cov)
+    if not stamps:
+        raise ValueError("the log produced no fused state (no usable sensor data)")
+    return FusedStream(np.asarray(stamps, dtype=np.int64), np.stack(means), np.stack(covs))

@@ -1,0 +1,369 @@
+"""MFR-PINP networks: the low-fidelity NP, the residual NP and their fusion (paper §III-A).
+
+Notation: ``B`` batch, ``N`` context points, ``W`` width (``ModelConfig.hidden``), ``Z`` latent
+size, ``X = 3`` (``[ω_L, ω_R, Δ]``), ``F = 3`` (g2 forces), ``S = 6`` (state increments). All
+features come from :mod:`mfrpinp.core.features` (raw, physical); :class:`MFRPINP` standardises
+them with its :class:`~mfrpinp.core.features.FeatureStats` buffers, computes in float32 and
+returns increments in physical units (body frame of the anchor, see
+:func:`~mfrpinp.core.features.to_increment`).
+
+Choices the paper leaves open, made here (and why):
+
+* **Target input.** ``x_T = [u_k, Δk]`` (the paper writes ``x_T = Δk``): queries and keys of the
+  cross-attention must live in one space, so context inputs ``x_C = [u_{j−1}, Δ_{j−1}]`` carry
+  the same three numbers. One MLP maps both to keys/queries (as in the ANP).
+* **Output units.** Both NPs output *corrections* in units of ``s = FeatureStats.out_scale`` (the
+  training-set RMS one-step error of g2): ``μ_low = g1 prior + s ⊙ Δ_low`` and
+  ``μ_R = α ⊙ r̂ + s ⊙ Δ_R`` (``α`` learned per state, initialised at 1, when
+  ``residual_skip``; else 0). At initialisation the fused mean is therefore ≈ the g2 prior.
+* **σ floor.** ``σ = s ⊙ (f + (1 − f)·softplus(raw))`` with ``f = sigma_floor`` (default 0.1):
+  σ is never below a tenth of g2's typical error in each state, so NLL cannot collapse.
+  Latent std: ``f_z + (1 − f_z)·sigmoid(raw)`` (``latent_sigma_floor``), as in the ANP.
+* **Latents.** Reparameterised: ``z = μ + σ ⊙ ε`` with ``ε`` from a seeded
+  ``torch.Generator`` (this is exactly ``Normal.rsample`` with a generator, for determinism).
+  At evaluation/inference the latent *mean* of ``q(z | context)`` is used (deterministic).
+* **Target set.** ``q(z | target)`` encodes the context *plus* the target point (NP convention);
+  ``q(z | context)`` the context only. ``q(z_high | z_low, ·)`` takes the pooled residual
+  representation concatenated with the same ``z_low`` sample (hierarchical latent).
+* **Residual context.** ``y_C^R`` are the observed residuals of each past transition w.r.t.
+  the g1 *and* g2 priors (``ctx_res``); the paper's ``μ_C^low`` would need N extra LF passes
+  per sample, and ``μ_low ≈ g1`` by construction.
+* **ELBO normalisation.** Per target point (one per sample): the Gaussian log-likelihood summed
+  over the 6 increment dimensions in normalised units (``(y − μ)/s`` against ``σ/s``), minus
+  ``kl_weight ×`` the KL summed over latent dimensions; averaged over the batch. The loss is
+  ``−(L_low + L_R)``.
+* **Frozen decoder.** ``Θ_low^(F)`` is a parameter copy of the LF decoder, refreshed by
+  :meth:`MFRPINP.refresh_frozen`; residual labels ``r = y − μ_low^(F)`` and the training-time
+  ``r̂ = g2 − μ_low^(F)`` use it (no gradient). At inference ``r̂ = g2 − μ_low`` (Algorithm 1).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as Fn
+
+from mfrpinp.config import ModelConfig
+from mfrpinp.core.features import F_DIM, RES_DIM, STATE_DIM, X_DIM, FeatureStats, Samples
+
+LOG_2PI = math.log(2 * math.pi)
+
+
+def mlp(n_in: int, width: int, n_hidden: int, n_out: int) -> nn.Sequential:
+    """``n_hidden`` ReLU layers of ``width`` then a linear layer to ``n_out``."""
+    layers: list[nn.Module] = []
+    d = n_in
+    for _ in range(n_hidden):
+        layers += [nn.Linear(d, width), nn.ReLU()]
+        d = width
+    layers.append(nn.Linear(d, n_out))
+    return nn.Sequential(*layers)
+
+
+@dataclass
+class Gaussian:
+    """Diagonal Gaussian; ``mean``/``std`` ``[B, D]``."""
+
+    mean: torch.Tensor
+    std: torch.Tensor
+
+    def rsample(self, generator: torch.Generator | None) -> torch.Tensor:
+        eps = torch.randn(
+            self.mean.shape, generator=generator, dtype=self.mean.dtype, device=self.mean.device
+        )
+        return self.mean + self.std * eps
+
+    def kl(self, other: Gaussian) -> torch.Tensor:
+        """``KL(self ‖ other)`` summed over the last axis: ``[B]``."""
+        v1, v2 = self.std**2, other.std**2
+        return 0.5 * torch.sum(
+            v1 / v2 + (other.mean - self.mean) ** 2 / v2 - 1.0 + torch.log(v2) - torch.log(v1),
+            dim=-1,
+        )
+
+
+def gaussian_loglik(y: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """``log N(y | mean, std²)`` summed over the last axis: ``[B]``."""
+    return -0.5 * torch.sum(((y - mean) / std) ** 2 + 2 * torch.log(std) + LOG_2PI, dim=-1)
+
+
+class _LatentHead(nn.Module):
+    def __init__(self, n_in: int, width: int, z: int, floor: float) -> None:
+        super().__init__()
+        self.net = mlp(n_in, width, 1, 2 * z)
+        self.floor = floor
+
+    def forward(self, h: torch.Tensor) -> Gaussian:
+        out = self.net(h)
+        mean, raw = out.chunk(2, dim=-1)
+        return Gaussian(mean, self.floor + (1 - self.floor) * torch.sigmoid(raw))
+
+
+class LowFidelityNP(nn.Module):
+    """The low-fidelity attentive NP ``f_low`` (embedding → self-attention → two paths).
+
+    Context points are ``[x_C, y_C^low]`` (``[B, N, X+S]``, standardised); the target input is
+    ``x_T`` ``[B, X]``; the decoder also gets the (standardised) g1 prior ``[B, S]``.
+    """
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        W, Z = cfg.hidden, cfg.latent_dim
+        self.embed = mlp(X_DIM + STATE_DIM, W, cfg.embed_layers, W)
+        self.self_attn = nn.MultiheadAttention(W, cfg.heads, batch_first=True)
+        self.norm = nn.LayerNorm(W)
+        self.key = mlp(X_DIM, W, 1, W)  # shared by keys (x_C) and queries (x_T)
+        self.cross_attn = nn.MultiheadAttention(W, cfg.heads, batch_first=True)
+        self.latent = _LatentHead(W, W, Z, cfg.latent_sigma_floor)
+        self.decoder = mlp(X_DIM + Z + W + STATE_DIM, W, cfg.decoder_layers, 2 * STATE_DIM)
+
+    def represent(self, points: torch.Tensor) -> torch.Tensor:
+        """``[B, M, X+S]`` points → self-attended representations ``[B, M, W]``."""
+        h = self.embed(points)
+        a, _ = self.self_attn(h, h, h, need_weights=False)
+        return self.norm(h + a)
+
+    def q(self, rep: torch.Tensor) -> Gaussian:
+        """Latent ``q(z_low | set)`` from representations ``[B, M, W]`` (mean-pooled)."""
+        return self.latent(rep.mean(dim=1))
+
+    def attend(self, x_t: torch.Tensor, x_c: torch.Tensor, rep: torch.Tensor) -> torch.Tensor:
+        """Deterministic path: cross-attention ``[B, W]`` (query x_T ``[B, X]``, keys x_C)."""
+        q = self.key(x_t).unsqueeze(1)
+        k = self.key(x_c)
+        a, _ = self.cross_attn(q, k, rep, need_weights=False)
+        return a.squeeze(1)
+
+    @staticmethod
+    def decode(
+        decoder: nn.Module,
+        x_t: torch.Tensor,
+        z: torch.Tensor,
+        attn: torch.Tensor,
+        prior: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Decoder ``Θ_low`` (or its frozen copy) → raw ``(Δμ [B, S], σ_raw [B, S])``."""
+        out = decoder(torch.cat([x_t, z, attn, prior], dim=-1))
+        return out[..., :STATE_DIM], out[..., STATE_DIM:]
+
+
+class ResidualNP(nn.Module):
+    """The residual NP ``R`` with the hierarchical latent ``q(z_high | z_low, ·)``.
+
+    Context points are ``[x_C^high, y_C^R]`` = ``[u, Δ, F_x, F_y, M_z, observed residuals]``
+    (``[B, N, X+F+12]``, standardised); the target input ``x_T^high = [u_k, Δk, F(x̂_k, u_k)]``
+    ``[B, X+F]``; the decoder gets ``[x_T^high, z_high, r̂]``.
+    """
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        W, Z = cfg.hidden, cfg.latent_dim
+        self.embed = mlp(X_DIM + F_DIM + RES_DIM, W, cfg.embed_layers, W)
+        self.latent = _LatentHead(W + Z, W, Z, cfg.latent_sigma_floor)
+        self.decoder = mlp(X_DIM + F_DIM + Z + STATE_DIM, W, cfg.decoder_layers, 2 * STATE_DIM)
+        self.gain = nn.Parameter(torch.ones(STATE_DIM)) if cfg.residual_skip else None
+
+    def q(self, pooled: torch.Tensor, z_low: torch.Tensor) -> Gaussian:
+        """``q(z_high | z_low, set)`` from a pooled representation ``[B, W]`` and ``[B, Z]``."""
+        return self.latent(torch.cat([pooled, z_low], dim=-1))
+
+
+@dataclass
+class Prediction:
+    """One-step prediction in increment space (physical units, body frame of the anchor).
+
+    Every tensor is ``[B, 6]``: ``mu_low, sigma_low`` (LF NP), ``mu_res, sigma_res`` (residual
+    NP), ``mu, var, sigma`` (fused: ``mu = mu_low + mu_res``, ``var = sigma_low² + sigma_res²``,
+    ``sigma = sqrt(var)``).
+    """
+
+    mu_low: torch.Tensor
+    sigma_low: torch.Tensor
+    mu_res: torch.Tensor
+    sigma_res: torch.Tensor
+    mu: torch.Tensor
+    var: torch.Tensor
+    sigma: torch.Tensor
+
+
+@dataclass
+class LossParts:
+    """Scalars of one training loss evaluation (all averaged over the batch)."""
+
+    loss: torch.Tensor
+    loglik_low: torch.Tensor
+    kl_low: torch.Tensor
+    loglik_res: torch.Tensor
+    kl_res: torch.Tensor
+
+
+def to_tensors(s: Samples, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+    """Samples → float32 tensors (anchor and label in float64 for exact state decoding)."""
+    out = {k: torch.as_tensor(getattr(s, k), dtype=torch.float32, device=device) for k in s.INPUTS}
+    out["label"] = torch.as_tensor(s.label, dtype=torch.float32, device=device)
+    out["has_label"] = torch.as_tensor(s.has_label, device=device)
+    out["anchor"] = torch.as_tensor(s.anchor, dtype=torch.float64, device=device)
+    return out
+
+
+class MFRPINP(nn.Module):
+    """The whole model: LF NP, residual NP, frozen LF decoder copy and feature statistics.
+
+    Inputs are the dicts of :func:`to_tensors` (``ctx_* [B, N, ·]``, ``tgt_* / prior_* [B, ·]``,
+    ``label [B, 6]``). ``N ≥ 1`` may differ between calls (the NPs are set functions).
+    """
+
+    def __init__(self, cfg: ModelConfig, stats: FeatureStats) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.low = LowFidelityNP(cfg)
+        self.res = ResidualNP(cfg)
+        self.frozen_decoder = copy.deepcopy(self.low.decoder)
+        for p in self.frozen_decoder.parameters():
+            p.requires_grad_(False)
+        self.set_stats(stats)
+
+    # -- statistics ------------------------------------------------------------------------
+
+    def set_stats(self, stats: FeatureStats) -> None:
+        """(Re)place the normalisation buffers (saved in the state dict)."""
+        for name, value in stats.to_dict().items():
+            t = torch.tensor(value, dtype=torch.float32)
+            if name in self._buffers:
+                self._buffers[name].copy_(t)
+            else:
+                self.register_buffer(name, t)
+
+    def stats(self) -> FeatureStats:
+        return FeatureStats.from_dict(
+            {n: self._buffers[n].double().tolist() for n in FeatureStats.__dataclass_fields__}
+        )
+
+    def refresh_frozen(self) -> None:
+        """Copy the current LF decoder into ``Θ_low^(F)``."""
+        self.frozen_decoder.load_state_dict(self.low.decoder.state_dict())
+
+    def trainable(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    # -- building blocks -------------------------------------------------------------------
+
+    def _sigma(self, raw: torch.Tensor) -> torch.Tensor:
+        f = self.cfg.sigma_floor
+        return self.out_scale * (f + (1 - f) * Fn.softplus(raw))
+
+    def _inputs(self, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Standardised inputs: ``xc [B,N,X]``, ``lc [B,N,S]``, ``hc [B,N,X+F+12]``, ``xt``..."""
+        xc = (b["ctx_x"] - self.x_mean) / self.x_std
+        xt = (b["tgt_x"] - self.x_mean) / self.x_std
+        fc = (b["ctx_f"] - self.f_mean) / self.f_std
+        ft = (b["tgt_f"] - self.f_mean) / self.f_std
+        return {
+            "xc": xc,
+            "xt": xt,
+            "lc": (b["ctx_lf"] - self.lf_mean) / self.lf_std,
+            "prior": (b["prior_g1"] - self.lf_mean) / self.lf_std,
+            "hc": torch.cat([xc, fc, (b["ctx_res"] - self.res_mean) / self.res_std], dim=-1),
+            "ht": torch.cat([xt, ft], dim=-1),
+        }
+
+    def _res_target_point(self, b: dict[str, torch.Tensor], label: torch.Tensor) -> torch.Tensor:
+        """Observed-residual features of the target point ``[B, 12]`` (standardised)."""
+        r1, r2 = label - b["prior_g1"], label - b["prior_g2"]
+        return (torch.cat([r1, r2], dim=-1) - self.res_mean) / self.res_std
+
+    def _residual(
+        self,
+        b: dict[str, torch.Tensor],
+        n: dict[str, torch.Tensor],
+        z_high: torch.Tensor,
+        base: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``μ_R, σ_R`` ``[B, 6]`` given ``z_high`` and the LF mean ``base`` used in ``r̂``."""
+        r_hat = b["prior_g2"] - base
+        r_hat_n = (r_hat - self.rhat_mean) / self.rhat_std
+        out = self.res.decoder(torch.cat([n["ht"], z_high, r_hat_n], dim=-1))
+        mu = self.out_scale * out[..., :STATE_DIM]
+        if self.res.gain is not None:
+            mu = mu + self.res.gain * r_hat
+        return mu, self._sigma(out[..., STATE_DIM:])
+
+    def _low_mean(self, delta: torch.Tensor, b: dict[str, torch.Tensor]) -> torch.Tensor:
+        return b["prior_g1"] + self.out_scale * delta
+
+    # -- training --------------------------------------------------------------------------
+
+    def loss(
+        self, b: dict[str, torch.Tensor], generator: torch.Generator | None = None
+    ) -> LossParts:
+        """Negative joint ELBO ``−(L_low + L_R)`` on a labelled batch (see module docstring)."""
+        n = self._inputs(b)
+        label = b["label"]
+        # LF NP. Its label: the g1 step (paper) or the HF state.
+        y_low = b["prior_g1"] if self.cfg.lf_target == "g1" else label
+        ctx_pts = torch.cat([n["xc"], n["lc"]], dim=-1)
+        tgt_pt = torch.cat([n["xt"], (y_low - self.lf_mean) / self.lf_std], dim=-1)
+        rep_c = self.low.represent(ctx_pts)
+        q_c = self.low.q(rep_c)
+        q_t = self.low.q(self.low.represent(torch.cat([ctx_pts, tgt_pt.unsqueeze(1)], dim=1)))
+        z_low = q_t.rsample(generator)
+        attn = self.low.attend(n["xt"], n["xc"], rep_c)
+        d, raw = self.low.decode(self.low.decoder, n["xt"], z_low, attn, n["prior"])
+        mu_low, sig_low = self._low_mean(d, b), self._sigma(raw)
+        s = self.out_scale
+        ll_low = gaussian_loglik(y_low / s, mu_low / s, sig_low / s)
+        kl_low = q_t.kl(q_c)
+        # Frozen LF decoder → residual labels (no gradient: they are labels).
+        with torch.no_grad():
+            d_f, _ = self.low.decode(self.frozen_decoder, n["xt"], z_low, attn, n["prior"])
+            mu_low_f = self._low_mean(d_f, b)
+        r = label - mu_low_f
+        # Residual NP with the hierarchical latent.
+        e_c = self.res.embed(n["hc"])
+        e_t = self.res.embed(torch.cat([n["ht"], self._res_target_point(b, label)], dim=-1))
+        N = e_c.shape[1]
+        pooled_c = e_c.mean(dim=1)
+        pooled_t = (pooled_c * N + e_t) / (N + 1)
+        qr_c, qr_t = self.res.q(pooled_c, z_low), self.res.q(pooled_t, z_low)
+        z_high = qr_t.rsample(generator)
+        mu_r, sig_r = self._residual(b, n, z_high, mu_low_f)
+        ll_res = gaussian_loglik(r / s, mu_r / s, sig_r / s)
+        kl_res = qr_t.kl(qr_c)
+        w = self.cfg.kl_weight
+        total = -(ll_low - w * kl_low + ll_res - w * kl_res).mean()
+        return LossParts(total, ll_low.mean(), kl_low.mean(), ll_res.mean(), kl_res.mean())
+
+    # -- inference -------------------------------------------------------------------------
+
+    def predict(
+        self, b: dict[str, torch.Tensor], generator: torch.Generator | None = None
+    ) -> Prediction:
+        """The estimator's one-step prediction (Algorithm 1, inference phase).
+
+        Uses only the inputs in ``b`` (never ``label``). Latents are the means of
+        ``q(z | context)`` unless a ``generator`` is given, then they are sampled.
+        """
+        n = self._inputs(b)
+        rep_c = self.low.represent(torch.cat([n["xc"], n["lc"]], dim=-1))
+        q_c = self.low.q(rep_c)
+        z_low = q_c.mean if generator is None else q_c.rsample(generator)
+        attn = self.low.attend(n["xt"], n["xc"], rep_c)
+        d, raw = self.low.decode(self.low.decoder, n["xt"], z_low, attn, n["prior"])
+        mu_low, sig_low = self._low_mean(d, b), self._sigma(raw)
+        qr_c = self.res.q(self.res.embed(n["hc"]).mean(dim=1), z_low)
+        z_high = qr_c.mean if generator is None else qr_c.rsample(generator)
+        mu_r, sig_r = self._residual(b, n, z_high, mu_low)
+        var = sig_low**2 + sig_r**2
+        return Prediction(
+            mu_low=mu_low,
+            sigma_low=sig_low,
+            mu_res=mu_r,
+            sigma_res=sig_r,
+            mu=mu_low + mu_r,
+            var=var,
+            sigma=torch.sqrt(var),
+        )

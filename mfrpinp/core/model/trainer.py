@@ -1,0 +1,325 @@
+"""The training loop (Algorithm 1, training phase) and held-out metrics — pure, no file I/O.
+
+One :class:`Trainer` owns everything that changes while training: the model, the Adam
+optimiser, the replay buffer, the seeded generator (batches and latent noise), the counters and
+the metrics history. Same seed, same data, same thread count → the same curve, bit for bit.
+
+Replay: one FIFO :class:`ReplayBuffer` of ``TrainConfig.buffer_size`` samples; each row carries
+``has_label`` (an HF state exists at k+1). Both ELBOs are computed on the labelled rows of a
+batch (unlabelled rows are dropped from it), which is the paper's pair of equal LF/HF buffers
+when, as offline, every row is labelled. Training the LF NP on LF-only rows (HF-denied stretches)
+is left to the online trainer.
+
+Robustness: a batch with a non-finite input is refused with :class:`ValueError` when it is added
+(it is never trained on). A non-finite loss or gradient skips the step — weights and optimiser
+state are left as they were — and is counted in ``counters["skipped"]``; so is a step that
+would leave non-finite weights (they are restored).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from mfrpinp.config import ModelConfig, RobotParams, TrainConfig
+from mfrpinp.core.features import (
+    FeatureStats,
+    Samples,
+    from_increment,
+    gaussian_nll,
+    paper_rmse,
+    rmse_by_state,
+    state_error,
+    std_from_increment,
+)
+from mfrpinp.core.model.networks import MFRPINP, LossParts, to_tensors
+from mfrpinp.core.physics import g1, g2
+
+
+class ReplayBuffer:
+    """Fixed-capacity FIFO of samples, stored as tensors (:func:`to_tensors` layout)."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = int(capacity)
+        self._data: dict[str, torch.Tensor] | None = None
+        self._next = 0
+        self._size = 0
+
+    def __len__(self) -> int:
+        return self._size
+
+    def add(self, samples: Samples) -> None:
+        """Append samples (the oldest are dropped beyond capacity). Refuses non-finite inputs."""
+        if len(samples) == 0:
+            return
+        samples.check_finite(need_label=True)
+        if len(samples) > self.capacity:
+            samples = samples.select(slice(len(samples) - self.capacity, None))
+        t = to_tensors(samples)
+        t["label"] = torch.nan_to_num(t["label"], nan=0.0)
+        if self._data is None:
+            self._data = {k: v.new_zeros((self.capacity, *v.shape[1:])) for k, v in t.items()}
+        elif t["ctx_x"].shape[1:] != self._data["ctx_x"].shape[1:]:
+            raise ValueError("samples have a different context length than the buffer")
+        n = len(samples)
+        idx = (self._next + torch.arange(n)) % self.capacity
+        for k, v in t.items():
+            self._data[k][idx] = v
+        self._next = (self._next + n) % self.capacity
+        self._size = min(self.capacity, self._size + n)
+
+    def sample(self, batch_size: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
+        """A uniformly drawn batch (with replacement) of ``min(batch_size, len)`` rows."""
+        if self._data is None or self._size == 0:
+            raise RuntimeError("the replay buffer is empty")
+        n = min(batch_size, self._size)
+        idx = torch.randint(0, self._size, (n,), generator=generator)
+        return {k: v[idx] for k, v in self._data.items()}
+
+
+@dataclass
+class StepRecord:
+    """What one iteration did (losses are NaN for a skipped step)."""
+
+    iteration: int
+    loss: float
+    loglik_low: float
+    kl_low: float
+    loglik_res: float
+    kl_res: float
+    skipped: bool
+    refreshed: bool
+
+
+@dataclass
+class Metrics:
+    """Held-out one-step metrics (paper RMSE/NLL over the six states, θ wrapped)."""
+
+    n: int
+    rmse: float
+    nll: float
+    rmse_per_state: list[float]
+    nll_per_state: list[float]
+    rmse_low: float
+    nll_low: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _nll_per_state(err: np.ndarray, std: np.ndarray) -> list[float]:
+    v = std**2
+    return [float(x) for x in np.mean(0.5 * (np.log(2 * math.pi * v) + err**2 / v), axis=0)]
+
+
+@torch.no_grad()
+def predict_states(
+    model: MFRPINP, samples: Samples, chunk: int = 8192
+) -> dict[str, np.ndarray]:
+    """Inertial one-step predictions ``[B, 6]`` (float64): ``mu, sigma, mu_low, sigma_low``."""
+    was_training = model.training
+    model.eval()
+    out: dict[str, list[np.ndarray]] = {"mu": [], "sigma": [], "mu_low": [], "sigma_low": []}
+    try:
+        for i in range(0, len(samples), chunk):
+            part = samples.select(slice(i, i + chunk))
+            p = model.predict(to_tensors(part))
+            a = part.anchor
+            out["mu"].append(from_increment(p.mu.double().numpy(), a))
+            out["sigma"].append(std_from_increment(p.sigma.double().numpy(), a))
+            out["mu_low"].append(from_increment(p.mu_low.double().numpy(), a))
+            out["sigma_low"].append(std_from_increment(p.sigma_low.double().numpy(), a))
+    finally:
+        model.train(was_training)
+    return {k: np.concatenate(v) if v else np.zeros((0, 6)) for k, v in out.items()}
+
+
+def evaluate(model: MFRPINP, samples: Samples) -> Metrics:
+    """Held-out metrics of the fused estimate and of the LF NP alone on labelled ``samples``."""
+    s = samples.select(samples.has_label)
+    if len(s) == 0:
+        raise ValueError("no labelled samples to evaluate on")
+    p = predict_states(model, s)
+    y = s.label_state()
+    e, e_low = state_error(p["mu"], y), state_error(p["mu_low"], y)
+    return Metrics(
+        n=len(s),
+        rmse=paper_rmse(e),
+        nll=gaussian_nll(e, p["sigma"]),
+        rmse_per_state=[float(v) for v in rmse_by_state(e)],
+        nll_per_state=_nll_per_state(e, p["sigma"]),
+        rmse_low=paper_rmse(e_low),
+        nll_low=gaussian_nll(e_low, p["sigma_low"]),
+    )
+
+
+def physics_baselines(
+    robot: RobotParams, heldout: Samples, train: Samples | None = None
+) -> dict[str, dict[str, Any]]:
+    """One-step g1 and g2 dead reckoning from the same anchors, on labelled held-out samples.
+
+    NLL uses a homoscedastic σ per state fitted (RMS error) on ``train`` when given.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for name, g in (("g1", g1), ("g2", g2)):
+        res: dict[str, Any] = {}
+        for split, s in (("heldout", heldout), ("train", train)):
+            if s is None:
+                continue
+            s = s.select(s.has_label)
+            dt = s.tgt_x[:, 2]
+            e = state_error(g(s.anchor, s.tgt_x[:, :2], dt, robot), s.label_state())
+            res[split] = e
+        e = res["heldout"]
+        d: dict[str, Any] = {
+            "n": int(e.shape[0]),
+            "rmse": paper_rmse(e),
+            "rmse_per_state": [float(v) for v in rmse_by_state(e)],
+        }
+        if "train" in res:
+            sd = np.maximum(rmse_by_state(res["train"]), 1e-9)
+            d["nll"] = gaussian_nll(e, np.broadcast_to(sd, e.shape))
+        out[name] = d
+    return out
+
+
+class Trainer:
+    """Owns the loop: model, optimiser, buffer, generator, counters, history.
+
+    Args:
+        model_cfg / train_cfg: the ``model`` and ``train`` config sections.
+        stats: feature statistics (from the training split); ignored when ``model`` is given.
+        model: an existing model to continue training (e.g. loaded from a checkpoint).
+        seed: overrides ``train_cfg.seed``; it fixes the initial weights, batches and latent
+            noise.
+    """
+
+    def __init__(
+        self,
+        model_cfg: ModelConfig,
+        train_cfg: TrainConfig,
+        stats: FeatureStats | None = None,
+        model: MFRPINP | None = None,
+        seed: int | None = None,
+    ) -> None:
+        self.model_cfg, self.cfg = model_cfg, train_cfg
+        self.seed = train_cfg.seed if seed is None else int(seed)
+        if model is None:
+            if stats is None:
+                raise ValueError("give either feature statistics or a model")
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(self.seed)
+                model = MFRPINP(model_cfg, stats)
+        self.model = model
+        self.model.train()
+        self.optimizer = torch.optim.Adam(
+            self.model.trainable(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay
+        )
+        self.generator = torch.Generator().manual_seed(self.seed)
+        self.buffer = ReplayBuffer(train_cfg.buffer_size)
+        self.counters = {"iteration": 0, "skipped": 0, "refreshes": 0, "samples_added": 0}
+        self.history: list[StepRecord] = []
+        self.evals: list[tuple[int, Metrics]] = []
+
+    # -- data ------------------------------------------------------------------------------
+
+    def add(self, samples: Samples) -> None:
+        """Put samples into the replay buffer (refuses non-finite inputs with ValueError)."""
+        if samples.context_len != self.model_cfg.context_len:
+            raise ValueError(
+                f"samples have context {samples.context_len}, "
+                f"the model expects {self.model_cfg.context_len}"
+            )
+        self.buffer.add(samples)
+        self.counters["samples_added"] += len(samples)
+
+    # -- one iteration ---------------------------------------------------------------------
+
+    def _loss(self, batch: dict[str, torch.Tensor]) -> LossParts:
+        return self.model.loss(batch, self.generator)
+
+    def step(self, batch: Samples | None = None) -> StepRecord:
+        """One Adam step on a buffer batch (or on ``batch``: validated, never if non-finite)."""
+        if batch is not None:
+            batch.check_finite(need_label=True)
+            b = to_tensors(batch)
+            b["label"] = torch.nan_to_num(b["label"], nan=0.0)
+        else:
+            b = self.buffer.sample(self.cfg.batch_size, self.generator)
+        if not bool(b["has_label"].all()):
+            b = {k: v[b["has_label"]] for k, v in b.items()}
+            if b["anchor"].shape[0] == 0:
+                raise RuntimeError("no labelled rows in the batch")
+        it = self.counters["iteration"] + 1
+        params = self.model.trainable()
+        self.optimizer.zero_grad(set_to_none=True)
+        parts = self._loss(b)
+        skipped = not bool(torch.isfinite(parts.loss))
+        if not skipped:
+            parts.loss.backward()
+            skipped = not all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
+        if not skipped and self.cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
+        if not skipped:
+            saved = [p.detach().clone() for p in params]
+            self.optimizer.step()
+            if not all(bool(torch.isfinite(p).all()) for p in params):
+                with torch.no_grad():
+                    for p, s in zip(params, saved, strict=True):
+                        p.copy_(s)
+                skipped = True
+        self.optimizer.zero_grad(set_to_none=True)
+        if skipped:
+            self.counters["skipped"] += 1
+        self.counters["iteration"] = it
+        refreshed = it % self.cfg.freeze_every == 0
+        if refreshed:
+            self.model.refresh_frozen()
+            self.counters["refreshes"] += 1
+        nan = float("nan")
+        rec = StepRecord(
+            iteration=it,
+            loss=nan if skipped else float(parts.loss.detach()),
+            loglik_low=nan if skipped else float(parts.loglik_low),
+            kl_low=nan if skipped else float(parts.kl_low),
+            loglik_res=nan if skipped else float(parts.loglik_res),
+            kl_res=nan if skipped else float(parts.kl_res),
+            skipped=skipped,
+            refreshed=refreshed,
+        )
+        self.history.append(rec)
+        return rec
+
+    def evaluate(self, samples: Samples) -> Metrics:
+        """Held-out metrics now; recorded in :attr:`evals` at the current iteration."""
+        m = evaluate(self.model, samples)
+        self.evals.append((self.counters["iteration"], m))
+        return m
+
+    # -- state for checkpoints --------------------------------------------------------------
+
+    def optimizer_arrays(self) -> dict[str, torch.Tensor]:
+        """Adam moments by parameter name (``optim.exp_avg.<name>`` …) for a checkpoint."""
+        names = {id(p): n for n, p in self.model.named_parameters() if p.requires_grad}
+        out: dict[str, torch.Tensor] = {}
+        for p, st in self.optimizer.state.items():
+            name = names[id(p)]
+            for key in ("exp_avg", "exp_avg_sq", "step"):
+                if key in st:
+                    out[f"optim.{key}.{name}"] = torch.as_tensor(st[key]).detach().clone().float()
+        return out
+
+    def load_optimizer_arrays(self, arrays: dict[str, torch.Tensor]) -> None:
+        """Inverse of :meth:`optimizer_arrays` (missing entries leave a fresh Adam state)."""
+        for name, p in self.model.named_parameters():
+            if not p.requires_grad or f"optim.exp_avg.{name}" not in arrays:
+                continue
+            self.optimizer.state[p] = {
+                "step": arrays[f"optim.step.{name}"].reshape(()).clone(),
+                "exp_avg": arrays[f"optim.exp_avg.{name}"].clone(),
+                "exp_avg_sq": arrays[f"optim.exp_avg_sq.{name}"].clone(),
+            }

@@ -1,0 +1,92 @@
+"""groundtruth service: fuses the sensor streams with the UKF, publishes state/groundtruth.
+
+A thin adapter: subscribe, validate (the schemas do), hand to :class:`GroundTruthFuser`, publish
+what comes out on its fixed 50 Hz output grid. All fusion logic lives in the core.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import numpy as np
+from pydantic import ValidationError
+
+from mfrpinp.bus.qos import SENSOR
+from mfrpinp.bus.service import ServiceRuntime
+from mfrpinp.config import Config
+from mfrpinp.core.groundtruth import GroundTruthFuser
+from mfrpinp.core.ukf import InertialEstimate
+from mfrpinp.schemas import FusedState, Imu, Odometry, Wheels
+
+log = logging.getLogger(__name__)
+
+
+def source_label(cfg: Config) -> str:
+    """``ukf`` for the full fusion, ``ukf-lf`` when only encoders and IMU are fused."""
+    return "ukf" if set(cfg.groundtruth.sources) & {"icp", "vo"} else "ukf-lf"
+
+
+def run(cfg: Config, install_signals: bool = True) -> int:
+    fuser = GroundTruthFuser(cfg)
+    lock = threading.Lock()  # the health thread reads counters while the dispatcher fuses
+    label = source_label(cfg)
+    with ServiceRuntime(cfg, "groundtruth", install_signals=install_signals) as rt:
+        pub = rt.bus.publisher(rt.keys.groundtruth, SENSOR)
+        seq = 0
+
+        def publish(outs: list[InertialEstimate]) -> None:
+            nonlocal seq
+            for o in outs:
+                try:
+                    msg = FusedState(
+                        stamp_ns=o.stamp_ns,
+                        seq=seq,
+                        mean=o.mean,
+                        cov=0.5 * (o.cov + o.cov.T),
+                        source=label,
+                    )
+                except ValidationError:
+                    # The UKF guarantees finite SPD state; if that ever breaks we refuse to
+                    # publish it rather than spread NaN downstream.
+                    rt.bus.counters.inc("output_refused")
+                    log.error("refusing to publish a non-finite/invalid state at %d", o.stamp_ns)
+                    continue
+                pub.put(msg)
+                seq += 1
+
+        def on_wheels(m: Wheels, _k: str) -> None:
+            with lock:
+                outs = fuser.feed_wheels(m.stamp_ns, m.omega)
+            publish(outs)
+
+        def on_imu(m: Imu, _k: str) -> None:
+            with lock:
+                outs = fuser.feed_imu(m.stamp_ns, m.gyro, m.accel, m.mag)
+            publish(outs)
+
+        def on_odom(source: str):
+            def handler(m: Odometry, _k: str) -> None:
+                # The key, not the payload's `source` field, says which sensor this is.
+                with lock:
+                    outs = fuser.feed_odom(source, m.stamp_ns, m.pose, np.asarray(m.pose_cov))
+                publish(outs)
+
+            return handler
+
+        def counters() -> dict[str, int]:
+            with lock:
+                return {f"ukf.{k}": v for k, v in fuser.counters().items()}
+
+        rt.bus.subscribe(rt.keys.wheels, Wheels, on_wheels, SENSOR)
+        rt.bus.subscribe(rt.keys.imu, Imu, on_imu, SENSOR)
+        for source in ("icp", "vo"):
+            rt.bus.subscribe(rt.keys.odom(source), Odometry, on_odom(source), SENSOR)
+        rt.extra_counters.append(counters)
+        rt.info.update({"sources": ",".join(cfg.groundtruth.sources), "label": label})
+        rt.status = "ok"
+        log.info(
+            "groundtruth: fusing %s at %g Hz", cfg.groundtruth.sources, cfg.groundtruth.output_hz
+        )
+        rt.stop.wait()
+    return 0
