@@ -3,7 +3,8 @@
     .venv/bin/python bench/run.py [--only NAME ...] [--seconds S]
 
 Sections: sim (simulator speed), physics (g1/g2 batch throughput), codec (msgpack encode/decode),
-bus (one-way latency through a real router process on loopback at 50 Hz).
+bus (one-way latency through a real router process on loopback at 50 Hz), groundtruth (UKF
+accuracy on sim and on the Warthog CSV at $MFRPINP_WARTHOG or ../shared/datasets, and cost).
 """
 
 from __future__ import annotations
@@ -132,7 +133,104 @@ def bench_bus(args: argparse.Namespace) -> None:
         router.wait(5)
 
 
-SECTIONS = {"sim": bench_sim, "physics": bench_physics, "codec": bench_codec, "bus": bench_bus}
+def bench_groundtruth(_: argparse.Namespace) -> None:
+    from mfrpinp.config import load_config
+    from mfrpinp.core.groundtruth import GroundTruthFuser, fuse_log
+    from mfrpinp.core.physics import wrap_angle
+    from mfrpinp.core.sim import simulate
+    from mfrpinp.io.logs import open_log
+
+    cfg = load_config(env={})
+    lf_cfg = load_config(overrides=["groundtruth.sources=[wheels, imu]"], env={})
+
+    def err(fused, ref_t, ref_xy):
+        idx = np.searchsorted(ref_t, fused.stamp_ns).clip(0, len(ref_t) - 1)
+        return np.hypot(*(fused.state[:, :2] - ref_xy[idx]).T)
+
+    log = simulate(cfg, 120.0, 0)
+    t0 = time.perf_counter()
+    full = fuse_log(log, cfg)
+    dt = time.perf_counter() - t0
+    n_meas = sum(log.counts()[k] for k in ("wheels", "imu", "icp", "vo"))
+    lf = fuse_log(log, lf_cfg)
+    tr = log.truth
+    e_full, e_lf = err(full, tr.stamp_ns, tr.state[:, :2]), err(lf, tr.stamp_ns, tr.state[:, :2])
+    rms = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
+    idx = np.searchsorted(tr.stamp_ns, full.stamp_ns).clip(0, len(tr.stamp_ns) - 1)
+    yaw = float(np.sqrt(np.mean(wrap_angle(full.state[:, 2] - tr.state[idx, 2]) ** 2)))
+    print(
+        f"groundtruth: sim 120 s seed 0: position RMSE ICP+VO {rms(e_full):.3f} m, "
+        f"LF-only {rms(e_lf):.3f} m (ratio {rms(e_full) / rms(e_lf):.3f}); yaw RMSE {yaw:.4f} rad"
+    )
+    print(
+        f"groundtruth: offline fusion {n_meas} measurements + {len(full.stamp_ns)} outputs in "
+        f"{dt:.2f} s = {dt / n_meas * 1e6:.0f} us per measurement (predict+update, incl. outputs)"
+    )
+    s = log.start_ns()
+    gap = (s + int(50e9), s + int(70e9))
+    g = fuse_log(log.withheld("icp", *gap), cfg)
+    e = err(g, tr.stamp_ns, tr.state[:, :2])
+    tg = g.stamp_ns
+    at_end = float(e[(tg >= gap[1] - int(1e9)) & (tg < gap[1])].mean())
+    after = float(e[(tg >= gap[1] + int(2e9)) & (tg < gap[1] + int(10e9))].max())
+    print(
+        f"groundtruth: sim ICP withheld 20 s: error at end of gap {at_end:.3f} m, "
+        f"max 2-10 s after return {after:.3f} m"
+    )
+
+    # Per-step cost of one predict+update, measured on the filter itself.
+    fuser = GroundTruthFuser(cfg)
+    fuser.feed_wheels(0, [1.0, 1.2])
+    k = [1]
+
+    def step() -> None:
+        k[0] += 1
+        fuser.feed_wheels(k[0] * 20_000_000, [1.0, 1.2])
+
+    print(f"groundtruth: one wheel predict(20 ms)+update {_timeit(step) * 1e6:.0f} us")
+
+    wcfg = load_config("config/warthog.yaml", env={})
+    path = args_warthog()
+    if path is None:
+        print("groundtruth: Warthog CSV not found (set MFRPINP_WARTHOG=path); skipped")
+        return
+    wlog = open_log(path, wcfg.replay)
+    icp = wlog.icp
+    w_full = fuse_log(wlog, wcfg)
+    e = err(w_full, icp.stamp_ns, icp.pose[:, :2])
+    print(f"groundtruth: Warthog {path.name}: fused vs ICP position RMS {rms(e):.3f} m")
+    # ICP withheld on a 30 s moving segment: drift vs the withheld ICP poses.
+    moving = np.hypot(*np.diff(icp.pose[:, :2], axis=0).T) > 0.01
+    start = int(icp.stamp_ns[np.argmax(moving)]) + int(20e9)
+    seg = (start, start + int(30e9))
+    w_gap = fuse_log(wlog.withheld("icp", *seg), wcfg)
+    inside = (icp.stamp_ns >= seg[0]) & (icp.stamp_ns < seg[1])
+    idx = np.searchsorted(w_gap.stamp_ns, icp.stamp_ns[inside]).clip(0, len(w_gap.stamp_ns) - 1)
+    drift = np.hypot(*(w_gap.state[idx, :2] - icp.pose[inside, :2]).T)
+    path_m = float(np.sum(np.hypot(*np.diff(icp.pose[inside, :2], axis=0).T)))
+    print(
+        f"groundtruth: Warthog ICP withheld 30 s ({path_m:.1f} m driven): drift at end "
+        f"{drift[-1]:.2f} m, max {drift.max():.2f} m"
+    )
+
+
+def args_warthog():
+    import os
+    from pathlib import Path
+
+    for cand in (os.environ.get("MFRPINP_WARTHOG"), "../shared/datasets/warthog-grass-a.csv"):
+        if cand and Path(cand).is_file():
+            return Path(cand)
+    return None
+
+
+SECTIONS = {
+    "sim": bench_sim,
+    "physics": bench_physics,
+    "codec": bench_codec,
+    "bus": bench_bus,
+    "groundtruth": bench_groundtruth,
+}
 
 
 def main() -> None:

@@ -15,3 +15,13 @@ rates:
 replay:
   icp_pos_std_m: 0.05
   icp_yaw_std_rad: 0.02
+groundtruth:
+  sources: [wheels, imu, icp]
+ukf:
+  sensors:
+    # The Warthog's IMU is not level (accel x/y read ~0.1 m/s² at rest): integrating its planar
+    # accelerations drifts tens of metres in 30 s without ICP. Fuse the gyro only.
+    imu: {fuse: [vyaw]}
+    # Encoders arrive at ~4 Hz and ICP at ~4-5 Hz: timeouts must exceed those periods.
+    wheels: {timeout_s: 0.6}
+    icp: {timeout_s: 1.0}

@@ -172,6 +172,12 @@ class GroundTruthConfig(_Section):
     max_output_gap_s: float = Field(
         1.0, gt=0, description="no output is extrapolated further than this past the last data"
     )
+    hold_wheels: bool = Field(
+        True,
+        description="encoders are sample-and-hold: when no wheel sample arrives for 1.5 periods "
+        "(rates.wheels_hz), the last reading is fused again (a driver that publishes only on "
+        "change, or a de-duplicated log, is silent while the robot stands still)",
+    )
 
 
 class ModelConfig(_Section):
@@ -206,6 +212,9 @@ class ModelConfig(_Section):
     residual_skip: bool = Field(
         True, description="residual mean = alpha * r_hat + learned correction (alpha learned)"
     )
+    residual_attention: bool = Field(
+        True, description="deterministic cross-attention path in the residual NP too"
+    )
     hf_max_age_s: float = Field(
         0.05, gt=0, le=10, description="oldest HF state (before a wheel stamp) used as its anchor"
     )
@@ -226,7 +235,9 @@ class TrainConfig(_Section):
     freeze_every: int = Field(
         100, ge=1, description="iterations between refreshes of the frozen LF decoder copy"
     )
-    buffer_size: int = Field(100_000, ge=1, description="replay buffer capacity (FIFO) per fidelity")
+    buffer_size: int = Field(
+        100_000, ge=1, description="replay buffer capacity (FIFO) per fidelity"
+    )
     iterations: int = Field(2000, ge=0, le=10_000_000, description="offline training iterations")
     eval_every: int = Field(50, ge=1, description="held-out evaluation period [iterations]")
     heldout_fraction: float = Field(
@@ -299,6 +310,15 @@ def _set_path(tree: dict[str, Any], dotted: str, value: Any) -> None:
     node[parts[-1]] = value
 
 
+def _deep_merge(base: dict[str, Any], extra: Mapping[str, Any]) -> None:
+    """Merge ``extra`` into ``base`` in place; mappings merge, everything else replaces."""
+    for key, value in extra.items():
+        if isinstance(value, Mapping) and isinstance(base.get(key), dict):
+            _deep_merge(base[key], value)
+        else:
+            base[key] = value
+
+
 def _canonical_key(dotted: str) -> str:
     """Map a dotted key to the fields' real spelling, case-insensitively (env vars are upper)."""
     model: type[BaseModel] | None = Config
@@ -345,7 +365,9 @@ def load_config(
         ConfigError: unreadable file, bad YAML, unknown or invalid field (the field is named).
     """
     env = os.environ if env is None else env
-    tree: dict[str, Any] = {}
+    # Start from the defaults so a file or override that names one field of a mapping (say
+    # ukf.sensors.imu.fuse) changes that field and keeps the rest of the defaults.
+    tree: dict[str, Any] = Config().model_dump(mode="python")
     path = path if path is not None else env.get("MFRPINP_CONFIG") or None
     if path is not None:
         p = Path(path)
@@ -357,7 +379,7 @@ def load_config(
             raise ConfigError(f"config file {p} is not valid YAML: {exc}") from exc
         if not isinstance(loaded, dict):
             raise ConfigError(f"config file {p} must hold a mapping at the top level")
-        tree = loaded
+        _deep_merge(tree, loaded)
     for key, value in env.items():
         if key.startswith(ENV_PREFIX):
             dotted = _canonical_key(key[len(ENV_PREFIX) :].replace("__", "."))

@@ -185,10 +185,16 @@ def test_service_fuses_live_streams_and_survives_garbage(router, spawn, collecto
 
     states = got.msgs[keys.groundtruth]
     assert all(isinstance(m, FusedState) and m.source == "ukf" for m in states)
+    covs = np.array([m.cov for m in states])
+    assert np.all(np.isfinite([m.mean for m in states]))
+    assert np.all(np.linalg.eigvalsh(covs) > 0)  # PSD (strictly) after the wire round trip
     t = np.array([m.stamp_ns for m in states], dtype=np.int64)
     assert np.all(np.diff(t) > 0)
     stamp_hz = (len(t) - 1) / ((t[-1] - t[0]) * 1e-9)
     assert abs(stamp_hz - 50.0) < 1.0, stamp_hz
+    span = got.arrivals[keys.groundtruth][-1] - got.arrivals[keys.groundtruth][100]
+    wall_hz = (len(states) - 101) / span
+    assert abs(wall_hz / 5 - 50.0) < 2.0 * 2, wall_hz  # at --speed 5
     h = got.msgs[keys.health("groundtruth")][-1]
     assert h.counters["ukf.accepted"] > 0 and h.counters["ukf.icp.accepted"] > 0
 
@@ -197,3 +203,55 @@ def test_service_fuses_live_streams_and_survives_garbage(router, spawn, collecto
     assert gt.wait(5) == 0
     assert time.monotonic() - t_sig < 2.0
     sensors.kill()
+
+
+@pytest.fixture(scope="module")
+def long_log():
+    return simulate(CFG, 120.0, seed=7)
+
+
+def _pos_error_series(fused, truth):
+    idx = np.searchsorted(truth.stamp_ns, fused.stamp_ns).clip(0, len(truth.stamp_ns) - 1)
+    return np.hypot(*(fused.state[:, :2] - truth.state[idx, :2]).T)
+
+
+def test_icp_vo_fusion_is_far_better_than_lf_only_over_120s(long_log):
+    full, _ = _errors(fuse_log(long_log, CFG), long_log.truth)
+    lf, _ = _errors(fuse_log(long_log, LF_ONLY), long_log.truth)
+    assert full <= 0.3 * lf, (full, lf)
+
+
+def test_error_grows_without_icp_and_recovers_within_2s(long_log):
+    t0 = long_log.start_ns()
+    gap = (t0 + int(50e9), t0 + int(70e9))
+    fused = fuse_log(long_log.withheld("icp", *gap), CFG)
+    err = _pos_error_series(fused, long_log.truth)
+    t = fused.stamp_ns
+    before = err[(t > gap[0] - int(20e9)) & (t < gap[0])]
+    late_gap = err[(t > gap[1] - int(5e9)) & (t < gap[1])]
+    after = err[(t > gap[1] + int(2e9)) & (t < gap[1] + int(10e9))]
+    with_icp = float(np.sqrt(np.mean(before**2)))
+    assert np.sqrt(np.mean(late_gap**2)) > 2 * with_icp  # drift without the absolute source
+    assert np.sqrt(np.mean(after**2)) < 1.5 * with_icp + 0.01, (with_icp, after.max())
+
+
+@pytest.mark.parametrize("hold", [True, False])
+def test_silent_encoders_hold_their_last_reading(hold):
+    """A driver that publishes only on change is silent at standstill: the zero must hold."""
+    cfg = load_config(overrides=[f"groundtruth.hold_wheels={hold}"], env={})
+    fuser = GroundTruthFuser(cfg)
+    period = 20_000_000
+    t = 0
+    for _ in range(100):  # 2 s driving at 0.5 m/s
+        t += period
+        fuser.feed_wheels(t, [14.7, 14.7])
+        fuser.feed_imu(t, [0, 0, 0], [0, 0, 9.81])
+    fuser.feed_wheels(t + period, [0.0, 0.0])  # one last reading: stopped; then silence
+    for _ in range(250):  # 5 s of IMU only
+        t += period
+        fuser.feed_imu(t, [0, 0, 0], [0, 0, 9.81])
+    speed = float(np.hypot(*fuser.ukf.peek(t).mean[3:5]))
+    if hold:
+        assert speed < 0.02 and fuser.counters()["wheels.held"] > 100
+    else:
+        assert fuser.counters()["wheels.held"] == 0

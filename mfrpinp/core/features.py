@@ -28,14 +28,16 @@ Everything learned is expressed as an *increment in the body frame of the anchor
 position and heading; θ differences are wrapped. The context window holds the ``N`` transitions
 ``j−1 → j`` for ``j = k−N+1 … k`` (so ``N+1`` steps ``k−N … k`` are needed):
 
-* ``ctx_x``   ``[N, 3]``  ``[ω_L, ω_R, Δ]`` of transition ``j−1→j`` (``u_{j−1}``, ``t_j − t_{j−1}``)
+* ``ctx_x``   ``[N, 4]``  ``[ω_L, ω_R, Δ, τ]`` of transition ``j−1→j``: ``u_{j−1}``,
+  ``Δ = t_j − t_{j−1}`` [s] and its start relative to the anchor, ``τ = t_{j−1} − t_k`` [s] (≤ 0;
+  without it the permutation-invariant NPs could not tell the newest point from the oldest)
 * ``ctx_f``   ``[N, 3]``  g2 slip forces ``[F_x, F_y, M_z]`` at ``(x̂_{j−1}, u_{j−1})``
 * ``ctx_lf``  ``[N, 6]``  LF state ``x^low_j = g1(x̂_{j−1}, u_{j−1}, Δ)`` as increment from ``x̂_{j−1}``
 * ``ctx_res`` ``[N, 12]`` observed residuals ``[inc(x̂_j) − inc(g1_j), inc(x̂_j) − inc(g2_j)]``
 
 and the target (query) point:
 
-* ``tgt_x`` ``[3]`` ``[ω_L, ω_R, Δk]`` (``u_k``), ``tgt_f`` ``[3]`` forces at ``(x̂_k, u_k)``
+* ``tgt_x`` ``[4]`` ``[ω_L, ω_R, Δk, 0]`` (``u_k``; τ = 0), ``tgt_f`` ``[3]`` forces at ``(x̂_k, u_k)``
 * ``prior_g1`` / ``prior_g2`` ``[6]``: increments of ``g1/g2(x̂_k, u_k, Δk)`` from ``x̂_k``
   (``x^low_{k+1} = g1(x̂_k, u_k, Δk)`` is also the LF target ``y_T^low``)
 * ``anchor`` ``[6]``: ``x̂_k`` itself (to turn increments back into states)
@@ -58,7 +60,7 @@ from mfrpinp.core.physics import g1, g2, g2_forces, wrap_angle
 
 NS = 1_000_000_000
 STATE_DIM = 6
-X_DIM = 3  # [ω_L, ω_R, Δ]
+X_DIM = 4  # [ω_L, ω_R, Δ, τ]
 F_DIM = 3  # [F_x, F_y, M_z]
 RES_DIM = 12  # residuals w.r.t. g1 and g2
 INCREMENT_NAMES = ("dx_b", "dy_b", "dtheta", "vx_b", "vy_b", "theta_dot")
@@ -182,7 +184,7 @@ def _transition(
     p1 = g1(anchor, omega, dt_s, robot)
     p2 = g2(anchor, omega, dt_s, robot)
     return {
-        "x": np.concatenate([omega, dt_s[..., None]], axis=-1),
+        "x": np.concatenate([omega, dt_s[..., None], np.zeros_like(dt_s)[..., None]], axis=-1),
         "f": g2_forces(anchor, omega, robot),
         "g1": to_increment(p1, anchor),
         "g2": to_increment(p2, anchor),
@@ -206,8 +208,8 @@ class Samples:
     """A batch of B samples (float64 unless noted; shapes in the module docstring).
 
     Attributes:
-        ctx_x: ``[B, N, 3]``; ctx_f: ``[B, N, 3]``; ctx_lf: ``[B, N, 6]``; ctx_res: ``[B, N, 12]``.
-        tgt_x: ``[B, 3]``; tgt_f: ``[B, 3]``; prior_g1, prior_g2, anchor: ``[B, 6]``.
+        ctx_x: ``[B, N, 4]``; ctx_f: ``[B, N, 3]``; ctx_lf: ``[B, N, 6]``; ctx_res: ``[B, N, 12]``.
+        tgt_x: ``[B, 4]``; tgt_f: ``[B, 3]``; prior_g1, prior_g2, anchor: ``[B, 6]``.
         label: ``[B, 6]`` HF increment at k+1 (NaN where ``has_label`` is false).
         has_label: ``[B]`` bool. stamp_ns: ``[B]`` int64, the target instant ``t_{k+1}``.
         index: ``[B]`` int64, ``k`` (row of the wheel stream the sample is anchored at).
@@ -323,8 +325,10 @@ def build_samples(
     lab_ok = label_valid[ks + 1] & np.all(np.isfinite(labels[ks + 1]), axis=1)
     lab = np.full((ks.size, STATE_DIM), np.nan)
     lab[lab_ok] = to_increment(labels[ks + 1][lab_ok], anchors[ks][lab_ok])
+    ctx_x = tr["x"][win]
+    ctx_x[..., 3] = (wheel_ns[win] - wheel_ns[ks][:, None]).astype(np.float64) / NS
     return Samples(
-        ctx_x=tr["x"][win],
+        ctx_x=ctx_x,
         ctx_f=tr["f"][win],
         ctx_lf=tr["g1"][win],
         ctx_res=obs[win],
@@ -434,8 +438,10 @@ class FeatureStream:
         tr = _transition(a, u, dt, self.robot)  # rows 0..N: transitions j → j+1
         obs = _observed({k: v[:-1] for k, v in tr.items()}, a[:-1], a[1:])
         N = self.N
+        ctx_x = tr["x"][:N].copy()
+        ctx_x[:, 3] = (t[:N] - t[N]).astype(np.float64) / NS
         return Samples(
-            ctx_x=tr["x"][None, :N],
+            ctx_x=ctx_x[None],
             ctx_f=tr["f"][None, :N],
             ctx_lf=tr["g1"][None, :N],
             ctx_res=obs[None],

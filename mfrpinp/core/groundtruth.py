@@ -49,6 +49,9 @@ class GroundTruthFuser:
         self.sources = set(cfg.groundtruth.sources)
         self.period_ns = int(round(_NS / cfg.groundtruth.output_hz))
         self.max_gap_ns = int(cfg.groundtruth.max_output_gap_s * _NS)
+        self._hold_ns = int(1.5 * _NS / cfg.rates.wheels_hz) if cfg.groundtruth.hold_wheels else 0
+        self._last_wheels: tuple[int, np.ndarray] | None = None
+        self.held = 0
         self._next_tick: int | None = None
         self._last_used_ns: int | None = None
         self.skipped: dict[str, int] = {}
@@ -58,7 +61,10 @@ class GroundTruthFuser:
         """``omega`` = [ω_L, ω_R] rad/s, converted to (v, θ̇) with the robot's g1 kinematics."""
         if not self._wanted("wheels"):
             return []
-        v, w = wheel_twist(np.asarray(omega, dtype=float), self.cfg.robot)
+        omega = np.asarray(omega, dtype=float)
+        if np.all(np.isfinite(omega)):
+            self._last_wheels = (t_ns, omega)
+        v, w = wheel_twist(omega, self.cfg.robot)
         outs = self.due_before(t_ns)
         self._used(t_ns, self.ukf.update_wheel_twist("wheels", t_ns, float(v), float(w)))
         return outs
@@ -73,7 +79,7 @@ class GroundTruthFuser:
         if not self._wanted("imu"):
             return []
         yaw = None if mag is None else mag_heading(mag)
-        outs = self.due_before(t_ns)
+        outs = self._hold(t_ns) + self.due_before(t_ns)
         self._used(t_ns, self.ukf.update_imu("imu", t_ns, gyro=gyro, accel=accel, yaw=yaw))
         return outs
 
@@ -87,9 +93,19 @@ class GroundTruthFuser:
         """A pose ``[x, y, θ]`` with its ``[3, 3]`` covariance from ICP or VO."""
         if not self._wanted(source):
             return []
-        outs = self.due_before(t_ns)
+        outs = self._hold(t_ns) + self.due_before(t_ns)
         self._used(t_ns, self.ukf.update_pose(source, t_ns, pose, np.asarray(pose_cov)))
         return outs
+
+    def _hold(self, t_ns: int) -> list[InertialEstimate]:
+        """Re-fuse the last wheel reading at ``t_ns`` when the encoders have been silent."""
+        if not self._hold_ns or self._last_wheels is None or "wheels" not in self.sources:
+            return []
+        t_last, omega = self._last_wheels
+        if t_ns - t_last < self._hold_ns:
+            return []
+        self.held += 1
+        return self.feed_wheels(t_ns, omega)
 
     # -- outputs -------------------------------------------------------------------------
     def _wanted(self, source: str) -> bool:
@@ -142,6 +158,7 @@ class GroundTruthFuser:
         flat.update(totals)
         for name, n in self.skipped.items():
             flat[f"{name}.not_fused"] = n
+        flat["wheels.held"] = self.held
         return flat
 
 

@@ -7,7 +7,7 @@ time, strictly increasing within a stream). Units: rad/s, m/s², m, rad. Planar 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -116,6 +116,26 @@ class SensorLog:
             if s is not None:
                 out[name] = len(s.stamp_ns)
         return out
+
+    def withheld(self, stream: str, start_ns: int, end_ns: int) -> SensorLog:
+        """A copy with ``stream``'s samples stamped in ``[start_ns, end_ns)`` removed.
+
+        Used to make HF-denied segments (e.g. ICP withheld for 30 s) from a full log.
+        """
+        s = getattr(self, stream)
+        if s is None:
+            return self
+        keep = (s.stamp_ns < start_ns) | (s.stamp_ns >= end_ns)
+        n = len(s.stamp_ns)
+        kw = {
+            f.name: (v[keep] if isinstance(v, np.ndarray) and v.shape[:1] == (n,) else v)
+            for f in fields(s)
+            for v in [getattr(s, f.name)]
+        }
+        return replace(self, **{stream: type(s)(**kw)})
+
+    def start_ns(self) -> int:
+        return min(int(self.wheels.stamp_ns[0]), int(self.imu.stamp_ns[0]))
 
     def duration_s(self) -> float:
         t0 = min(int(self.wheels.stamp_ns[0]), int(self.imu.stamp_ns[0]))

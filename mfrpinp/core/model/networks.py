@@ -164,8 +164,22 @@ class ResidualNP(nn.Module):
         W, Z = cfg.hidden, cfg.latent_dim
         self.embed = mlp(X_DIM + F_DIM + RES_DIM, W, cfg.embed_layers, W)
         self.latent = _LatentHead(W + Z, W, Z, cfg.latent_sigma_floor)
-        self.decoder = mlp(X_DIM + F_DIM + Z + STATE_DIM, W, cfg.decoder_layers, 2 * STATE_DIM)
+        A = W if cfg.residual_attention else 0
+        if cfg.residual_attention:
+            self.key = mlp(X_DIM + F_DIM, W, 1, W)
+            self.cross_attn = nn.MultiheadAttention(W, cfg.heads, batch_first=True)
+        self.decoder = mlp(X_DIM + F_DIM + Z + A + STATE_DIM, W, cfg.decoder_layers, 2 * STATE_DIM)
         self.gain = nn.Parameter(torch.ones(STATE_DIM)) if cfg.residual_skip else None
+
+    def attend(self, x_t: torch.Tensor, x_c: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
+        """Deterministic path ``[B, W]`` (query x_T^high ``[B, X+F]``, keys x_C^high), or
+        ``[B, 0]`` when ``residual_attention`` is off."""
+        if not hasattr(self, "cross_attn"):
+            return emb.new_zeros((emb.shape[0], 0))
+        a, _ = self.cross_attn(
+            self.key(x_t).unsqueeze(1), self.key(x_c), emb, need_weights=False
+        )
+        return a.squeeze(1)
 
     def q(self, pooled: torch.Tensor, z_low: torch.Tensor) -> Gaussian:
         """``q(z_high | z_low, set)`` from a pooled representation ``[B, W]`` and ``[B, Z]``."""
@@ -281,12 +295,14 @@ class MFRPINP(nn.Module):
         b: dict[str, torch.Tensor],
         n: dict[str, torch.Tensor],
         z_high: torch.Tensor,
+        attn: torch.Tensor,
         base: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``μ_R, σ_R`` ``[B, 6]`` given ``z_high`` and the LF mean ``base`` used in ``r̂``."""
+        """``μ_R, σ_R`` ``[B, 6]`` given ``z_high``, the residual attention output and the LF
+        mean ``base`` used in ``r̂``."""
         r_hat = b["prior_g2"] - base
         r_hat_n = (r_hat - self.rhat_mean) / self.rhat_std
-        out = self.res.decoder(torch.cat([n["ht"], z_high, r_hat_n], dim=-1))
+        out = self.res.decoder(torch.cat([n["ht"], z_high, attn, r_hat_n], dim=-1))
         mu = self.out_scale * out[..., :STATE_DIM]
         if self.res.gain is not None:
             mu = mu + self.res.gain * r_hat
@@ -330,7 +346,8 @@ class MFRPINP(nn.Module):
         pooled_t = (pooled_c * N + e_t) / (N + 1)
         qr_c, qr_t = self.res.q(pooled_c, z_low), self.res.q(pooled_t, z_low)
         z_high = qr_t.rsample(generator)
-        mu_r, sig_r = self._residual(b, n, z_high, mu_low_f)
+        attn_r = self.res.attend(n["ht"], n["hc"][..., : X_DIM + F_DIM], e_c)
+        mu_r, sig_r = self._residual(b, n, z_high, attn_r, mu_low_f)
         ll_res = gaussian_loglik(r / s, mu_r / s, sig_r / s)
         kl_res = qr_t.kl(qr_c)
         w = self.cfg.kl_weight
@@ -354,9 +371,11 @@ class MFRPINP(nn.Module):
         attn = self.low.attend(n["xt"], n["xc"], rep_c)
         d, raw = self.low.decode(self.low.decoder, n["xt"], z_low, attn, n["prior"])
         mu_low, sig_low = self._low_mean(d, b), self._sigma(raw)
-        qr_c = self.res.q(self.res.embed(n["hc"]).mean(dim=1), z_low)
+        e_c = self.res.embed(n["hc"])
+        qr_c = self.res.q(e_c.mean(dim=1), z_low)
         z_high = qr_c.mean if generator is None else qr_c.rsample(generator)
-        mu_r, sig_r = self._residual(b, n, z_high, mu_low)
+        attn_r = self.res.attend(n["ht"], n["hc"][..., : X_DIM + F_DIM], e_c)
+        mu_r, sig_r = self._residual(b, n, z_high, attn_r, mu_low)
         var = sig_low**2 + sig_r**2
         return Prediction(
             mu_low=mu_low,

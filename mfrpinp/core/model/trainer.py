@@ -284,10 +284,10 @@ class Trainer:
         rec = StepRecord(
             iteration=it,
             loss=nan if skipped else float(parts.loss.detach()),
-            loglik_low=nan if skipped else float(parts.loglik_low),
-            kl_low=nan if skipped else float(parts.kl_low),
-            loglik_res=nan if skipped else float(parts.loglik_res),
-            kl_res=nan if skipped else float(parts.kl_res),
+            loglik_low=nan if skipped else float(parts.loglik_low.detach()),
+            kl_low=nan if skipped else float(parts.kl_low.detach()),
+            loglik_res=nan if skipped else float(parts.loglik_res.detach()),
+            kl_res=nan if skipped else float(parts.kl_res.detach()),
             skipped=skipped,
             refreshed=refreshed,
         )
