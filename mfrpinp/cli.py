@@ -174,6 +174,23 @@ def service_groundtruth(
     raise typer.Exit(run(cfg))
 
 
+@service_app.command("calibrator")
+def service_calibrator(
+    mode: Annotated[
+        str | None, typer.Option(help="'split' or 'aci' (default: calibrator.mode).")
+    ] = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_level: LogLevelOpt = "info",
+) -> None:
+    """Calibrate the estimate's σ with conformal prediction; publish model/quantile."""
+    extra = [f"calibrator.mode={mode}"] if mode else []
+    cfg = _setup(config, [*(set_ or []), *extra], log_level, "calibrator")
+    from mfrpinp.services.calibrator.service import run
+
+    raise typer.Exit(run(cfg))
+
+
 def _lf_only(flag: bool) -> list[str]:
     return ["groundtruth.sources=[wheels, imu]"] if flag else []
 

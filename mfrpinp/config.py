@@ -248,6 +248,18 @@ class TrainConfig(_Section):
     seed: int = Field(0, ge=0)
 
 
+class CalibratorConfig(_Section):
+    """Conformal calibration of the published σ (split conformal, or ACI for drifting terrain)."""
+
+    alpha: float = Field(0.1, gt=0, lt=1, description="target miscoverage (1 - alpha coverage)")
+    window: int = Field(500, ge=10, le=100_000, description="scores in the sliding window")
+    mode: Literal["split", "aci"] = "split"
+    aci_gamma: float = Field(0.005, gt=0, le=0.5, description="ACI step size")
+    publish_every: int = Field(25, ge=1, description="pairs between quantile publications")
+    truth_buffer: int = Field(1000, ge=10, description="recent ground-truth states kept")
+    max_pending: int = Field(5000, ge=10, description="estimates awaiting their truth")
+
+
 class ZenohConfig(_Section):
     """How a service joins the bus. Default: everyone meets at Zenoh's standard port."""
 
@@ -284,6 +296,7 @@ class Config(_Section):
     zenoh: ZenohConfig = ZenohConfig()
     model: ModelConfig = ModelConfig()
     train: TrainConfig = TrainConfig()
+    calibrator: CalibratorConfig = CalibratorConfig()
 
     def fingerprint(self, *sections: str) -> str:
         """Short stable hash of the named sections (all of them by default).

@@ -1,0 +1,89 @@
+"""Conformal calibration: exact rank, coverage on exchangeable data, ACI through a shift."""
+
+import math
+
+import numpy as np
+import pytest
+
+from mfrpinp.core.conformal import (
+    ConformalCalibrator,
+    conformal_rank,
+    joint_scores,
+    split_conformal_quantile,
+)
+
+
+def test_rank_is_finite_sample():
+    assert conformal_rank(500, 0.1) == math.ceil(501 * 0.9)  # 451, not 450
+    assert conformal_rank(19, 0.05) == 19
+    assert conformal_rank(9, 0.1) == 9
+    assert conformal_rank(8, 0.1) == 9  # > n: too few scores
+
+
+def test_q_hat_is_exactly_the_kth_smallest_score():
+    rng = np.random.default_rng(0)
+    s = rng.permutation(np.arange(1, 101, dtype=float))  # scores 1..100 shuffled
+    # n=100, alpha=0.1 -> k = ceil(101*0.9) = 91 -> the 91st smallest = 91.0
+    assert split_conformal_quantile(s, 0.1) == 91.0
+    assert split_conformal_quantile(s, 0.1) != np.quantile(s, 0.9)
+    with pytest.raises(ValueError, match="too few"):
+        split_conformal_quantile(s[:5], 0.1)
+
+
+def test_scores_wrap_theta():
+    mu = np.zeros(6)
+    mu[2] = math.pi - 0.05
+    y = np.zeros(6)
+    y[2] = -math.pi + 0.05  # 0.1 rad apart across the wrap, not 2π − 0.1
+    s = joint_scores(y, mu, np.full(6, 0.1))
+    assert s == pytest.approx(1.0)
+
+
+def test_joint_coverage_on_stationary_stream_is_one_minus_alpha():
+    rng = np.random.default_rng(1)
+    cal = ConformalCalibrator(alpha=0.1, window=500)
+    sigma_true = np.array([0.1, 0.1, 0.02, 0.2, 0.2, 0.05])
+    covered = []
+    for _ in range(3000):
+        mu = rng.normal(size=6)
+        y = mu + rng.normal(size=6) * sigma_true
+        sigma_raw = sigma_true * 0.5  # a model that is 2x overconfident
+        q = cal.q_hat()
+        if q is not None:
+            covered.append(np.all(np.abs(y - mu) <= q * sigma_raw))
+        cal.add(y, mu, sigma_raw)
+    held_out = np.array(covered[500:])
+    assert len(held_out) >= 2000
+    assert abs(held_out.mean() - 0.9) <= 0.03
+    st = cal.state()
+    assert st.n == 500 and abs(st.coverage_joint - 0.9) <= 0.04
+    assert all(c >= st.coverage_joint - 1e-12 for c in st.coverage_per_state)
+
+
+def test_aci_recovers_coverage_after_a_shift_where_split_lags():
+    rng = np.random.default_rng(2)
+    runs = {}
+    for mode in ("split", "aci"):
+        cal = ConformalCalibrator(alpha=0.1, window=500, mode=mode, gamma=0.02)
+        hits = []
+        for t in range(4000):
+            scale = 1.0 if t < 2000 else 3.0  # terrain change: errors triple
+            mu = np.zeros(6)
+            y = rng.normal(size=6) * 0.1 * scale
+            q = cal.q_hat()
+            if q is not None and t >= 2000:
+                hits.append(np.all(np.abs(y) <= q * 0.1))
+            cal.add(y, mu, np.full(6, 0.1))
+        runs[mode] = np.array(hits[:400]).mean()  # the 400 steps right after the change
+    assert runs["aci"] > runs["split"] + 0.1
+    assert runs["aci"] > 0.75
+
+
+def test_bad_pairs_refused():
+    cal = ConformalCalibrator()
+    with pytest.raises(ValueError):
+        cal.add(np.full(6, np.nan), np.zeros(6), np.ones(6))
+    with pytest.raises(ValueError):
+        cal.add(np.zeros(6), np.zeros(6), np.zeros(6))
+    with pytest.raises(ValueError):
+        ConformalCalibrator(alpha=1.5)
