@@ -44,6 +44,7 @@ MESSAGE_FOR_KEY: dict[str, type[Message]] = {
     "sensors/imu": Imu,
     **{f"sensors/odom/{s}": Odometry for s in ODOM_SOURCES},
     "state/groundtruth": FusedState,
+    "sim/truth": FusedState,
     "state/estimate": Estimate,
     "model/weights": Weights,
     "model/quantile": Quantile,
@@ -115,6 +116,12 @@ class Keys:
     @property
     def groundtruth(self) -> str:
         return self._key("state/groundtruth")
+
+    @property
+    def sim_truth(self) -> str:
+        """The simulator's true state (source "sim-truth"): for dashboards and evaluation only;
+        no estimator subscribes to it."""
+        return self._key("sim/truth")
 
     @property
     def estimate(self) -> str:

@@ -143,10 +143,10 @@ class SensorLog:
         return (t1 - t0) * 1e-9
 
 
-def merged_events(log: SensorLog) -> list[Event]:
-    """All sensor samples of ``log`` in stamp order (ties keep the SENSOR_STREAMS order)."""
+def merged_events(log: SensorLog, streams: tuple[str, ...] = SENSOR_STREAMS) -> list[Event]:
+    """All samples of the named streams of ``log`` in stamp order (ties keep ``streams``' order)."""
     stamps, order, idx = [], [], []
-    for k, name in enumerate(SENSOR_STREAMS):
+    for k, name in enumerate(streams):
         s = getattr(log, name)
         if s is None:
             continue
@@ -156,4 +156,4 @@ def merged_events(log: SensorLog) -> list[Event]:
         idx.append(np.arange(n))
     t, o, i = (np.concatenate(a) for a in (stamps, order, idx))
     perm = np.lexsort((o, t))
-    return [Event(int(t[j]), SENSOR_STREAMS[int(o[j])], int(i[j])) for j in perm]
+    return [Event(int(t[j]), streams[int(o[j])], int(i[j])) for j in perm]

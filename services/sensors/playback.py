@@ -8,9 +8,13 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import Any
 
-from mfrpinp.core.streams import SENSOR_STREAMS as STREAMS
-from mfrpinp.core.streams import Event, SensorLog, merged_events
-from mfrpinp.schemas import Imu, Keys, Odometry, Wheels
+import numpy as np
+
+from mfrpinp.core.streams import SENSOR_STREAMS, Event, SensorLog, merged_events
+from mfrpinp.schemas import FusedState, Imu, Keys, Odometry, Wheels
+
+# The simulator's truth is published too (on sim/truth) for dashboards and evaluation.
+STREAMS = (*SENSOR_STREAMS, "truth")
 
 
 def message(log: SensorLog, ev: Event, seq: int, stamp_offset_ns: int = 0) -> Any:
@@ -23,6 +27,11 @@ def message(log: SensorLog, ev: Event, seq: int, stamp_offset_ns: int = 0) -> An
         imu = log.imu
         mag = None if imu.mag is None else imu.mag[i]
         return Imu(stamp_ns=t, seq=seq, gyro=imu.gyro[i], accel=imu.accel[i], mag=mag)
+    if ev.stream == "truth":
+        # Truth has no covariance; a tiny diagonal keeps the FusedState contract (SPD).
+        return FusedState(
+            stamp_ns=t, seq=seq, mean=log.truth.state[i], cov=np.eye(6) * 1e-12, source="sim-truth"
+        )
     odom = getattr(log, ev.stream)
     return Odometry(
         stamp_ns=t,
@@ -40,6 +49,8 @@ def key_for(keys: Keys, stream: str) -> str:
         return keys.wheels
     if stream == "imu":
         return keys.imu
+    if stream == "truth":
+        return keys.sim_truth
     return keys.odom(stream)
 
 
@@ -48,7 +59,7 @@ def iter_messages(
 ) -> Iterator[tuple[int, str, Any]]:
     """Yield ``(stamp_ns, key, message)`` in stamp order, with per-stream sequence numbers."""
     seqs = dict.fromkeys(STREAMS, 0)
-    for ev in merged_events(log):
+    for ev in merged_events(log, STREAMS):
         yield (
             ev.stamp_ns + stamp_offset_ns,
             key_for(keys, ev.stream),
