@@ -334,6 +334,37 @@ def up(
     raise typer.Exit(run_up(cfg, config, set_ or [], speed, duration, router_, log_level))
 
 
+@app.command()
+def health(
+    services: Annotated[
+        list[str] | None, typer.Argument(help="Services that must be alive (default: any one).")
+    ] = None,
+    timeout: Annotated[float, typer.Option(help="Seconds to wait for answers.", min=0.1)] = 3.0,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+) -> None:
+    """Exit 0 when the named services hold their liveliness token (a container healthcheck)."""
+    cfg = _setup(config, set_, "warning", "health")
+    from mfrpinp.bus.session import open_session
+    from mfrpinp.schemas import Keys
+
+    keys = Keys(cfg.key_prefix, cfg.robot_id)
+    session = open_session(cfg.zenoh)
+    try:
+        alive = {
+            str(r.ok.key_expr).rsplit("/", 1)[-1]
+            for r in session.liveliness().get(keys.liveliness_all(), timeout=timeout)
+            if r.ok is not None
+        }
+    finally:
+        session.close()
+    missing = [s for s in services or [] if s not in alive]
+    typer.echo(f"alive: {', '.join(sorted(alive)) or 'none'}")
+    if missing or not alive:
+        typer.echo(f"not alive: {', '.join(missing) or 'any service'}", err=True)
+        raise typer.Exit(1)
+
+
 @app.command("config")
 def show_config(config: ConfigOpt = None, set_: SetOpt = None) -> None:
     """Print the effective configuration (defaults + file + env + --set) as YAML."""
@@ -342,3 +373,47 @@ def show_config(config: ConfigOpt = None, set_: SetOpt = None) -> None:
     cfg = _setup(config, set_, "warning", "config")
     typer.echo(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
     typer.echo(f"# fingerprint: {cfg.fingerprint()}")
+
+
+@app.command()
+def train(
+    log: Annotated[
+        list[Path], typer.Option("--log", help="Log to train on (sim .npz or Warthog CSV; repeat).")
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output directory.")],
+    iterations: Annotated[
+        int | None, typer.Option(help="Training iterations (default: train.iterations).", min=0)
+    ] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed (default: train.seed).", min=0)] = None,
+    hf: Annotated[
+        str,
+        typer.Option(
+            help="High-fidelity states: auto (ground-truth UKF if available, else the log's "
+            "truth), ukf, or truth."
+        ),
+    ] = "auto",
+    progress: Annotated[
+        bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")
+    ] = True,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_level: LogLevelOpt = "info",
+) -> None:
+    """Train the MFR-PINP model offline on logs; write a checkpoint, curves.csv and PNG plots."""
+    cfg = _setup(config, set_, log_level, "train")
+    if hf not in ("auto", "ukf", "truth"):
+        raise typer.BadParameter("use auto, ukf or truth", param_hint="--hf")
+    from mfrpinp.io.warthog import LogFormatError
+    from mfrpinp.training_run import TrainingInputError, run_training
+
+    try:
+        s = run_training(cfg, log, out, iterations, seed, hf, progress)  # type: ignore[arg-type]
+    except (LogFormatError, TrainingInputError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    f, b = s["final"], s["baselines"]
+    typer.echo(
+        f"wrote {out}: {s['iterations']} iterations in {s['seconds']:.1f} s; held-out one-step "
+        f"RMSE {f['rmse']:.4g} (LF NP {f['rmse_low']:.4g}, g1 {b['g1']['rmse']:.4g}, "
+        f"g2 {b['g2']['rmse']:.4g}), NLL {f['nll']:.4g}"
+    )

@@ -215,6 +215,9 @@ class ModelConfig(_Section):
     residual_attention: bool = Field(
         True, description="deterministic cross-attention path in the residual NP too"
     )
+    residual_persistence: bool = Field(
+        True, description="residual mean += beta * newest observed g2 residual (beta learned)"
+    )
     hf_max_age_s: float = Field(
         0.05, gt=0, le=10, description="oldest HF state (before a wheel stamp) used as its anchor"
     )

@@ -32,12 +32,13 @@ position and heading; θ differences are wrapped. The context window holds the `
   ``Δ = t_j − t_{j−1}`` [s] and its start relative to the anchor, ``τ = t_{j−1} − t_k`` [s] (≤ 0;
   without it the permutation-invariant NPs could not tell the newest point from the oldest)
 * ``ctx_f``   ``[N, 3]``  g2 slip forces ``[F_x, F_y, M_z]`` at ``(x̂_{j−1}, u_{j−1})``
-* ``ctx_lf``  ``[N, 6]``  LF state ``x^low_j = g1(x̂_{j−1}, u_{j−1}, Δ)`` as increment from ``x̂_{j−1}``
+* ``ctx_lf``  ``[N, 6]``  LF state ``x^low_j = g1(x̂_{j−1}, u_{j−1}, Δ)``, increment from ``x̂_{j−1}``
 * ``ctx_res`` ``[N, 12]`` observed residuals ``[inc(x̂_j) − inc(g1_j), inc(x̂_j) − inc(g2_j)]``
 
 and the target (query) point:
 
-* ``tgt_x`` ``[4]`` ``[ω_L, ω_R, Δk, 0]`` (``u_k``; τ = 0), ``tgt_f`` ``[3]`` forces at ``(x̂_k, u_k)``
+* ``tgt_x`` ``[4]`` ``[ω_L, ω_R, Δk, 0]`` (``u_k``, τ = 0); ``tgt_f`` ``[3]`` forces at
+  ``(x̂_k, u_k)``
 * ``prior_g1`` / ``prior_g2`` ``[6]``: increments of ``g1/g2(x̂_k, u_k, Δk)`` from ``x̂_k``
   (``x^low_{k+1} = g1(x̂_k, u_k, Δk)`` is also the LF target ``y_T^low``)
 * ``anchor`` ``[6]``: ``x̂_k`` itself (to turn increments back into states)

@@ -14,8 +14,12 @@ Choices the paper leaves open, made here (and why):
   the same three numbers. One MLP maps both to keys/queries (as in the ANP).
 * **Output units.** Both NPs output *corrections* in units of ``s = FeatureStats.out_scale`` (the
   training-set RMS one-step error of g2): ``μ_low = g1 prior + s ⊙ Δ_low`` and
-  ``μ_R = α ⊙ r̂ + s ⊙ Δ_R`` (``α`` learned per state, initialised at 1, when
-  ``residual_skip``; else 0). At initialisation the fused mean is therefore ≈ the g2 prior.
+  ``μ_R = α ⊙ r̂ + β ⊙ (Δk/Δ_{k−1}) ⊙ ρ_k + s ⊙ Δ_R`` where ``ρ_k`` is the newest observed
+  g2 residual (transition ``k−1 → k``, from the context). ``α`` (init 1, ``residual_skip``) and
+  ``β`` (init 1, ``residual_persistence``) are learned per state. At initialisation the fused
+  mean is therefore ≈ g2 plus its last error. The β term is the learned analogue of a Kalman filter's
+  acceleration state — "g2's error persists over one step" — and, being linear, it extrapolates
+  to disturbances larger than any in training (pushes), which the ReLU decoder alone did not.
 * **σ floor.** ``σ = s ⊙ (f + (1 − f)·softplus(raw))`` with ``f = sigma_floor`` (default 0.1):
   σ is never below a tenth of g2's typical error in each state, so NLL cannot collapse.
   Latent std: ``f_z + (1 − f_z)·sigmoid(raw)`` (``latent_sigma_floor``), as in the ANP.
@@ -45,7 +49,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
-from torch.nn import functional as Fn
+from torch.nn import functional
 
 from mfrpinp.config import ModelConfig
 from mfrpinp.core.features import F_DIM, RES_DIM, STATE_DIM, X_DIM, FeatureStats, Samples
@@ -170,15 +174,14 @@ class ResidualNP(nn.Module):
             self.cross_attn = nn.MultiheadAttention(W, cfg.heads, batch_first=True)
         self.decoder = mlp(X_DIM + F_DIM + Z + A + STATE_DIM, W, cfg.decoder_layers, 2 * STATE_DIM)
         self.gain = nn.Parameter(torch.ones(STATE_DIM)) if cfg.residual_skip else None
+        self.persist = nn.Parameter(torch.ones(STATE_DIM)) if cfg.residual_persistence else None
 
     def attend(self, x_t: torch.Tensor, x_c: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
         """Deterministic path ``[B, W]`` (query x_T^high ``[B, X+F]``, keys x_C^high), or
         ``[B, 0]`` when ``residual_attention`` is off."""
         if not hasattr(self, "cross_attn"):
             return emb.new_zeros((emb.shape[0], 0))
-        a, _ = self.cross_attn(
-            self.key(x_t).unsqueeze(1), self.key(x_c), emb, need_weights=False
-        )
+        a, _ = self.cross_attn(self.key(x_t).unsqueeze(1), self.key(x_c), emb, need_weights=False)
         return a.squeeze(1)
 
     def q(self, pooled: torch.Tensor, z_low: torch.Tensor) -> Gaussian:
@@ -268,7 +271,7 @@ class MFRPINP(nn.Module):
 
     def _sigma(self, raw: torch.Tensor) -> torch.Tensor:
         f = self.cfg.sigma_floor
-        return self.out_scale * (f + (1 - f) * Fn.softplus(raw))
+        return self.out_scale * (f + (1 - f) * functional.softplus(raw))
 
     def _inputs(self, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Standardised inputs: ``xc [B,N,X]``, ``lc [B,N,S]``, ``hc [B,N,X+F+12]``, ``xt``..."""
@@ -306,6 +309,11 @@ class MFRPINP(nn.Module):
         mu = self.out_scale * out[..., :STATE_DIM]
         if self.res.gain is not None:
             mu = mu + self.res.gain * r_hat
+        if self.res.persist is not None:
+            # Newest observed g2 residual (transition k−1 → k), rescaled to this step's Δk.
+            last = b["ctx_res"][:, -1, STATE_DIM:]
+            ratio = b["tgt_x"][:, 2:3] / b["ctx_x"][:, -1, 2:3]
+            mu = mu + self.res.persist * ratio * last
         return mu, self._sigma(out[..., STATE_DIM:])
 
     def _low_mean(self, delta: torch.Tensor, b: dict[str, torch.Tensor]) -> torch.Tensor:

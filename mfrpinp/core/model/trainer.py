@@ -117,9 +117,7 @@ def _nll_per_state(err: np.ndarray, std: np.ndarray) -> list[float]:
 
 
 @torch.no_grad()
-def predict_states(
-    model: MFRPINP, samples: Samples, chunk: int = 8192
-) -> dict[str, np.ndarray]:
+def predict_states(model: MFRPINP, samples: Samples, chunk: int = 8192) -> dict[str, np.ndarray]:
     """Inertial one-step predictions ``[B, 6]`` (float64): ``mu, sigma, mu_low, sigma_low``."""
     was_training = model.training
     model.eval()
