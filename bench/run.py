@@ -4,7 +4,8 @@
 
 Sections: sim (simulator speed), physics (g1/g2 batch throughput), codec (msgpack encode/decode),
 bus (one-way latency through a real router process on loopback at 50 Hz), groundtruth (UKF
-accuracy on sim and on the Warthog CSV at $MFRPINP_WARTHOG or ../shared/datasets, and cost).
+accuracy on sim and on the Warthog CSV at $MFRPINP_WARTHOG or ../shared/datasets, and cost),
+train (MFR-PINP training iterations/s at batch 2000).
 """
 
 from __future__ import annotations
@@ -224,12 +225,41 @@ def args_warthog():
     return None
 
 
+def bench_train(_: argparse.Namespace) -> None:
+    """MFR-PINP training iterations/s at batch 2000 (Adam step incl. frozen-decoder bookkeeping)."""
+    import torch
+
+    from mfrpinp.config import Config, TrainConfig
+    from mfrpinp.core.features import FeatureStats, samples_from_hf
+    from mfrpinp.core.model import Trainer
+    from mfrpinp.core.sim import simulate
+
+    cfg = Config()
+    log = simulate(cfg, 120.0, seed=0)
+    w, tr = log.wheels, log.truth
+    print(f"train (torch {torch.__version__}, {torch.get_num_threads()} threads, batch 2000)")
+    for hidden, heads in ((64, 4), (128, 4)):
+        mc = cfg.model.model_copy(update={"hidden": hidden, "heads": heads})
+        s = samples_from_hf(
+            w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, mc.context_len, mc.hf_max_age_s
+        )
+        t = Trainer(mc, TrainConfig(batch_size=2000), FeatureStats.fit(s))
+        t.add(s)
+        per_it = _timeit(t.step, 5.0)
+        n = sum(p.numel() for p in t.model.trainable())
+        print(
+            f"  hidden {hidden:4d} heads {heads} context {mc.context_len}: {1 / per_it:6.2f} it/s"
+            f"  ({n} parameters)"
+        )
+
+
 SECTIONS = {
     "sim": bench_sim,
     "physics": bench_physics,
     "codec": bench_codec,
     "bus": bench_bus,
     "groundtruth": bench_groundtruth,
+    "train": bench_train,
 }
 
 

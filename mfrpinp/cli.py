@@ -191,6 +191,36 @@ def service_calibrator(
     raise typer.Exit(run(cfg))
 
 
+@service_app.command("trainer")
+def service_trainer(
+    state_dir: Annotated[
+        Path | None,
+        typer.Option(help="Checkpoint folder: resume from it, save to it (none: no persistence)."),
+    ] = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_level: LogLevelOpt = "info",
+) -> None:
+    """Learn online from wheels + state/groundtruth; publish model/weights."""
+    cfg = _setup(config, set_, log_level, "trainer")
+    from mfrpinp.services.trainer.service import run
+
+    raise typer.Exit(run(cfg, state_dir))
+
+
+@service_app.command("inference")
+def service_inference(
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_level: LogLevelOpt = "info",
+) -> None:
+    """Publish state/estimate on every wheel sample (physics until weights arrive)."""
+    cfg = _setup(config, set_, log_level, "inference")
+    from mfrpinp.services.inference.service import run
+
+    raise typer.Exit(run(cfg))
+
+
 def _lf_only(flag: bool) -> list[str]:
     return ["groundtruth.sources=[wheels, imu]"] if flag else []
 

@@ -172,6 +172,12 @@ class GroundTruthConfig(_Section):
     max_output_gap_s: float = Field(
         1.0, gt=0, description="no output is extrapolated further than this past the last data"
     )
+    reorder_s: float = Field(
+        0.03,
+        ge=0,
+        le=1,
+        description="samples are held this long (stamp time) and fused in stamp order",
+    )
     hold_wheels: bool = Field(
         True,
         description="encoders are sample-and-hold: when no wheel sample arrives for 1.5 periods "
@@ -251,6 +257,49 @@ class TrainConfig(_Section):
     seed: int = Field(0, ge=0)
 
 
+class TrainerServiceConfig(_Section):
+    """The online trainer service (Algorithm 1's training phase over the bus)."""
+
+    warmup_samples: int = Field(
+        2000, ge=1, description="samples in the replay buffer before training starts"
+    )
+    build_every: int = Field(
+        25, ge=1, description="wheel samples between feature builds (samples are added in bulk)"
+    )
+    publish_every_iterations: int = Field(20, ge=1, description="publish weights every K iters")
+    publish_every_s: float = Field(10.0, gt=0, description="... or at least every T seconds")
+    checkpoint_every_s: float = Field(30.0, gt=0, description="atomic checkpoint period")
+    history_s: float = Field(
+        5.0, gt=0, description="wheel/HF history kept for building samples [s]"
+    )
+    threads: int = Field(1, ge=1, le=64, description="torch threads (leave cores to the robot)")
+    batch_size: int | None = Field(
+        None, ge=1, description="online batch (default: train.batch_size, capped at the buffer)"
+    )
+
+
+class InferenceConfig(_Section):
+    """The inference service (DESIGN §3, estimator semantics)."""
+
+    reanchor: bool = Field(True, description="re-anchor on fresh high-fidelity states")
+    reanchor_max_age_s: float = Field(
+        0.06, gt=0, le=5, description="HF states older than this (vs the newest step) are unused"
+    )
+    physics_std: tuple[float, float, float, float, float, float] = Field(
+        (0.05, 0.05, 0.02, 0.2, 0.2, 0.2),
+        description="sigma_raw reported with the g2 physics fallback (no learned uncertainty)",
+    )
+    max_gap_s: float = Field(
+        0.5, gt=0, description="a wheel gap longer than this restarts the recursion"
+    )
+    max_step_deviation_m: float = Field(
+        0.5,
+        gt=0,
+        description="a learned step further than this from the g2 step is refused (physics used)",
+    )
+    threads: int = Field(1, ge=1, le=64, description="torch threads")
+
+
 class CalibratorConfig(_Section):
     """Conformal calibration of the published σ (split conformal, or ACI for drifting terrain)."""
 
@@ -300,6 +349,8 @@ class Config(_Section):
     model: ModelConfig = ModelConfig()
     train: TrainConfig = TrainConfig()
     calibrator: CalibratorConfig = CalibratorConfig()
+    trainer: TrainerServiceConfig = TrainerServiceConfig()
+    inference: InferenceConfig = InferenceConfig()
 
     def fingerprint(self, *sections: str) -> str:
         """Short stable hash of the named sections (all of them by default).

@@ -24,9 +24,10 @@ def test_pairs_only_out_of_sample_estimates():
     pairs = p.add_truth(20, np.full(6, 2.0))
     assert len(pairs) == 1 and pairs[0].stamp_ns == 15
     np.testing.assert_allclose(pairs[0].truth[[0, 1, 3, 4, 5]], 1.0)
-    # An estimate whose target truth already exists is not out of sample.
-    assert not p.add_estimate(18, np.ones(6), np.ones(6))
-    assert p.counters["not_out_of_sample"] == 1
+    # An estimate arriving after its truth is paired at once from the buffer.
+    late = p.add_estimate(18, np.ones(6), np.ones(6))
+    assert late.stamp_ns == 18 and p.counters["late_paired"] == 1
+    np.testing.assert_allclose(late.truth[0], 1.6)
     # Exact stamp match pairs without interpolation.
     assert p.add_estimate(30, np.ones(6), np.ones(6))
     (pair,) = p.add_truth(30, np.full(6, 3.0))

@@ -258,7 +258,8 @@ class Samples:
             if need_label and name == "label":
                 a = a[self.has_label]
             if not np.all(np.isfinite(a)):
-                bad = int(np.argwhere(~np.isfinite(a.reshape(a.shape[0], -1)).any(1))[0, 0])
+                rows = np.nonzero((~np.isfinite(a.reshape(a.shape[0], -1))).any(axis=1))[0]
+                bad = int(rows[0])
                 raise ValueError(f"non-finite value in samples.{name} (row {bad}); refusing it")
 
     @staticmethod

@@ -1,10 +1,10 @@
 """Pair estimates with the ground truth at their target stamp, out of sample only.
 
-An estimate for stamp k+1 is published at k, before the fused state at k+1 exists. The
-calibrator keeps such estimates pending until ground truth brackets their target stamp, then
-interpolates the truth there (linear; θ along the shorter arc). An estimate whose target is
-already covered by truth when it arrives may have been made with that truth in view (e.g. a
-re-anchor): it is refused as not out-of-sample, and counted.
+The estimate for wheel sample k+1 is computed from data stamped ≤ k (inference re-anchors only
+on HF states stamped ≤ its newest step), so it is out of sample with respect to the truth at
+its target stamp whatever order the two arrive in over the bus. Estimates wait until ground
+truth brackets their target stamp; an estimate arriving after its truth is paired at once from
+the truth buffer. The truth is interpolated linearly (θ along the shorter arc).
 
 Pure numpy, no I/O.
 """
@@ -44,18 +44,39 @@ class EstimateTruthPairer:
         self._truth: deque[tuple[int, np.ndarray]] = deque(maxlen=truth_buffer)
         self._pending: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=max_pending)
         self.max_gap_ns = max_gap_ns  # no interpolation across a truth gap longer than this
-        self.counters = {"paired": 0, "not_out_of_sample": 0, "unpairable": 0, "pending_dropped": 0}
+        self.counters = {"paired": 0, "late_paired": 0, "unpairable": 0, "pending_dropped": 0}
 
-    def add_estimate(self, target_ns: int, mean: np.ndarray, std_raw: np.ndarray) -> bool:
+    def _from_buffer(self, target_ns: int) -> np.ndarray | None:
+        """Truth at ``target_ns`` from the buffer (exact or interpolated), or None."""
+        ts = [t for t, _ in self._truth]
+        i = int(np.searchsorted(ts, target_ns))
+        if i < len(ts) and ts[i] == target_ns:
+            return self._truth[i][1].copy()
+        if i == 0 or i >= len(ts) or ts[i] - ts[i - 1] > self.max_gap_ns:
+            return None
+        (t0, x0), (t1, x1) = self._truth[i - 1], self._truth[i]
+        return interpolate_state(t0, x0, t1, x1, target_ns)
+
+    def add_estimate(
+        self, target_ns: int, mean: np.ndarray, std_raw: np.ndarray
+    ) -> Pair | None | bool:
+        """Queue an estimate; returns a :class:`Pair` at once when its truth is already here,
+        True when queued, False when refused."""
+        mean, std_raw = np.asarray(mean, float), np.asarray(std_raw, float)
         if self._truth and target_ns <= self._truth[-1][0]:
-            self.counters["not_out_of_sample"] += 1
-            return False
+            y = self._from_buffer(target_ns)
+            if y is None:
+                self.counters["unpairable"] += 1
+                return False
+            self.counters["late_paired"] += 1
+            self.counters["paired"] += 1
+            return Pair(target_ns, y, mean, std_raw)
         if self._pending and target_ns <= self._pending[-1][0]:
             self.counters["unpairable"] += 1  # out of order: pending must stay sorted
             return False
         if len(self._pending) == self._pending.maxlen:
             self.counters["pending_dropped"] += 1
-        self._pending.append((target_ns, np.asarray(mean, float), np.asarray(std_raw, float)))
+        self._pending.append((target_ns, mean, std_raw))
         return True
 
     def add_truth(self, t_ns: int, state: np.ndarray) -> list[Pair]:

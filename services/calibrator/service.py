@@ -18,7 +18,7 @@ from mfrpinp.bus.qos import BULK, SENSOR
 from mfrpinp.bus.service import ServiceRuntime
 from mfrpinp.config import Config
 from mfrpinp.core.conformal import ConformalCalibrator
-from mfrpinp.core.pairing import EstimateTruthPairer
+from mfrpinp.core.pairing import EstimateTruthPairer, Pair
 from mfrpinp.schemas import Estimate, FusedState, Quantile
 
 log = logging.getLogger(__name__)
@@ -36,48 +36,54 @@ def run(cfg: Config, install_signals: bool = True) -> int:
     with ServiceRuntime(cfg, "calibrator", install_signals=install_signals) as rt:
         pub = rt.bus.publisher(rt.keys.quantile, BULK)
 
+        def consume(pairs: list[Pair], stamp_ns: int) -> Quantile | None:
+            """Feed pairs to the calibrator; the quantile message when one is due (lock held)."""
+            nonlocal version, since_publish
+            for p in pairs:
+                try:
+                    cal.add(p.truth, p.mean, p.std_raw)
+                except ValueError:
+                    rt.bus.counters.inc("bad_pairs")
+            since_publish += len(pairs)
+            st = cal.state()
+            if st is None or since_publish < cc.publish_every:
+                return None
+            since_publish = 0
+            version += 1
+            msg = Quantile(
+                stamp_ns=stamp_ns,
+                seq=version,
+                version=version,
+                alpha=cc.alpha,
+                q_hat=max(st.q_hat, 1e-6),
+                n=st.n,
+                coverage_joint=st.coverage_joint,
+                coverage_per_state=st.coverage_per_state,
+                mode=cc.mode,
+            )
+            latest[0] = msg
+            rt.gauges.update(
+                {"q_hat": msg.q_hat, "coverage": st.coverage_joint or 0.0, "alpha_t": st.alpha_t}
+            )
+            return msg
+
         def on_estimate(m: Estimate, _k: str) -> None:
             if m.mode != "learned":
                 rt.bus.counters.inc("physics_estimates_ignored")
                 return
             with lock:
-                pairer.add_estimate(m.target_stamp_ns, np.asarray(m.mean), np.asarray(m.std_raw))
+                r = pairer.add_estimate(
+                    m.target_stamp_ns, np.asarray(m.mean), np.asarray(m.std_raw)
+                )
+                msg = consume([r], m.stamp_ns) if isinstance(r, Pair) else None
+            if msg is not None:
+                pub.put(msg)
 
         def on_truth(m: FusedState, _k: str) -> None:
-            nonlocal version, since_publish
             with lock:
-                pairs = pairer.add_truth(m.stamp_ns, np.asarray(m.mean))
-                for p in pairs:
-                    try:
-                        cal.add(p.truth, p.mean, p.std_raw)
-                    except ValueError:
-                        rt.bus.counters.inc("bad_pairs")
-                since_publish += len(pairs)
-                st = cal.state()
-                if st is None or since_publish < cc.publish_every:
-                    return
-                since_publish = 0
-                version += 1
-                msg = Quantile(
-                    stamp_ns=m.stamp_ns,
-                    seq=version,
-                    version=version,
-                    alpha=cc.alpha,
-                    q_hat=max(st.q_hat, 1e-6),
-                    n=st.n,
-                    coverage_joint=st.coverage_joint,
-                    coverage_per_state=st.coverage_per_state,
-                    mode=cc.mode,
-                )
-                latest[0] = msg
-                rt.gauges.update(
-                    {
-                        "q_hat": msg.q_hat,
-                        "coverage": st.coverage_joint or 0.0,
-                        "alpha_t": st.alpha_t,
-                    }
-                )
-            pub.put(msg)
+                msg = consume(pairer.add_truth(m.stamp_ns, np.asarray(m.mean)), m.stamp_ns)
+            if msg is not None:
+                pub.put(msg)
 
         def counters() -> dict[str, int]:
             with lock:

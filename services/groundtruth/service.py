@@ -16,6 +16,7 @@ from mfrpinp.bus.qos import SENSOR
 from mfrpinp.bus.service import ServiceRuntime
 from mfrpinp.config import Config
 from mfrpinp.core.groundtruth import GroundTruthFuser
+from mfrpinp.core.reorder import ReorderBuffer
 from mfrpinp.core.ukf import InertialEstimate
 from mfrpinp.schemas import FusedState, Imu, Odometry, Wheels
 
@@ -29,6 +30,7 @@ def source_label(cfg: Config) -> str:
 
 def run(cfg: Config, install_signals: bool = True) -> int:
     fuser = GroundTruthFuser(cfg)
+    reorder = ReorderBuffer(int(cfg.groundtruth.reorder_s * 1e9))
     lock = threading.Lock()  # the health thread reads counters while the dispatcher fuses
     label = source_label(cfg)
     with ServiceRuntime(cfg, "groundtruth", install_signals=install_signals) as rt:
@@ -55,33 +57,34 @@ def run(cfg: Config, install_signals: bool = True) -> int:
                 pub.put(msg)
                 seq += 1
 
-        def on_wheels(m: Wheels, _k: str) -> None:
-            with lock:
-                outs = fuser.feed_wheels(m.stamp_ns, m.omega)
-            publish(outs)
+        def feed(kind: str, m) -> list[InertialEstimate]:
+            if kind == "wheels":
+                return fuser.feed_wheels(m.stamp_ns, m.omega)
+            if kind == "imu":
+                return fuser.feed_imu(m.stamp_ns, m.gyro, m.accel, m.mag)
+            return fuser.feed_odom(kind, m.stamp_ns, m.pose, np.asarray(m.pose_cov))
 
-        def on_imu(m: Imu, _k: str) -> None:
-            with lock:
-                outs = fuser.feed_imu(m.stamp_ns, m.gyro, m.accel, m.mag)
-            publish(outs)
-
-        def on_odom(source: str):
-            def handler(m: Odometry, _k: str) -> None:
-                # The key, not the payload's `source` field, says which sensor this is.
+        def handler(kind: str):
+            # The key, not the payload's `source` field, says which sensor an odometry is.
+            def on_sample(m, _k: str) -> None:
+                outs: list[InertialEstimate] = []
                 with lock:
-                    outs = fuser.feed_odom(source, m.stamp_ns, m.pose, np.asarray(m.pose_cov))
+                    for _, (k, msg) in reorder.push(m.stamp_ns, (kind, m)):
+                        outs += feed(k, msg)
                 publish(outs)
 
-            return handler
+            return on_sample
 
         def counters() -> dict[str, int]:
             with lock:
-                return {f"ukf.{k}": v for k, v in fuser.counters().items()}
+                c = {f"ukf.{k}": v for k, v in fuser.counters().items()}
+                c["reorder.too_late"] = reorder.too_late
+                return c
 
-        rt.bus.subscribe(rt.keys.wheels, Wheels, on_wheels, SENSOR)
-        rt.bus.subscribe(rt.keys.imu, Imu, on_imu, SENSOR)
+        rt.bus.subscribe(rt.keys.wheels, Wheels, handler("wheels"), SENSOR)
+        rt.bus.subscribe(rt.keys.imu, Imu, handler("imu"), SENSOR)
         for source in ("icp", "vo"):
-            rt.bus.subscribe(rt.keys.odom(source), Odometry, on_odom(source), SENSOR)
+            rt.bus.subscribe(rt.keys.odom(source), Odometry, handler(source), SENSOR)
         rt.extra_counters.append(counters)
         rt.info.update({"sources": ",".join(cfg.groundtruth.sources), "label": label})
         rt.status = "ok"

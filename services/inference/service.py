@@ -1,0 +1,118 @@
+"""inference service: one estimate per wheel sample, learned once weights arrive.
+
+Thin adapter over :class:`OnlineEstimator`. Everything runs on the bus dispatcher thread, so a
+weights swap happens between two steps and never races one. Weights are verified before any
+swap — hash (by the codec), config fingerprint and architecture (by ``model_from_weights``),
+finite values — and a bad set is counted, logged and ignored (the old weights stay). The
+service never waits for the trainer or the calibrator: at start it asks for their latest
+weights and quantile once (late joiner), then only reacts to what arrives.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+import torch
+
+from mfrpinp.bus.qos import BULK, SENSOR
+from mfrpinp.bus.service import ServiceRuntime
+from mfrpinp.config import Config
+from mfrpinp.core.estimator import OnlineEstimator
+from mfrpinp.io.checkpoint import CheckpointError, model_from_weights
+from mfrpinp.schemas import Estimate, FusedState, Quantile, Weights, Wheels
+
+log = logging.getLogger(__name__)
+
+
+def run(cfg: Config, install_signals: bool = True) -> int:
+    torch.set_num_threads(cfg.inference.threads)
+    est = OnlineEstimator(cfg)
+    q = {"q_hat": 1.0, "version": 0}
+    seq = 0
+    lat_us: list[float] = []
+    lock = threading.Lock()  # health thread reads counters
+
+    with ServiceRuntime(cfg, "inference", install_signals=install_signals) as rt:
+        pub = rt.bus.publisher(rt.keys.estimate, SENSOR)
+
+        def on_weights(m: Weights, _k: str) -> None:
+            if m.version <= est.model_version:
+                rt.bus.counters.inc("weights_stale")
+                return
+            try:
+                model = model_from_weights(m, cfg)
+            except CheckpointError as exc:
+                rt.bus.counters.inc("weights_rejected")
+                log.warning("rejected weights v%d: %s", m.version, exc)
+                return
+            with lock:
+                est.set_model(model, m.version)
+            rt.info["model_version"] = str(m.version)
+            rt.bus.counters.inc("weights_accepted")
+
+        def on_quantile(m: Quantile, _k: str) -> None:
+            if m.version > q["version"]:
+                q.update(q_hat=m.q_hat, version=m.version)
+                rt.gauges["q_hat"] = m.q_hat
+
+        def on_hf(m: FusedState, _k: str) -> None:
+            with lock:
+                est.on_hf(m.stamp_ns, np.asarray(m.mean))
+
+        def on_wheels(m: Wheels, _k: str) -> None:
+            nonlocal seq
+            t0 = time.perf_counter()
+            with lock:
+                out = est.on_wheels(m.stamp_ns, m.omega)
+            if out is None:
+                return
+            std_raw = out.std_raw
+            msg = Estimate(
+                stamp_ns=m.stamp_ns,
+                seq=seq,
+                target_stamp_ns=out.stamp_ns,
+                mean=out.mean,
+                std_raw=std_raw,
+                std=q["q_hat"] * std_raw,
+                q_hat=q["q_hat"],
+                model_version=out.model_version if out.mode == "learned" else 0,
+                quantile_version=q["version"],
+                mode=out.mode,
+                latency_us=(time.perf_counter() - t0) * 1e6,
+            )
+            pub.put(msg)
+            seq += 1
+            lat_us.append(msg.latency_us)
+            if len(lat_us) >= 250:
+                a = np.asarray(lat_us)
+                rt.gauges.update(
+                    {
+                        "latency_p50_us": float(np.percentile(a, 50)),
+                        "latency_p99_us": float(np.percentile(a, 99)),
+                    }
+                )
+                lat_us.clear()
+
+        def counters() -> dict[str, int]:
+            with lock:
+                return {f"estimator.{k}": int(v) for k, v in est.counters.items()}
+
+        # Late joiner: whatever the trainer and calibrator hold now, at once.
+        w = rt.bus.get_latest(rt.keys.weights, Weights, timeout_s=1.0)
+        if w is not None:
+            on_weights(w, rt.keys.weights)
+        qm = rt.bus.get_latest(rt.keys.quantile, Quantile, timeout_s=0.5)
+        if qm is not None:
+            on_quantile(qm, rt.keys.quantile)
+
+        rt.bus.subscribe(rt.keys.wheels, Wheels, on_wheels, SENSOR)
+        rt.bus.subscribe(rt.keys.groundtruth, FusedState, on_hf, SENSOR)
+        rt.bus.subscribe(rt.keys.weights, Weights, on_weights, BULK)
+        rt.bus.subscribe(rt.keys.quantile, Quantile, on_quantile, BULK)
+        rt.extra_counters.append(counters)
+        rt.status = "ok"
+        rt.stop.wait()
+    return 0

@@ -1,0 +1,287 @@
+"""trainer service: Algorithm 1's training phase, online, over the bus.
+
+* The dispatcher thread receives wheels and state/groundtruth, keeps a few seconds of both and,
+  every ``trainer.build_every`` wheel samples, builds labelled samples with the *shared*
+  feature builder (:func:`samples_from_hf`, the code offline training and inference use).
+* Once ``warmup_samples`` are buffered, feature statistics are fitted on them and a training
+  thread runs :class:`Trainer` steps continuously (non-finite batches skipped inside it).
+* Weights are published (BULK QoS) every K iterations or T seconds, and served to late joiners
+  by a queryable. A weights message is built from finite arrays only; anything else is refused
+  and counted, never published.
+* The state (weights, optimiser, counters, replay buffer, weights version) is checkpointed
+  atomically every ``checkpoint_every_s`` and on SIGTERM; a restart resumes from it, so the
+  weights version keeps increasing.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from pydantic import ValidationError
+
+from mfrpinp.bus.qos import BULK, SENSOR
+from mfrpinp.bus.service import ServiceRuntime
+from mfrpinp.config import Config
+from mfrpinp.core.features import FeatureStats, Samples, samples_from_hf
+from mfrpinp.core.model.trainer import Trainer
+from mfrpinp.io.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    model_to_weights,
+    save_checkpoint,
+)
+from mfrpinp.io.replay import load_replay, save_replay
+from mfrpinp.schemas import FusedState, Weights, Wheels
+
+log = logging.getLogger(__name__)
+NS = 1_000_000_000
+
+
+class OnlineSampleBuilder:
+    """Recent wheel + HF history → new labelled samples (each stamp added once)."""
+
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        self.wheels: collections.deque[tuple[int, np.ndarray]] = collections.deque()
+        self.hf: collections.deque[tuple[int, np.ndarray]] = collections.deque()
+        self.last_stamp = -1
+        self.since_build = 0
+
+    def _trim(self, q: collections.deque, now: int) -> None:
+        horizon = now - int(self.cfg.trainer.history_s * NS)
+        while q and q[0][0] < horizon:
+            q.popleft()
+
+    def add_wheels(self, t: int, omega: np.ndarray) -> Samples | None:
+        if self.wheels and t <= self.wheels[-1][0]:
+            return None
+        self.wheels.append((t, np.asarray(omega, float)))
+        self._trim(self.wheels, t)
+        self.since_build += 1
+        if self.since_build < self.cfg.trainer.build_every:
+            return None
+        self.since_build = 0
+        return self.build()
+
+    def add_hf(self, t: int, state: np.ndarray) -> None:
+        if self.hf and t <= self.hf[-1][0]:
+            return
+        self.hf.append((t, np.asarray(state, float)))
+        self._trim(self.hf, t)
+
+    def build(self) -> Samples | None:
+        n_ctx = self.cfg.model.context_len
+        if len(self.wheels) < n_ctx + 2 or len(self.hf) < 2:
+            return None
+        w_t = np.array([t for t, _ in self.wheels], dtype=np.int64)
+        w_u = np.stack([u for _, u in self.wheels])
+        h_t = np.array([t for t, _ in self.hf], dtype=np.int64)
+        h_x = np.stack([x for _, x in self.hf])
+        s = samples_from_hf(w_t, w_u, h_t, h_x, self.cfg.robot, n_ctx, self.cfg.model.hf_max_age_s)
+        keep = (s.stamp_ns > self.last_stamp) & s.has_label
+        if not np.any(keep):
+            return None
+        s = s.select(np.flatnonzero(keep))
+        self.last_stamp = int(s.stamp_ns.max())
+        return s
+
+
+class TrainerState:
+    """Trainer + versioning + persistence; shared by the dispatcher and the training thread."""
+
+    def __init__(self, cfg: Config, state_dir: Path | None) -> None:
+        self.cfg = cfg
+        self.state_dir = state_dir
+        self.lock = threading.Lock()
+        self.trainer: Trainer | None = None
+        self.pending: list[Samples] = []
+        self.intake: collections.deque[Samples] = collections.deque()
+        self.version = 0
+        self.latest: Weights | None = None
+        self.counters = {"publish_refused": 0, "samples_refused": 0, "resumed": 0}
+        if state_dir is not None and (state_dir / "checkpoint" / "meta.json").is_file():
+            self._resume(state_dir)
+
+    # -- persistence -----------------------------------------------------------------------
+    def _resume(self, d: Path) -> None:
+        try:
+            ck = load_checkpoint(d / "checkpoint", self.cfg)
+            tr = Trainer(self.cfg.model, self.cfg.train, model=ck.model)
+            if ck.optimizer:
+                tr.load_optimizer_arrays(ck.optimizer)
+            tr.counters.update({k: int(v) for k, v in ck.meta.get("counters", {}).items()})
+            if (d / "replay.safetensors").is_file():
+                tr.buffer = load_replay(d / "replay.safetensors", self.cfg.train.buffer_size)
+            self.version = int(ck.meta.get("extra", {}).get("weights_version", 0))
+        except (CheckpointError, OSError, ValueError, KeyError) as exc:
+            log.error("cannot resume from %s (%s); starting fresh", d, exc)
+            return
+        self.trainer = tr
+        self.counters["resumed"] = 1
+        log.info(
+            "resumed: iteration %d, weights v%d, %d samples",
+            tr.counters["iteration"],
+            self.version,
+            len(tr.buffer),
+        )
+        self.publishable()
+
+    def checkpoint(self) -> bool:
+        if self.state_dir is None or self.trainer is None:
+            return False
+        with self.lock:
+            tr = self.trainer
+            self.state_dir.mkdir(parents=True, exist_ok=True)
+            save_checkpoint(
+                self.state_dir / "checkpoint",
+                tr.model,
+                self.cfg,
+                counters=dict(tr.counters),
+                optimizer=tr.optimizer_arrays(),
+                extra={"weights_version": self.version},
+            )
+            save_replay(tr.buffer, self.state_dir / "replay.safetensors")
+        return True
+
+    # -- data and training -------------------------------------------------------------------
+    def add(self, s: Samples) -> None:
+        """Called on the dispatcher thread: never waits for a training step."""
+        self.intake.append(s)
+
+    def _drain(self) -> None:
+        """Move new samples into the buffer (lock held, between training steps)."""
+        while self.intake:
+            self._add(self.intake.popleft())
+
+    def _add(self, s: Samples) -> None:
+        try:
+            if self.trainer is not None:
+                self.trainer.add(s)
+                return
+            s.check_finite(need_label=True)
+        except ValueError:
+            self.counters["samples_refused"] += 1
+            return
+        self.pending.append(s)
+        if sum(len(p) for p in self.pending) >= self.cfg.trainer.warmup_samples:
+            allsamp = Samples.concat(self.pending)
+            self.pending = []
+            self.trainer = Trainer(
+                self.cfg.model, self.cfg.train, stats=FeatureStats.fit(allsamp)
+            )
+            self.trainer.add(allsamp)
+            log.info("warm-up done: training on %d samples", len(allsamp))
+
+    def step(self) -> bool:
+        with self.lock:
+            self._drain()
+            if self.trainer is None:
+                return False
+            batch = self.cfg.trainer.batch_size or self.cfg.train.batch_size
+            old = self.trainer.cfg.batch_size
+            if batch != old:
+                self.trainer.cfg = self.trainer.cfg.model_copy(update={"batch_size": batch})
+            self.trainer.step()
+            if len(self.trainer.history) > 1000:
+                del self.trainer.history[:-100]  # an online run is unbounded; keep it small
+            return True
+
+    def publishable(self) -> Weights | None:
+        """Bump the version and build the weights message (None if refused)."""
+        with self.lock:
+            if self.trainer is None:
+                return None
+            try:
+                msg = model_to_weights(
+                    self.trainer.model,
+                    self.cfg,
+                    self.version + 1,
+                    stamp_ns=time.time_ns(),
+                    meta={"iteration": int(self.trainer.counters["iteration"])},
+                )
+            except (ValidationError, CheckpointError, ValueError) as exc:
+                self.counters["publish_refused"] += 1
+                log.error("refusing to publish weights: %s", exc)
+                return None
+            self.version += 1
+            self.latest = msg
+            return msg
+
+    def health(self) -> tuple[dict[str, int], dict[str, float]]:
+        with self.lock:
+            c = dict(self.counters)
+            g: dict[str, float] = {"weights_version": float(self.version)}
+            if self.trainer is None:
+                c["buffer"] = sum(len(p) for p in self.pending)
+                return c, g
+            tr = self.trainer
+            c.update({f"trainer.{k}": int(v) for k, v in tr.counters.items()})
+            c["buffer"] = len(tr.buffer)
+            good = [r.loss for r in tr.history[-20:] if not r.skipped]
+            if good:
+                g["loss"] = float(np.mean(good))
+            return c, g
+
+
+def run(cfg: Config, state_dir: Path | None = None, install_signals: bool = True) -> int:
+    torch.set_num_threads(cfg.trainer.threads)
+    st = TrainerState(cfg, state_dir)
+    builder = OnlineSampleBuilder(cfg)
+
+    with ServiceRuntime(cfg, "trainer", install_signals=install_signals) as rt:
+        pub = rt.bus.publisher(rt.keys.weights, BULK)
+
+        def on_wheels(m: Wheels, _k: str) -> None:
+            s = builder.add_wheels(m.stamp_ns, np.asarray(m.omega))
+            if s is not None:
+                st.add(s)
+
+        def on_hf(m: FusedState, _k: str) -> None:
+            builder.add_hf(m.stamp_ns, np.asarray(m.mean))
+
+        def counters() -> dict[str, int]:
+            c, g = st.health()
+            rt.gauges.update(g)
+            return c
+
+        rt.bus.subscribe(rt.keys.wheels, Wheels, on_wheels, SENSOR)
+        rt.bus.subscribe(rt.keys.groundtruth, FusedState, on_hf, SENSOR)
+        rt.bus.serve_latest(rt.keys.weights, lambda: st.latest)
+        rt.extra_counters.append(counters)
+        rt.info["state_dir"] = str(state_dir) if state_dir else "none"
+        rt.status = "ok"
+        if st.latest is not None:
+            pub.put(st.latest)
+
+        tc = cfg.trainer
+        last_pub = last_ck = time.monotonic()
+        iters_since = 0
+        t_start = time.monotonic()
+        first_logged = False
+        while not rt.stop.is_set():
+            if not st.step():
+                rt.stop.wait(0.1)  # warming up: wait for samples (or a stop)
+                continue
+            iters_since += 1
+            now = time.monotonic()
+            if iters_since >= tc.publish_every_iterations or now - last_pub >= tc.publish_every_s:
+                msg = st.publishable()
+                if msg is not None:
+                    pub.put(msg)
+                    if not first_logged:
+                        log.info("first weights after %.1f s", now - t_start)
+                        rt.info["first_weights_s"] = f"{now - t_start:.1f}"
+                        first_logged = True
+                iters_since, last_pub = 0, now
+            if now - last_ck >= tc.checkpoint_every_s:
+                st.checkpoint()
+                last_ck = now
+        if st.checkpoint():
+            log.info("checkpointed to %s", state_dir)
+    return 0

@@ -1,0 +1,237 @@
+"""The feature builder: increments, HF alignment, no future leakage, streaming == batch."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mfrpinp.config import Config, RobotParams
+from mfrpinp.core import features as F  # noqa: N812
+from mfrpinp.core.sim import simulate
+
+P = RobotParams()
+N = 6
+MAX_AGE = 0.05
+
+
+@pytest.fixture(scope="module")
+def log():
+    return simulate(Config(), 20.0, seed=5)
+
+
+def _build(wheel_ns, omega, hf_ns, hf_state, n=N):
+    return F.samples_from_hf(wheel_ns, omega, hf_ns, hf_state, P, n, MAX_AGE)
+
+
+def _row(s: F.Samples, k: int) -> int:
+    hits = np.nonzero(s.index == k)[0]
+    assert hits.size == 1, f"no sample anchored at k={k}"
+    return int(hits[0])
+
+
+def test_increment_round_trip_and_rigid_invariance():
+    rng = np.random.default_rng(0)
+    anchor = rng.normal(size=(50, 6))
+    anchor[:, 2] = rng.uniform(-math.pi, math.pi, 50)
+    state = anchor + rng.normal(scale=0.3, size=(50, 6))
+    state[:, 2] = F.wrap_angle(state[:, 2])
+    inc = F.to_increment(state, anchor)
+    np.testing.assert_allclose(F.from_increment(inc, anchor), state, atol=1e-12)
+    # The same motion seen after moving and turning the whole world: identical increments.
+    phi, t = 1.3, np.array([5.0, -2.0])
+    c, s = math.cos(phi), math.sin(phi)
+
+    def move(x):
+        y = x.copy()
+        y[:, 0] = c * x[:, 0] - s * x[:, 1] + t[0]
+        y[:, 1] = s * x[:, 0] + c * x[:, 1] + t[1]
+        y[:, 2] = F.wrap_angle(x[:, 2] + phi)
+        y[:, 3] = c * x[:, 3] - s * x[:, 4]
+        y[:, 4] = s * x[:, 3] + c * x[:, 4]
+        return y
+
+    np.testing.assert_allclose(F.to_increment(move(state), move(anchor)), inc, atol=1e-12)
+
+
+def test_heading_difference_is_wrapped():
+    a = np.array([0, 0, math.pi - 0.01, 0, 0, 0.0])
+    x = np.array([0, 0, -math.pi + 0.01, 0, 0, 0.0])
+    assert F.to_increment(x, a)[2] == pytest.approx(0.02)
+
+
+def test_std_from_increment_rotates_variances():
+    anchor = np.array([0, 0, math.pi / 2, 0, 0, 0.0])
+    std = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    out = F.std_from_increment(std, anchor)
+    # A quarter turn swaps the body x/y axes onto inertial y/x.
+    np.testing.assert_allclose(out, [2.0, 1.0, 3.0, 5.0, 4.0, 6.0], atol=1e-12)
+
+
+def test_alignment_uses_latest_past_state_moved_by_its_velocity():
+    hf_ns = np.array([0, 20_000_000, 40_000_000], dtype=np.int64)
+    hf = np.zeros((3, 6))
+    hf[:, 3] = 1.0  # 1 m/s along x
+    hf[:, 0] = [0.0, 0.02, 0.04]
+    hf[2, 0] = 99.0  # a future sample that must not be used for the query at 30 ms
+    q = np.array([30_000_000, 20_000_000, 200_000_000, -1], dtype=np.int64)
+    out, ok = F.align_states(q, hf_ns, hf, max_age_s=0.05)
+    assert ok.tolist() == [True, True, False, False]
+    assert out[0, 0] == pytest.approx(0.02 + 0.01)  # from the 20 ms sample, moved 10 ms
+    assert out[1, 0] == pytest.approx(0.02)  # an exact stamp is used as is
+    assert np.isnan(out[2]).all() and np.isnan(out[3]).all()
+
+
+def test_shapes_and_context_of_one(log):
+    w, tr = log.wheels, log.truth
+    for n in (1, N):
+        s = _build(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, n)
+        B = len(s)
+        assert len(w.stamp_ns) - 1 - n == B  # every k in [n, K-2]
+        assert s.ctx_x.shape == (B, n, F.X_DIM) and s.ctx_f.shape == (B, n, F.F_DIM)
+        assert s.ctx_lf.shape == (B, n, 6) and s.ctx_res.shape == (B, n, F.RES_DIM)
+        assert s.tgt_x.shape == (B, F.X_DIM) and s.label.shape == (B, 6)
+        assert s.has_label.all()
+        # τ: the newest context transition starts one step before the anchor; target τ = 0.
+        k = s.index[0]
+        assert s.ctx_x[0, -1, 3] == pytest.approx((w.stamp_ns[k - 1] - w.stamp_ns[k]) * 1e-9)
+        assert np.all(s.tgt_x[:, 3] == 0)
+        np.testing.assert_array_equal(s.stamp_ns, w.stamp_ns[s.index + 1])
+
+
+def test_priors_and_label_match_the_physics(log):
+    w, tr = log.wheels, log.truth
+    s = _build(w.stamp_ns, w.omega, tr.stamp_ns, tr.state)
+    k = s.index
+    dt = (w.stamp_ns[k + 1] - w.stamp_ns[k]) * 1e-9
+    p1 = F.g1(tr.state[k], w.omega[k], dt, P)
+    np.testing.assert_allclose(F.from_increment(s.prior_g1, s.anchor), p1, atol=1e-9)
+    np.testing.assert_allclose(s.label_state(), tr.state[k + 1], atol=1e-9)
+
+
+def test_no_future_leakage_in_features(log):
+    """The sample for k+1 is bit-identical whatever the data stamped after t_k contains."""
+    w, tr = log.wheels, log.truth
+    base = _build(w.stamp_ns, w.omega, tr.stamp_ns, tr.state)
+    rng = np.random.default_rng(1)
+    for k in (N, 137, 500, len(w.stamp_ns) - 3):
+        tk = w.stamp_ns[k]
+        future_w = w.stamp_ns > tk
+        future_h = tr.stamp_ns > tk
+        omega = w.omega.copy()
+        omega[future_w] = rng.normal(scale=50.0, size=omega[future_w].shape)
+        hf = tr.state.copy()
+        hf[future_h] = rng.normal(scale=100.0, size=hf[future_h].shape)
+        # Later stamps move too (all but t_{k+1}, which is the query instant itself).
+        wns = w.stamp_ns.copy()
+        wns[k + 2 :] += 7_000_000
+        hns = tr.stamp_ns.copy()
+        hns[future_h] += 3_000_000
+        pert = _build(wns, omega, hns, hf)
+        i, j = _row(base, k), _row(pert, k)
+        for name in (*F.Samples.INPUTS, "anchor", "stamp_ns"):
+            np.testing.assert_array_equal(getattr(pert, name)[j], getattr(base, name)[i], name)
+        # The perturbation is real: it reaches the label, and the next sample's inputs.
+        assert not np.allclose(pert.label[j], base.label[i])
+        if k + 1 <= base.index.max():
+            assert not np.array_equal(pert.tgt_x[_row(pert, k + 1)], base.tgt_x[_row(base, k + 1)])
+
+
+def test_features_do_react_to_data_at_k(log):
+    # Sanity for the leakage test: data stamped exactly t_k *is* an input of the k+1 sample.
+    w, tr = log.wheels, log.truth
+    k = 300
+    base = _build(w.stamp_ns, w.omega, tr.stamp_ns, tr.state)
+    omega = w.omega.copy()
+    omega[k] += 1.0
+    hf = tr.state.copy()
+    hf[k, 5] += 0.1
+    pert = _build(w.stamp_ns, omega, tr.stamp_ns, hf)
+    i = _row(base, k)
+    assert not np.array_equal(pert.tgt_x[i], base.tgt_x[i])
+    assert not np.array_equal(pert.ctx_res[i], base.ctx_res[i])
+
+
+def test_streaming_equals_batch(log):
+    w, tr = log.wheels, log.truth
+    batch = _build(w.stamp_ns, w.omega, tr.stamp_ns, tr.state)
+    anchors, _ = F.align_states(w.stamp_ns, tr.stamp_ns, tr.state, MAX_AGE)
+    fs = F.FeatureStream(P, N)
+    seen = 0
+    for k in range(len(w.stamp_ns) - 1):
+        fs.push(int(w.stamp_ns[k]), w.omega[k], anchors[k])
+        if not fs.ready:
+            assert k < N
+            continue
+        one = fs.sample(int(w.stamp_ns[k + 1]))
+        i = _row(batch, k)
+        for name in (*F.Samples.INPUTS, "anchor", "stamp_ns"):
+            np.testing.assert_array_equal(one.arrays()[name][0], batch.arrays()[name][i], name)
+        seen += 1
+    assert seen == len(batch)
+
+
+def test_stream_resets_on_bad_input():
+    fs = F.FeatureStream(P, 2)
+    for k in range(3):
+        fs.push(k * 20_000_000, np.ones(2), np.zeros(6))
+    assert fs.ready
+    fs.push(10_000_000, np.ones(2), np.zeros(6))  # stamp went backwards
+    assert not fs.ready
+    with pytest.raises(RuntimeError):
+        fs.sample(20_000_000)
+    fs.push(30_000_000, np.array([np.nan, 1.0]), np.zeros(6))
+    assert not fs.ready
+
+
+def test_missing_or_nonfinite_hf_drops_only_affected_samples(log):
+    w, tr = log.wheels, log.truth
+    hf = tr.state.copy()
+    hf[400] = np.nan
+    s = _build(w.stamp_ns, w.omega, tr.stamp_ns, hf)
+    full = _build(w.stamp_ns, w.omega, tr.stamp_ns, tr.state)
+    # With the NaN row gone, step 400 is anchored at 399 moved by 20 ms: still valid, but the
+    # samples whose windows contain it are no longer built from the NaN.
+    assert np.all(np.isfinite(s.ctx_res)) and np.all(np.isfinite(s.anchor))
+    assert len(s) == len(full)
+    omega = w.omega.copy()
+    omega[400] = np.inf
+    s2 = _build(w.stamp_ns, omega, tr.stamp_ns, tr.state)
+    bad = (s2.index >= 400) & (s2.index <= 400 + N)
+    assert not bad.any() and len(s2) == len(full) - (N + 1)
+
+
+def test_check_finite_names_the_array(log):
+    w, tr = log.wheels, log.truth
+    s = _build(w.stamp_ns, w.omega, tr.stamp_ns, tr.state)
+    arrs = s.arrays()
+    arrs["ctx_f"] = arrs["ctx_f"].copy()
+    arrs["ctx_f"][3, 1, 2] = np.nan
+    with pytest.raises(ValueError, match=r"ctx_f \(row 3\)"):
+        F.Samples(**arrs).check_finite()
+
+
+def test_split_heldout_leaves_a_gap(log):
+    w, tr = log.wheels, log.truth
+    s = _build(w.stamp_ns, w.omega, tr.stamp_ns, tr.state)
+    train, held = F.split_heldout(s, 0.25)
+    assert train.index.max() + N + 1 < held.index.min()
+    assert len(held) == pytest.approx(0.25 * len(s), abs=2)
+
+
+def test_feature_stats_round_trip_and_validation(log):
+    w, tr = log.wheels, log.truth
+    st = F.FeatureStats.fit(_build(w.stamp_ns, w.omega, tr.stamp_ns, tr.state))
+    back = F.FeatureStats.from_dict(st.to_dict())
+    for name, v in st.to_dict().items():
+        np.testing.assert_array_equal(getattr(back, name), v)
+    assert np.all(st.out_scale > 0)
+    bad = st.to_dict()
+    bad["out_scale"] = [-1.0] * 6
+    with pytest.raises(ValueError, match="out_scale"):
+        F.FeatureStats.from_dict(bad)
+    bad = st.to_dict()
+    bad["x_std"] = [1.0, 2.0]
+    with pytest.raises(ValueError, match="x_std"):
+        F.FeatureStats.from_dict(bad)

@@ -1,0 +1,430 @@
+"""The MFR-PINP model: shapes, σ floor, fusion, frozen decoder, leakage, training, checkpoints."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from mfrpinp.config import Config, ModelConfig, TrainConfig
+from mfrpinp.core import features as F  # noqa: N812
+from mfrpinp.core.model import MFRPINP, Trainer, evaluate, physics_baselines, to_tensors
+from mfrpinp.core.model.networks import LossParts
+from mfrpinp.core.sim import simulate
+from mfrpinp.io.checkpoint import (
+    META_FILE,
+    WEIGHTS_FILE,
+    CheckpointError,
+    load_checkpoint,
+    model_from_weights,
+    model_to_weights,
+    save_checkpoint,
+)
+
+TINY = ModelConfig(
+    context_len=4, hidden=16, heads=2, latent_dim=4, embed_layers=1, decoder_layers=1
+)
+SMALL_TRAIN = TrainConfig(batch_size=256, freeze_every=3, seed=3)
+
+
+def _cfg(model: ModelConfig = TINY, **train: object) -> Config:
+    return Config(model=model, train=SMALL_TRAIN.model_copy(update=train))
+
+
+@pytest.fixture(scope="module")
+def log():
+    return simulate(Config(), 30.0, seed=11)
+
+
+def _samples(log, n: int = TINY.context_len) -> F.Samples:
+    w, tr = log.wheels, log.truth
+    return F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, Config().robot, n, 0.05)
+
+
+@pytest.fixture(scope="module")
+def samples(log):
+    return _samples(log)
+
+
+@pytest.fixture(scope="module")
+def stats(samples):
+    return F.FeatureStats.fit(samples)
+
+
+def _rest(p: LossParts) -> list[torch.Tensor]:
+    return [getattr(p, f.name) for f in dataclasses.fields(p)][1:]
+
+
+def _model(stats, cfg: ModelConfig = TINY, seed: int = 0) -> MFRPINP:
+    torch.manual_seed(seed)
+    return MFRPINP(cfg, stats)
+
+
+# -- shapes, σ, fusion -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n_ctx", [1, 4])
+@pytest.mark.parametrize("batch", [1, 7])
+def test_shapes_dtypes_and_positive_sigma(log, n_ctx, batch):
+    s = _samples(log, n_ctx).select(slice(0, batch))
+    cfg = TINY.model_copy(update={"context_len": n_ctx})
+    model = _model(F.FeatureStats.fit(_samples(log, n_ctx)), cfg)
+    b = to_tensors(s)
+    p = model.predict(b)
+    for name in ("mu_low", "sigma_low", "mu_res", "sigma_res", "mu", "var", "sigma"):
+        t = getattr(p, name)
+        assert t.shape == (batch, 6) and t.dtype == torch.float32, name
+        assert torch.isfinite(t).all(), name
+    assert (p.sigma_low > 0).all() and (p.sigma_res > 0).all() and (p.sigma > 0).all()
+    parts = model.loss(b, torch.Generator().manual_seed(0))
+    assert parts.loss.shape == () and torch.isfinite(parts.loss)
+
+
+def test_fusion_is_exactly_the_sum(samples, stats):
+    p = _model(stats).predict(to_tensors(samples.select(slice(0, 64))))
+    assert torch.equal(p.mu, p.mu_low + p.mu_res)
+    assert torch.equal(p.var, p.sigma_low**2 + p.sigma_res**2)
+    assert torch.equal(p.sigma, torch.sqrt(p.var))
+
+
+def test_sigma_is_floored_even_for_extreme_raw_outputs(samples, stats):
+    model = _model(stats)
+    with torch.no_grad():
+        for dec in (model.low.decoder, model.res.decoder):
+            dec[-1].weight.zero_()
+            dec[-1].bias.fill_(-1e4)
+    p = model.predict(to_tensors(samples.select(slice(0, 32))))
+    floor = TINY.sigma_floor * torch.as_tensor(stats.out_scale, dtype=torch.float32)
+    for sig in (p.sigma_low, p.sigma_res):
+        assert torch.all(sig >= floor * (1 - 1e-6))
+        assert torch.allclose(sig, floor.expand_as(sig))
+
+
+def test_every_parameter_gets_a_gradient(samples, stats):
+    model = _model(stats)
+    model.loss(
+        to_tensors(samples.select(slice(0, 128))), torch.Generator().manual_seed(1)
+    ).loss.backward()
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            assert p.grad is not None and p.grad.abs().sum() > 0, name
+        else:
+            assert name.startswith("frozen_decoder.") and p.grad is None, name
+
+
+def test_frozen_decoder_changes_only_on_refresh(samples, stats):
+    t = Trainer(TINY, SMALL_TRAIN, stats)
+    t.add(samples)
+
+    def frozen():
+        return [p.detach().clone() for p in t.model.frozen_decoder.parameters()]
+
+    def live():
+        return [p.detach().clone() for p in t.model.low.decoder.parameters()]
+
+    f0 = frozen()
+    for it in (1, 2):
+        rec = t.step()
+        assert not rec.refreshed and rec.iteration == it
+        assert all(torch.equal(a, b) for a, b in zip(frozen(), f0, strict=True))
+    assert not all(torch.equal(a, b) for a, b in zip(live(), f0, strict=True))
+    assert t.step().refreshed  # iteration 3 = freeze_every
+    assert all(torch.equal(a, b) for a, b in zip(frozen(), live(), strict=True))
+    assert t.counters["refreshes"] == 1
+
+
+# -- leakage -----------------------------------------------------------------------------
+
+
+def test_no_future_leakage_in_model_output(log, samples, stats):
+    """The trained model's estimate for k+1 is bit-identical whatever happens after t_k."""
+    t = Trainer(TINY, SMALL_TRAIN, stats)
+    t.add(samples)
+    for _ in range(5):
+        t.step()
+    model = t.model.eval()
+    w, tr = log.wheels, log.truth
+    rng = np.random.default_rng(2)
+    for k in (TINY.context_len + 3, 700):
+        omega, hf = w.omega.copy(), tr.state.copy()
+        omega[w.stamp_ns > w.stamp_ns[k]] = rng.normal(scale=30.0, size=omega[k + 1 :].shape)
+        hf[tr.stamp_ns > w.stamp_ns[k]] = rng.normal(scale=30.0, size=hf[k + 1 :].shape)
+        pert = F.samples_from_hf(w.stamp_ns, omega, tr.stamp_ns, hf, Config().robot, 4, 0.05)
+        rows_a, rows_b = samples.index <= k, pert.index <= k
+        a, b = to_tensors(samples.select(rows_a)), to_tensors(pert.select(rows_b))
+        b["label"] = torch.full_like(b["label"], 1e6)  # predict must never read the label
+        pa, pb = model.predict(a), model.predict(b)
+        for name in ("mu", "sigma", "mu_low", "sigma_low"):
+            assert torch.equal(getattr(pa, name)[-1], getattr(pb, name)[-1]), name
+        # ...while the sample after k (whose inputs include t_{k+1}) does change.
+        nxt_a = samples.select(samples.index == k + 1)
+        nxt_b = pert.select(pert.index == k + 1)
+        assert not torch.equal(
+            model.predict(to_tensors(nxt_a)).mu, model.predict(to_tensors(nxt_b)).mu
+        )
+
+
+# -- training ----------------------------------------------------------------------------
+
+
+def test_training_beats_physics_baselines_on_held_out_data():
+    cfg = Config()
+    sim = simulate(cfg, 300.0, seed=1)
+    mc = ModelConfig(context_len=5, hidden=32, heads=2, latent_dim=8)
+    w, tr = sim.wheels, sim.truth
+    s = F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, 5, 0.05)
+    train, held = F.split_heldout(s, 0.2)
+    t = Trainer(mc, TrainConfig(batch_size=1000, seed=0), F.FeatureStats.fit(train))
+    t.add(train)
+    m0 = t.evaluate(held)
+    for _ in range(150):
+        t.step()
+    m = t.evaluate(held)
+    base = physics_baselines(cfg.robot, held, train)
+    assert t.counters["skipped"] == 0
+    # Held-out one-step RMSE: far below g1 dead reckoning and clearly below g2.
+    assert m.rmse <= 0.5 * base["g1"]["rmse"], (m.rmse, base)
+    assert m.rmse <= 0.7 * base["g2"]["rmse"], (m.rmse, base)
+    # ...and training itself helped, in accuracy and in the calibration of σ.
+    assert m.rmse <= 0.8 * m0.rmse, (m0.rmse, m.rmse)
+    assert m.nll <= m0.nll - 3.0, (m0.nll, m.nll)
+    assert m.nll < base["g2"]["nll"]
+    assert len(m.rmse_per_state) == 6 and all(np.isfinite(m.nll_per_state))
+
+
+def test_same_seed_same_curve_other_seed_other_curve(samples, stats):
+    def run(seed):
+        t = Trainer(TINY, SMALL_TRAIN, stats, seed=seed)
+        t.add(samples)
+        losses = [t.step().loss for _ in range(6)]
+        return losses, [p.detach().clone() for p in t.model.parameters()]
+
+    (l1, w1), (l2, w2), (l3, _) = run(4), run(4), run(5)
+    assert l1 == l2
+    assert all(torch.equal(a, b) for a, b in zip(w1, w2, strict=True))
+    assert l1 != l3
+
+
+def test_nan_batch_is_refused_and_never_trained_on(samples, stats):
+    t = Trainer(TINY, SMALL_TRAIN, stats)
+    arrs = samples.select(slice(0, 50)).arrays()
+    arrs["ctx_res"] = arrs["ctx_res"].copy()
+    arrs["ctx_res"][10, 0, 0] = np.nan
+    bad = F.Samples(**arrs)
+    before = [p.detach().clone() for p in t.model.parameters()]
+    with pytest.raises(ValueError, match="non-finite value in samples.ctx_res"):
+        t.add(bad)
+    with pytest.raises(ValueError, match="non-finite"):
+        t.step(bad)
+    assert len(t.buffer) == 0 and t.counters["iteration"] == 0
+    assert all(torch.equal(a, b) for a, b in zip(before, t.model.parameters(), strict=True))
+
+
+def test_nonfinite_loss_or_gradient_skips_the_step(samples, stats, monkeypatch):
+    t = Trainer(TINY, SMALL_TRAIN, stats)
+    t.add(samples)
+    t.step()
+    before = [p.detach().clone() for p in t.model.trainable()]
+    adam_before = {k: v.clone() for k, v in t.optimizer_arrays().items()}
+    real = t._loss
+
+    def inf_loss(batch):
+        p = real(batch)
+        return LossParts(p.loss * float("inf"), *_rest(p))
+
+    monkeypatch.setattr(t, "_loss", inf_loss)
+    rec = t.step()
+    assert rec.skipped and np.isnan(rec.loss) and t.counters["skipped"] == 1
+
+    def nan_grad(batch):
+        p = real(batch)
+        w = t.model.res.decoder[0].weight
+        return LossParts(p.loss + (w * float("nan")).sum() * 0.0, *_rest(p))
+
+    monkeypatch.setattr(t, "_loss", nan_grad)
+    assert t.step().skipped and t.counters["skipped"] == 2
+    assert all(torch.equal(a, b) for a, b in zip(before, t.model.trainable(), strict=True))
+    after = t.optimizer_arrays()
+    assert all(torch.equal(adam_before[k], after[k]) for k in adam_before)
+    monkeypatch.setattr(t, "_loss", real)
+    rec = t.step()
+    assert not rec.skipped and t.counters["iteration"] == 4
+    assert not all(torch.equal(a, b) for a, b in zip(before, t.model.trainable(), strict=True))
+
+
+# -- checkpoints -------------------------------------------------------------------------
+
+
+@pytest.fixture
+def no_pickle(monkeypatch):
+    def boom(*a, **k):
+        raise AssertionError("unpickling attempted")
+
+    for name in ("load", "loads", "Unpickler"):
+        monkeypatch.setattr(pickle, name, boom)
+    monkeypatch.setattr(torch, "load", boom)
+
+
+@pytest.fixture
+def trained(samples, stats):
+    t = Trainer(TINY, SMALL_TRAIN, stats)
+    t.add(samples)
+    for _ in range(4):
+        t.step()
+    return t
+
+
+def test_checkpoint_round_trip_identical_outputs(tmp_path, trained, samples, no_pickle):
+    cfg = _cfg()
+    save_checkpoint(
+        tmp_path / "ck", trained.model, cfg, trained.counters, trained.optimizer_arrays()
+    )
+    ck = load_checkpoint(tmp_path / "ck", cfg)
+    b = to_tensors(samples.select(slice(0, 100)))
+    trained.model.eval()
+    pa, pb = trained.model.predict(b), ck.model.predict(b)
+    for name in ("mu", "sigma", "mu_low", "sigma_low", "mu_res", "sigma_res"):
+        assert torch.equal(getattr(pa, name), getattr(pb, name)), name
+    for p_a, p_b in zip(
+        trained.model.frozen_decoder.parameters(), ck.model.frozen_decoder.parameters(), strict=True
+    ):
+        assert torch.equal(p_a, p_b)
+    assert ck.meta["counters"]["iteration"] == 4
+    assert ck.meta["fingerprint"] == cfg.fingerprint("robot", "model")
+    np.testing.assert_allclose(
+        ck.meta["feature_stats"]["out_scale"], trained.model.stats().out_scale
+    )
+    # The optimiser state comes back too: a resumed trainer takes the very same next step.
+    resumed = Trainer(TINY, SMALL_TRAIN, model=ck.model.train(), seed=99)
+    resumed.load_optimizer_arrays(ck.optimizer)
+    ref = trained.optimizer_arrays()
+    assert all(torch.equal(ref[k], v) for k, v in resumed.optimizer_arrays().items())
+
+
+def test_checkpoint_rejects_tampering_and_mismatch(tmp_path, trained):
+    cfg = _cfg()
+    d = save_checkpoint(tmp_path / "ck", trained.model, cfg)
+    # Another robot (or architecture) → refused.
+    other = Config(model=TINY, robot=cfg.robot.model_copy(update={"m": 12.0}))
+    with pytest.raises(CheckpointError, match="fingerprint"):
+        load_checkpoint(d, other)
+    # A flipped byte in the weights → hash mismatch.
+    w = d / WEIGHTS_FILE
+    blob = bytearray(w.read_bytes())
+    blob[-3] ^= 0xFF
+    w.write_bytes(bytes(blob))
+    with pytest.raises(CheckpointError, match="SHA-256"):
+        load_checkpoint(d, cfg)
+    # Edited metadata: fingerprint no longer matches the recorded sections.
+    d = save_checkpoint(tmp_path / "ck2", trained.model, cfg)
+    meta = json.loads((d / META_FILE).read_text())
+    meta["model_config"]["hidden"] = 32
+    (d / META_FILE).write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="edited"):
+        load_checkpoint(d)
+    # ...and a consistent-looking edit is still caught by the tensor shapes.
+    meta["fingerprint"] = Config(model=ModelConfig(**meta["model_config"])).fingerprint(
+        "robot", "model"
+    )
+    (d / META_FILE).write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="architecture needs"):
+        load_checkpoint(d)
+    (d / META_FILE).write_text("{not json")
+    with pytest.raises(CheckpointError, match="unreadable"):
+        load_checkpoint(d)
+    with pytest.raises(CheckpointError, match="not a checkpoint"):
+        load_checkpoint(tmp_path / "nothing-here")
+
+
+def test_weights_message_round_trip(trained, samples, no_pickle):
+    from mfrpinp.schemas.codec import decode, encode
+    from mfrpinp.schemas.messages import Weights
+
+    cfg = _cfg()
+    msg = model_to_weights(trained.model, cfg, version=7)
+    assert msg.verify_hash() and msg.fingerprint == cfg.fingerprint("robot", "model")
+    assert all(a.dtype == "float32" for a in msg.arrays.values())
+    back = model_from_weights(decode(encode(msg), Weights), cfg)
+    b = to_tensors(samples.select(slice(0, 50)))
+    trained.model.eval()
+    assert torch.equal(trained.model.predict(b).mu, back.predict(b).mu)
+    with pytest.raises(CheckpointError, match="fingerprint"):
+        model_from_weights(msg, Config(model=TINY.model_copy(update={"sigma_floor": 0.2})))
+
+
+def test_held_out_metrics_follow_the_paper_formulas(trained, samples):
+    held = samples.select(slice(0, 300))
+    m = evaluate(trained.model, held)
+    from mfrpinp.core.model import predict_states
+
+    p = predict_states(trained.model, held)
+    e = F.state_error(p["mu"], held.label_state())
+    assert m.rmse == pytest.approx(float(np.sqrt(np.mean(np.sum(e**2, 1)))))
+    nll = np.mean(np.sum(np.log(2 * np.pi * p["sigma"] ** 2) + e**2 / p["sigma"] ** 2, 1)) / 2
+    assert m.nll == pytest.approx(float(nll))
+    assert sum(m.nll_per_state) == pytest.approx(m.nll)
+
+
+# -- CLI ---------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_train_cli_writes_checkpoint_curves_and_plots(tmp_path):
+    from typer.testing import CliRunner
+
+    from mfrpinp.cli import app
+    from mfrpinp.io.simlog import save_log
+
+    log_path = save_log(simulate(Config(), 40.0, seed=2), tmp_path / "sim.npz")
+    sets = [
+        "model.context_len=3",
+        "model.hidden=16",
+        "model.heads=2",
+        "model.latent_dim=4",
+        "train.batch_size=200",
+        "train.eval_every=5",
+    ]
+    args = ["train", "--log", str(log_path), "--out", str(tmp_path / "run"), "--iterations", "12"]
+    args += ["--seed", "1", "--hf", "truth", "--no-progress"]
+    for s in sets:
+        args += ["--set", s]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    out = tmp_path / "run"
+    with (out / "curves.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [int(r["iteration"]) for r in rows] == list(range(13))
+    evals = [int(r["iteration"]) for r in rows if r["heldout_rmse"]]
+    assert evals == [0, 5, 10, 12]
+    assert all(float(r["loss"]) == float(r["loss"]) for r in rows[1:])  # finite, logged each it
+    for png in ("rmse.png", "nll.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    cfg = Config(
+        model=ModelConfig(context_len=3, hidden=16, heads=2, latent_dim=4),
+    )
+    ck = load_checkpoint(out / "checkpoint", cfg)
+    assert ck.meta["counters"]["iteration"] == 12
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["logs"][0]["hf_source"] == "truth"
+    assert summary["final"]["rmse"] == pytest.approx(float(rows[-1]["heldout_rmse"]), rel=1e-6)
+    assert "RMSE" in res.output
+
+
+def test_train_cli_without_hf_states_fails_clearly(tmp_path):
+    from typer.testing import CliRunner
+
+    from mfrpinp.cli import app
+    from mfrpinp.io.simlog import save_log
+
+    sl = dataclasses.replace(simulate(Config(), 5.0, seed=2), truth=None)
+    p = save_log(sl, tmp_path / "no-truth.npz")
+    res = CliRunner().invoke(
+        app, ["train", "--log", str(p), "--out", str(tmp_path / "o"), "--hf", "truth"]
+    )
+    assert res.exit_code == 2
+    assert "no high-fidelity states" in res.output
