@@ -349,9 +349,15 @@ def up(
         bool,
         typer.Option("--router/--no-router", help="Start a local router (off: use one running)."),
     ] = True,
+    run_dir: Annotated[
+        Path | None,
+        typer.Option(
+            help="Run folder (default: runs/<date-time>): logs, estimates, metrics, plot."
+        ),
+    ] = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
-    log_level: LogLevelOpt = "warning",
+    log_level: LogLevelOpt = "info",
 ) -> None:
     """Run the whole system on this machine with a simulated robot, with a live dashboard.
 
@@ -361,7 +367,9 @@ def up(
     cfg = _setup(config, set_, log_level, "up")
     from mfrpinp.launcher import run_up
 
-    raise typer.Exit(run_up(cfg, config, set_ or [], speed, duration, router_, log_level))
+    if run_dir is None:
+        run_dir = Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+    raise typer.Exit(run_up(cfg, config, set_ or [], speed, duration, router_, log_level, run_dir))
 
 
 @app.command()

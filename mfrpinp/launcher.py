@@ -23,14 +23,24 @@ class ProcessSpec:
     args: tuple[str, ...]  # arguments after `mfrpinp`
 
 
+SERVICES = ("sensors", "groundtruth", "trainer", "calibrator", "inference")
+
+
 def process_specs(
-    speed: float, duration: float, with_router: bool, listen: str
+    speed: float, duration: float, with_router: bool, listen: str, state_dir: str
 ) -> list[ProcessSpec]:
-    """The processes of a local run, in start order."""
+    """The processes of a local run, in start order (the robot starts last, once all listen).
+
+    Each is exactly the ``mfrpinp service NAME`` command a compose service runs.
+    """
     specs = []
     if with_router:
         specs.append(ProcessSpec("router", ("router", "--listen", listen)))
-    specs.append(
+    specs += [
+        ProcessSpec("groundtruth", ("service", "groundtruth")),
+        ProcessSpec("trainer", ("service", "trainer", "--state-dir", state_dir)),
+        ProcessSpec("calibrator", ("service", "calibrator")),
+        ProcessSpec("inference", ("service", "inference")),
         ProcessSpec(
             "sensors",
             (
@@ -43,8 +53,8 @@ def process_specs(
                 "--duration",
                 f"{duration:g}",
             ),
-        )
-    )
+        ),
+    ]
     return specs
 
 
@@ -74,12 +84,19 @@ def wait_port(host: str, port: int, timeout_s: float, proc: subprocess.Popen | N
     return False
 
 
-def _spawn(spec: ProcessSpec, common: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "mfrpinp", *spec.args, *common])
+def _spawn(spec: ProcessSpec, common: list[str], log_dir: Path) -> subprocess.Popen:
+    log_dir.mkdir(parents=True, exist_ok=True)
+    with (log_dir / f"{spec.name}.log").open("ab") as fh:
+        return subprocess.Popen(
+            [sys.executable, "-m", "mfrpinp", *spec.args, *common],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+        )
 
 
-def stop_all(procs: dict[str, subprocess.Popen], timeout_s: float = 3.0) -> dict[str, int | None]:
-    """SIGTERM every child (reverse start order), then SIGKILL what is left after the timeout."""
+def stop_all(procs: dict[str, subprocess.Popen], timeout_s: float = 15.0) -> dict[str, int | None]:
+    """SIGTERM every child (reverse start order), then SIGKILL what is left after the timeout
+    (generous: the trainer writes its checkpoint on SIGTERM)."""
     for p in reversed(list(procs.values())):
         if p.poll() is None:
             p.terminate()
@@ -101,12 +118,12 @@ def run_up(
     duration: float,
     with_router: bool,
     log_level: str,
+    run_dir: Path,
 ) -> int:
-    from rich.console import Console, Group
+    from rich.console import Console
     from rich.live import Live
-    from rich.text import Text
 
-    from mfrpinp.monitor import TopicMonitor, render_table
+    from mfrpinp.dashboard import SystemMonitor
 
     console = Console()
     endpoint = cfg.zenoh.connect[0]
@@ -123,41 +140,38 @@ def run_up(
         common += ["--config", str(config_path)]
     for s in sets:
         common += ["--set", s]
+    run_dir.mkdir(parents=True, exist_ok=True)
     procs: dict[str, subprocess.Popen] = {}
     mon = None
     try:
-        for spec in process_specs(speed, duration, with_router, endpoint):
-            procs[spec.name] = _spawn(spec, common)
+        specs = process_specs(speed, duration, with_router, endpoint, str(run_dir / "trainer"))
+        for spec in specs:
+            if spec.name == "sensors":
+                mon = SystemMonitor(cfg, run_dir)  # listen before the robot starts talking
+            procs[spec.name] = _spawn(spec, common, run_dir / "logs")
             if spec.name == "router" and not wait_port(host, port, 10.0, procs["router"]):
                 console.print(f"[red]error:[/] the router did not start on {endpoint}")
                 return 1
-        mon = TopicMonitor(cfg.zenoh, cfg.key_prefix)
-        t0 = time.monotonic()
-        console.print(f"mfrpinp up: {', '.join(procs)} on {endpoint} — Ctrl-C to stop")
+        console.print(
+            f"mfrpinp up: {', '.join(procs)} on {endpoint}; run folder {run_dir} — Ctrl-C to stop"
+        )
         with Live(console=console, refresh_per_second=2) as live:
             while True:
                 time.sleep(0.5)  # dashboard refresh cadence
-                states = "  ".join(
-                    f"{n}: {'running' if p.poll() is None else f'exited {p.returncode}'}"
-                    for n, p in procs.items()
-                )
-                live.update(
-                    Group(
-                        render_table(
-                            mon.rows(), mon.alive(), time.monotonic() - t0, cfg.key_prefix
-                        ),
-                        Text(states),
-                    )
-                )
-                if all(p.poll() is not None for n, p in procs.items() if n != "router"):
-                    break
+                live.update(mon.render(procs))
+                if procs["sensors"].poll() is not None:
+                    break  # the simulated run is over
     except KeyboardInterrupt:
         pass
     finally:
+        figs = mon.save(run_dir) if mon is not None else None
         if mon is not None:
             mon.close()
         codes = stop_all(procs)
+    if figs is not None:
+        console.print(f"run folder: {run_dir} (estimates.csv, metrics.json, trajectory.png, logs/)")
+        console.print_json(data=figs)
     bad = {n: c for n, c in codes.items() if c not in (0, None)}
     if bad:
-        console.print(f"[yellow]exit codes:[/] {bad}")
+        console.print(f"[yellow]exit codes:[/] {bad} (see {run_dir / 'logs'})")
     return 0 if not bad else 1

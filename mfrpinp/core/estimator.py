@@ -14,8 +14,9 @@ trainer's samples come from. Only data stamped ≤ k enter; ``t_{k+1}`` contribu
   recursively on its own estimates.
 * A wheel gap longer than ``max_gap_s`` restarts the context window.
 * Guard rails, because a young model inside a recursion can diverge: a learned estimate that is
-  non-finite, has σ ≤ 0, or puts the robot more than ``max_step_deviation_m`` away from the g2
-  prediction for the same step is replaced by the g2 estimate (counted as ``model_rejected``).
+  non-finite, has σ ≤ 0, or strays from the g2 prediction for the same step by more than
+  ``max_step_deviation_m`` (position), ``max_velocity_deviation_m_s`` or
+  ``max_yaw_rate_deviation_rad_s`` is replaced by the g2 estimate (counted as ``model_rejected``).
   If even that is non-finite, nothing is published for the step and the recursion keeps its
   last good state (``nonfinite_step``). Nothing non-finite ever leaves this class.
 """
@@ -40,6 +41,8 @@ class StepEstimate:
     std_raw: np.ndarray  # [6] uncalibrated σ
     mode: str  # "learned" | "physics"
     model_version: int
+    from_stamp_ns: int  # newest data stamp used (step k)
+    prior: np.ndarray  # [6] the g2 prediction from the same anchor and input
 
 
 class OnlineEstimator:
@@ -101,6 +104,15 @@ class OnlineEstimator:
         self.stream.push(t_ns, omega, self._x)
         return out
 
+    def _plausible(self, mean: np.ndarray, phys: np.ndarray) -> bool:
+        """The learned step stays within the configured distance of the g2 step."""
+        ic = self.cfg.inference
+        return bool(
+            np.hypot(*(mean[:2] - phys[:2])) <= ic.max_step_deviation_m
+            and np.hypot(*(mean[3:5] - phys[3:5])) <= ic.max_velocity_deviation_m_s
+            and abs(mean[5] - phys[5]) <= ic.max_yaw_rate_deviation_rad_s
+        )
+
     def _step(self, t_ns: int) -> StepEstimate | None:
         self.counters["steps"] += 1
         dt = (t_ns - self._t) / NS
@@ -109,12 +121,14 @@ class OnlineEstimator:
             pred = self._predict(self.model, self.stream.sample(t_ns))
             mean, std = pred["mu"][0], pred["sigma"][0]
             ok = bool(np.all(np.isfinite(mean)) and np.all(np.isfinite(std)) and np.all(std > 0))
-            if ok and np.hypot(*(mean[:2] - phys[:2])) <= self.cfg.inference.max_step_deviation_m:
+            if ok and self._plausible(mean, phys):
                 self.counters["learned"] += 1
-                return StepEstimate(t_ns, mean, std, "learned", self.model_version)
+                return StepEstimate(t_ns, mean, std, "learned", self.model_version, self._t, phys)
             self.counters["model_rejected"] = self.counters.get("model_rejected", 0) + 1
         if not np.all(np.isfinite(phys)):
             self.counters["nonfinite_step"] = self.counters.get("nonfinite_step", 0) + 1
             return None
         self.counters["physics"] += 1
-        return StepEstimate(t_ns, phys, self._physics_std.copy(), "physics", self.model_version)
+        return StepEstimate(
+            t_ns, phys, self._physics_std.copy(), "physics", self.model_version, self._t, phys
+        )

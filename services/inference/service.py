@@ -71,7 +71,7 @@ def run(cfg: Config, install_signals: bool = True) -> int:
                 return
             std_raw = out.std_raw
             msg = Estimate(
-                stamp_ns=m.stamp_ns,
+                stamp_ns=out.from_stamp_ns,
                 seq=seq,
                 target_stamp_ns=out.stamp_ns,
                 mean=out.mean,
@@ -82,6 +82,7 @@ def run(cfg: Config, install_signals: bool = True) -> int:
                 quantile_version=q["version"],
                 mode=out.mode,
                 latency_us=(time.perf_counter() - t0) * 1e6,
+                prior_mean=out.prior,
             )
             pub.put(msg)
             seq += 1

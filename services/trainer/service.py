@@ -172,9 +172,7 @@ class TrainerState:
         if sum(len(p) for p in self.pending) >= self.cfg.trainer.warmup_samples:
             allsamp = Samples.concat(self.pending)
             self.pending = []
-            self.trainer = Trainer(
-                self.cfg.model, self.cfg.train, stats=FeatureStats.fit(allsamp)
-            )
+            self.trainer = Trainer(self.cfg.model, self.cfg.train, stats=FeatureStats.fit(allsamp))
             self.trainer.add(allsamp)
             log.info("warm-up done: training on %d samples", len(allsamp))
 
