@@ -283,12 +283,11 @@ class InferenceConfig(_Section):
 
     reanchor: bool = Field(True, description="re-anchor on fresh high-fidelity states")
     reanchor_max_age_s: float = Field(
-        0.15,
+        0.5,
         gt=0,
         le=5,
         description="HF states older than this (vs the newest step) are unused; younger ones "
-        "are propagated to the step with g1 (groundtruth emits a tick only after its reorder "
-        "delay and the next sample, so fresh HF is typically 40-80 ms old)",
+        "are propagated with g1 through the recorded inputs to the newest step",
     )
     physics_std: tuple[float, float, float, float, float, float] = Field(
         (0.05, 0.05, 0.02, 0.2, 0.2, 0.2),
@@ -303,10 +302,10 @@ class InferenceConfig(_Section):
         description="a learned step further than this from the g2 step is refused (physics used)",
     )
     max_velocity_deviation_m_s: float = Field(
-        2.0, gt=0, description="... or whose velocity differs from g2's by more than this"
+        2.0, gt=0, description="... or whose velocity differs from g1's (wheels) by more"
     )
     max_yaw_rate_deviation_rad_s: float = Field(
-        3.0, gt=0, description="... or whose yaw rate differs from g2's by more than this"
+        3.0, gt=0, description="... or whose yaw rate differs from g1's (wheels) by more"
     )
     threads: int = Field(1, ge=1, le=64, description="torch threads")
 

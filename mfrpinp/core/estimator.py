@@ -8,21 +8,24 @@ trainer's samples come from. Only data stamped ≤ k enter; ``t_{k+1}`` contribu
 * Before a model is set, the estimate is the g2 physics prior, flagged ``physics``, with the
   configured nominal σ.
 * With a model, it is the fused MFR-PINP prediction (``learned``) with its σ_raw.
-* When a fresh high-fidelity state arrives (stamped ≤ the newest step, at most
-  ``reanchor_max_age_s`` older), the newest step's anchor is replaced by it (propagated to the
-  step's stamp with g1): data from the past, so allowed. Without HF (denied) it runs purely
-  recursively on its own estimates.
+* When a high-fidelity state arrives (stamped ≤ the newest step, at most ``reanchor_max_age_s``
+  older), it is propagated with g1 through the inputs recorded since its stamp up to the newest
+  step, and replaces that step's anchor: data from the past, so allowed, and robust to however
+  late the fused state arrives. Without HF (denied) it runs purely recursively.
 * A wheel gap longer than ``max_gap_s`` restarts the context window.
 * Guard rails, because a young model inside a recursion can diverge: a learned estimate that is
-  non-finite, has σ ≤ 0, or strays from the g2 prediction for the same step by more than
-  ``max_step_deviation_m`` (position), ``max_velocity_deviation_m_s`` or
-  ``max_yaw_rate_deviation_rad_s`` is replaced by the g2 estimate (counted as ``model_rejected``).
+  non-finite, has σ ≤ 0, strays more than ``max_step_deviation_m`` from the g2 position for
+  the same step, or whose velocity / yaw rate differ from the wheel kinematics (g1, which does
+  not depend on the anchor, so a diverging recursion cannot vouch for itself) by more than
+  ``max_velocity_deviation_m_s`` / ``max_yaw_rate_deviation_rad_s`` is replaced by the g2
+  estimate (counted as ``model_rejected``).
   If even that is non-finite, nothing is published for the step and the recursion keeps its
   last good state (``nonfinite_step``). Nothing non-finite ever leaves this class.
 """
 
 from __future__ import annotations
 
+import collections
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,7 +60,7 @@ class OnlineEstimator:
         self._t: int | None = None  # newest step's stamp
         self._u: np.ndarray | None = None  # newest step's input
         self._x = np.zeros(6)  # estimate at the newest step
-        self._hf: tuple[int, np.ndarray] | None = None
+        self._steps: collections.deque[tuple[int, np.ndarray]] = collections.deque()
         self.counters = {"steps": 0, "learned": 0, "physics": 0, "reanchors": 0, "restarts": 0}
         self._physics_std = np.asarray(cfg.inference.physics_std, dtype=float)
 
@@ -70,20 +73,29 @@ class OnlineEstimator:
         self._predict = predict_states
 
     def on_hf(self, t_ns: int, state: np.ndarray) -> None:
-        """A high-fidelity (fused) state: re-anchor the newest step if it is fresh."""
+        """A high-fidelity (fused) state: re-anchor the newest step on it."""
         state = np.asarray(state, dtype=float)
         if not self.cfg.inference.reanchor or not np.all(np.isfinite(state)):
             return
         if self._t is None:
             self._x = state.copy()  # first HF state: it defines the frame we estimate in
             return
-        age = self._t - int(t_ns)
+        t_ns = int(t_ns)
+        age = self._t - t_ns
         if age < 0 or age > self.cfg.inference.reanchor_max_age_s * NS:
             return
-        anchor = g1(state, self._u, age / NS, self.cfg.robot) if age > 0 else state
-        self._x = np.asarray(anchor, dtype=float)
-        if self.stream._t:  # noqa: SLF001 - the ring is ours to re-anchor
-            self.stream.replace_anchor(self._x)
+        # Input in force at t_ns: that of the last step stamped ≤ t_ns.
+        before = [u for t, u in self._steps if t <= t_ns]
+        if not before:
+            return
+        x, cur, u = state, t_ns, before[-1]
+        for t, u_next in self._steps:
+            if t <= t_ns:
+                continue
+            x = np.asarray(g1(x, u, (t - cur) / NS, self.cfg.robot), dtype=float)
+            cur, u = t, u_next
+        self._x = x
+        self.stream.replace_anchor(self._x)
         self.counters["reanchors"] += 1
 
     def on_wheels(self, t_ns: int, omega: np.ndarray) -> StepEstimate | None:
@@ -102,15 +114,19 @@ class OnlineEstimator:
                 self._x = out.mean
         self._t, self._u = t_ns, omega
         self.stream.push(t_ns, omega, self._x)
+        self._steps.append((t_ns, omega))
+        horizon = t_ns - int(self.cfg.inference.reanchor_max_age_s * NS) - int(NS)
+        while self._steps and self._steps[0][0] < horizon:
+            self._steps.popleft()
         return out
 
-    def _plausible(self, mean: np.ndarray, phys: np.ndarray) -> bool:
-        """The learned step stays within the configured distance of the g2 step."""
+    def _plausible(self, mean: np.ndarray, phys: np.ndarray, kin: np.ndarray) -> bool:
+        """The learned step stays near g2's position and the wheels' kinematics (g1)."""
         ic = self.cfg.inference
         return bool(
             np.hypot(*(mean[:2] - phys[:2])) <= ic.max_step_deviation_m
-            and np.hypot(*(mean[3:5] - phys[3:5])) <= ic.max_velocity_deviation_m_s
-            and abs(mean[5] - phys[5]) <= ic.max_yaw_rate_deviation_rad_s
+            and np.hypot(*(mean[3:5] - kin[3:5])) <= ic.max_velocity_deviation_m_s
+            and abs(mean[5] - kin[5]) <= ic.max_yaw_rate_deviation_rad_s
         )
 
     def _step(self, t_ns: int) -> StepEstimate | None:
@@ -121,7 +137,8 @@ class OnlineEstimator:
             pred = self._predict(self.model, self.stream.sample(t_ns))
             mean, std = pred["mu"][0], pred["sigma"][0]
             ok = bool(np.all(np.isfinite(mean)) and np.all(np.isfinite(std)) and np.all(std > 0))
-            if ok and self._plausible(mean, phys):
+            kin = np.asarray(g1(self._x, self._u, dt, self.cfg.robot), dtype=float)
+            if ok and self._plausible(mean, phys, kin):
                 self.counters["learned"] += 1
                 return StepEstimate(t_ns, mean, std, "learned", self.model_version, self._t, phys)
             self.counters["model_rejected"] = self.counters.get("model_rejected", 0) + 1
