@@ -287,7 +287,7 @@ class InferenceConfig(_Section):
         gt=0,
         le=5,
         description="HF states older than this (vs the newest step) are unused; younger ones "
-        "are propagated with g1 through the recorded inputs to the newest step",
+        "are propagated with g2 through the recorded inputs to the newest step",
     )
     physics_std: tuple[float, float, float, float, float, float] = Field(
         (0.05, 0.05, 0.02, 0.2, 0.2, 0.2),

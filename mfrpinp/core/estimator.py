@@ -9,7 +9,7 @@ trainer's samples come from. Only data stamped ≤ k enter; ``t_{k+1}`` contribu
   configured nominal σ.
 * With a model, it is the fused MFR-PINP prediction (``learned``) with its σ_raw.
 * When a high-fidelity state arrives (stamped ≤ the newest step, at most ``reanchor_max_age_s``
-  older), it is propagated with g1 through the inputs recorded since its stamp up to the newest
+  older), it is propagated with g2 through the inputs recorded since its stamp up to the newest
   step, and replaces that step's anchor: data from the past, so allowed, and robust to however
   late the fused state arrives. Without HF (denied) it runs purely recursively.
 * A wheel gap longer than ``max_gap_s`` restarts the context window.
@@ -92,7 +92,9 @@ class OnlineEstimator:
         for t, u_next in self._steps:
             if t <= t_ns:
                 continue
-            x = np.asarray(g1(x, u, (t - cur) / NS, self.cfg.robot), dtype=float)
+            # g2, not g1: g1 would overwrite the HF velocities with the wheel kinematics,
+            # which skid-steer slip makes wrong (seen: one-step yaw-rate error 0.25 rad/s).
+            x = np.asarray(g2(x, u, (t - cur) / NS, self.cfg.robot), dtype=float)
             cur, u = t, u_next
         self._x = x
         self.stream.replace_anchor(self._x)

@@ -1,0 +1,164 @@
+"""The online system end to end: five services as real processes over a real router.
+
+One run (the simulator sped up) checks, in order: learned estimates beat the physics prior on the
+same steps, weights and quantile versions, the estimate rate, a late-joining inference, kill -9
+of the trainer and its resume from checkpoint, and a burst of malformed payloads on every key.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from conftest import wait_for
+from mfrpinp.bus.bus import Bus
+from mfrpinp.core.conformal import residuals
+from mfrpinp.schemas import Estimate, FusedState, Health, Keys, Quantile
+
+pytestmark = pytest.mark.slow
+
+KEYS = Keys("mfrpinp", "sim0")
+# A small model and small batches: this is about the system, on a 2-core CI machine.
+SMALL = [
+    "--set", "model.hidden=32", "--set", "model.heads=2", "--set", "model.latent_dim=8",
+    "--set", "trainer.warmup_samples=400", "--set", "trainer.batch_size=256",
+    "--set", "trainer.publish_every_iterations=10", "--set", "trainer.checkpoint_every_s=5",
+    "--set", "calibrator.publish_every=10", "--set", "calibrator.window=200",
+]  # fmt: skip
+
+
+def _health(got, service: str) -> Health | None:
+    msgs = got.msgs.get(KEYS.health(service))
+    return msgs[-1] if msgs else None
+
+
+def _one_step_errors(got) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    truth = {m.stamp_ns: np.asarray(m.mean) for m in got.msgs.get(KEYS.sim_truth, [])}
+    learned, prior, phys = [], [], []
+    for m in got.msgs.get(KEYS.estimate, []):
+        y = truth.get(m.target_stamp_ns)
+        if y is None:
+            continue
+        e = np.abs(residuals(y, np.asarray(m.mean)))
+        if m.mode == "learned":
+            learned.append(e)
+            prior.append(np.abs(residuals(y, np.asarray(m.prior_mean))))
+        else:
+            phys.append(e)
+    return np.array(learned), np.array(prior), np.array(phys)
+
+
+def test_online_system(router, spawn, collector, tmp_path):
+    ov = [*router.overrides(), *SMALL]
+    keys = [
+        KEYS.estimate, KEYS.sim_truth, KEYS.quantile, KEYS.groundtruth,
+        *(KEYS.health(s) for s in ("groundtruth", "trainer", "calibrator", "inference")),
+    ]  # fmt: skip
+    got = collector(keys)
+    state = tmp_path / "trainer"
+    procs = {
+        "groundtruth": spawn("service", "groundtruth", *ov),
+        "trainer": spawn("service", "trainer", "--state-dir", str(state), *ov),
+        "calibrator": spawn("service", "calibrator", *ov),
+        "inference": spawn("service", "inference", *ov),
+    }
+    wait_for(lambda: all(_health(got, s) for s in procs), 60, "all four services to report health")
+    spawn("service", "sensors", "--speed", "2", "--duration", "400", *router.overrides())
+
+    # 1. Weights and quantile reach inference; it publishes at the LF rate.
+    def versions() -> tuple[int, int]:
+        est = got.msgs.get(KEYS.estimate, [])[-50:]
+        return (
+            max((m.model_version for m in est), default=0),
+            max((m.quantile_version for m in est), default=0),
+        )
+
+    wait_for(lambda: versions()[0] >= 2 and versions()[1] >= 1, 150, "weights v2 + quantile v1")
+    t_ready = time.monotonic()
+    wait_for(lambda: time.monotonic() - t_ready > 20, 25, "20 s of learned estimates")
+    est = [m for m in got.msgs[KEYS.estimate] if m.mode == "learned"]
+    t = np.array([m.target_stamp_ns for m in est[-500:]], dtype=np.int64)
+    rate = (len(t) - 1) / ((t[-1] - t[0]) * 1e-9)
+    assert abs(rate - 50.0) <= 2.5, rate
+    assert all(np.all(np.isfinite(m.mean)) and np.all(np.isfinite(m.std)) for m in est)
+
+    # 2. Learned beats the physics prior on the very same steps (one step, vs simulator truth).
+    learned, prior, _ = _one_step_errors(got)
+    assert len(learned) > 500
+    rmse_l = float(np.sqrt(np.mean(learned[-500:] ** 2)))
+    rmse_p = float(np.sqrt(np.mean(prior[-500:] ** 2)))
+    per_dim = (np.sqrt(np.mean(learned[-500:] ** 2, 0)), np.sqrt(np.mean(prior[-500:] ** 2, 0)))
+    assert rmse_l < rmse_p, (rmse_l, rmse_p, per_dim)
+
+    # 3. Late joiner: a fresh inference gets the latest weights at once.
+    procs["inference"].send_signal(signal.SIGTERM)
+    assert procs["inference"].wait(10) == 0
+    n_before = len(got.msgs[KEYS.estimate])
+    procs["inference"] = spawn("service", "inference", *ov)
+    wait_for(lambda: len(got.msgs[KEYS.estimate]) > n_before + 5, 30, "the new inference")
+    first_t = time.monotonic()
+    wait_for(
+        lambda: any(m.mode == "learned" for m in got.msgs[KEYS.estimate][n_before:]),
+        1.0 + 0.5,  # context window fill (N+1 steps at 50 Hz / speed 2) + margin
+        "the late inference to use weights",
+    )
+    assert time.monotonic() - first_t <= 1.5
+
+    # 4. kill -9 the trainer: estimates keep coming; a restart resumes from its checkpoint.
+    h = _health(got, "trainer")
+    version_before = int(h.gauges["weights_version"])
+    wait_for(lambda: (state / "checkpoint" / "meta.json").is_file(), 30, "a trainer checkpoint")
+    procs["trainer"].kill()
+    procs["trainer"].wait()
+    n0 = len(got.arrivals[KEYS.estimate])
+    t_kill = time.monotonic()
+    wait_for(lambda: time.monotonic() - t_kill > 3, 4, "3 s without a trainer")
+    arr = np.array(got.arrivals[KEYS.estimate][n0 - 1 :])
+    assert arr.size > 50 and np.max(np.diff(arr)) < 0.2
+    procs["trainer"] = spawn("service", "trainer", "--state-dir", str(state), *ov)
+
+    def resumed() -> bool:
+        h2 = _health(got, "trainer")
+        return h2 is not None and h2.counters.get("resumed") == 1 and h2.uptime_s < 60
+
+    wait_for(resumed, 60, "the restarted trainer to report a resume")
+    h2 = _health(got, "trainer")
+    assert h2.counters["buffer"] > 0
+    wait_for(
+        lambda: _health(got, "trainer").gauges["weights_version"] > version_before,
+        60,
+        "a higher weights version after resume",
+    )
+
+    # 5. Garbage on every key a service reads: rejected, counted, nobody dies.
+    with Bus(router.zenoh(), "vandal") as bus:
+        targets = [KEYS.wheels, KEYS.imu, KEYS.odom("icp"), KEYS.odom("vo"), KEYS.groundtruth,
+                   KEYS.estimate, KEYS.weights, KEYS.quantile]  # fmt: skip
+        pubs = [bus.session.declare_publisher(k) for k in targets]
+        rng = np.random.default_rng(0)
+        for i in range(400):
+            junk = rng.bytes(int(rng.integers(0, 300)))
+            pubs[i % len(pubs)].put(junk if i % 3 else b"\x82\xa1t\xa5Wheels\xa1v\x01")
+        for p in pubs:
+            p.undeclare()
+    n1 = len(got.msgs[KEYS.estimate])
+    wait_for(lambda: len(got.msgs[KEYS.estimate]) > n1 + 100, 30, "estimates after the burst")
+
+    def rejects(service: str) -> int:
+        h3 = _health(got, service)
+        return sum(v for k, v in h3.counters.items() if k.startswith("rejected:"))
+
+    wait_for(
+        lambda: all(rejects(s) > 0 for s in ("groundtruth", "inference", "calibrator")),
+        10,
+        "every service to count the rejects",
+    )
+    for name, p in procs.items():
+        assert p.poll() is None, f"{name} died"
+    q = got.msgs[KEYS.quantile][-1]
+    assert isinstance(q, Quantile) and q.q_hat > 0 and np.isfinite(q.q_hat)
+    assert all(isinstance(m, Estimate) for m in got.msgs[KEYS.estimate])
+    assert all(isinstance(m, FusedState) for m in got.msgs[KEYS.groundtruth])
