@@ -1,0 +1,122 @@
+# The whole system on one Docker host: a Zenoh router and the five services, each in client mode
+# with an explicit connect endpoint (bridge networks drop multicast). Each service runs exactly the
+# `mfrpinp service NAME` command that `mfrpinp up` runs locally (tests/test_compose.py checks it,
+# and checks the file against the Compose Specification).
+#
+#   docker compose up --build
+#
+# The router's 7447/tcp is published so tools on the host (`mfrpinp topics`) see everything.
+
+services:
+  router:
+    image: eclipse/zenoh:1.10.2
+    init: true
+    restart: unless-stopped
+    command: ["-l", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    ports:
+      - "7447:7447/tcp"
+
+  groundtruth:
+    build: .
+    image: mfrpinp:0.1.0
+    init: true
+    restart: unless-stopped
+    depends_on: [router]
+    command: ["service", "groundtruth"]
+    environment:
+      MFRPINP_CONFIG: /app/config/default.yaml
+      MFRPINP__ZENOH__MODE: client
+      MFRPINP__ZENOH__CONNECT: '["tcp/router:7447"]'
+    volumes:
+      - ./config:/app/config:ro
+    healthcheck:
+      test: ["CMD", "mfrpinp", "health", "groundtruth", "--timeout", "3"]
+      interval: 15s
+      timeout: 10s
+      retries: 3
+      start_period: 30s
+
+  trainer:
+    build: .
+    image: mfrpinp:0.1.0
+    init: true
+    restart: unless-stopped
+    depends_on: [router]
+    command: ["service", "trainer", "--state-dir", "/data/trainer"]
+    environment:
+      MFRPINP_CONFIG: /app/config/default.yaml
+      MFRPINP__ZENOH__MODE: client
+      MFRPINP__ZENOH__CONNECT: '["tcp/router:7447"]'
+    volumes:
+      - ./config:/app/config:ro
+      - trainer-state:/data
+    stop_grace_period: 30s  # the trainer writes its checkpoint on SIGTERM
+    healthcheck:
+      test: ["CMD", "mfrpinp", "health", "trainer", "--timeout", "3"]
+      interval: 15s
+      timeout: 10s
+      retries: 3
+      start_period: 30s
+
+  calibrator:
+    build: .
+    image: mfrpinp:0.1.0
+    init: true
+    restart: unless-stopped
+    depends_on: [router]
+    command: ["service", "calibrator"]
+    environment:
+      MFRPINP_CONFIG: /app/config/default.yaml
+      MFRPINP__ZENOH__MODE: client
+      MFRPINP__ZENOH__CONNECT: '["tcp/router:7447"]'
+    volumes:
+      - ./config:/app/config:ro
+    healthcheck:
+      test: ["CMD", "mfrpinp", "health", "calibrator", "--timeout", "3"]
+      interval: 15s
+      timeout: 10s
+      retries: 3
+      start_period: 30s
+
+  inference:
+    build: .
+    image: mfrpinp:0.1.0
+    init: true
+    restart: unless-stopped
+    depends_on: [router]
+    command: ["service", "inference"]
+    environment:
+      MFRPINP_CONFIG: /app/config/default.yaml
+      MFRPINP__ZENOH__MODE: client
+      MFRPINP__ZENOH__CONNECT: '["tcp/router:7447"]'
+    volumes:
+      - ./config:/app/config:ro
+    healthcheck:
+      test: ["CMD", "mfrpinp", "health", "inference", "--timeout", "3"]
+      interval: 15s
+      timeout: 10s
+      retries: 3
+      start_period: 30s
+
+  sensors:
+    build: .
+    image: mfrpinp:0.1.0
+    init: true
+    restart: unless-stopped
+    depends_on: [router]
+    command: ["service", "sensors", "--source", "sim", "--speed", "1", "--duration", "600"]
+    environment:
+      MFRPINP_CONFIG: /app/config/default.yaml
+      MFRPINP__ZENOH__MODE: client
+      MFRPINP__ZENOH__CONNECT: '["tcp/router:7447"]'
+    volumes:
+      - ./config:/app/config:ro
+    healthcheck:
+      test: ["CMD", "mfrpinp", "health", "sensors", "--timeout", "3"]
+      interval: 15s
+      timeout: 10s
+      retries: 3
+      start_period: 30s
+
+volumes:
+  trainer-state:
