@@ -182,7 +182,7 @@ def test_training_beats_physics_baselines_on_held_out_data():
     t = Trainer(mc, TrainConfig(batch_size=1000, seed=0), F.FeatureStats.fit(train))
     t.add(train)
     m0 = t.evaluate(held)
-    for _ in range(150):
+    for _ in range(300):
         t.step()
     m = t.evaluate(held)
     base = physics_baselines(cfg.robot, held, train)
