@@ -189,20 +189,22 @@ class GroundTruthConfig(_Section):
 class ModelConfig(_Section):
     """MFR-PINP architecture and feature settings (part of the weights' fingerprint).
 
-    Sizes default to the public reference (128 wide, 4 heads); the semantics of each field are
-    in :mod:`mfrpinp.core.model` and :mod:`mfrpinp.core.features`.
+    Semantics of each field: :mod:`mfrpinp.core.model.networks` and :mod:`mfrpinp.core.features`.
+    Defaults were measured (sim, 300 iterations at batch 2000, held-out one-step RMSE): width 64
+    matched or beat the public reference's 128 at ~5x the CPU speed; context 5/10/20 tied (10
+    kept: 0.2 s at 50 Hz); sigma_floor 0.02 gave a better held-out NLL than 0.1 at equal RMSE.
     """
 
     context_len: int = Field(
         10, ge=1, le=200, description="context window: transitions j-1 -> j, j = k-N+1 .. k"
     )
-    hidden: int = Field(128, ge=4, le=2048, description="width of every MLP and attention layer")
+    hidden: int = Field(64, ge=4, le=2048, description="width of every MLP and attention layer")
     heads: int = Field(4, ge=1, le=64, description="attention heads (must divide hidden)")
     latent_dim: int = Field(32, ge=1, le=1024, description="size of z_low and of z_high")
     embed_layers: int = Field(2, ge=1, le=8, description="hidden layers of the embedding MLPs")
     decoder_layers: int = Field(2, ge=1, le=8, description="hidden layers of the decoders")
     sigma_floor: float = Field(
-        0.1,
+        0.02,
         gt=0,
         lt=1,
         description="sigma = s*(floor + (1-floor)*softplus(raw)), s = FeatureStats.out_scale",

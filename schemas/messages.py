@@ -221,8 +221,8 @@ class Estimate(Message):
     ``model_version`` / ``quantile_version``: versions of the weights and quantile used (0 = none).
     ``mode``: ``"learned"`` or ``"physics"`` (g2 fallback before any weights arrive).
     ``latency_us``: compute time of this estimate [µs], ``>= 0``.
-    ``prior_mean``: shape (6,) the g2 physics prediction from the same anchor and input, so the
-    learned estimate can be compared with physics on the very same steps (optional).
+    ``prior_mean``: shape (6,) what the g2 physics fallback estimates on the very same data (a
+    shadow recursion re-anchored like the estimate), for comparison (optional).
     """
 
     target_stamp_ns: NonNegInt = Field(description="stamp the estimate is for [ns]")
@@ -234,7 +234,7 @@ class Estimate(Message):
     quantile_version: NonNegInt = 0
     mode: Literal["learned", "physics"]
     latency_us: NonNegFloat = Field(0.0, description="compute latency [µs]")
-    prior_mean: Vec6 | None = Field(None, description="g2 prediction from the same anchor")
+    prior_mean: Vec6 | None = Field(None, description="the physics fallback on the same data")
 
     @model_validator(mode="after")
     def _std_is_calibrated(self) -> Estimate:

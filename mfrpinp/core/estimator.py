@@ -45,7 +45,7 @@ class StepEstimate:
     mode: str  # "learned" | "physics"
     model_version: int
     from_stamp_ns: int  # newest data stamp used (step k)
-    prior: np.ndarray  # [6] the g2 prediction from the same anchor and input
+    prior: np.ndarray  # [6] the physics fallback's estimate on the same data (shadow g2 run)
 
 
 class OnlineEstimator:
@@ -60,6 +60,9 @@ class OnlineEstimator:
         self._t: int | None = None  # newest step's stamp
         self._u: np.ndarray | None = None  # newest step's input
         self._x = np.zeros(6)  # estimate at the newest step
+        # A shadow of the physics fallback, run on the same inputs and re-anchored on the same HF
+        # states: the estimate this service would publish with no model, for comparison.
+        self._x_phys = np.zeros(6)
         self._steps: collections.deque[tuple[int, np.ndarray]] = collections.deque()
         self.counters = {"steps": 0, "learned": 0, "physics": 0, "reanchors": 0, "restarts": 0}
         self._physics_std = np.asarray(cfg.inference.physics_std, dtype=float)
@@ -79,6 +82,7 @@ class OnlineEstimator:
             return
         if self._t is None:
             self._x = state.copy()  # first HF state: it defines the frame we estimate in
+            self._x_phys = state.copy()
             return
         t_ns = int(t_ns)
         age = self._t - t_ns
@@ -97,6 +101,7 @@ class OnlineEstimator:
             x = np.asarray(g2(x, u, (t - cur) / NS, self.cfg.robot), dtype=float)
             cur, u = t, u_next
         self._x = x
+        self._x_phys = x.copy()
         self.stream.replace_anchor(self._x)
         self.counters["reanchors"] += 1
 
@@ -135,6 +140,9 @@ class OnlineEstimator:
         self.counters["steps"] += 1
         dt = (t_ns - self._t) / NS
         phys = np.asarray(g2(self._x, self._u, dt, self.cfg.robot), dtype=float)
+        shadow = np.asarray(g2(self._x_phys, self._u, dt, self.cfg.robot), dtype=float)
+        if np.all(np.isfinite(shadow)):
+            self._x_phys = shadow
         if self.model is not None and self.stream.ready:
             pred = self._predict(self.model, self.stream.sample(t_ns))
             mean, std = pred["mu"][0], pred["sigma"][0]
@@ -142,12 +150,21 @@ class OnlineEstimator:
             kin = np.asarray(g1(self._x, self._u, dt, self.cfg.robot), dtype=float)
             if ok and self._plausible(mean, phys, kin):
                 self.counters["learned"] += 1
-                return StepEstimate(t_ns, mean, std, "learned", self.model_version, self._t, phys)
+                return StepEstimate(
+                    t_ns, mean, std, "learned", self.model_version, self._t, self._x_phys.copy()
+                )
             self.counters["model_rejected"] = self.counters.get("model_rejected", 0) + 1
         if not np.all(np.isfinite(phys)):
             self.counters["nonfinite_step"] = self.counters.get("nonfinite_step", 0) + 1
             return None
         self.counters["physics"] += 1
+        # Before any model, _x and the shadow evolve identically: prior == mean.
         return StepEstimate(
-            t_ns, phys, self._physics_std.copy(), "physics", self.model_version, self._t, phys
+            t_ns,
+            phys,
+            self._physics_std.copy(),
+            "physics",
+            self.model_version,
+            self._t,
+            self._x_phys.copy(),
         )

@@ -1,7 +1,7 @@
 """MFR-PINP networks: the low-fidelity NP, the residual NP and their fusion (paper §III-A).
 
 Notation: ``B`` batch, ``N`` context points, ``W`` width (``ModelConfig.hidden``), ``Z`` latent
-size, ``X = 3`` (``[ω_L, ω_R, Δ]``), ``F = 3`` (g2 forces), ``S = 6`` (state increments). All
+size, ``X = 4`` (``[ω_L, ω_R, Δ, τ]``), ``F = 3`` (g2 forces), ``S = 6`` (state increments). All
 features come from :mod:`mfrpinp.core.features` (raw, physical); :class:`MFRPINP` standardises
 them with its :class:`~mfrpinp.core.features.FeatureStats` buffers, computes in float32 and
 returns increments in physical units (body frame of the anchor, see
@@ -9,19 +9,27 @@ returns increments in physical units (body frame of the anchor, see
 
 Choices the paper leaves open, made here (and why):
 
-* **Target input.** ``x_T = [u_k, Δk]`` (the paper writes ``x_T = Δk``): queries and keys of the
-  cross-attention must live in one space, so context inputs ``x_C = [u_{j−1}, Δ_{j−1}]`` carry
-  the same three numbers. One MLP maps both to keys/queries (as in the ANP).
+* **Target input.** ``x_T = [u_k, Δk, τ = 0]`` (the paper writes ``x_T = Δk``): queries and
+  keys of the cross-attention must live in one space, so context inputs
+  ``x_C = [u_{j−1}, Δ_{j−1}, τ_j]`` carry the same numbers, ``τ`` being the point's time
+  relative to ``t_k``. One MLP maps both to keys/queries (as in the ANP).
+* **LF label.** ``lf_target="g1"`` (default, the paper): the LF NP learns ``g1``'s step from LF
+  data, so it needs no HF state; its σ sits at the floor. ``"hf"`` (LF NP predicts the HF state
+  from wheel data) gave the same fused RMSE but a much worse fused NLL (−18 vs −52 on sim),
+  because its large ``σ_low²`` is added to the fused variance.
 * **Output units.** Both NPs output *corrections* in units of ``s = FeatureStats.out_scale`` (the
   training-set RMS one-step error of g2): ``μ_low = g1 prior + s ⊙ Δ_low`` and
   ``μ_R = α ⊙ r̂ + β ⊙ (Δk/Δ_{k−1}) ⊙ ρ_k + s ⊙ Δ_R`` where ``ρ_k`` is the newest observed
   g2 residual (transition ``k−1 → k``, from the context). ``α`` (init 1, ``residual_skip``) and
   ``β`` (init 1, ``residual_persistence``) are learned per state. At initialisation the fused
-  mean is therefore ≈ g2 plus its last error. The β term is the learned analogue of a Kalman filter's
-  acceleration state — "g2's error persists over one step" — and, being linear, it extrapolates
-  to disturbances larger than any in training (pushes), which the ReLU decoder alone did not.
-* **σ floor.** ``σ = s ⊙ (f + (1 − f)·softplus(raw))`` with ``f = sigma_floor`` (default 0.1):
-  σ is never below a tenth of g2's typical error in each state, so NLL cannot collapse.
+  mean is therefore ≈ g2 plus its last error. The β term is the learned analogue of a Kalman
+  filter's acceleration state — "g2's error persists over one step" — and, being linear, it
+  extrapolates to disturbances larger than any in training (pushes), which the ReLU decoder
+  alone did not (without it the held-out RMSE was 2.6–2.8× higher after 300 iterations).
+* **σ floor.** ``σ = s ⊙ (f + (1 − f)·softplus(raw))`` with ``f = sigma_floor`` (default
+  0.02): σ is never below 2 % of g2's typical one-step error in each state, so the NLL cannot
+  collapse. (A floor of 0.1 in these units bound on simulated data — the LF NP sits at its floor
+  and adds ``(f·s)²`` to the fused variance — and measured a worse held-out NLL at equal RMSE.)
   Latent std: ``f_z + (1 − f_z)·sigmoid(raw)`` (``latent_sigma_floor``), as in the ANP.
 * **Latents.** Reparameterised: ``z = μ + σ ⊙ ε`` with ``ε`` from a seeded
   ``torch.Generator`` (this is exactly ``Normal.rsample`` with a generator, for determinism).
@@ -29,6 +37,10 @@ Choices the paper leaves open, made here (and why):
 * **Target set.** ``q(z | target)`` encodes the context *plus* the target point (NP convention);
   ``q(z | context)`` the context only. ``q(z_high | z_low, ·)`` takes the pooled residual
   representation concatenated with the same ``z_low`` sample (hierarchical latent).
+* **Residual deterministic path** (``residual_attention``, not in the paper): the residual NP
+  gets the same cross-attention as the LF NP (queries ``x_T^high``, keys ``x_C^high``, values
+  the embedded residual context), so it can read *which* recent transition says what; it cut
+  the held-out RMSE by 24 % with noisy (UKF-like) HF labels and cost ~15 % speed.
 * **Residual context.** ``y_C^R`` are the observed residuals of each past transition w.r.t.
   the g1 *and* g2 priors (``ctx_res``); the paper's ``μ_C^low`` would need N extra LF passes
   per sample, and ``μ_low ≈ g1`` by construction.
