@@ -253,7 +253,43 @@ def bench_train(_: argparse.Namespace) -> None:
         )
 
 
+def bench_inference(_: argparse.Namespace) -> None:
+    """Per-step cost of the online estimator (feature window + MFR-PINP forward), no bus."""
+    import torch
+
+    from mfrpinp.config import Config
+    from mfrpinp.core.estimator import OnlineEstimator
+    from mfrpinp.core.features import FeatureStats, samples_from_hf
+    from mfrpinp.core.model import Trainer
+    from mfrpinp.core.sim import simulate
+
+    torch.set_num_threads(1)
+    cfg = Config()
+    log = simulate(cfg, 60.0, seed=0)
+    w, tr = log.wheels, log.truth
+    mc = cfg.model
+    s = samples_from_hf(
+        w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, mc.context_len, mc.hf_max_age_s
+    )
+    model = Trainer(mc, cfg.train, FeatureStats.fit(s)).model
+    est = OnlineEstimator(cfg)
+    est.set_model(model, 1)
+    est.on_hf(int(tr.stamp_ns[0]), tr.state[0])
+    lat = []
+    for i in range(len(w.stamp_ns)):
+        t0 = time.perf_counter()
+        est.on_wheels(int(w.stamp_ns[i]), w.omega[i])
+        lat.append(time.perf_counter() - t0)
+    a = np.asarray(lat[mc.context_len + 5 :]) * 1e3
+    print(
+        f"inference: one step (hidden {mc.hidden}, context {mc.context_len}, 1 thread): "
+        f"p50 {np.percentile(a, 50):.2f} ms  p99 {np.percentile(a, 99):.2f} ms "
+        f"({est.counters['learned']} learned, {est.counters.get('model_rejected', 0)} refused)"
+    )
+
+
 SECTIONS = {
+    "inference": bench_inference,
     "sim": bench_sim,
     "physics": bench_physics,
     "codec": bench_codec,
