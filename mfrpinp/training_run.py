@@ -1,9 +1,10 @@
 """``mfrpinp train``: offline MFR-PINP training over logs (the logic behind the thin CLI).
 
-For each log: high-fidelity states (the ground-truth UKF over the log when
-:mod:`mfrpinp.core.ukf.offline` provides ``fuse_log``, else — or with ``hf="truth"`` — the log's
-truth stream), then samples by :func:`mfrpinp.core.features.samples_from_hf`, split in time
-(the final ``train.heldout_fraction`` of every log is held out). Normalisation is fitted on the
+For each log: high-fidelity states (the ground-truth UKF over the whole log, ``fuse_log`` of
+:mod:`mfrpinp.core.groundtruth` — or of ``mfrpinp.core.ukf.offline`` — when present; with
+``hf="truth"``, or when no filter is available, the log's truth stream), then samples by
+:func:`mfrpinp.core.features.samples_from_hf`, split in time (the final
+``train.heldout_fraction`` of every log is held out). Normalisation is fitted on the
 training split only. Writes ``OUT/checkpoint/`` (safetensors + JSON), ``OUT/curves.csv``,
 ``OUT/rmse.png``, ``OUT/nll.png`` and ``OUT/summary.json``.
 """
@@ -31,7 +32,8 @@ from mfrpinp.core.streams import SensorLog
 log = logging.getLogger(__name__)
 
 HfMode = Literal["auto", "truth", "ukf"]
-UKF_OFFLINE = "mfrpinp.core.ukf.offline"
+# Where the offline ground-truth filter ``fuse_log(log, cfg) -> (stamp_ns, state, cov)`` lives.
+UKF_MODULES = ("mfrpinp.core.groundtruth", "mfrpinp.core.ukf.offline")
 CURVE_FIELDS = (
     "iteration",
     "loss",
@@ -67,18 +69,34 @@ def hf_states(
     ``auto``: the offline ground-truth filter when it exists, else the truth stream;
     ``ukf``: the filter only; ``truth``: the truth stream only.
     """
-    if mode in ("auto", "ukf") and importlib.util.find_spec(UKF_OFFLINE) is not None:
-        fuse_log = importlib.import_module(UKF_OFFLINE).fuse_log
-        stamp, state, *_ = fuse_log(sensor_log, cfg)
+    fuse_log = _find_fuse_log() if mode in ("auto", "ukf") else None
+    if fuse_log is not None:
+        try:
+            stamp, state, *_ = fuse_log(sensor_log, cfg)
+        except ValueError as exc:
+            raise TrainingInputError(f"{name}: the ground-truth filter failed: {exc}") from None
         return np.asarray(stamp, dtype=np.int64), np.asarray(state, dtype=np.float64), "ukf"
     if mode == "ukf":
-        raise TrainingInputError(f"--hf ukf: {UKF_OFFLINE} (fuse_log) is not available yet")
+        raise TrainingInputError(f"--hf ukf: no fuse_log in {' or '.join(UKF_MODULES)}")
     if sensor_log.truth is not None:
         return sensor_log.truth.stamp_ns, sensor_log.truth.state, "truth"
     raise TrainingInputError(
         f"{name}: no high-fidelity states: the log has no truth stream and the ground-truth "
-        f"filter ({UKF_OFFLINE}.fuse_log) is not available"
+        f"filter (fuse_log in {' or '.join(UKF_MODULES)}) is not available"
     )
+
+
+def _find_fuse_log() -> Any:
+    for mod in UKF_MODULES:
+        try:
+            spec = importlib.util.find_spec(mod)
+        except ModuleNotFoundError:
+            spec = None
+        if spec is not None:
+            fn = getattr(importlib.import_module(mod), "fuse_log", None)
+            if fn is not None:
+                return fn
+    return None
 
 
 def prepare(logs: Sequence[tuple[str, SensorLog]], cfg: Config, hf: HfMode) -> list[LogData]:
@@ -216,9 +234,22 @@ def run_training(
                 )
                 bar.set_postfix(rmse=f"{m.rmse:.4g}", nll=f"{m.nll:.3g}")
             rows.append(row)
+    except KeyboardInterrupt:
+        log.warning(
+            "interrupted at iteration %d; writing what there is", trainer.counters["iteration"]
+        )
     finally:
         bar.close()
     elapsed = time.perf_counter() - t0
+    done = trainer.counters["iteration"]
+    if trainer.evals[-1][0] != done:
+        m = trainer.evaluate(held)
+        rows[-1].update(
+            heldout_rmse=_fmt(m.rmse),
+            heldout_nll=_fmt(m.nll),
+            heldout_rmse_low=_fmt(m.rmse_low),
+            heldout_nll_low=_fmt(m.nll_low),
+        )
     final = trainer.evals[-1][1]
     with (out / "curves.csv").open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=CURVE_FIELDS)
@@ -238,9 +269,9 @@ def run_training(
         ],
         "fingerprint": fingerprint(cfg),
         "seed": seed,
-        "iterations": iterations,
+        "iterations": done,
         "seconds": elapsed,
-        "iterations_per_s": iterations / elapsed if elapsed > 0 else None,
+        "iterations_per_s": done / elapsed if elapsed > 0 else None,
         "batch_size": cfg.train.batch_size,
         "train_samples": len(train),
         "heldout_samples": len(held),

@@ -47,6 +47,12 @@ class ServiceRuntime:
     def _on_signal(self, signum: int, _frame: object) -> None:
         log.info("%s: received signal %d, stopping", self.name, signum)
         self.stop.set()
+        # Ctrl-C reaches the whole process group and a launcher then sends SIGTERM as well: a
+        # second signal landing during interpreter teardown would kill us mid-exit (seen: the
+        # trainer exiting -15 right after its checkpoint). We are already stopping; a stuck
+        # process is still ended by the launcher's SIGKILL.
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     def request_stop(self) -> None:
         self.stop.set()
