@@ -191,7 +191,7 @@ class ModelConfig(_Section):
 
     Semantics of each field: :mod:`mfrpinp.core.model.networks` and :mod:`mfrpinp.core.features`.
     Defaults were measured (sim, 300 iterations at batch 2000, held-out one-step RMSE): width 64
-    matched or beat the public reference's 128 at ~5x the CPU speed; context 5/10/20 tied (10
+    matched or beat the public reference's 128 at ~2x the CPU speed; context 5/10/20 tied (10
     kept: 0.2 s at 50 Hz); sigma_floor 0.02 gave a better held-out NLL than 0.1 at equal RMSE.
     """
 

@@ -26,6 +26,7 @@ trainer's samples come from. Only data stamped ≤ k enter; ``t_{k+1}`` contribu
 from __future__ import annotations
 
 import collections
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -102,7 +103,9 @@ class OnlineEstimator:
             cur, u = t, u_next
         self._x = x
         self._x_phys = x.copy()
-        self.stream.replace_anchor(self._x)
+        # The ring may have just been reset by bad input: then the next push uses _x.
+        with contextlib.suppress(RuntimeError):
+            self.stream.replace_anchor(self._x)
         self.counters["reanchors"] += 1
 
     def on_wheels(self, t_ns: int, omega: np.ndarray) -> StepEstimate | None:

@@ -97,6 +97,9 @@ class TrainerState:
 
     def __init__(self, cfg: Config, state_dir: Path | None) -> None:
         self.cfg = cfg
+        # The online batch may differ from the offline one (trainer.batch_size).
+        batch = cfg.trainer.batch_size or cfg.train.batch_size
+        self.train_cfg = cfg.train.model_copy(update={"batch_size": batch})
         self.state_dir = state_dir
         self.lock = threading.Lock()
         self.trainer: Trainer | None = None
@@ -112,7 +115,7 @@ class TrainerState:
     def _resume(self, d: Path) -> None:
         try:
             ck = load_checkpoint(d / "checkpoint", self.cfg)
-            tr = Trainer(self.cfg.model, self.cfg.train, model=ck.model)
+            tr = Trainer(self.cfg.model, self.train_cfg, model=ck.model)
             if ck.optimizer:
                 tr.load_optimizer_arrays(ck.optimizer)
             tr.counters.update({k: int(v) for k, v in ck.meta.get("counters", {}).items()})
@@ -172,7 +175,7 @@ class TrainerState:
         if sum(len(p) for p in self.pending) >= self.cfg.trainer.warmup_samples:
             allsamp = Samples.concat(self.pending)
             self.pending = []
-            self.trainer = Trainer(self.cfg.model, self.cfg.train, stats=FeatureStats.fit(allsamp))
+            self.trainer = Trainer(self.cfg.model, self.train_cfg, stats=FeatureStats.fit(allsamp))
             self.trainer.add(allsamp)
             log.info("warm-up done: training on %d samples", len(allsamp))
 
@@ -181,10 +184,6 @@ class TrainerState:
             self._drain()
             if self.trainer is None:
                 return False
-            batch = self.cfg.trainer.batch_size or self.cfg.train.batch_size
-            old = self.trainer.cfg.batch_size
-            if batch != old:
-                self.trainer.cfg = self.trainer.cfg.model_copy(update={"batch_size": batch})
             self.trainer.step()
             if len(self.trainer.history) > 1000:
                 del self.trainer.history[:-100]  # an online run is unbounded; keep it small
