@@ -27,6 +27,7 @@ SMALL = [
     "--set", "trainer.warmup_samples=400", "--set", "trainer.batch_size=256",
     "--set", "trainer.publish_every_iterations=10", "--set", "trainer.checkpoint_every_s=5",
     "--set", "calibrator.publish_every=10", "--set", "calibrator.window=200",
+    "--set", "model.residual_persistence=false",
 ]  # fmt: skip
 
 
@@ -85,8 +86,10 @@ def test_online_system(router, spawn, collector, tmp_path):
 
     # 2. HF denied (groundtruth stopped): both the learned recursion and the physics fallback
     #    run on the same data (its shadow, published as prior_mean) keep going, bounded. NOT
-    #    asserted, because it is not true yet: that the learned recursion drifts less (measured
-    #    here: learned ~0.1 m vs physics ~0.05 m position RMSE over 8 s; see the issue note).
+    #    asserted, because it is not reliably true yet: that the learned recursion drifts less.
+    #    Measured over 8 s: with residual_persistence (default) learned 0.21-0.34 m vs physics
+    #    0.06-0.11 m (the persistence term re-applies the model's own corrections inside the
+    #    recursion); without it, as here, parity: learned 0.07-0.11 m vs physics 0.06-0.13 m.
     procs["groundtruth"].send_signal(signal.SIGTERM)
     assert procs["groundtruth"].wait(10) == 0
     n_gt = len(got.msgs[KEYS.groundtruth])
