@@ -79,5 +79,6 @@ def test_up_runs_the_system_and_stops_cleanly():
         assert second.returncode == 2 and "already listens" in second.stdout
     finally:
         up.send_signal(signal.SIGINT)
-        code = up.wait(10)
+        # up stops five services; the trainer may finish a batch-2000 step and checkpoint first.
+        code = up.wait(60)
     assert code == 0, up.stdout.read().decode()[-2000:]
