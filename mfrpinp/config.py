@@ -229,6 +229,9 @@ class ModelConfig(_Section):
     hf_max_age_s: float = Field(
         0.05, gt=0, le=10, description="oldest HF state (before a wheel stamp) used as its anchor"
     )
+    max_step_s: float = Field(
+        0.5, gt=0, le=60, description="longer gaps between wheel samples are not one step"
+    )
 
     @model_validator(mode="after")
     def _heads_divide_width(self) -> ModelConfig:
@@ -242,6 +245,9 @@ class TrainConfig(_Section):
 
     batch_size: int = Field(2000, ge=1, le=1_000_000)
     lr: float = Field(1e-3, gt=0, le=1)
+    gain_lr: float = Field(
+        0.02, gt=0, le=1, description="Adam lr of the residual NP's per-state gains alpha, beta"
+    )
     weight_decay: float = Field(5e-7, ge=0, le=1)
     freeze_every: int = Field(
         100, ge=1, description="iterations between refreshes of the frozen LF decoder copy"

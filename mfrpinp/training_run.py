@@ -112,6 +112,7 @@ def prepare(logs: Sequence[tuple[str, SensorLog]], cfg: Config, hf: HfMode) -> l
             cfg.robot,
             cfg.model.context_len,
             cfg.model.hf_max_age_s,
+            cfg.model.max_step_s,
         )
         s = s.select(s.has_label)
         train, held = split_heldout(s, cfg.train.heldout_fraction)
@@ -157,11 +158,14 @@ def _plot(out: Path, evals: list[tuple[int, Any]], base: dict[str, dict[str, Any
         if logy:
             ax.set_yscale("log")
         elif evals:
-            vals = [getattr(m, key) for _, m in evals] + [
-                base[n][key] for n in ("g1", "g2") if key in base.get(n, {})
-            ]
-            lo, hi = np.percentile(vals, [0, 90])
-            ax.set_ylim(lo - 0.1 * abs(hi - lo) - 1e-9, hi + 0.3 * abs(hi - lo) + 1e-9)
+            # The fused curve and the baselines set the range; the LF NP's NLL (σ at its floor
+            # while it tracks g1, by design) can be orders of magnitude off the chart.
+            fused = [getattr(m, key) for _, m in evals]
+            refs = [base[n][key] for n in ("g1", "g2") if key in base.get(n, {})]
+            lo = min(fused + refs)
+            hi = max([float(np.percentile(fused, 90)), *refs])
+            pad = 0.1 * abs(hi - lo) + 1e-9
+            ax.set_ylim(lo - pad, hi + pad)
         ax.set_xlabel("iteration")
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)

@@ -235,3 +235,33 @@ def test_feature_stats_round_trip_and_validation(log):
     bad["x_std"] = [1.0, 2.0]
     with pytest.raises(ValueError, match="x_std"):
         F.FeatureStats.from_dict(bad)
+
+
+def test_long_gaps_are_not_steps_in_batch_and_stream_alike(log):
+    w, tr = log.wheels, log.truth
+    wns = w.stamp_ns.copy()
+    for g in (100, 101, 400):  # two gaps back to back, then one more
+        wns[g:] += 2_000_000_000
+    hns = wns  # truth at the wheel stamps
+    max_step = 0.1
+    batch = F.samples_from_hf(wns, w.omega, hns, tr.state, P, N, MAX_AGE, max_step)
+    full = F.samples_from_hf(wns, w.omega, hns, tr.state, P, N, MAX_AGE)
+    assert np.all(np.diff(wns)[batch.index] <= max_step * 1e9)
+    assert np.all(batch.ctx_x[..., 2] <= max_step)
+    assert len(full) - len(batch) == (N + 2) + (N + 1)  # the gaps at 100/101 overlap
+    anchors, _ = F.align_states(wns, hns, tr.state, MAX_AGE)
+    fs = F.FeatureStream(P, N, max_step_s=max_step)
+    got = []
+    for k in range(len(wns) - 1):
+        fs.push(int(wns[k]), w.omega[k], anchors[k])
+        if fs.ready:
+            try:
+                one = fs.sample(int(wns[k + 1]))
+            except ValueError:
+                assert wns[k + 1] - wns[k] > max_step * 1e9
+                continue
+            i = _row(batch, k)
+            np.testing.assert_array_equal(one.ctx_res[0], batch.ctx_res[i])
+            np.testing.assert_array_equal(one.tgt_x[0], batch.tgt_x[i])
+            got.append(k)
+    assert got == batch.index.tolist()

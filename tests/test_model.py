@@ -444,3 +444,15 @@ def test_hf_source_prefers_the_ground_truth_filter(monkeypatch):
     assert training_run.hf_states(sl, Config(), "auto")[2] == "truth"
     with pytest.raises(training_run.TrainingInputError, match="no fuse_log"):
         training_run.hf_states(sl, Config(), "ukf")
+
+
+def test_physics_gains_have_their_own_learning_rate(stats):
+    t = Trainer(TINY, SMALL_TRAIN.model_copy(update={"gain_lr": 0.05}), stats)
+    groups = t.optimizer.param_groups
+    assert len(groups) == 2
+    gains = {id(p) for p in t.model.gain_parameters()}
+    assert {id(p) for p in groups[1]["params"]} == gains and len(gains) == 2
+    assert groups[1]["lr"] == 0.05 and groups[1]["weight_decay"] == 0.0
+    assert groups[0]["lr"] == SMALL_TRAIN.lr and not gains & {id(p) for p in groups[0]["params"]}
+    n_all = len(t.model.trainable())
+    assert len(groups[0]["params"]) + len(groups[1]["params"]) == n_all

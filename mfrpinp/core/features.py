@@ -279,6 +279,7 @@ def build_samples(
     context_len: int,
     labels: np.ndarray | None = None,
     label_valid: np.ndarray | None = None,
+    max_step_s: float | None = None,
 ) -> Samples:
     """Every sample of a log at once (vectorised; identical to :class:`FeatureStream`).
 
@@ -291,10 +292,14 @@ def build_samples(
         context_len: ``N ≥ 1`` transitions in the context.
         labels / label_valid: HF states ``[K, 6]`` / ``[K]`` at the wheel stamps used as labels
             (default: the anchors). The label for k+1 is row k+1.
+        max_step_s: longest step (context or target) a sample may contain; a longer gap between
+            wheel samples (a dropout, or a logger that only records changes) is not one step.
+            ``None``: no limit.
 
     Returns:
         One sample for every ``k`` in ``[N, K−2]`` whose steps ``k−N … k`` have valid anchors
-        and finite wheel speeds; ``has_label`` tells where row k+1 has a valid label.
+        and finite wheel speeds and whose ``N + 1`` steps are all ``≤ max_step_s``;
+        ``has_label`` tells where row k+1 has a valid label.
     """
     wheel_ns = np.asarray(wheel_ns, dtype=np.int64)
     omega = np.asarray(omega, dtype=np.float64)
@@ -323,6 +328,10 @@ def build_samples(
     ok = np.ones(ks.size, dtype=bool)
     for off in range(-N, 1):
         ok &= step_ok[ks + off]
+    if max_step_s is not None:
+        short = dt <= max_step_s  # transition j → j+1
+        for off in range(-N, 1):
+            ok &= short[ks + off]
     ks, win = ks[ok], win[ok]
     lab_ok = label_valid[ks + 1] & np.all(np.isfinite(labels[ks + 1]), axis=1)
     lab = np.full((ks.size, STATE_DIM), np.nan)
@@ -373,10 +382,11 @@ def samples_from_hf(
     robot: RobotParams,
     context_len: int,
     max_age_s: float,
+    max_step_s: float | None = None,
 ) -> Samples:
     """Training samples of one log: anchors and labels are the aligned HF states."""
     anchors, valid = align_states(wheel_ns, hf_ns, hf_state, max_age_s)
-    return build_samples(wheel_ns, omega, anchors, valid, robot, context_len)
+    return build_samples(wheel_ns, omega, anchors, valid, robot, context_len, max_step_s=max_step_s)
 
 
 class FeatureStream:
@@ -385,13 +395,18 @@ class FeatureStream:
     Usage at inference: after each wheel sample ``k``, :meth:`push` ``(t_k, u_k, x̂_k)`` where
     ``x̂_k`` is the anchor (previous estimate, or a fresh HF state); then :meth:`sample` with
     the query instant ``t_{k+1}`` gives the one-row :class:`Samples` for k+1. Nothing pushed
-    later can change a sample already returned (it only reads the ring).
+    later can change a sample already returned (it only reads the ring). With ``max_step_s``, a
+    gap longer than that between pushed steps restarts the ring, and :meth:`sample` refuses a
+    query further than that ahead — the same samples :func:`build_samples` leaves out.
     """
 
-    def __init__(self, robot: RobotParams, context_len: int) -> None:
+    def __init__(
+        self, robot: RobotParams, context_len: int, max_step_s: float | None = None
+    ) -> None:
         if context_len < 1:
             raise ValueError(f"context_len must be >= 1, got {context_len}")
         self.robot, self.N = robot, int(context_len)
+        self.max_step_ns = None if max_step_s is None else int(round(max_step_s * NS))
         self._t: list[int] = []
         self._u: list[np.ndarray] = []
         self._a: list[np.ndarray] = []
@@ -406,8 +421,11 @@ class FeatureStream:
         """Append step k. A non-increasing stamp or a non-finite value resets the ring first."""
         omega = np.asarray(omega, dtype=np.float64).reshape(2)
         anchor = np.asarray(anchor, dtype=np.float64).reshape(STATE_DIM)
-        if (self._t and int(stamp_ns) <= self._t[-1]) or not (
-            np.all(np.isfinite(omega)) and np.all(np.isfinite(anchor))
+        gap = self._t and self.max_step_ns is not None and stamp_ns - self._t[-1] > self.max_step_ns
+        if (
+            (self._t and int(stamp_ns) <= self._t[-1])
+            or gap
+            or not (np.all(np.isfinite(omega)) and np.all(np.isfinite(anchor)))
         ):
             self.reset()
             if not (np.all(np.isfinite(omega)) and np.all(np.isfinite(anchor))):
@@ -434,6 +452,8 @@ class FeatureStream:
             raise RuntimeError(f"need {self.N + 1} steps, have {len(self._t)}")
         if int(next_stamp_ns) <= self._t[-1]:
             raise ValueError("the query instant must be after the newest step")
+        if self.max_step_ns is not None and int(next_stamp_ns) - self._t[-1] > self.max_step_ns:
+            raise ValueError("the query instant is more than max_step_s after the newest step")
         t = np.array([*self._t, int(next_stamp_ns)], dtype=np.int64)
         u, a = np.stack(self._u), np.stack(self._a)
         dt = np.diff(t).astype(np.float64) / NS  # N+1 steps

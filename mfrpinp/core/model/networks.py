@@ -21,11 +21,15 @@ Choices the paper leaves open, made here (and why):
   training-set RMS one-step error of g2): ``μ_low = g1 prior + s ⊙ Δ_low`` and
   ``μ_R = α ⊙ r̂ + β ⊙ (Δk/Δ_{k−1}) ⊙ ρ_k + s ⊙ Δ_R`` where ``ρ_k`` is the newest observed
   g2 residual (transition ``k−1 → k``, from the context). ``α`` (init 1, ``residual_skip``) and
-  ``β`` (init 1, ``residual_persistence``) are learned per state. At initialisation the fused
-  mean is therefore ≈ g2 plus its last error. The β term is the learned analogue of a Kalman
-  filter's acceleration state — "g2's error persists over one step" — and, being linear, it
-  extrapolates to disturbances larger than any in training (pushes), which the ReLU decoder
-  alone did not (without it the held-out RMSE was 2.6–2.8× higher after 300 iterations).
+  ``β`` (init 0, ``residual_persistence``) are learned per state, with their own Adam learning
+  rate ``TrainConfig.gain_lr`` (they are O(1) scalars; at lr 1e-3 they barely move in a few
+  hundred iterations). At initialisation the fused mean is therefore ≈ the g2 prior. The β term
+  is the learned analogue of a Kalman filter's acceleration state — "g2's error persists over
+  one step" — and, being linear, it extrapolates to disturbances larger than any in training
+  (pushes), which the ReLU decoder alone did not (without it the held-out RMSE was 2.6–2.8×
+  higher after 300 iterations on noise-free labels). Its best value depends on the labels:
+  ≈ 1 for the simulator's truth, ≈ 0 (−0.3 for θ̇) for UKF-fused states, whose one-step
+  changes are dominated by unpredictable ICP/VO corrections — hence learned, from 0.
 * **σ floor.** ``σ = s ⊙ (f + (1 − f)·softplus(raw))`` with ``f = sigma_floor`` (default
   0.02): σ is never below 2 % of g2's typical one-step error in each state, so the NLL cannot
   collapse. (A floor of 0.1 in these units bound on simulated data — the LF NP sits at its floor
@@ -186,7 +190,7 @@ class ResidualNP(nn.Module):
             self.cross_attn = nn.MultiheadAttention(W, cfg.heads, batch_first=True)
         self.decoder = mlp(X_DIM + F_DIM + Z + A + STATE_DIM, W, cfg.decoder_layers, 2 * STATE_DIM)
         self.gain = nn.Parameter(torch.ones(STATE_DIM)) if cfg.residual_skip else None
-        self.persist = nn.Parameter(torch.ones(STATE_DIM)) if cfg.residual_persistence else None
+        self.persist = nn.Parameter(torch.zeros(STATE_DIM)) if cfg.residual_persistence else None
 
     def attend(self, x_t: torch.Tensor, x_c: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
         """Deterministic path ``[B, W]`` (query x_T^high ``[B, X+F]``, keys x_C^high), or
@@ -278,6 +282,10 @@ class MFRPINP(nn.Module):
 
     def trainable(self) -> list[nn.Parameter]:
         return [p for p in self.parameters() if p.requires_grad]
+
+    def gain_parameters(self) -> list[nn.Parameter]:
+        """The residual NP's per-state physics gains (``α``, ``β``), trained at ``gain_lr``."""
+        return [p for p in (self.res.gain, self.res.persist) if p is not None]
 
     # -- building blocks -------------------------------------------------------------------
 

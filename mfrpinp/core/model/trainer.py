@@ -214,8 +214,20 @@ class Trainer:
                 model = MFRPINP(model_cfg, stats)
         self.model = model
         self.model.train()
+        gains = {id(p) for p in self.model.gain_parameters()}
+        rest = [p for p in self.model.trainable() if id(p) not in gains]
+        groups: list[dict[str, Any]] = [{"params": rest}]
+        if gains:
+            # O(1) physics gains: their own learning rate and no weight decay towards 0.
+            groups.append(
+                {
+                    "params": self.model.gain_parameters(),
+                    "lr": train_cfg.gain_lr,
+                    "weight_decay": 0.0,
+                }
+            )
         self.optimizer = torch.optim.Adam(
-            self.model.trainable(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay
+            groups, lr=train_cfg.lr, weight_decay=train_cfg.weight_decay
         )
         self.generator = torch.Generator().manual_seed(self.seed)
         self.buffer = ReplayBuffer(train_cfg.buffer_size)
