@@ -22,7 +22,7 @@ import json
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -265,6 +265,29 @@ class TrainConfig(_Section):
     seed: int = Field(0, ge=0)
 
 
+class DkfConfig(_Section):
+    """The transformer deep Kalman filter baseline (paper §IV, :mod:`mfrpinp.core.baselines.dkf`).
+
+    Two decoder-only (causally masked) transformers over the same context window as MFR-PINP:
+    the process model (predicted state and its covariance Q) and the measurement model
+    (H, h-offset and R). Trained with the ``train`` section's optimiser, batch and iterations.
+    """
+
+    d_model: int = Field(64, ge=8, le=1024, description="token width of both transformers")
+    heads: int = Field(4, ge=1, le=32, description="attention heads (must divide d_model)")
+    layers: int = Field(2, ge=1, le=12, description="decoder blocks per transformer")
+    ff: int = Field(128, ge=8, le=8192, description="feed-forward width inside each block")
+    cov_floor: float = Field(
+        0.02, gt=0, lt=1, description="Q, R diagonal std floor in units of out_scale"
+    )
+
+    @model_validator(mode="after")
+    def _heads_divide_width(self) -> DkfConfig:
+        if self.d_model % self.heads:
+            raise ValueError(f"d_model ({self.d_model}) must be a multiple of heads ({self.heads})")
+        return self
+
+
 class TrainerServiceConfig(_Section):
     """The online trainer service (Algorithm 1's training phase over the bus)."""
 
@@ -338,6 +361,35 @@ class ZenohConfig(_Section):
     listen: tuple[str, ...] = ()
     multicast_scouting: bool = False
     max_payload_bytes: int = Field(64 * 1024 * 1024, ge=1024)
+    # Security for the split robot/workstation deployment (docs/deployment.md). Files are read
+    # when the session opens, not here: a config may name paths that exist only in a container.
+    tls_root_ca: str | None = Field(
+        None, description="CA certificate (PEM) that must sign every TLS peer's certificate"
+    )
+    tls_cert: str | None = Field(
+        None, description="this node's certificate (PEM); with tls_key: mutual TLS, its CN is "
+        "the identity the peer's access control sees"
+    )
+    tls_key: str | None = Field(None, description="private key (PEM) of tls_cert")
+    tls_verify_name: bool = Field(
+        True, description="check the listener's certificate names the host it was dialled at"
+    )
+    user: str | None = Field(
+        None, pattern=r"^[A-Za-z0-9_\-]{1,64}$", description="usrpwd user name (an identity)"
+    )
+    password_file: str | None = Field(None, description="file holding the user's password")
+    users_file: str | None = Field(
+        None, description="routers: 'user:password' lines of the users allowed to connect"
+    )
+    access_control_file: str | None = Field(
+        None, description="routers: JSON5 file with Zenoh's access_control object"
+    )
+    lease_ms: int = Field(
+        10_000, ge=500, le=600_000, description="link lease: a silent link is closed after it"
+    )
+    reconnect_max_ms: int = Field(
+        4_000, ge=100, le=600_000, description="longest wait between two reconnection attempts"
+    )
 
     @model_validator(mode="after")
     def _endpoints_make_sense(self) -> ZenohConfig:
@@ -347,9 +399,88 @@ class ZenohConfig(_Section):
                 raise ValueError(
                     f"endpoint {ep!r} is not of the form proto/address (tcp/host:port)"
                 )
+            if proto in {"tls", "quic"} and self.tls_root_ca is None:
+                raise ValueError(f"endpoint {ep!r} needs zenoh.tls_root_ca (the CA certificate)")
         if self.mode == "client" and not self.connect:
             raise ValueError("client mode needs at least one connect endpoint")
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("zenoh.tls_cert and zenoh.tls_key go together")
+        if (self.user is None) != (self.password_file is None):
+            raise ValueError("zenoh.user and zenoh.password_file go together")
         return self
+
+
+_ROS_NAME = r"^(/?[A-Za-z_][A-Za-z0-9_]*)(/[A-Za-z_][A-Za-z0-9_]*)*$"
+"""A ROS 2 topic or namespace name: ``/``-separated tokens of ``[A-Za-z0-9_]`` not starting
+with a digit, an optional leading ``/``, no empty token and no trailing ``/``."""
+
+RosTopic = Annotated[str, Field(pattern=_ROS_NAME, max_length=255)]
+
+
+class RosTopics(_Section):
+    """ROS 2 topic names (absolute, or relative to ``ros.namespace``); ``""`` disables one.
+
+    ``wheels`` is a ``nav_msgs/Odometry`` (wheel odometry: ω_L, ω_R are recovered from its body
+    twist with the robot's r_w and L) or a ``sensor_msgs/JointState`` (wheel joint velocities
+    [rad/s]), see ``ros.wheels_type``. ``icp`` and ``vo`` are ``nav_msgs/Odometry`` poses of the
+    LiDAR ICP and visual odometry. ``estimate`` is where the inference service publishes its
+    estimate as ``nav_msgs/Odometry``.
+    """
+
+    imu: RosTopic | Literal[""] = "/imu/data"
+    wheels: RosTopic | Literal[""] = "/wheel/odom"
+    icp: RosTopic | Literal[""] = "/lidar/odom"
+    vo: RosTopic | Literal[""] = "/vo/odom"
+    estimate: RosTopic | Literal[""] = "/mfrpinp/odom"
+
+
+class RosConfig(_Section):
+    """The optional ROS 2 side (:mod:`mfrpinp.ros`): the bridge and rosbag2 replay.
+
+    ``enabled`` turns the live bridge on in the sensors (ROS in, with ``--source ros``) and
+    inference (estimate out) services; off by default, and nothing ROS is imported while it is.
+    ``bridge_mode``: ``rmw_zenoh`` speaks rmw_zenoh's wire format (keys
+    ``<domain>/<topic>/<type>/<RIHS01 hash>``, the 33-byte attachment, ``@ros2_lv`` liveliness
+    tokens so ``ros2 topic list`` sees us); ``ros2dds`` uses zenoh-bridge-ros2dds's plain keys
+    (``<topic>`` without the leading ``/``; the bridge does the discovery). ``bag_topics``:
+    topics read from rosbag2 files (default: the same as ``topics``).
+    """
+
+    enabled: bool = False
+    domain_id: int = Field(0, ge=0, le=232, description="ROS_DOMAIN_ID")
+    bridge_mode: Literal["rmw_zenoh", "ros2dds"] = "rmw_zenoh"
+    namespace: RosTopic | Literal[""] = Field("", description="ROS namespace, e.g. /robot1")
+    node_name: str = Field("mfrpinp", pattern=r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")
+    topics: RosTopics = RosTopics()
+    bag_topics: RosTopics | None = None
+    wheels_type: Literal["odometry", "joint_state"] = "odometry"
+    left_joints: tuple[str, ...] = Field(
+        ("left_wheel_joint",), min_length=1, description="JointState names averaged into ω_L"
+    )
+    right_joints: tuple[str, ...] = Field(
+        ("right_wheel_joint",), min_length=1, description="JointState names averaged into ω_R"
+    )
+    frame_id: str = Field("odom", min_length=1, max_length=128, description="estimate frame")
+    child_frame_id: str = Field("base_link", min_length=1, max_length=128)
+    depth: int = Field(10, ge=1, le=10000, description="QoS history depth advertised")
+    max_payload_bytes: int = Field(
+        1024 * 1024, ge=1024, description="larger CDR payloads are refused before decoding"
+    )
+    unknown_variance: float = Field(
+        1e6, gt=0, description="variance written for the states we do not estimate (z, roll,"
+        " pitch and their rates) in nav_msgs/Odometry covariances"
+    )
+
+    @model_validator(mode="after")
+    def _wheels_and_imu(self) -> RosConfig:
+        for name, topics in (("topics", self.topics), ("bag_topics", self.bag_topics)):
+            if topics is not None and (not topics.imu or not topics.wheels):
+                raise ValueError(f"ros.{name}: imu and wheels topics are required")
+        return self
+
+    def topics_for_bags(self) -> RosTopics:
+        """The topics read from rosbag2 files."""
+        return self.bag_topics or self.topics
 
 
 class Config(_Section):
@@ -369,6 +500,8 @@ class Config(_Section):
     calibrator: CalibratorConfig = CalibratorConfig()
     trainer: TrainerServiceConfig = TrainerServiceConfig()
     inference: InferenceConfig = InferenceConfig()
+    ros: RosConfig = RosConfig()
+    dkf: DkfConfig = DkfConfig()
 
     def fingerprint(self, *sections: str) -> str:
         """Short stable hash of the named sections (all of them by default).

@@ -1,0 +1,1 @@
+"""Evaluation: scenarios, comparators, the report (``mfrpinp eval``) and benchmarks."""
