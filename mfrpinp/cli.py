@@ -114,7 +114,10 @@ def sim(
 def service_sensors(
     source: Annotated[
         str,
-        typer.Option(help="'sim' for the simulated robot, or a log file (sim .npz, Warthog CSV)."),
+        typer.Option(
+            help="'sim' for the simulated robot, or a log: sim .npz, Warthog CSV, rosbag2 "
+            "(.db3, .mcap or bag folder; topics from ros.bag_topics)."
+        ),
     ] = "sim",
     speed: Annotated[float, typer.Option(help="Playback speed (1 = real time).", min=0.01)] = 1.0,
     duration: Annotated[
@@ -147,7 +150,7 @@ def service_sensors(
     from mfrpinp.io.warthog import LogFormatError
     from mfrpinp.services.sensors.service import run
 
-    if source != "sim" and not Path(source).is_file():
+    if source != "sim" and not Path(source).exists():  # a rosbag2 bag may be a folder
         typer.echo(f"error: --source {source!r}: no such file (use 'sim' or a log path)", err=True)
         raise typer.Exit(2)
     try:
@@ -273,17 +276,28 @@ def groundtruth(
 def router(
     listen: Annotated[
         list[str] | None,
-        typer.Option(help="Endpoint(s) to listen on (default: the config's connect endpoints)."),
+        typer.Option(
+            help="Endpoint(s) to listen on (default: zenoh.listen, else zenoh.connect, the "
+            "endpoint the services dial)."
+        ),
+    ] = None,
+    connect: Annotated[
+        list[str] | None,
+        typer.Option(help="Other router(s) to join, e.g. the workstation's (split deployment)."),
     ] = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
 ) -> None:
-    """Run a Zenoh router in this process (zenohd does the same job in production)."""
+    """Run a Zenoh router in this process (zenohd does the same job in production).
+
+    TLS, user/password and access control come from the zenoh section (docs/deployment.md).
+    """
     cfg = _setup(config, set_, log_level, "router")
     from mfrpinp.bus.router import run_router
 
-    raise typer.Exit(run_router(cfg, listen or list(cfg.zenoh.connect)))
+    listen = listen or list(cfg.zenoh.listen) or list(cfg.zenoh.connect)
+    raise typer.Exit(run_router(cfg, listen, connect))
 
 
 @app.command()
@@ -455,3 +469,64 @@ def train(
         f"RMSE {f['rmse']:.4g} (LF NP {f['rmse_low']:.4g}, g1 {b['g1']['rmse']:.4g}, "
         f"g2 {b['g2']['rmse']:.4g}), NLL {f['nll']:.4g}"
     )
+
+
+@app.command()
+def identify(
+    log: Annotated[Path, typer.Option("--log", help="Sim .npz log or Warthog CSV.")],
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", "-o", help="Config snippet to write (YAML, the robot section)."),
+    ] = None,
+    hf: Annotated[
+        str,
+        typer.Option(help="Fused states to fit: auto (ground-truth UKF), ukf, or truth (sim)."),
+    ] = "auto",
+    horizon: Annotated[float, typer.Option(help="g2 rollout window [s].", min=0.01)] = 1.0,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_level: LogLevelOpt = "info",
+) -> None:
+    """Fit g1/g2's robot parameters (r_w, L, C_t, C_alpha, I_z; mass given) to a log's fused
+    states by least squares; print them with 1-sigma and write a config snippet."""
+    cfg = _setup(config, set_, log_level, "identify")
+    if hf not in ("auto", "ukf", "truth"):
+        raise typer.BadParameter("use auto, ukf or truth", param_hint="--hf")
+    from mfrpinp.core.identify import PARAMS, IdentifyError
+    from mfrpinp.core.identify import identify as fit
+    from mfrpinp.io.logs import open_log
+    from mfrpinp.io.warthog import LogFormatError
+    from mfrpinp.training_run import TrainingInputError, hf_states
+
+    try:
+        data = open_log(log, cfg.replay)
+        stamp, state, source = hf_states(data, cfg, hf, str(log))  # type: ignore[arg-type]
+        res = fit(
+            data.wheels.stamp_ns,
+            data.wheels.omega,
+            stamp,
+            state,
+            cfg.robot,
+            horizon_s=horizon,
+            max_step_s=cfg.model.max_step_s,
+        )
+    except (LogFormatError, TrainingInputError, IdentifyError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(
+        f"identified from {log} ({source} states, {res.n_windows} windows of "
+        f"{res.horizon_steps} steps, {res.iterations} LM iterations; normalised velocity "
+        f"residual RMS {res.rms_before:.4g} -> {res.rms_after:.4g}); mass {res.mass:g} kg given"
+    )
+    for k in PARAMS:
+        v, sd, v0 = res.params[k], res.std[k], res.initial[k]
+        typer.echo(f"  {k:8s} {v:12.6g}  +- {sd:.2g}  (start {v0:.4g})")
+    for note in res.notes:
+        typer.echo(f"  note: {note}")
+    snippet = res.yaml_snippet()
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(snippet)
+        typer.echo(f"wrote {out} (use with --config or merge into your robot's YAML)")
+    else:
+        typer.echo(snippet, nl=False)
