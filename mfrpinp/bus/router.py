@@ -7,23 +7,38 @@ import signal
 import threading
 
 from mfrpinp.bus.session import open_session
-from mfrpinp.config import Config
+from mfrpinp.config import Config, ConfigError
 
 log = logging.getLogger(__name__)
 
 
-def run_router(cfg: Config, listen: list[str]) -> int:
-    """Listen on ``listen`` until SIGINT/SIGTERM; route between clients. Returns the exit code."""
+def run_router(cfg: Config, listen: list[str], connect: list[str] | None = None) -> int:
+    """Listen on ``listen`` until SIGINT/SIGTERM; route between clients. Returns the exit code.
+
+    ``connect``: other routers to join (the robot's router dials the workstation's); the link
+    is retried for ever and re-dialled after a partition. TLS, usrpwd and access control come
+    from ``cfg.zenoh`` (see :func:`mfrpinp.bus.session.zenoh_config`).
+    """
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    zc = cfg.zenoh.model_copy(update={"mode": "router", "listen": tuple(listen), "connect": ()})
+    zc = cfg.zenoh.model_copy(
+        update={"mode": "router", "listen": tuple(listen), "connect": tuple(connect or ())}
+    )
     try:
         session = open_session(zc)
+    except ConfigError as exc:
+        log.error("cannot start router: %s", exc)
+        return 2
     except Exception as exc:  # noqa: BLE001 - zenoh raises ZError; report it plainly
         log.error("cannot start router on %s: %s (is another router running there?)", listen, exc)
         return 1
-    log.info("router listening on %s", ", ".join(listen))
+    log.info(
+        "router listening on %s%s%s",
+        ", ".join(listen),
+        f", joining {', '.join(connect)}" if connect else "",
+        ", access control on" if zc.access_control_file else "",
+    )
     try:
         stop.wait()
     finally:

@@ -1,0 +1,188 @@
+"""The split deployment for real: two network namespaces (robot, workstation) joined by a veth
+pair, a router in each, the robot's router dialling the workstation's over mutual TLS with
+user/password, access control on both; sensors (sim) and inference on the robot, groundtruth,
+trainer and calibrator on the workstation. Then a 10 s partition of the link.
+
+The deployment is shared by the tests of this module (in order): it is started once.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from deployment import (
+    KEYS,
+    ROBOT_SERVICES,
+    WORKSTATION_SERVICES,
+    Deployment,
+    Side,
+    VethPair,
+    health_of,
+    netns_unavailable,
+    veth_namespaces,
+)
+
+from conftest import Collected, wait_for
+from mfrpinp.schemas import Estimate, Health
+
+pytestmark = pytest.mark.slow
+
+LEASE_S = 3.0  # config/zenoh/*-router.yaml: lease_ms
+PARTITION_S = 10.0
+
+
+@pytest.fixture(scope="module")
+def split(tmp_path_factory) -> Iterator[tuple[Deployment, VethPair]]:
+    reason = netns_unavailable()
+    if reason:
+        pytest.skip(f"split deployment needs Linux network namespaces: {reason}")
+    work = tmp_path_factory.mktemp("split")
+    with veth_namespaces() as pair:
+        d = Deployment.create(
+            work,
+            robot=Side("robot", 7447, pair.robot_ns, work / "robot.sock"),
+            workstation=Side("workstation", 7447, pair.ws_ns, work / "ws.sock"),
+            link=f"tls/{pair.ws_ip}:7448",
+            link_listen=f"tls/{pair.ws_ip}:7448",
+            workstation_san=f"DNS:workstation,IP:{pair.ws_ip}",
+        )
+        try:
+            d.start_routers()
+            yield d, pair
+        finally:
+            d.close()
+
+
+@pytest.fixture(scope="module")
+def seen(split) -> dict[str, Collected]:
+    """What a monitor sees on each side (over the routers' Unix sockets)."""
+    d, _ = split
+    out = {}
+    for side, keys in (
+        (d.robot, [KEYS.estimate, KEYS.health("inference"), KEYS.health("sensors")]),
+        (d.workstation, [KEYS.estimate, KEYS.weights, KEYS.quantile,
+                         *(KEYS.health(s) for s in WORKSTATION_SERVICES)]),
+    ):  # fmt: skip
+        c = Collected()
+        bus = d.bus(side, f"monitor-{side.name}")
+        for k in keys:
+            bus.subscribe(k, None, c.add, queue_depth=1_000_000)
+        out[side.name] = c
+    return out
+
+
+def _versions(est: list[Estimate]) -> tuple[int, int]:
+    return (max((m.model_version for m in est), default=0),
+            max((m.quantile_version for m in est), default=0))  # fmt: skip
+
+
+def test_split_deployment_weights_reach_the_robot(split, seen):
+    d, _ = split
+    robot, ws = seen["robot"], seen["workstation"]
+    for name in WORKSTATION_SERVICES:
+        d.start(name)
+    d.start("inference")
+    wait_for(
+        lambda: all(ws.count(KEYS.health(s)) for s in WORKSTATION_SERVICES)
+        and robot.count(KEYS.health("inference")),
+        60,
+        "health from the four services (each authenticated as itself)",
+    )
+    d.start("sensors")
+    wait_for(lambda: robot.count(KEYS.estimate) > 50, 30, "estimates on the robot")
+
+    def ready() -> bool:
+        v, q = _versions(robot.msgs[KEYS.estimate][-20:])
+        return v >= 2 and q >= 1
+
+    try:
+        wait_for(ready, 150, "weights v2 and a quantile used by inference on the robot")
+    except AssertionError:
+        print({n: d.log(n)[-800:] for n in d.procs})
+        raise
+    # Estimates made on the robot reach the calibrator on the workstation, and are paired.
+    h: Health = ws.msgs[KEYS.health("calibrator")][-1]
+    assert h.counters.get(f"rx:{KEYS.estimate}", 0) > 0, health_of([h])
+    assert h.counters.get("pairs.paired", 0) > 0
+    assert ws.count(KEYS.estimate) > 0
+    est = [m for m in robot.msgs[KEYS.estimate] if m.mode == "learned"]
+    assert est and all(np.all(np.isfinite(m.mean)) and np.all(np.isfinite(m.std)) for m in est)
+    assert all(p is None for p in d.alive().values()), d.alive()
+
+
+def test_partition_inference_keeps_going_and_recovers(split, seen):
+    d, pair = split
+    robot, ws = seen["robot"], seen["workstation"]
+    if robot.count(KEYS.estimate) == 0:
+        pytest.skip("the deployment did not come up (see the previous test)")
+    n_ws_before = ws.count(KEYS.estimate)
+    v_before, q_before = _versions(robot.msgs[KEYS.estimate][-20:])
+
+    t_down = time.monotonic()
+    pair.set_link(False)
+    wait_for(lambda: time.monotonic() - t_down >= PARTITION_S, PARTITION_S + 1, "the partition")
+    t_up = time.monotonic()
+    pair.set_link(True)
+    n_robot_at_up = robot.count(KEYS.estimate)
+
+    def first_after(c: Collected, key: str, t0: float, pred=lambda m: True) -> float | None:
+        with c.lock:
+            for m, t in zip(c.msgs.get(key, []), c.arrivals.get(key, []), strict=True):
+                if t > t0 and pred(m):
+                    return t - t_down
+        return None
+
+    new_w = lambda m: m.model_version > v_part  # noqa: E731
+    new_q = lambda m: m.quantile_version > q_part  # noqa: E731
+
+    # During the partition: inference on the robot kept publishing at the LF rate, learned,
+    # with the weights it had (the version in use a moment after the cut; one in flight may land).
+    with robot.lock:
+        pairs = list(zip(robot.msgs[KEYS.estimate], robot.arrivals[KEYS.estimate], strict=True))
+    during = [(m, t) for m, t in pairs if t_down + 0.5 < t < t_up]
+    assert len(during) > 100, len(during)
+    v_part = during[0][0].model_version
+    q_part = during[0][0].quantile_version
+    assert v_part >= v_before
+    assert all(m.mode == "learned" and m.model_version == v_part for m, _ in during)
+    stamps = np.array([m.target_stamp_ns for m, _ in during], dtype=np.int64)
+    rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) * 1e-9)
+    gaps = np.diff([t for _, t in during])
+    assert abs(rate - 50.0) <= 2.5, rate
+    assert gaps.max() < 0.25, gaps.max()
+    assert all(np.all(np.isfinite(m.mean)) for m, _ in during)
+    # The workstation saw nothing from the robot while cut off (a few in flight at the cut).
+    with ws.lock:
+        arr_ws = list(ws.arrivals[KEYS.estimate])
+    last_ws_before = max((t for t in arr_ws if t <= t_down + 0.5), default=t_down) - t_down
+    assert sum(1 for t in arr_ws if t_down + 0.5 < t < t_up) == 0
+
+    # After the link returns: new weights and a new quantile reach inference within the link
+    # lease + 2 s (the robot router re-dials at most every second).
+    budget = LEASE_S + 2.0
+    wait_for(
+        lambda: any(new_w(m) for m in robot.msgs[KEYS.estimate][n_robot_at_up:])
+        and any(new_q(m) for m in robot.msgs[KEYS.estimate][n_robot_at_up:]),
+        budget + 10,
+        "new weights and quantile on the robot after the link returns",
+    )
+    t_w = first_after(robot, KEYS.estimate, t_up, new_w)
+    t_q = first_after(robot, KEYS.estimate, t_up, new_q)
+    t_ws = first_after(ws, KEYS.estimate, t_up)
+    v_new = next(m.model_version for m in robot.msgs[KEYS.estimate][n_robot_at_up:] if new_w(m))
+    print(
+        f"\npartition timeline (s from link down): last estimate at the workstation "
+        f"{last_ws_before:+.3f}; robot estimates during the cut {len(during)} at {rate:.1f} Hz "
+        f"(stamp rate), max gap {gaps.max():.3f} s, all learned with weights v{v_part}; link up "
+        f"{t_up - t_down:+.3f}; first estimate at the workstation {t_ws:+.3f}; first estimate "
+        f"with new weights v{v_new} {t_w:+.3f} ({t_w - (t_up - t_down):.2f} s after link up); "
+        f"first with a new quantile {t_q:+.3f} ({t_q - (t_up - t_down):.2f} s after link up); "
+        f"estimates at the workstation before the cut {n_ws_before}"
+    )
+    assert t_w - (t_up - t_down) <= budget, t_w
+    assert t_q - (t_up - t_down) <= budget, t_q
+    for name in (*ROBOT_SERVICES, *WORKSTATION_SERVICES):
+        assert d.procs[name].poll() is None, f"{name} died: {d.log(name)}"
