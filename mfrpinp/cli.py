@@ -115,8 +115,9 @@ def service_sensors(
     source: Annotated[
         str,
         typer.Option(
-            help="'sim' for the simulated robot, or a log: sim .npz, Warthog CSV, rosbag2 "
-            "(.db3, .mcap or bag folder; topics from ros.bag_topics)."
+            help="'sim' for the simulated robot, 'ros' for live ROS 2 topics (ros section), "
+            "or a log: sim .npz, Warthog CSV, rosbag2 (.db3, .mcap or bag folder; topics from "
+            "ros.bag_topics)."
         ),
     ] = "sim",
     speed: Annotated[float, typer.Option(help="Playback speed (1 = real time).", min=0.01)] = 1.0,
@@ -150,7 +151,7 @@ def service_sensors(
     from mfrpinp.io.warthog import LogFormatError
     from mfrpinp.services.sensors.service import run
 
-    if source != "sim" and not Path(source).exists():  # a rosbag2 bag may be a folder
+    if source not in ("sim", "ros") and not Path(source).exists():  # a bag may be a folder
         typer.echo(f"error: --source {source!r}: no such file (use 'sim' or a log path)", err=True)
         raise typer.Exit(2)
     try:

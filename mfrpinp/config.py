@@ -443,7 +443,7 @@ class RosConfig(_Section):
     ``<domain>/<topic>/<type>/<RIHS01 hash>``, the 33-byte attachment, ``@ros2_lv`` liveliness
     tokens so ``ros2 topic list`` sees us); ``ros2dds`` uses zenoh-bridge-ros2dds's plain keys
     (``<topic>`` without the leading ``/``; the bridge does the discovery). ``bag_topics``:
-    topics read from rosbag2 files (default: the same as ``topics``).
+    topics read from rosbag2 files (their own section, with the same defaults as ``topics``).
     """
 
     enabled: bool = False
@@ -452,7 +452,7 @@ class RosConfig(_Section):
     namespace: RosTopic | Literal[""] = Field("", description="ROS namespace, e.g. /robot1")
     node_name: str = Field("mfrpinp", pattern=r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")
     topics: RosTopics = RosTopics()
-    bag_topics: RosTopics | None = None
+    bag_topics: RosTopics = RosTopics()
     wheels_type: Literal["odometry", "joint_state"] = "odometry"
     left_joints: tuple[str, ...] = Field(
         ("left_wheel_joint",), min_length=1, description="JointState names averaged into ω_L"
@@ -474,13 +474,13 @@ class RosConfig(_Section):
     @model_validator(mode="after")
     def _wheels_and_imu(self) -> RosConfig:
         for name, topics in (("topics", self.topics), ("bag_topics", self.bag_topics)):
-            if topics is not None and (not topics.imu or not topics.wheels):
+            if not topics.imu or not topics.wheels:
                 raise ValueError(f"ros.{name}: imu and wheels topics are required")
         return self
 
     def topics_for_bags(self) -> RosTopics:
         """The topics read from rosbag2 files."""
-        return self.bag_topics or self.topics
+        return self.bag_topics
 
 
 class Config(_Section):

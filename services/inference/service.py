@@ -37,6 +37,16 @@ def run(cfg: Config, install_signals: bool = True) -> int:
 
     with ServiceRuntime(cfg, "inference", install_signals=install_signals) as rt:
         pub = rt.bus.publisher(rt.keys.estimate, SENSOR)
+        # Optional ROS 2 output (ros.enabled): the estimate as nav_msgs/Odometry, CDR over the
+        # same session. rosbags is imported only then.
+        bridge, ros_out = None, None
+        if cfg.ros.enabled and cfg.ros.topics.estimate:
+            from mfrpinp.ros import cdr
+            from mfrpinp.ros.bridge import RosBridge
+
+            bridge = RosBridge(rt.bus.session, cfg.ros, rt.bus.counters)
+            ros_out = bridge.publisher(cfg.ros.topics.estimate, cdr.ODOMETRY)
+            rt.info["ros_estimate_key"] = ros_out.key
 
         def on_weights(m: Weights, _k: str) -> None:
             if m.version <= est.model_version:
@@ -85,6 +95,16 @@ def run(cfg: Config, install_signals: bool = True) -> int:
                 prior_mean=out.prior,
             )
             pub.put(msg)
+            if ros_out is not None:
+                try:
+                    r = cfg.ros
+                    ros_out.put(
+                        cdr.estimate_to_cdr(msg, r.frame_id, r.child_frame_id, r.unknown_variance)
+                    )
+                except Exception:  # noqa: BLE001 - the ROS side must never stop the estimator
+                    rt.bus.counters.inc("ros_errors")
+                    if rt.bus.counters.get("ros_errors") <= 3:  # rate-limited: the first few
+                        log.exception("publishing the estimate to ROS failed")
             seq += 1
             lat_us.append(msg.latency_us)
             if len(lat_us) >= 250:
@@ -116,4 +136,6 @@ def run(cfg: Config, install_signals: bool = True) -> int:
         rt.extra_counters.append(counters)
         rt.status = "ok"
         rt.stop.wait()
+        if bridge is not None:
+            bridge.close()
     return 0

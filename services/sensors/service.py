@@ -20,11 +20,18 @@ log = logging.getLogger(__name__)
 
 
 def load_source(cfg: Config, source: str, duration_s: float, seed: int | None) -> SensorLog:
-    """``source`` is ``"sim"`` (simulate ``duration_s`` seconds) or a path to a log file."""
+    """``source`` is ``"sim"`` (simulate ``duration_s`` seconds) or a path to a log file: a sim
+    ``.npz``, a Warthog CSV, or a rosbag2 bag (``.db3``, ``.mcap`` or a bag folder)."""
     if source == "sim":
         from mfrpinp.core.sim import simulate
 
         return simulate(cfg, duration_s, seed)
+    from mfrpinp.io.bag import is_bag
+
+    if is_bag(source):  # rosbag2 .db3/.mcap or bag folder (topics: ros.bag_topics)
+        from mfrpinp.io.bag import read_bag
+
+        return read_bag(source, cfg)
     from mfrpinp.io.logs import open_log
 
     return open_log(Path(source), cfg.replay)
@@ -51,6 +58,10 @@ def run(
     """
     if speed <= 0:
         raise ValueError("speed must be > 0")
+    if source == "ros":  # live ROS 2 topics through the bridge (ros section)
+        from mfrpinp.services.sensors.ros_in import run_ros
+
+        return run_ros(cfg, install_signals)
     data = load_source(cfg, source, duration_s, seed)
     restamp = (source == "sim") if restamp is None else restamp
     lossless = (source != "sim") if lossless is None else lossless
@@ -58,6 +69,9 @@ def run(
     with ServiceRuntime(cfg, "sensors", install_signals=install_signals) as rt:
         pubs = {key_for(rt.keys, s): rt.bus.publisher(key_for(rt.keys, s), qos) for s in STREAMS}
         rt.info.update({"source": source, "speed": str(speed), "qos": qos.name})
+        for what in ("bag_rejected", "bag_duplicates"):  # bad bag messages, counted
+            for stream, n in data.meta.get(what, {}).items():
+                rt.bus.counters.inc(f"{what}:{stream}", n)
         rt.status = "ok"
         published = 0
         lap = 0

@@ -1,0 +1,238 @@
+"""The optional ROS 2 bridge: CDR in and out over the service's own Zenoh session.
+
+``ros.bridge_mode = "rmw_zenoh"``: topics live on rmw_zenoh's keys with the 33-byte attachment,
+and every publisher/subscription holds an ``@ros2_lv`` liveliness token (plus one for the node),
+so ``ros2 topic list``/``echo`` on ``rmw_zenoh_cpp`` see them through the same router.
+``"ros2dds"``: the plain keys of zenoh-bridge-ros2dds (which does the DDS discovery itself).
+
+As on the rest of the bus, Zenoh callbacks only copy the sample into a bounded inbox (oldest
+dropped when full); one worker thread converts and hands it on. A payload that does not convert
+is rejected, counted (``ros_rejected:<topic>``) and logged rate-limited; the service keeps
+running.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from mfrpinp.bus.bus import Counters, RateLimitedLog
+from mfrpinp.config import RosConfig
+from mfrpinp.ros import rmw_zenoh as rz
+from mfrpinp.ros.cdr import CdrError
+
+log = logging.getLogger(__name__)
+
+
+class RosPublisher:
+    """Publishes CDR payloads of one ROS type on one topic."""
+
+    def __init__(self, bridge: RosBridge, topic: str, ros_type: str, entity_id: int) -> None:
+        self.topic, self.ros_type = topic, ros_type
+        self.key = bridge.key(topic, ros_type)
+        self._bridge = bridge
+        self._gid = rz.make_gid(bridge.session_id, entity_id)
+        self._seq = 0
+        self._pub = bridge.session.declare_publisher(
+            self.key,
+            # Sensor-like stream: never block the estimator; newest wins (ROS best-effort-ish,
+            # but over TCP like rmw_zenoh's default).
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.INTERACTIVE_HIGH,
+            express=True,
+        )
+
+    def put(self, cdr_payload: bytes) -> None:
+        """Publish one serialised message (with the rmw_zenoh attachment in that mode)."""
+        self._seq += 1
+        if self._bridge.mode == "rmw_zenoh":
+            att = rz.Attachment(self._seq, time.time_ns(), self._gid).encode()
+            self._pub.put(cdr_payload, attachment=att)
+        else:
+            self._pub.put(cdr_payload)
+        self._bridge.counters.inc(f"ros_tx:{self.topic}")
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+@dataclass
+class _RosSub:
+    topic: str
+    handler: Callable[[bytes, rz.Attachment | None], None]
+    inbox: collections.deque[tuple[int, bytes, bytes | None]]
+    zsub: Any = None
+    dropped: int = 0
+
+
+@dataclass
+class RosBridge:
+    """One service's ROS 2 endpoints on an existing Zenoh session (never opens its own).
+
+    ``counters`` is the service's bus counters, so ROS traffic shows in its health message.
+    """
+
+    session: zenoh.Session
+    cfg: RosConfig
+    counters: Counters
+    queue_depth: int = 512
+    _tokens: list[Any] = field(default_factory=list)
+    _pubs: list[RosPublisher] = field(default_factory=list)
+    _subs: list[_RosSub] = field(default_factory=list)
+    _next_entity: int = 1
+    _arrivals: int = 0
+    _closed: bool = False
+
+    def __post_init__(self) -> None:
+        self.mode = self.cfg.bridge_mode
+        # rmw_zenoh's session id: the Zenoh id as lowercase hex.
+        self.session_id = str(self.session.info.zid())
+        self._cv = threading.Condition()
+        self._rlog = RateLimitedLog(log)
+        self._thread: threading.Thread | None = None
+        if self.mode == "rmw_zenoh":
+            self._token(
+                rz.node_token(
+                    self.cfg.domain_id, self.session_id, 0, self.cfg.node_name, self.cfg.namespace
+                )
+            )
+
+    # -- keys ------------------------------------------------------------------------------
+    def fq(self, topic: str) -> str:
+        return rz.normalize_topic(topic, self.cfg.namespace)
+
+    def key(self, topic: str, ros_type: str) -> str:
+        """The Zenoh key of ``topic`` in this bridge's mode."""
+        if self.mode == "rmw_zenoh":
+            return rz.topic_key(self.cfg.domain_id, self.fq(topic), ros_type)
+        return rz.ros2dds_key(self.fq(topic))
+
+    def _token(self, key: str) -> None:
+        self._tokens.append(self.session.liveliness().declare_token(key))
+
+    def _entity(self, kind: str, topic: str, ros_type: str) -> int:
+        eid = self._next_entity
+        self._next_entity += 1
+        if self.mode == "rmw_zenoh":
+            self._token(
+                rz.entity_token(
+                    kind,
+                    self.cfg.domain_id,
+                    self.session_id,
+                    0,
+                    eid,
+                    self.cfg.node_name,
+                    self.fq(topic),
+                    ros_type,
+                    namespace=self.cfg.namespace,
+                    qos=rz.qos_keyexpr(self.cfg.depth),
+                )
+            )
+        return eid
+
+    # -- endpoints -------------------------------------------------------------------------
+    def publisher(self, topic: str, ros_type: str) -> RosPublisher:
+        pub = RosPublisher(self, topic, ros_type, self._entity("MP", topic, ros_type))
+        self._pubs.append(pub)
+        log.info("ros bridge (%s): publishing %s on %s", self.mode, ros_type, pub.key)
+        return pub
+
+    def subscribe(
+        self,
+        topic: str,
+        ros_type: str,
+        handler: Callable[[bytes, rz.Attachment | None], None],
+    ) -> str:
+        """Call ``handler(cdr, attachment)`` on the bridge's worker thread per sample of
+        ``topic``. ``handler`` raises :class:`CdrError`/``ValueError`` to reject a sample.
+        Returns the key subscribed to."""
+        self._entity("MS", topic, ros_type)
+        key = self.key(topic, ros_type)
+        sub = _RosSub(self.fq(topic), handler, collections.deque(maxlen=self.queue_depth))
+        max_bytes = self.cfg.max_payload_bytes
+
+        def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: copy, enqueue, return.
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            payload = sample.payload.to_bytes()
+            if len(payload) > max_bytes:  # refused before it is even queued
+                self.counters.inc(f"ros_rejected:{sub.topic}")
+                return
+            att = sample.attachment
+            with self._cv:
+                self._arrivals += 1
+                if len(sub.inbox) == sub.inbox.maxlen:
+                    sub.dropped += 1
+                sub.inbox.append((self._arrivals, payload, None if att is None else att.to_bytes()))
+                self._cv.notify()
+
+        sub.zsub = self.session.declare_subscriber(key, on_sample)
+        self._subs.append(sub)
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._work, name="ros-bridge", daemon=True)
+            self._thread.start()
+        log.info("ros bridge (%s): subscribed to %s on %s", self.mode, ros_type, key)
+        return key
+
+    # -- worker ----------------------------------------------------------------------------
+    def _next(self) -> tuple[_RosSub, bytes, bytes | None] | None:
+        heads = [s for s in self._subs if s.inbox]
+        if not heads:
+            return None
+        sub = min(heads, key=lambda s: s.inbox[0][0])  # arrival order across topics
+        _, payload, att = sub.inbox.popleft()
+        return sub, payload, att
+
+    def _work(self) -> None:
+        while True:
+            with self._cv:
+                item = self._next()
+                while item is None and not self._closed:
+                    self._cv.wait(0.5)
+                    item = self._next()
+                if item is None:
+                    return
+            sub, payload, raw_att = item
+            try:
+                att = None
+                if raw_att is not None and self.mode == "rmw_zenoh":
+                    att = rz.Attachment.decode(raw_att)
+                sub.handler(payload, att)
+                self.counters.inc(f"ros_rx:{sub.topic}")
+            except (CdrError, rz.AttachmentError, ValueError) as exc:
+                self.counters.inc(f"ros_rejected:{sub.topic}")
+                self._rlog.warning(
+                    f"ros:{sub.topic}", "rejected ROS message on %s: %s", sub.topic, exc
+                )
+            except Exception:  # noqa: BLE001 - one bad message must not stop the bridge
+                self.counters.inc(f"ros_handler_errors:{sub.topic}")
+                log.exception("ROS handler for %s failed", sub.topic)
+
+    def dropped(self) -> dict[str, int]:
+        with self._cv:
+            return {f"ros_dropped:{s.topic}": s.dropped for s in self._subs}
+
+    def close(self) -> None:
+        """Undeclare everything (call before the session is closed)."""
+        with self._cv:
+            if self._closed:
+                return
+            self._closed = True
+            self._cv.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        for obj in [*self._tokens, *(s.zsub for s in self._subs), *self._pubs]:
+            try:
+                obj.undeclare()
+            except Exception:  # noqa: BLE001 - best effort; the session close frees all
+                log.debug("undeclare failed", exc_info=True)
+
+
+__all__ = ["RosBridge", "RosPublisher"]
