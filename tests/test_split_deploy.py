@@ -86,8 +86,10 @@ def test_split_deployment_weights_reach_the_robot(split, seen):
         d.start(name)
     d.start("inference")
     wait_for(
-        lambda: all(ws.count(KEYS.health(s)) for s in WORKSTATION_SERVICES)
-        and robot.count(KEYS.health("inference")),
+        lambda: (
+            all(ws.count(KEYS.health(s)) for s in WORKSTATION_SERVICES)
+            and robot.count(KEYS.health("inference"))
+        ),
         60,
         "health from the four services (each authenticated as itself)",
     )
@@ -164,8 +166,10 @@ def test_partition_inference_keeps_going_and_recovers(split, seen):
     # lease + 2 s (the robot router re-dials at most every second).
     budget = LEASE_S + 2.0
     wait_for(
-        lambda: any(new_w(m) for m in robot.msgs[KEYS.estimate][n_robot_at_up:])
-        and any(new_q(m) for m in robot.msgs[KEYS.estimate][n_robot_at_up:]),
+        lambda: (
+            any(new_w(m) for m in robot.msgs[KEYS.estimate][n_robot_at_up:])
+            and any(new_q(m) for m in robot.msgs[KEYS.estimate][n_robot_at_up:])
+        ),
         budget + 10,
         "new weights and quantile on the robot after the link returns",
     )
