@@ -99,22 +99,29 @@ def _find_fuse_log() -> Any:
     return None
 
 
+def log_samples(
+    sensor_log: SensorLog, cfg: Config, hf: HfMode = "auto", name: str = "log"
+) -> tuple[Samples, str]:
+    """Every labelled sample of one log and the HF source used (offline training, seed logs)."""
+    stamp, state, source = hf_states(sensor_log, cfg, hf, name)
+    s = samples_from_hf(
+        sensor_log.wheels.stamp_ns,
+        sensor_log.wheels.omega,
+        stamp,
+        state,
+        cfg.robot,
+        cfg.model.context_len,
+        cfg.model.hf_max_age_s,
+        cfg.model.max_step_s,
+    )
+    return s.select(s.has_label), source
+
+
 def prepare(logs: Sequence[tuple[str, SensorLog]], cfg: Config, hf: HfMode) -> list[LogData]:
     """Samples of every log, split into training and held-out parts."""
     out = []
     for name, sl in logs:
-        stamp, state, source = hf_states(sl, cfg, hf, name)
-        s = samples_from_hf(
-            sl.wheels.stamp_ns,
-            sl.wheels.omega,
-            stamp,
-            state,
-            cfg.robot,
-            cfg.model.context_len,
-            cfg.model.hf_max_age_s,
-            cfg.model.max_step_s,
-        )
-        s = s.select(s.has_label)
+        s, source = log_samples(sl, cfg, hf, name)
         train, held = split_heldout(s, cfg.train.heldout_fraction)
         if len(train) < 2 or len(held) < 1:
             raise TrainingInputError(

@@ -16,6 +16,9 @@ import pytest
 
 from conftest import wait_for
 from mfrpinp.bus.bus import Bus
+from mfrpinp.config import load_config
+from mfrpinp.core.sim import simulate
+from mfrpinp.io.simlog import save_log
 from mfrpinp.schemas import Estimate, FusedState, Health, Keys, Quantile
 
 pytestmark = pytest.mark.slow
@@ -27,7 +30,6 @@ SMALL = [
     "--set", "trainer.warmup_samples=400", "--set", "trainer.batch_size=256",
     "--set", "trainer.publish_every_iterations=10", "--set", "trainer.checkpoint_every_s=5",
     "--set", "calibrator.publish_every=10", "--set", "calibrator.window=200",
-    "--set", "model.residual_persistence=false",
 ]  # fmt: skip
 
 
@@ -58,9 +60,15 @@ def test_online_system(router, spawn, collector, tmp_path):
     ]  # fmt: skip
     got = collector(keys)
     state = tmp_path / "trainer"
+    # A recorded log (another seed of the simulator) starts the trainer at once, as a user with
+    # yesterday's log would: the online data then refine a model that is already useful.
+    seed_log = tmp_path / "seed.npz"
+    save_log(simulate(load_config(env={}), 120.0, seed=11), seed_log)
     procs = {
         "groundtruth": spawn("service", "groundtruth", *ov),
-        "trainer": spawn("service", "trainer", "--state-dir", str(state), *ov),
+        "trainer": spawn(
+            "service", "trainer", "--state-dir", str(state), "--seed-log", str(seed_log), *ov
+        ),
         "calibrator": spawn("service", "calibrator", *ov),
         "inference": spawn("service", "inference", *ov),
     }
@@ -84,27 +92,25 @@ def test_online_system(router, spawn, collector, tmp_path):
     assert abs(rate - 50.0) <= 2.5, rate
     assert all(np.all(np.isfinite(m.mean)) and np.all(np.isfinite(m.std)) for m in est)
 
-    # 2. HF denied (groundtruth stopped): both the learned recursion and the physics fallback
-    #    run on the same data (its shadow, published as prior_mean) keep going, bounded. NOT
-    #    asserted, because it is not reliably true yet: that the learned recursion drifts less.
-    #    Measured over 8 s: with residual_persistence (default) learned 0.21-0.34 m vs physics
-    #    0.06-0.11 m (the persistence term re-applies the model's own corrections inside the
-    #    recursion); without it, as here, parity: learned 0.07-0.11 m vs physics 0.06-0.13 m.
+    # 2. HF denied (groundtruth stopped) for 16 s of robot time: the learned recursion and the
+    #    physics fallback run on the same data (its shadow, published as prior_mean); the
+    #    learned one must drift less against the simulator's truth.
     procs["groundtruth"].send_signal(signal.SIGTERM)
     assert procs["groundtruth"].wait(10) == 0
     n_gt = len(got.msgs[KEYS.groundtruth])
     n_est = len(got.msgs[KEYS.estimate])
     t_denied = time.monotonic()
-    wait_for(lambda: time.monotonic() - t_denied > 4.0, 5, "4 s without high-fidelity states")
+    wait_for(lambda: time.monotonic() - t_denied > 8.0, 9, "8 s without high-fidelity states")
     denied = got.msgs[KEYS.estimate][n_est + 25 :]  # skip HF states still in flight
     assert len(got.msgs[KEYS.groundtruth]) - n_gt < 5
     learned, physics = _position_errors(got, denied)
-    assert len(learned) > 100
+    assert len(learned) > 300
     rmse_l = float(np.sqrt(np.mean(learned**2)))
     rmse_p = float(np.sqrt(np.mean(physics**2)))
-    print(f"HF denied 8 s: position RMSE learned {rmse_l:.3f} m, physics fallback {rmse_p:.3f} m")
-    assert rmse_l < 1.0 and rmse_p < 1.0, (rmse_l, rmse_p)  # guard rails: no divergence
+    print(f"HF denied 16 s: position RMSE learned {rmse_l:.3f} m, physics fallback {rmse_p:.3f} m")
+    assert rmse_l < 1.0, (rmse_l, rmse_p)  # guard rails: no divergence
     assert not np.allclose(learned, physics)  # the shadow really is a separate recursion
+    assert rmse_l < rmse_p, f"learned {rmse_l:.3f} m is not better than physics {rmse_p:.3f} m"
     procs["groundtruth"] = spawn("service", "groundtruth", *ov)
 
     # 3. Late joiner: a fresh inference gets the latest weights at once.

@@ -12,7 +12,9 @@ trainer's samples come from. Only data stamped ≤ k enter; ``t_{k+1}`` contribu
   older), it is propagated with g2 through the inputs recorded since its stamp up to the newest
   step, and replaces that step's anchor: data from the past, so allowed, and robust to however
   late the fused state arrives. Without HF (denied) it runs purely recursively.
-* A wheel gap longer than ``max_gap_s`` restarts the context window.
+* A wheel gap longer than ``max_gap_s`` restarts the context window; one longer than
+  ``model.max_step_s`` (the longest step the model was trained on) is stepped with g2 and
+  restarts the window too (the same samples the trainer leaves out).
 * Guard rails, because a young model inside a recursion can diverge: a learned estimate that is
   non-finite, has σ ≤ 0, strays more than ``max_step_deviation_m`` from the g2 position for
   the same step, or whose velocity / yaw rate differ from the wheel kinematics (g1, which does
@@ -54,7 +56,8 @@ class OnlineEstimator:
 
     def __init__(self, cfg: Config) -> None:
         self.cfg = cfg
-        self.stream = FeatureStream(cfg.robot, cfg.model.context_len)
+        # max_step_s as in training: a longer wheel gap is not one step (the ring restarts).
+        self.stream = FeatureStream(cfg.robot, cfg.model.context_len, cfg.model.max_step_s)
         self.model = None
         self.model_version = 0
         self._predict = None
@@ -146,7 +149,7 @@ class OnlineEstimator:
         shadow = np.asarray(g2(self._x_phys, self._u, dt, self.cfg.robot), dtype=float)
         if np.all(np.isfinite(shadow)):
             self._x_phys = shadow
-        if self.model is not None and self.stream.ready:
+        if self.model is not None and self.stream.ready and dt <= self.cfg.model.max_step_s:
             pred = self._predict(self.model, self.stream.sample(t_ns))
             mean, std = pred["mu"][0], pred["sigma"][0]
             ok = bool(np.all(np.isfinite(mean)) and np.all(np.isfinite(std)) and np.all(std > 0))

@@ -19,6 +19,7 @@ import collections
 import logging
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,7 @@ from mfrpinp.bus.service import ServiceRuntime
 from mfrpinp.config import Config
 from mfrpinp.core.features import FeatureStats, Samples, samples_from_hf
 from mfrpinp.core.model.trainer import Trainer
+from mfrpinp.core.streams import SensorLog
 from mfrpinp.io.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -38,6 +40,7 @@ from mfrpinp.io.checkpoint import (
 )
 from mfrpinp.io.replay import load_replay, save_replay
 from mfrpinp.schemas import FusedState, Weights, Wheels
+from mfrpinp.training_run import TrainingInputError, log_samples
 
 log = logging.getLogger(__name__)
 NS = 1_000_000_000
@@ -83,7 +86,10 @@ class OnlineSampleBuilder:
         w_u = np.stack([u for _, u in self.wheels])
         h_t = np.array([t for t, _ in self.hf], dtype=np.int64)
         h_x = np.stack([x for _, x in self.hf])
-        s = samples_from_hf(w_t, w_u, h_t, h_x, self.cfg.robot, n_ctx, self.cfg.model.hf_max_age_s)
+        mc = self.cfg.model
+        s = samples_from_hf(
+            w_t, w_u, h_t, h_x, self.cfg.robot, n_ctx, mc.hf_max_age_s, mc.max_step_s
+        )
         keep = (s.stamp_ns > self.last_stamp) & s.has_label
         if not np.any(keep):
             return None
@@ -179,6 +185,29 @@ class TrainerState:
             self.trainer.add(allsamp)
             log.info("warm-up done: training on %d samples", len(allsamp))
 
+    def seed(self, s: Samples, name: str) -> None:
+        """Start from a recorded log's samples: training starts at once, without warm-up.
+
+        A trainer resumed from its checkpoint already holds its replay buffer (possibly with
+        this very log in it), so the seed is not added twice.
+        """
+        with self.lock:
+            if self.trainer is not None:
+                log.info("seed log %s not added: resumed from a checkpoint", name)
+                return
+            try:
+                s.check_finite(need_label=True)
+            except ValueError as exc:
+                log.error("seed log %s refused: %s", name, exc)
+                self.counters["samples_refused"] += 1
+                return
+            allsamp = Samples.concat([*self.pending, s])
+            self.pending = []
+            self.trainer = Trainer(self.cfg.model, self.train_cfg, stats=FeatureStats.fit(allsamp))
+            self.trainer.add(allsamp)
+            self.counters["seed_samples"] = self.counters.get("seed_samples", 0) + len(s)
+            log.info("seeded from %s: training on %d samples", name, len(allsamp))
+
     def step(self) -> bool:
         with self.lock:
             self._drain()
@@ -226,7 +255,22 @@ class TrainerState:
             return c, g
 
 
-def run(cfg: Config, state_dir: Path | None = None, install_signals: bool = True) -> int:
+def load_seed_logs(paths: Sequence[Path], cfg: Config) -> list[tuple[str, SensorLog]]:
+    """Open the seed logs (fails fast, before the service starts, on a bad file)."""
+    from mfrpinp.io.logs import open_log
+
+    return [(str(p), open_log(p, cfg.replay)) for p in paths]
+
+
+def run(
+    cfg: Config,
+    state_dir: Path | None = None,
+    install_signals: bool = True,
+    seed_logs: Sequence[tuple[str, SensorLog]] = (),
+) -> int:
+    """Run the trainer until stopped. ``seed_logs``: recorded logs (see :func:`load_seed_logs`)
+    whose samples start the training at once (their HF states: the log's fused states, or the
+    ground-truth UKF run over it)."""
     torch.set_num_threads(cfg.trainer.threads)
     st = TrainerState(cfg, state_dir)
     builder = OnlineSampleBuilder(cfg)
@@ -256,6 +300,17 @@ def run(cfg: Config, state_dir: Path | None = None, install_signals: bool = True
         if st.latest is not None:
             pub.put(st.latest)
 
+        for name, sl in seed_logs:
+            if rt.stop.is_set() or st.counters["resumed"]:
+                break
+            try:
+                samples, source = log_samples(sl, cfg, "auto", name)
+            except TrainingInputError as exc:
+                log.error("seed log refused: %s", exc)
+                st.counters["samples_refused"] += 1
+                continue
+            log.info("seed log %s: %d samples (HF from %s)", name, len(samples), source)
+            st.seed(samples, name)
         tc = cfg.trainer
         last_pub = last_ck = time.monotonic()
         iters_since = 0
