@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated
 
@@ -45,6 +47,15 @@ SetOpt = Annotated[
     typer.Option(
         "--set",
         help="Override one config field, e.g. --set robot.m=12.5 (repeatable).",
+        show_default=False,
+    ),
+]
+RecordOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--record",
+        help="Record every message of the run to this MCAP file (opens in Foxglove; play it "
+        "back with `mfrpinp replay`).",
         show_default=False,
     ),
 ]
@@ -142,6 +153,7 @@ def service_sensors(
             show_default=False,
         ),
     ] = None,
+    record: RecordOpt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -155,7 +167,8 @@ def service_sensors(
         typer.echo(f"error: --source {source!r}: no such file (use 'sim' or a log path)", err=True)
         raise typer.Exit(2)
     try:
-        code = run(cfg, source, speed, duration, seed, loop, restamp, lossless)
+        with _recording(cfg, record):
+            code = run(cfg, source, speed, duration, seed, loop, restamp, lossless)
     except LogFormatError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
@@ -167,6 +180,7 @@ def service_groundtruth(
     lf_only: Annotated[
         bool, typer.Option("--lf-only", help="Fuse encoders + IMU only (groundtruth.sources).")
     ] = False,
+    record: RecordOpt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -175,7 +189,8 @@ def service_groundtruth(
     cfg = _setup(config, [*(set_ or []), *_lf_only(lf_only)], log_level, "groundtruth")
     from mfrpinp.services.groundtruth.service import run
 
-    raise typer.Exit(run(cfg))
+    with _recording(cfg, record):
+        raise typer.Exit(run(cfg))
 
 
 @service_app.command("calibrator")
@@ -183,6 +198,7 @@ def service_calibrator(
     mode: Annotated[
         str | None, typer.Option(help="'split' or 'aci' (default: calibrator.mode).")
     ] = None,
+    record: RecordOpt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -192,7 +208,8 @@ def service_calibrator(
     cfg = _setup(config, [*(set_ or []), *extra], log_level, "calibrator")
     from mfrpinp.services.calibrator.service import run
 
-    raise typer.Exit(run(cfg))
+    with _recording(cfg, record):
+        raise typer.Exit(run(cfg))
 
 
 @service_app.command("trainer")
@@ -201,6 +218,7 @@ def service_trainer(
         Path | None,
         typer.Option(help="Checkpoint folder: resume from it, save to it (none: no persistence)."),
     ] = None,
+    record: RecordOpt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -209,11 +227,13 @@ def service_trainer(
     cfg = _setup(config, set_, log_level, "trainer")
     from mfrpinp.services.trainer.service import run
 
-    raise typer.Exit(run(cfg, state_dir))
+    with _recording(cfg, record):
+        raise typer.Exit(run(cfg, state_dir))
 
 
 @service_app.command("inference")
 def service_inference(
+    record: RecordOpt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -222,7 +242,26 @@ def service_inference(
     cfg = _setup(config, set_, log_level, "inference")
     from mfrpinp.services.inference.service import run
 
-    raise typer.Exit(run(cfg))
+    with _recording(cfg, record):
+        raise typer.Exit(run(cfg))
+
+
+@contextlib.contextmanager
+def _recording(cfg: Config, record: Path | None) -> Iterator[None]:
+    """Record every message on this robot's keys to ``record`` (MCAP) while the body runs."""
+    if record is None:
+        yield
+        return
+    from mfrpinp.io.mcap_record import Recorder
+
+    rec = Recorder(cfg, record)
+    try:
+        yield
+    finally:
+        rec.close()
+        logging.getLogger("mfrpinp.record").info(
+            "recorded %d messages to %s", sum(rec.snapshot().values()), record
+        )
 
 
 def _lf_only(flag: bool) -> list[str]:
@@ -370,6 +409,7 @@ def up(
             help="Run folder (default: runs/<date-time>): logs, estimates, metrics, plot."
         ),
     ] = None,
+    record: RecordOpt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -384,7 +424,9 @@ def up(
 
     if run_dir is None:
         run_dir = Path("runs") / time.strftime("%Y%m%d-%H%M%S")
-    raise typer.Exit(run_up(cfg, config, set_ or [], speed, duration, router_, log_level, run_dir))
+    raise typer.Exit(
+        run_up(cfg, config, set_ or [], speed, duration, router_, log_level, run_dir, record)
+    )
 
 
 @app.command()
@@ -531,3 +573,87 @@ def identify(
         typer.echo(f"wrote {out} (use with --config or merge into your robot's YAML)")
     else:
         typer.echo(snippet, nl=False)
+
+
+@app.command()
+def record(
+    out: Annotated[Path, typer.Argument(help="MCAP file to write (opens in Foxglove).")],
+    duration: Annotated[
+        float, typer.Option(help="Stop after this many seconds (0: until Ctrl-C).", min=0)
+    ] = 0.0,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_level: LogLevelOpt = "info",
+) -> None:
+    """Record every message on this robot's keys to MCAP until Ctrl-C (or --duration)."""
+    cfg = _setup(config, set_, log_level, "record")
+    from mfrpinp.bus.service import ServiceRuntime
+    from mfrpinp.io.mcap_record import Recorder
+
+    with ServiceRuntime(cfg, "recorder") as rt:
+        rec = Recorder(cfg, out, bus=rt.bus)
+        rt.extra_counters.append(lambda: {"recorded": sum(rec.snapshot().values())})
+        rt.status = "ok"
+        rt.stop.wait(duration if duration > 0 else None)
+        rec.close()
+    typer.echo(f"wrote {out}: {sum(rec.snapshot().values())} messages")
+
+
+@app.command()
+def replay(
+    recording: Annotated[Path, typer.Argument(help="MCAP recording (from --record).")],
+    speed: Annotated[float, typer.Option(help="Playback speed (1 = real time).", min=0.01)] = 1.0,
+    topic: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--topic",
+            help="Key suffixes to play (fnmatch, repeatable; default: sensors/* and sim/*, so "
+            "the running services recompute everything else).",
+            show_default=False,
+        ),
+    ] = None,
+    all_: Annotated[
+        bool, typer.Option("--all", help="Play every recorded key except health/*.")
+    ] = False,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_level: LogLevelOpt = "info",
+) -> None:
+    """Play an MCAP recording back into the system, paced as recorded, stamps kept."""
+    cfg = _setup(config, set_, log_level, "replay")
+    from mfrpinp.io.mcap_record import DEFAULT_REPLAY, RecordingError
+    from mfrpinp.io.mcap_record import replay as play
+
+    patterns = ["sensors/*", "sim/*", "state/*", "model/*"] if all_ else topic or DEFAULT_REPLAY
+    if not recording.is_file():
+        typer.echo(f"error: {recording}: no such file", err=True)
+        raise typer.Exit(2)
+    try:
+        code = play(cfg, recording, speed, patterns)
+    except RecordingError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    raise typer.Exit(code)
+
+
+@app.command()
+def plot(
+    run: Annotated[Path, typer.Argument(help="Run folder of `up` or an MCAP recording.")],
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="Folder for the PNGs (default: next to it).")
+    ] = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+) -> None:
+    """Trajectory with uncertainty band, per-state error and coverage over time, to PNG."""
+    cfg = _setup(config, set_, "warning", "plot")
+    from mfrpinp.io.mcap_record import RecordingError
+    from mfrpinp.plot import PlotInputError, plot_run
+
+    out = out or (run if run.is_dir() else run.with_suffix("").with_name(run.stem + "-plots"))
+    try:
+        files = plot_run(run, out, alpha=cfg.calibrator.alpha)
+    except (PlotInputError, RecordingError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo("wrote " + ", ".join(str(f) for f in files))

@@ -119,6 +119,7 @@ def run_up(
     with_router: bool,
     log_level: str,
     run_dir: Path,
+    record: Path | None = None,
 ) -> int:
     from rich.console import Console
     from rich.live import Live
@@ -143,11 +144,16 @@ def run_up(
     run_dir.mkdir(parents=True, exist_ok=True)
     procs: dict[str, subprocess.Popen] = {}
     mon = None
+    rec = None  # --record: every message of the run to MCAP
     try:
         specs = process_specs(speed, duration, with_router, endpoint, str(run_dir / "trainer"))
         for spec in specs:
             if spec.name == "sensors":
                 mon = SystemMonitor(cfg, run_dir)  # listen before the robot starts talking
+                if record is not None and rec is None:
+                    from mfrpinp.io.mcap_record import Recorder
+
+                    rec = Recorder(cfg, record)
             procs[spec.name] = _spawn(spec, common, run_dir / "logs")
             if spec.name == "router" and not wait_port(host, port, 10.0, procs["router"]):
                 console.print(f"[red]error:[/] the router did not start on {endpoint}")
@@ -168,6 +174,10 @@ def run_up(
         if mon is not None:
             mon.close()
         codes = stop_all(procs)
+        if rec is not None:
+            rec.close()  # after the services stopped: their last messages are in
+    if rec is not None:
+        console.print(f"recording: {record} ({sum(rec.snapshot().values())} messages)")
     if figs is not None:
         console.print(f"run folder: {run_dir} (estimates.csv, metrics.json, trajectory.png, logs/)")
         console.print_json(data=figs)

@@ -1,0 +1,256 @@
+"""MCAP recording and replay of a short run, and `mfrpinp plot`, over real processes.
+
+A recorder, groundtruth and inference listen while the simulated robot runs; the MCAP then
+holds every topic with exactly the messages the bus carried (checked against an independent
+subscriber and the simulator's own counts). Replayed into fresh groundtruth and inference
+services, it gives the same estimates. Inference runs without re-anchoring here so that an
+estimate is a function of the wheel stream alone (re-anchoring depends on when the UKF's states
+arrive, i.e. on scheduling).
+"""
+
+from __future__ import annotations
+
+import signal
+
+import numpy as np
+import pytest
+
+from conftest import wait_for
+from mfrpinp.config import load_config
+from mfrpinp.core.sim import simulate
+from mfrpinp.io.mcap_record import (
+    Recorder,
+    RecordingError,
+    from_json,
+    read_recording,
+    recording_counts,
+    to_json,
+)
+from mfrpinp.plot import coverage, load_run, plot_run
+from mfrpinp.schemas import Estimate, FusedState, Keys, Weights
+
+KEYS = Keys("mfrpinp", "sim0")
+DURATION_S, SPEED = 8.0, 4.0
+
+
+def _health(got, service: str):
+    msgs = got.msgs.get(KEYS.health(service))
+    return msgs[-1] if msgs else None
+
+
+def test_json_round_trip_of_every_kind_including_weights():
+    w = Weights.from_arrays(3, "fp", {"a": np.arange(6.0).reshape(2, 3), "i": np.arange(3)})
+    back = from_json("Weights", to_json(w))
+    assert back == w and back.verify_hash()
+    e = Estimate(
+        stamp_ns=1, seq=2, target_stamp_ns=3, mean=(1, 2, 3, 4, 5, 6), std_raw=(1,) * 6,
+        std=(2,) * 6, q_hat=2.0, mode="physics", prior_mean=(0,) * 6,
+    )  # fmt: skip
+    assert from_json("Estimate", to_json(e)) == e
+    with pytest.raises(RecordingError, match="unknown message type"):
+        from_json("Pickle", b"{}")
+    with pytest.raises(RecordingError, match="invalid Estimate"):
+        from_json("Estimate", b'{"stamp_ns": -1}')
+
+
+def test_bad_recordings_are_refused(tmp_path):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"\x89MCAP0\r\nnot really")
+    with pytest.raises(RecordingError, match="not a readable MCAP"):
+        list(read_recording(junk))
+    with pytest.raises(RecordingError):
+        list(read_recording(tmp_path / "missing.mcap"))
+
+
+@pytest.mark.slow
+def test_recorded_run_has_every_topic_and_replays_to_the_same_estimates(
+    router, spawn, collector, tmp_path
+):
+    cfg = load_config(env={})
+    sim = simulate(cfg, DURATION_S, None)  # what `sensors --source sim` will publish
+    out = tmp_path / "run.mcap"
+    ov = [*router.overrides(), "--set", "inference.reanchor=false"]
+    got = collector([KEYS.all()])
+    rec = spawn("record", str(out), *router.overrides())
+    gt = spawn("service", "groundtruth", *ov)
+    inf = spawn("service", "inference", *ov)
+    wait_for(
+        lambda: all(_health(got, s) for s in ("recorder", "groundtruth", "inference")),
+        60,
+        "recorder, groundtruth and inference up",
+    )
+    # Lossless: the simulator's samples must all reach the recorder (DROP is for live robots).
+    sensors = spawn("service", "sensors", "--duration", f"{DURATION_S:g}", "--speed", f"{SPEED:g}",
+                    "--lossless", *router.overrides())  # fmt: skip
+    assert sensors.wait(60) == 0, sensors.stderr.read().decode()
+    n_wheels = len(sim.wheels.stamp_ns)
+
+    def tx(service: str, key: str, back: int = 1) -> int | None:
+        msgs = got.msgs.get(KEYS.health(service), [])
+        return msgs[-back].counters.get(f"tx:{key}", 0) if len(msgs) >= back else None
+
+    # The oracle for "every message": what each publisher says it sent (its health counters).
+    wait_for(lambda: tx("inference", KEYS.estimate) == n_wheels - 1, 30, "every estimate sent")
+    wait_for(
+        lambda: tx("groundtruth", KEYS.groundtruth, 2) == tx("groundtruth", KEYS.groundtruth) > 0,
+        60,
+        "the UKF's output to settle",
+    )
+    gt_tx = tx("groundtruth", KEYS.groundtruth)
+    expected = {
+        KEYS.wheels: n_wheels,
+        KEYS.imu: len(sim.imu.stamp_ns),
+        KEYS.odom("icp"): len(sim.icp.stamp_ns),
+        KEYS.odom("vo"): len(sim.vo.stamp_ns),
+        KEYS.sim_truth: len(sim.truth.stamp_ns),
+        KEYS.estimate: n_wheels - 1,
+        KEYS.groundtruth: gt_tx,
+    }
+    lossy = (KEYS.estimate, KEYS.groundtruth)  # DROP congestion control: see below
+    least = sum(n if k not in lossy else 0.8 * n for k, n in expected.items())
+    wait_for(
+        lambda: _health(got, "recorder").counters.get(f"rx:{KEYS.all()}", 0) >= least,
+        60,
+        "the recorder to have the run",
+    )
+    for p in (gt, inf, rec):
+        p.send_signal(signal.SIGTERM)
+    for p in (gt, inf, rec):
+        assert p.wait(30) == 0, p.stderr.read().decode()
+
+    counts = recording_counts(out)
+    for key, n in expected.items():
+        if key in lossy:
+            # Published with DROP congestion control (a late estimate is worthless), so on a
+            # loaded machine samples are dropped on their way to a subscriber that falls behind
+            # (seen: 16 % at load 12 on 2 cores). The lossless streams are exact, which is what
+            # catches a recorder that loses or does not flush data.
+            assert 0.8 * n <= counts.get(key, 0) <= n, (
+                key, counts.get(key), n, got.count(key), _health(got, "recorder").counters
+            )  # fmt: skip
+        else:
+            assert counts.get(key) == n, (key, counts.get(key), n)
+    assert gt_tx > 0.8 * DURATION_S * 50
+    for s in ("sensors", "groundtruth", "inference", "recorder"):
+        assert counts.get(KEYS.health(s), 0) >= 1, s
+    # The derived ROS channel: one nav_msgs/Odometry per estimate, for Foxglove's 3D panel.
+    assert counts[cfg.ros.topics.estimate] == counts[KEYS.estimate]
+    # Recorded messages are the ones on the bus (same stamps, values, order); an independent
+    # subscriber in this (busy) test process may have missed some of the DROP streams.
+    recorded = [(k, m) for _t, k, m in read_recording(out)]
+    rec_est = {m.target_stamp_ns: m for k, m in recorded if k == KEYS.estimate}
+    bus_est = got.msgs[KEYS.estimate]
+    assert len(bus_est) > 0.5 * len(rec_est)
+    assert all(rec_est[m.target_stamp_ns] == m for m in bus_est if m.target_stamp_ns in rec_est)
+    assert len({m.target_stamp_ns for m in bus_est} & rec_est.keys()) > 0.5 * len(rec_est)
+    assert [m for k, m in recorded if k == KEYS.imu] == got.msgs[KEYS.imu]  # lossless stream
+
+    # Replay the robot's data into fresh services: the same estimates come out.
+    again = collector([KEYS.estimate, KEYS.groundtruth, KEYS.health("groundtruth"),
+                       KEYS.health("inference")])  # fmt: skip
+    spawn("service", "groundtruth", *ov)
+    spawn("service", "inference", *ov)
+    wait_for(lambda: _health(again, "groundtruth") and _health(again, "inference"), 60, "up again")
+    player = spawn("replay", str(out), "--speed", f"{SPEED:g}", *router.overrides())
+    assert player.wait(60) == 0, player.stderr.read().decode()
+
+    def tx2(service: str, key: str) -> int:
+        msgs = again.msgs.get(KEYS.health(service), [])
+        return msgs[-1].counters.get(f"tx:{key}", 0) if msgs else 0
+
+    wait_for(lambda: tx2("inference", KEYS.estimate) == n_wheels - 1, 60, "replayed estimates")
+    new_est = {m.target_stamp_ns: m for m in again.msgs[KEYS.estimate]}
+    common_est = new_est.keys() & rec_est.keys()
+    assert len(common_est) > 0.5 * len(rec_est)
+    for t in common_est:
+        n, m = new_est[t], rec_est[t]
+        assert (n.mean, n.std_raw, n.std, n.mode, n.stamp_ns) == (
+            m.mean, m.std_raw, m.std, m.mode, m.stamp_ns
+        ), t  # fmt: skip
+    # The UKF saw the same stream too: it tracks the same path (not bit-identical: its output
+    # grid and late-sample handling follow arrival, i.e. scheduling).
+    wait_for(lambda: tx2("groundtruth", KEYS.groundtruth) >= 0.9 * gt_tx, 60, "the UKF's output")
+    old_gt = {m.stamp_ns: np.asarray(m.mean) for k, m in recorded if k == KEYS.groundtruth}
+    new_gt = {m.stamp_ns: np.asarray(m.mean) for m in again.msgs[KEYS.groundtruth]}
+    common = sorted(old_gt.keys() & new_gt.keys())
+    assert len(common) > 0.3 * len(old_gt)
+    d_pos = [np.hypot(*(new_gt[t][:2] - old_gt[t][:2])) for t in common]
+    assert float(np.median(d_pos)) < 0.05, np.percentile(d_pos, [50, 90, 100])
+
+    # `mfrpinp plot` on the recording: trajectory, per-state error and coverage figures.
+    plot = spawn("plot", str(out), "--out", str(tmp_path / "plots"))
+    assert plot.wait(60) == 0, plot.stderr.read().decode()
+    for name in ("trajectory.png", "errors.png", "coverage.png"):
+        f = tmp_path / "plots" / name
+        assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f.stat().st_size > 10_000, name
+    d = load_run(out)
+    assert d.ref_name == "simulator truth" and len(d.t_s) == n_wheels - 1
+    assert 0.0 <= coverage(d) <= 1.0
+
+
+def test_plot_of_a_run_folder_and_a_recording_without_truth(tmp_path, router):
+    """`up`'s estimates.csv, and an MCAP holding only estimates + ground-truth UKF states."""
+    names = ("x", "y", "theta", "xdot", "ydot", "thetadot")
+    run = tmp_path / "run"
+    run.mkdir()
+    t = np.arange(300) * 0.02
+    mean = np.stack(
+        [np.cos(t), np.sin(t), t + np.pi / 2, -np.sin(t), np.cos(t), np.ones_like(t)], 1
+    )
+    rng = np.random.default_rng(0)
+    truth = mean + rng.normal(0, 0.05, mean.shape)
+    std = np.full_like(mean, 0.1)
+    with (run / "estimates.csv").open("w") as fh:
+        fh.write(",".join(["stamp_ns", "mode", "model_version", *names,
+                           *(f"std_{n}" for n in names), *(f"g2_{n}" for n in names),
+                           *(f"truth_{n}" for n in names)]) + "\n")  # fmt: skip
+        for i in range(len(t)):
+            vals = [*mean[i], *std[i], *mean[i], *truth[i]]
+            fh.write(f"{int(t[i] * 1e9)},physics,0," + ",".join(f"{v:.9g}" for v in vals) + "\n")
+    files = plot_run(run, run)
+    assert [f.name for f in files] == ["trajectory.png", "errors.png", "coverage.png"]
+    d = load_run(run)
+    # 0.05 noise inside a ±0.1 box: ~95 % per state, ~0.95^6 ≈ 0.74 jointly.
+    assert 0.6 < coverage(d) < 0.9
+
+    # An MCAP recorded here (in-process Recorder), with the UKF as the only reference.
+    cfg = load_config(env={}, overrides=[f'zenoh.connect=["{router.endpoint}"]'])
+    from mfrpinp.bus.bus import Bus
+
+    path = tmp_path / "gt.mcap"
+    with Bus(cfg.zenoh, name="test-pub") as bus, Recorder(cfg, path) as rec:
+        from mfrpinp.bus.qos import SENSOR_LOSSLESS
+
+        pe = bus.publisher(KEYS.estimate, SENSOR_LOSSLESS)
+        pg = bus.publisher(KEYS.groundtruth, SENSOR_LOSSLESS)
+
+        def publish_all() -> None:
+            for i in range(len(t)):
+                s = int(1e9 + t[i] * 1e9)
+                pe.put(
+                    Estimate(
+                        stamp_ns=s,
+                        seq=i,
+                        target_stamp_ns=s,
+                        mean=mean[i],
+                        std_raw=std[i],
+                        std=std[i],
+                        q_hat=1.0,
+                        mode="physics",
+                    )
+                )
+                pg.put(FusedState(stamp_ns=s + 5_000_000, seq=i, mean=truth[i],
+                                  cov=np.eye(6) * 1e-4))  # fmt: skip
+
+        # The recorder's subscription must be known to the router before we publish for real.
+        wait_for(lambda: (pe.put(Estimate(stamp_ns=0, seq=0, target_stamp_ns=0, mean=(0,) * 6,
+                                          std_raw=(0,) * 6, std=(0,) * 6, q_hat=1.0,
+                                          mode="physics")) or rec.snapshot()),
+                 10, "the recorder to receive")  # fmt: skip
+        publish_all()
+        wait_for(lambda: rec.snapshot().get(KEYS.groundtruth, 0) == len(t), 10, "recorded")
+    d2 = load_run(path)
+    assert d2.ref_name == "ground-truth UKF"
+    files = plot_run(path, tmp_path / "p2")
+    assert len(files) == 3
+    assert coverage(d2) > 0.5  # the UKF reference is matched by nearest stamp (5 ms off)
