@@ -7,10 +7,12 @@ against it so the laptop and docker deployments cannot drift apart.
 from __future__ import annotations
 
 import contextlib
+import json
 import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -94,6 +96,79 @@ def _spawn(spec: ProcessSpec, common: list[str], log_dir: Path) -> subprocess.Po
         )
 
 
+class Supervisor:
+    """Restarts a process of ``up`` that died abnormally, as compose's restart policy does.
+
+    A process that exits with a non-zero status or is killed by a signal (``kill -9``) is
+    started again with the same command after a back-off (0.5 s, doubling per restart within a
+    minute, at most 30 s), and the restart is logged. A clean exit (0, e.g. the simulated robot
+    reaching ``--duration``, or a service stopped with SIGTERM) is left alone. The current PIDs,
+    restart counts and last exit codes are kept in ``<run>/processes.json``.
+    """
+
+    def __init__(
+        self,
+        specs: list[ProcessSpec],
+        common: list[str],
+        log_dir: Path,
+        procs: dict[str, subprocess.Popen],
+        state_file: Path,
+        log: Callable[[str], None] = print,
+    ) -> None:
+        self.specs = {s.name: s for s in specs}
+        self.common, self.log_dir, self.procs = common, log_dir, procs
+        self.state_file, self.log = state_file, log
+        self.restarts: dict[str, int] = {}
+        self.last_exit: dict[str, int] = {}
+        self._recent: dict[str, list[float]] = {}
+        self._due: dict[str, float] = {}  # name -> when to restart it
+        self.write()
+
+    def check(self) -> list[str]:
+        """Restart what is due; schedule what just died. Returns the names restarted now."""
+        now = time.monotonic()
+        restarted = []
+        for name, p in list(self.procs.items()):
+            code = p.poll()
+            if code is None or code == 0 or name in self._due:
+                continue
+            recent = [t for t in self._recent.get(name, []) if now - t < 60.0]
+            self._recent[name] = recent
+            delay = min(0.5 * 2 ** len(recent), 30.0)
+            self.last_exit[name] = code
+            self._due[name] = now + delay
+            how = f"killed by signal {-code}" if code < 0 else f"exited with status {code}"
+            self.log(f"supervisor: {name} {how}; restarting in {delay:.1f} s")
+        for name, due in list(self._due.items()):
+            if now >= due:
+                del self._due[name]
+                self.procs[name] = _spawn(self.specs[name], self.common, self.log_dir)
+                self.restarts[name] = self.restarts.get(name, 0) + 1
+                self._recent.setdefault(name, []).append(now)
+                self.log(
+                    f"supervisor: restarted {name} (pid {self.procs[name].pid}, "
+                    f"restart {self.restarts[name]})"
+                )
+                restarted.append(name)
+        if restarted or self._due:
+            self.write()
+        return restarted
+
+    def write(self) -> None:
+        state = {
+            name: {
+                "pid": p.pid,
+                "restarts": self.restarts.get(name, 0),
+                "last_exit": self.last_exit.get(name),
+                "running": p.poll() is None,
+            }
+            for name, p in self.procs.items()
+        }
+        tmp = self.state_file.with_suffix(".tmp")
+        tmp.write_text(json.dumps(state, indent=1))
+        tmp.replace(self.state_file)  # atomic: readers never see half a file
+
+
 def stop_all(procs: dict[str, subprocess.Popen], timeout_s: float = 15.0) -> dict[str, int | None]:
     """SIGTERM every child (reverse start order), then SIGKILL what is left after the timeout
     (generous: the trainer writes its checkpoint on SIGTERM)."""
@@ -161,11 +236,15 @@ def run_up(
         console.print(
             f"mfrpinp up: {', '.join(procs)} on {endpoint}; run folder {run_dir} — Ctrl-C to stop"
         )
+        sup = Supervisor(
+            specs, common, run_dir / "logs", procs, run_dir / "processes.json", console.log
+        )
         with Live(console=console, refresh_per_second=2) as live:
             while True:
                 time.sleep(0.5)  # dashboard refresh cadence
+                sup.check()  # a crashed or killed process comes back (compose: restart policy)
                 live.update(mon.render(procs))
-                if procs["sensors"].poll() is not None:
+                if procs["sensors"].poll() == 0:
                     break  # the simulated run is over
     except KeyboardInterrupt:
         pass

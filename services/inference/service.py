@@ -30,7 +30,8 @@ log = logging.getLogger(__name__)
 def run(cfg: Config, install_signals: bool = True) -> int:
     torch.set_num_threads(cfg.inference.threads)
     est = OnlineEstimator(cfg)
-    q = {"q_hat": 1.0, "version": 0}
+    q = {"q_hat": 1.0, "version": 0, "stamp_ns": 0}
+    w_stamp = [0]  # stamp of the weights in use
     seq = 0
     lat_us: list[float] = []
     lock = threading.Lock()  # health thread reads counters
@@ -49,7 +50,9 @@ def run(cfg: Config, install_signals: bool = True) -> int:
             rt.info["ros_estimate_key"] = ros_out.key
 
         def on_weights(m: Weights, _k: str) -> None:
-            if m.version <= est.model_version:
+            # Newer means a higher version or made later: a trainer killed between checkpoints
+            # resumes at an older version and would otherwise be ignored until it caught up.
+            if m.version <= est.model_version and m.stamp_ns <= w_stamp[0]:
                 rt.bus.counters.inc("weights_stale")
                 return
             try:
@@ -60,12 +63,14 @@ def run(cfg: Config, install_signals: bool = True) -> int:
                 return
             with lock:
                 est.set_model(model, m.version)
+            w_stamp[0] = m.stamp_ns
             rt.info["model_version"] = str(m.version)
             rt.bus.counters.inc("weights_accepted")
 
         def on_quantile(m: Quantile, _k: str) -> None:
-            if m.version > q["version"]:
-                q.update(q_hat=m.q_hat, version=m.version)
+            # As for weights: a restarted calibrator counts from version 1 again.
+            if m.version > q["version"] or m.stamp_ns > q["stamp_ns"]:
+                q.update(q_hat=m.q_hat, version=m.version, stamp_ns=m.stamp_ns)
                 rt.gauges["q_hat"] = m.q_hat
 
         def on_hf(m: FusedState, _k: str) -> None:
