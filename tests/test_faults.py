@@ -159,7 +159,7 @@ def test_kill9_each_service_in_turn(run):
             ck = r.run_dir / "trainer" / "checkpoint" / "meta.json"
             wait_for(ck.is_file, 30, "a trainer checkpoint to resume from")
         if name == "calibrator":  # far ahead of the version a restarted calibrator starts at
-            wait_for(lambda: _versions(r)[1] >= 30, 60, "quantile version 30")
+            wait_for(lambda: _versions(r)[1] >= 60, 60, "quantile version 60")
         os.kill(pid, signal.SIGKILL)
         t_kill = time.monotonic()
         t_in = t_kill + 0.3  # anything later is from the new process (or the survivors)
