@@ -129,12 +129,10 @@ def _load_mcap(path: Path) -> RunData:
     )
 
 
-def _band(xy: np.ndarray, sx: np.ndarray, sy: np.ndarray) -> np.ndarray:
-    """Polygon of the path ± the σ across the direction of travel [K, 2]."""
-    d = np.gradient(xy, axis=0)
-    n = np.stack([-d[:, 1], d[:, 0]], axis=1)
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
-    n = np.where(norm > 1e-12, n / np.maximum(norm, 1e-12), np.array([[0.0, 1.0]]))
+def _band(xy: np.ndarray, theta: np.ndarray, sx: np.ndarray, sy: np.ndarray) -> np.ndarray:
+    """Polygon of the path ± the σ across the robot's heading [K, 2] (the heading, not the
+    path's tangent: a noisy path would make the band jagged, and the robot may stand still)."""
+    n = np.stack([-np.sin(theta), np.cos(theta)], axis=1)
     w = np.sqrt((n[:, 0] * sx) ** 2 + (n[:, 1] * sy) ** 2)[:, None]
     return np.concatenate([xy + w * n, (xy - w * n)[::-1]])
 
@@ -155,7 +153,7 @@ def plot_run(
     has_ref = bool(np.isfinite(d.ref).all(axis=1).any())
 
     fig, ax = plt.subplots(figsize=(7, 6))
-    poly = _band(d.mean[:, :2], d.std[:, 0], d.std[:, 1])
+    poly = _band(d.mean[:, :2], d.mean[:, 2], d.std[:, 0], d.std[:, 1])
     ax.fill(poly[:, 0], poly[:, 1], color="tab:blue", alpha=0.2, lw=0, label="± calibrated σ")
     ax.plot(d.mean[:, 0], d.mean[:, 1], color="tab:blue", lw=1, label="estimate")
     if has_ref:
@@ -191,12 +189,15 @@ def plot_run(
     ok = np.isfinite(err).all(axis=1)
     inside = np.abs(err[ok]) <= d.std[ok]
     w = max(1, min(window, int(ok.sum())))
-    kernel = np.ones(w) / w
 
     def rolling(x: np.ndarray) -> np.ndarray:
-        return np.convolve(x.astype(float), kernel, mode="valid")
+        """Trailing mean over ``w`` steps (over all steps so far for the first ``w``)."""
+        c = np.cumsum(x.astype(float))
+        out = c / np.arange(1, len(c) + 1)
+        out[w:] = (c[w:] - c[:-w]) / w
+        return out
 
-    tt = d.t_s[ok][w - 1 :]
+    tt = d.t_s[ok]
     fig, ax = plt.subplots(figsize=(10, 4.5))
     for j in range(6):
         ax.plot(tt, rolling(inside[:, j]), lw=0.8, label=STATES[j])
