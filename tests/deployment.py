@@ -32,6 +32,11 @@ ROOT = Path(__file__).resolve().parent.parent
 KEYS = Keys("mfrpinp", "sim0")
 ROBOT_SERVICES = ("sensors", "inference")
 WORKSTATION_SERVICES = ("groundtruth", "trainer", "calibrator")
+# The committed router configs, used as they are by these tests and by compose.<side>.yaml.
+ROUTER_CONFIG = {
+    "robot": "config/zenoh/robot-router.yaml",
+    "workstation": "config/zenoh/workstation-router.yaml",
+}
 
 # A small model and fast publication: this is about deployment, on a loaded 2-core machine.
 SMALL = [
@@ -121,13 +126,13 @@ class Deployment:
         r, w = self.robot, self.workstation
         self._popen(
             "workstation-router",
-            ["router", "--config", "config/zenoh/workstation-router.yaml",
+            ["router", "--config", ROUTER_CONFIG["workstation"],
              "--listen", w.local, "--listen", self.link_listen,
              "--listen", f"unixsock-stream/{w.sock}", "--log-level", "info"],
         )  # fmt: skip
         self._popen(
             "robot-router",
-            ["router", "--config", "config/zenoh/robot-router.yaml", "--listen", r.local,
+            ["router", "--config", ROUTER_CONFIG["robot"], "--listen", r.local,
              "--listen", f"unixsock-stream/{r.sock}", "--connect", self.link,
              "--log-level", "info"],
         )  # fmt: skip

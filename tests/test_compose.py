@@ -47,3 +47,84 @@ def test_every_service_is_a_client_of_the_router(compose, tmp_path):
         assert cfg.zenoh.connect == ("tcp/router:7447",) and cfg.zenoh.mode == "client"
     assert "trainer-state:/data" in compose["services"]["trainer"]["volumes"]
     assert compose["services"]["router"]["ports"] == ["7447:7447/tcp"]
+
+
+# -- the split deployment: compose.robot.yaml and compose.workstation.yaml ---------------------
+
+SPLIT = {
+    "robot": (ROOT / "compose.robot.yaml", ("sensors", "inference")),
+    "workstation": (ROOT / "compose.workstation.yaml", ("groundtruth", "trainer", "calibrator")),
+}
+
+
+def _acl_usernames(path: Path) -> set[str]:
+    """User names the access control file grants anything to (parsed by Zenoh's JSON5)."""
+    import json
+
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("access_control", path.read_text())
+    acl = json.loads(conf.get_json("access_control"))
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    return {u for s in acl["subjects"] for u in s.get("usernames") or []}
+
+
+@pytest.mark.parametrize("side", sorted(SPLIT))
+def test_split_compose_files_validate_and_extend_the_laptop_services(side, compose):
+    path, services = SPLIT[side]
+    parsed = PyCompose_from(path)
+    assert set(parsed.service_names()) == {"router", *services}
+    split = yaml.safe_load(path.read_text())
+    for name in services:
+        svc = split["services"][name]
+        # One source of truth: the command (and healthcheck, restart, init) come from
+        # compose.yaml, whose commands are checked against the launcher above.
+        assert svc["extends"] == {"file": "compose.yaml", "service": name}
+        assert "command" not in svc and "healthcheck" not in svc
+        assert svc["depends_on"] == ["router"]
+        assert {"./config:/app/config:ro", "./certs:/app/certs:ro"} <= set(svc["volumes"])
+        # The environment the container gets: the laptop's plus this service's own identity.
+        env = {**compose["services"][name]["environment"], **svc["environment"]}
+        assert env["MFRPINP__ZENOH__USER"] == name
+        assert env["MFRPINP__ZENOH__PASSWORD_FILE"] == f"/app/certs/{name}.password"
+        cfg_path = ROOT / env["MFRPINP_CONFIG"].removeprefix("/app/")
+        cfg = load_config(env={**env, "MFRPINP_CONFIG": str(cfg_path)})
+        assert cfg.zenoh.user == name and cfg.zenoh.connect == ("tcp/router:7447",)
+        assert name in _acl_usernames(ROOT / "config" / "zenoh" / f"{side}-acl.json5")
+    if side == "workstation":
+        assert "trainer-state:/data" in split["services"]["trainer"]["volumes"]
+        assert "trainer-state" in split["volumes"]
+
+
+@pytest.mark.parametrize("side", sorted(SPLIT))
+def test_split_routers_run_the_tested_router_config(side):
+    from deployment import ROUTER_CONFIG  # what tests/test_split_deploy.py runs
+
+    path, _ = SPLIT[side]
+    router = yaml.safe_load(path.read_text())["services"]["router"]
+    cmd = router["command"]
+    assert cmd[:3] == ["router", "--config", ROUTER_CONFIG[side]]
+    assert router["init"] is True and router["restart"] == "unless-stopped"
+    assert "./certs:/app/certs:ro" in router["volumes"]
+    # The committed router config is valid and names the committed access control file; its
+    # relative paths resolve from the image's working directory /app (the repository root).
+    cfg = load_config(ROOT / ROUTER_CONFIG[side], env={})
+    zc = cfg.zenoh
+    assert zc.access_control_file == f"config/zenoh/{side}-acl.json5"
+    assert (ROOT / zc.access_control_file).is_file()
+    assert zc.tls_root_ca == "certs/ca.crt" and zc.tls_cert == f"certs/{side}.crt"
+    assert zc.users_file == f"certs/{side}-users.txt"
+    if side == "robot":
+        assert cmd[cmd.index("--connect") + 1].startswith("tls/${MFRPINP_WORKSTATION")
+        assert zc.user == "robot" and zc.password_file == "certs/robot.password"
+        assert "ports" not in router  # the robot's bus is reached only through the link
+        assert "monitor" in _acl_usernames(ROOT / zc.access_control_file)
+    else:
+        assert "tls/0.0.0.0:7448" in cmd and router["ports"] == ["7448:7448/tcp"]
+
+
+def PyCompose_from(path: Path):  # noqa: N802 - mirrors the validator's class name
+    from compose_spec import PyCompose
+
+    return PyCompose.from_yaml(path.read_text())

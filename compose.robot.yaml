@@ -1,0 +1,50 @@
+# Split deployment, robot side: a router, the simulated robot (sensors) and inference.
+# The robot's router dials the workstation's router over mutual TLS (config/zenoh/
+# robot-router.yaml, access control in config/zenoh/robot-acl.json5); each service logs in with
+# its own user and password. Services extend compose.yaml, so their commands are exactly those
+# of `mfrpinp up` (tests/test_compose.py checks both files). Certificates and passwords:
+# scripts/gen-certs (see docs/deployment.md; copy the same certs/ folder to both hosts).
+#
+#   MFRPINP_WORKSTATION=192.168.1.20 docker compose -f compose.robot.yaml up --build
+#
+# The router's port is not published: nothing outside this compose network reaches the robot's
+# bus except through the workstation link.
+name: mfrpinp-robot
+
+services:
+  router:
+    build: .
+    image: mfrpinp:0.1.0
+    init: true
+    restart: unless-stopped
+    command: ["router", "--config", "config/zenoh/robot-router.yaml",
+              "--listen", "tcp/0.0.0.0:7447",
+              "--connect", "tls/${MFRPINP_WORKSTATION:?set MFRPINP_WORKSTATION to the workstation's address}:7448"]
+    volumes:
+      - ./config:/app/config:ro
+      - ./certs:/app/certs:ro
+    healthcheck:
+      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 2)"]
+      interval: 15s
+      timeout: 5s
+      retries: 3
+
+  sensors:
+    extends: {file: compose.yaml, service: sensors}
+    depends_on: [router]
+    environment:
+      MFRPINP__ZENOH__USER: sensors
+      MFRPINP__ZENOH__PASSWORD_FILE: /app/certs/sensors.password
+    volumes:
+      - ./config:/app/config:ro
+      - ./certs:/app/certs:ro
+
+  inference:
+    extends: {file: compose.yaml, service: inference}
+    depends_on: [router]
+    environment:
+      MFRPINP__ZENOH__USER: inference
+      MFRPINP__ZENOH__PASSWORD_FILE: /app/certs/inference.password
+    volumes:
+      - ./config:/app/config:ro
+      - ./certs:/app/certs:ro
