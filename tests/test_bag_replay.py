@@ -272,9 +272,10 @@ def test_bag_replays_to_nav_msgs_odometry_over_rmw_zenoh(router, spawn, collecto
 
 
 @pytest.mark.slow
-def test_live_ros_topics_come_in_through_the_bridge(router, spawn, collector):
+@pytest.mark.parametrize("mode", ["rmw_zenoh", "ros2dds"])
+def test_live_ros_topics_come_in_through_the_bridge(router, spawn, collector, mode):
     ros = ["--set", "ros.enabled=true", "--set", "ros.namespace=/robot1",
-           "--set", "ros.topics.imu=imu/data"]  # fmt: skip
+           "--set", "ros.topics.imu=imu/data", "--set", f"ros.bridge_mode={mode}"]  # fmt: skip
     got = collector([KEYS.wheels, KEYS.imu, KEYS.odom("icp"), KEYS.health("sensors")])
     proc = spawn("service", "sensors", "--source", "ros", *router.overrides(), *ros)
     raw = RawRos(router.zenoh())
@@ -282,13 +283,20 @@ def test_live_ros_topics_come_in_through_the_bridge(router, spawn, collector):
         wait_for(lambda: _health(got, "sensors") is not None, 60, "sensors up")
         # Relative topic names resolve under the namespace; subscriptions hold MS tokens.
         toks = raw.tokens("@ros2_lv/0/**")
-        subs = sorted(t.split("/")[9] for t in toks if "/MS/" in t)
-        assert subs == ["%lidar%odom", "%robot1%imu%data", "%vo%odom", "%wheel%odom"], toks
-        assert all(t.split("/")[7] == "%robot1" for t in toks), toks
-        key = {s: rz.topic_key(0, t, ty) for s, t, ty in (
-            ("imu", "/robot1/imu/data", cdr.IMU), ("wheels", "/wheel/odom", cdr.ODOMETRY),
-            ("icp", "/lidar/odom", cdr.ODOMETRY))}  # fmt: skip
+        topics = (("imu", "/robot1/imu/data", cdr.IMU), ("wheels", "/wheel/odom", cdr.ODOMETRY),
+                  ("icp", "/lidar/odom", cdr.ODOMETRY))  # fmt: skip
+        if mode == "rmw_zenoh":
+            subs = sorted(t.split("/")[9] for t in toks if "/MS/" in t)
+            assert subs == ["%lidar%odom", "%robot1%imu%data", "%vo%odom", "%wheel%odom"], toks
+            assert all(t.split("/")[7] == "%robot1" for t in toks), toks
+            key = {s: rz.topic_key(0, t, ty) for s, t, ty in topics}
+        else:  # zenoh-bridge-ros2dds does the discovery: plain keys, no tokens of ours
+            assert toks == []
+            key = {s: rz.ros2dds_key(t) for s, t, _ty in topics}
+            assert key["imu"] == "robot1/imu/data"
         pubs = {s: raw.session.declare_publisher(k) for s, k in key.items()}
+        # Publish only once the router has told this session about the bridge's subscribers.
+        wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), 10, "matching")
         gid = rz.make_gid("test", 1)
         n = 20
         for i in range(n):
@@ -309,7 +317,7 @@ def test_live_ros_topics_come_in_through_the_bridge(router, spawn, collector):
             20,
             "the ROS messages on our keys",
         )  # fmt: skip
-        imus = got.msgs[KEYS.imu]
+        imus = got.msgs[KEYS.imu][:n]
         assert [m.stamp_ns for m in imus] == [T0_NS + i * 20_000_000 for i in range(n)]
         assert math.isclose(imus[-1].gyro[2], 0.1 * (n - 1))
         ws = got.msgs[KEYS.wheels]
@@ -320,8 +328,11 @@ def test_live_ros_topics_come_in_through_the_bridge(router, spawn, collector):
             h = _health(got, "sensors")
             return 0 if h is None else h.counters.get("ros_rejected:/robot1/imu/data", 0)
 
-        wait_for(lambda: rejected() == 2, 10, "2 rejected ROS messages in sensors' health")
-        assert got.count(KEYS.imu) == n and proc.poll() is None  # still running
+        # ros2dds carries no attachment, so the short one is not checked there.
+        n_bad = 2 if mode == "rmw_zenoh" else 1
+        wait_for(lambda: rejected() == n_bad, 10, f"{n_bad} rejected ROS messages in health")
+        # The short-attachment sample is accepted in ros2dds mode (its CDR is valid).
+        assert got.count(KEYS.imu) == n + (mode == "ros2dds") and proc.poll() is None
         for p in pubs.values():
             p.undeclare()
     finally:
