@@ -13,8 +13,13 @@ COPY services ./services
 COPY config ./config
 RUN pip install -c constraints.txt ".[model]"
 
+# uid 1000: the split deployment mounts certs/ read-only; its keys are mode 600, so generate them
+# with `scripts/gen-certs --owner 1000` (docs/deployment.md).
 RUN useradd --create-home --uid 1000 mfrpinp && mkdir -p /data && chown mfrpinp /data
 USER mfrpinp
 VOLUME ["/data"]
+# 7447: a router's plain-TCP port for the services next to it; 7448: the workstation router's
+# mutual-TLS port for the robot link (compose.*.yaml).
+EXPOSE 7447/tcp 7448/tcp
 ENTRYPOINT ["mfrpinp"]
 CMD ["--help"]
