@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -240,3 +242,18 @@ def test_non_finite_and_bad_stamps_are_refused():
     odo.pose.pose.orientation.w = 0.0  # zero quaternion
     with pytest.raises(CdrError, match="zero norm"):
         cdr.odometry_from_cdr(bytes(TS.serialize_cdr(odo, cdr.ODOMETRY)), "icp", 0)
+
+
+def test_core_system_needs_neither_rosbags_nor_mcap():
+    """The bridge is optional: with both libraries unimportable, the services and the CLI load
+    and the simulator runs (ROS code is imported only when ros.enabled or a bag is replayed)."""
+    code = (
+        "import sys; sys.modules['rosbags'] = None; sys.modules['mcap'] = None\n"
+        "from mfrpinp.config import load_config\n"
+        "from mfrpinp.services.sensors.service import load_source\n"
+        "import mfrpinp.services.inference.service, mfrpinp.cli, mfrpinp.launcher\n"
+        "print(load_source(load_config(env={}), 'sim', 1.0, 0).counts()['wheels'])\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "50"

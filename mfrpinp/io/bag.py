@@ -68,7 +68,10 @@ def read_bag(path: str | Path, cfg: Config) -> SensorLog:
         reader = Reader(p)
         reader.open()
     except Exception as exc:  # noqa: BLE001 - rosbags raises several types for bad files
-        raise LogFormatError(f"{p}: not a readable rosbag2 file ({exc})") from None
+        hint = (
+            " (an mfrpinp recording? play it with `mfrpinp replay`)" if p.suffix == ".mcap" else ""
+        )
+        raise LogFormatError(f"{p}: not a readable rosbag2 file ({exc}){hint}") from None
     try:
         present = {c.topic: c.msgtype for c in reader.connections}
         want = {"imu": topics.imu, "wheels": topics.wheels, "icp": topics.icp, "vo": topics.vo}
