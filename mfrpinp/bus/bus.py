@@ -222,6 +222,11 @@ class Bus:
     def _dispatch(self) -> None:
         while True:
             with self._cv:
+                if self._closed:
+                    # Shutting down: drop what is queued. Draining it could take for ever under
+                    # a steady stream, and close() would then undeclare the publishers under a
+                    # running handler (seen: "Undeclared publisher", then SIGABRT at exit).
+                    return
                 work = self._next_work()
                 while work is None and not self._closed:
                     self._cv.wait(0.5)
