@@ -218,6 +218,13 @@ def service_trainer(
         Path | None,
         typer.Option(help="Checkpoint folder: resume from it, save to it (none: no persistence)."),
     ] = None,
+    seed_log: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="A recorded log (sim .npz, Warthog CSV) to start training from at once, "
+            "before online data arrive (repeatable; ignored when resuming a checkpoint).",
+        ),
+    ] = None,
     record: RecordOpt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
@@ -225,10 +232,16 @@ def service_trainer(
 ) -> None:
     """Learn online from wheels + state/groundtruth; publish model/weights."""
     cfg = _setup(config, set_, log_level, "trainer")
-    from mfrpinp.services.trainer.service import run
+    from mfrpinp.io.warthog import LogFormatError
+    from mfrpinp.services.trainer.service import load_seed_logs, run
 
+    try:
+        seeds = load_seed_logs(seed_log or [], cfg)
+    except LogFormatError as exc:
+        typer.echo(f"error: --seed-log: {exc}", err=True)
+        raise typer.Exit(2) from None
     with _recording(cfg, record):
-        raise typer.Exit(run(cfg, state_dir))
+        raise typer.Exit(run(cfg, state_dir, seed_logs=seeds))
 
 
 @service_app.command("inference")

@@ -233,16 +233,16 @@ def test_nonfinite_loss_or_gradient_skips_the_step(samples, stats, monkeypatch):
     adam_before = {k: v.clone() for k, v in t.optimizer_arrays().items()}
     real = t._loss
 
-    def inf_loss(batch):
-        p = real(batch)
+    def inf_loss(batch, low=None):
+        p = real(batch, low)
         return LossParts(p.loss * float("inf"), *_rest(p))
 
     monkeypatch.setattr(t, "_loss", inf_loss)
     rec = t.step()
     assert rec.skipped and np.isnan(rec.loss) and t.counters["skipped"] == 1
 
-    def nan_grad(batch):
-        p = real(batch)
+    def nan_grad(batch, low=None):
+        p = real(batch, low)
         w = t.model.res.decoder[0].weight
         return LossParts(p.loss + (w * float("nan")).sum() * 0.0, *_rest(p))
 
@@ -456,3 +456,62 @@ def test_physics_gains_have_their_own_learning_rate(stats):
     assert groups[0]["lr"] == SMALL_TRAIN.lr and not gains & {id(p) for p in groups[0]["params"]}
     n_all = len(t.model.trainable())
     assert len(groups[0]["params"]) + len(groups[1]["params"]) == n_all
+
+
+# -- LF and HF replay buffers (Algorithm 1's D_rb^low, D_rb^high) ----------------------------
+
+
+def _lf_samples(log, samples: F.Samples) -> F.Samples:
+    """LF samples anchored on a perturbed trajectory (as inference estimates would be)."""
+    w, tr = log.wheels, log.truth
+    anchors, valid = F.align_states(w.stamp_ns, tr.stamp_ns, tr.state, 0.05)
+    drifted = anchors + np.array([0.3, -0.2, 0.1, 0.05, 0.0, 0.02])
+    nan = np.full_like(drifted, np.nan)
+    return F.build_samples(
+        w.stamp_ns, w.omega, drifted, valid, Config().robot, samples.context_len,
+        labels=nan, label_valid=np.zeros(len(valid), dtype=bool),
+    )  # fmt: skip
+
+
+def test_lf_batch_carries_the_lf_elbo_and_hf_batch_the_residual(log, samples, stats):
+    model = _model(stats)
+    hf = to_tensors(samples.select(slice(0, 64)))
+    lf_a = to_tensors(_lf_samples(log, samples).select(slice(0, 64)))
+    lf_b = to_tensors(_lf_samples(log, samples).select(slice(200, 300)))
+    g = torch.Generator
+    base = model.loss(hf, g().manual_seed(1))
+    a = model.loss(hf, g().manual_seed(1), lf_a)
+    b = model.loss(hf, g().manual_seed(1), lf_b)
+    # The residual ELBO depends on the HF batch only (same latent draws come first) ...
+    assert torch.equal(a.loglik_res, base.loglik_res) and torch.equal(b.loglik_res, a.loglik_res)
+    # ... the LF ELBO on the LF batch (which may have another size).
+    assert not torch.equal(a.loglik_low, base.loglik_low)
+    assert not torch.equal(a.loglik_low, b.loglik_low)
+    # The LF batch's gradient reaches the LF NP.
+    model.zero_grad()
+    model.loss(hf, g().manual_seed(1), lf_a).loss.backward()
+    ga = model.low.decoder[0].weight.grad.clone()
+    model.zero_grad()
+    model.loss(hf, g().manual_seed(1), lf_b).loss.backward()
+    assert not torch.equal(ga, model.low.decoder[0].weight.grad)
+
+
+def test_trainer_keeps_two_fifo_buffers_and_draws_lf_batches(log, samples, stats):
+    cap = 300
+    t = Trainer(TINY, SMALL_TRAIN.model_copy(update={"buffer_size": cap}), stats, seed=2)
+    t.add(samples)
+    lf = _lf_samples(log, samples)
+    t.add_lf(lf)
+    assert len(t.buffer) == cap and len(t.lf_buffer) == cap  # FIFO: the newest cap rows
+    assert t.counters["lf_samples_added"] == len(lf)
+    newest = torch.as_tensor(lf.anchor[-cap:], dtype=torch.float64)
+    assert torch.equal(t.lf_buffer._data["anchor"], newest)
+    assert not bool(t.lf_buffer._data["has_label"].any())  # labels are never kept for LF
+    with_lf = [t.step().loss for _ in range(3)]
+    t2 = Trainer(TINY, SMALL_TRAIN.model_copy(update={"buffer_size": cap}), stats, seed=2)
+    t2.add(samples)
+    without = [t2.step().loss for _ in range(3)]
+    assert all(np.isfinite(with_lf)) and with_lf != without
+    bad = Trainer(TINY.model_copy(update={"lf_target": "hf"}), SMALL_TRAIN, stats)
+    with pytest.raises(ValueError, match="lf_target"):
+        bad.add_lf(lf)

@@ -146,7 +146,8 @@ def test_online_system(router, spawn, collector, tmp_path):
 
     wait_for(resumed, 60, "the restarted trainer to report a resume")
     h2 = _health(got, "trainer")
-    assert h2.counters["buffer"] > 0
+    # Both replay buffers restored: HF samples, and LF samples anchored on the estimates.
+    assert h2.counters["buffer"] > 0 and h2.counters["buffer_lf"] > 0
     wait_for(
         lambda: _health(got, "trainer").gauges["weights_version"] > version_before,
         60,

@@ -1,14 +1,17 @@
 """trainer service: Algorithm 1's training phase, online, over the bus.
 
-* The dispatcher thread receives wheels and state/groundtruth, keeps a few seconds of both and,
-  every ``trainer.build_every`` wheel samples, builds labelled samples with the *shared*
-  feature builder (:func:`samples_from_hf`, the code offline training and inference use).
-* Once ``warmup_samples`` are buffered, feature statistics are fitted on them and a training
-  thread runs :class:`Trainer` steps continuously (non-finite batches skipped inside it).
+* The dispatcher thread receives wheels, state/groundtruth and state/estimate, keeps a few
+  seconds of each and, every ``trainer.build_every`` wheel samples, builds new samples with
+  :class:`~mfrpinp.core.online_samples.OnlineSampleBuilder` (the *shared* feature builder):
+  HF samples (HF anchors and labels) for the HF replay buffer, LF samples (anchored on the
+  inference's estimates) for the LF replay buffer — Algorithm 1's two buffers.
+* Once ``warmup_samples`` HF samples are buffered (or at once from ``--seed-log``), feature
+  statistics are fitted on them and a training thread runs :class:`Trainer` steps
+  continuously (non-finite batches skipped inside it).
 * Weights are published (BULK QoS) every K iterations or T seconds, and served to late joiners
   by a queryable. A weights message is built from finite arrays only; anything else is refused
   and counted, never published.
-* The state (weights, optimiser, counters, replay buffer, weights version) is checkpointed
+* The state (weights, optimiser, counters, both replay buffers, weights version) is checkpointed
   atomically every ``checkpoint_every_s`` and on SIGTERM; a restart resumes from it, so the
   weights version keeps increasing.
 """
@@ -29,8 +32,9 @@ from pydantic import ValidationError
 from mfrpinp.bus.qos import BULK, SENSOR
 from mfrpinp.bus.service import ServiceRuntime
 from mfrpinp.config import Config
-from mfrpinp.core.features import FeatureStats, Samples, samples_from_hf
+from mfrpinp.core.features import FeatureStats, Samples
 from mfrpinp.core.model.trainer import Trainer
+from mfrpinp.core.online_samples import OnlineSampleBuilder
 from mfrpinp.core.streams import SensorLog
 from mfrpinp.io.checkpoint import (
     CheckpointError,
@@ -39,63 +43,11 @@ from mfrpinp.io.checkpoint import (
     save_checkpoint,
 )
 from mfrpinp.io.replay import load_replay, save_replay
-from mfrpinp.schemas import FusedState, Weights, Wheels
+from mfrpinp.schemas import Estimate, FusedState, Weights, Wheels
 from mfrpinp.training_run import TrainingInputError, log_samples
 
 log = logging.getLogger(__name__)
 NS = 1_000_000_000
-
-
-class OnlineSampleBuilder:
-    """Recent wheel + HF history → new labelled samples (each stamp added once)."""
-
-    def __init__(self, cfg: Config) -> None:
-        self.cfg = cfg
-        self.wheels: collections.deque[tuple[int, np.ndarray]] = collections.deque()
-        self.hf: collections.deque[tuple[int, np.ndarray]] = collections.deque()
-        self.last_stamp = -1
-        self.since_build = 0
-
-    def _trim(self, q: collections.deque, now: int) -> None:
-        horizon = now - int(self.cfg.trainer.history_s * NS)
-        while q and q[0][0] < horizon:
-            q.popleft()
-
-    def add_wheels(self, t: int, omega: np.ndarray) -> Samples | None:
-        if self.wheels and t <= self.wheels[-1][0]:
-            return None
-        self.wheels.append((t, np.asarray(omega, float)))
-        self._trim(self.wheels, t)
-        self.since_build += 1
-        if self.since_build < self.cfg.trainer.build_every:
-            return None
-        self.since_build = 0
-        return self.build()
-
-    def add_hf(self, t: int, state: np.ndarray) -> None:
-        if self.hf and t <= self.hf[-1][0]:
-            return
-        self.hf.append((t, np.asarray(state, float)))
-        self._trim(self.hf, t)
-
-    def build(self) -> Samples | None:
-        n_ctx = self.cfg.model.context_len
-        if len(self.wheels) < n_ctx + 2 or len(self.hf) < 2:
-            return None
-        w_t = np.array([t for t, _ in self.wheels], dtype=np.int64)
-        w_u = np.stack([u for _, u in self.wheels])
-        h_t = np.array([t for t, _ in self.hf], dtype=np.int64)
-        h_x = np.stack([x for _, x in self.hf])
-        mc = self.cfg.model
-        s = samples_from_hf(
-            w_t, w_u, h_t, h_x, self.cfg.robot, n_ctx, mc.hf_max_age_s, mc.max_step_s
-        )
-        keep = (s.stamp_ns > self.last_stamp) & s.has_label
-        if not np.any(keep):
-            return None
-        s = s.select(np.flatnonzero(keep))
-        self.last_stamp = int(s.stamp_ns.max())
-        return s
 
 
 class TrainerState:
@@ -110,7 +62,7 @@ class TrainerState:
         self.lock = threading.Lock()
         self.trainer: Trainer | None = None
         self.pending: list[Samples] = []
-        self.intake: collections.deque[Samples] = collections.deque()
+        self.intake: collections.deque[tuple[str, Samples]] = collections.deque()
         self.version = 0
         self.latest: Weights | None = None
         self.counters = {"publish_refused": 0, "samples_refused": 0, "resumed": 0}
@@ -125,8 +77,11 @@ class TrainerState:
             if ck.optimizer:
                 tr.load_optimizer_arrays(ck.optimizer)
             tr.counters.update({k: int(v) for k, v in ck.meta.get("counters", {}).items()})
+            cap = self.cfg.train.buffer_size
             if (d / "replay.safetensors").is_file():
-                tr.buffer = load_replay(d / "replay.safetensors", self.cfg.train.buffer_size)
+                tr.buffer = load_replay(d / "replay.safetensors", cap)
+            if (d / "replay_lf.safetensors").is_file():
+                tr.lf_buffer = load_replay(d / "replay_lf.safetensors", cap)
             self.version = int(ck.meta.get("extra", {}).get("weights_version", 0))
         except (CheckpointError, OSError, ValueError, KeyError) as exc:
             log.error("cannot resume from %s (%s); starting fresh", d, exc)
@@ -134,10 +89,11 @@ class TrainerState:
         self.trainer = tr
         self.counters["resumed"] = 1
         log.info(
-            "resumed: iteration %d, weights v%d, %d samples",
+            "resumed: iteration %d, weights v%d, %d HF + %d LF samples",
             tr.counters["iteration"],
             self.version,
             len(tr.buffer),
+            len(tr.lf_buffer),
         )
         self.publishable()
 
@@ -156,17 +112,30 @@ class TrainerState:
                 extra={"weights_version": self.version},
             )
             save_replay(tr.buffer, self.state_dir / "replay.safetensors")
+            save_replay(tr.lf_buffer, self.state_dir / "replay_lf.safetensors")
         return True
 
     # -- data and training -------------------------------------------------------------------
-    def add(self, s: Samples) -> None:
+    def add(self, s: Samples, fidelity: str = "high") -> None:
         """Called on the dispatcher thread: never waits for a training step."""
-        self.intake.append(s)
+        self.intake.append((fidelity, s))
 
     def _drain(self) -> None:
-        """Move new samples into the buffer (lock held, between training steps)."""
+        """Move new samples into the buffers (lock held, between training steps)."""
         while self.intake:
-            self._add(self.intake.popleft())
+            fidelity, s = self.intake.popleft()
+            if fidelity == "low":
+                self._add_lf(s)
+            else:
+                self._add(s)
+
+    def _add_lf(self, s: Samples) -> None:
+        if self.trainer is None:
+            return  # before warm-up there are no estimates worth learning from anyway
+        try:
+            self.trainer.add_lf(s)
+        except ValueError:
+            self.counters["samples_refused"] += 1
 
     def _add(self, s: Samples) -> None:
         try:
@@ -249,6 +218,7 @@ class TrainerState:
             tr = self.trainer
             c.update({f"trainer.{k}": int(v) for k, v in tr.counters.items()})
             c["buffer"] = len(tr.buffer)
+            c["buffer_lf"] = len(tr.lf_buffer)
             good = [r.loss for r in tr.history[-20:] if not r.skipped]
             if good:
                 g["loss"] = float(np.mean(good))
@@ -278,13 +248,20 @@ def run(
     with ServiceRuntime(cfg, "trainer", install_signals=install_signals) as rt:
         pub = rt.bus.publisher(rt.keys.weights, BULK)
 
+        lf_ok = cfg.model.lf_target == "g1"  # LF samples carry no HF label
+
         def on_wheels(m: Wheels, _k: str) -> None:
-            s = builder.add_wheels(m.stamp_ns, np.asarray(m.omega))
-            if s is not None:
-                st.add(s)
+            hf, lf = builder.add_wheels(m.stamp_ns, np.asarray(m.omega))
+            if hf is not None:
+                st.add(hf, "high")
+            if lf is not None and lf_ok:
+                st.add(lf, "low")
 
         def on_hf(m: FusedState, _k: str) -> None:
             builder.add_hf(m.stamp_ns, np.asarray(m.mean))
+
+        def on_estimate(m: Estimate, _k: str) -> None:
+            builder.add_estimate(m.target_stamp_ns, np.asarray(m.mean))
 
         def counters() -> dict[str, int]:
             c, g = st.health()
@@ -293,6 +270,7 @@ def run(
 
         rt.bus.subscribe(rt.keys.wheels, Wheels, on_wheels, SENSOR)
         rt.bus.subscribe(rt.keys.groundtruth, FusedState, on_hf, SENSOR)
+        rt.bus.subscribe(rt.keys.estimate, Estimate, on_estimate, SENSOR)
         rt.bus.serve_latest(rt.keys.weights, lambda: st.latest)
         rt.extra_counters.append(counters)
         rt.info["state_dir"] = str(state_dir) if state_dir else "none"

@@ -341,14 +341,13 @@ class MFRPINP(nn.Module):
 
     # -- training --------------------------------------------------------------------------
 
-    def loss(
-        self, b: dict[str, torch.Tensor], generator: torch.Generator | None = None
-    ) -> LossParts:
-        """Negative joint ELBO ``−(L_low + L_R)`` on a labelled batch (see module docstring)."""
+    def _low_elbo(
+        self, b: dict[str, torch.Tensor], generator: torch.Generator | None
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """LF NP on batch ``b``: ``(inputs, z_low [B,Z], attention [B,W], loglik [B], kl [B])``."""
         n = self._inputs(b)
-        label = b["label"]
         # LF NP. Its label: the g1 step (paper) or the HF state.
-        y_low = b["prior_g1"] if self.cfg.lf_target == "g1" else label
+        y_low = b["prior_g1"] if self.cfg.lf_target == "g1" else b["label"]
         ctx_pts = torch.cat([n["xc"], n["lc"]], dim=-1)
         tgt_pt = torch.cat([n["xt"], (y_low - self.lf_mean) / self.lf_std], dim=-1)
         rep_c = self.low.represent(ctx_pts)
@@ -360,7 +359,29 @@ class MFRPINP(nn.Module):
         mu_low, sig_low = self._low_mean(d, b), self._sigma(raw)
         s = self.out_scale
         ll_low = gaussian_loglik(y_low / s, mu_low / s, sig_low / s)
-        kl_low = q_t.kl(q_c)
+        return n, z_low, attn, ll_low, q_t.kl(q_c)
+
+    def loss(
+        self,
+        b: dict[str, torch.Tensor],
+        generator: torch.Generator | None = None,
+        b_low: dict[str, torch.Tensor] | None = None,
+    ) -> LossParts:
+        """Negative joint ELBO ``−(L_low + L_R)`` (see module docstring).
+
+        Args:
+            b: a labelled (HF) batch: the residual NP's ELBO, and the LF NP's when ``b_low``
+                is None.
+            b_low: an LF batch (Algorithm 1's ``D_j^low``: anchors need not be HF states, no
+                label needed when ``lf_target == "g1"``) for the LF NP's ELBO. The HF batch
+                still runs the LF NP for ``z_low``, the attention and the frozen ``μ_low^(F)``
+                its residual labels need.
+        """
+        label = b["label"]
+        if b_low is not None and self.cfg.lf_target != "g1":
+            raise ValueError("an LF batch needs lf_target='g1' (it has no HF labels)")
+        n, z_low, attn, ll_low, kl_low = self._low_elbo(b, generator)
+        s = self.out_scale
         # Frozen LF decoder → residual labels (no gradient: they are labels).
         with torch.no_grad():
             d_f, _ = self.low.decode(self.frozen_decoder, n["xt"], z_low, attn, n["prior"])
@@ -378,8 +399,12 @@ class MFRPINP(nn.Module):
         mu_r, sig_r = self._residual(b, n, z_high, attn_r, mu_low_f)
         ll_res = gaussian_loglik(r / s, mu_r / s, sig_r / s)
         kl_res = qr_t.kl(qr_c)
+        if b_low is not None:
+            # Last, so the HF batch's latent draws do not depend on the LF batch.
+            _, _, _, ll_low, kl_low = self._low_elbo(b_low, generator)
         w = self.cfg.kl_weight
-        total = -(ll_low - w * kl_low + ll_res - w * kl_res).mean()
+        # Two means, not one: the LF and HF batches may differ in size.
+        total = -((ll_low - w * kl_low).mean() + (ll_res - w * kl_res).mean())
         return LossParts(total, ll_low.mean(), kl_low.mean(), ll_res.mean(), kl_res.mean())
 
     # -- inference -------------------------------------------------------------------------

@@ -4,11 +4,14 @@ One :class:`Trainer` owns everything that changes while training: the model, the
 optimiser, the replay buffer, the seeded generator (batches and latent noise), the counters and
 the metrics history. Same seed, same data, same thread count → the same curve, bit for bit.
 
-Replay: one FIFO :class:`ReplayBuffer` of ``TrainConfig.buffer_size`` samples; each row carries
-``has_label`` (an HF state exists at k+1). Both ELBOs are computed on the labelled rows of a
-batch (unlabelled rows are dropped from it), which is the paper's pair of equal LF/HF buffers
-when, as offline, every row is labelled. Training the LF NP on LF-only rows (HF-denied stretches)
-is left to the online trainer.
+Replay (Algorithm 1's ``D_rb^low`` and ``D_rb^high``): two FIFO :class:`ReplayBuffer` s of
+``TrainConfig.buffer_size`` samples each. :attr:`Trainer.buffer` holds HF samples (anchor and
+label are HF states; rows without a label are dropped from a batch); :attr:`Trainer.lf_buffer`
+holds LF samples, whose anchors need not be HF states — online, the inference's own published
+estimates, so the LF NP learns on the anchors it will see in a recursion — and which need no
+label (the LF target is g1). Each iteration draws an HF batch and, when the LF buffer has
+samples, an LF batch of the same size: the LF ELBO is computed on the LF batch, the residual
+ELBO on the HF batch. Offline (no LF samples) both ELBOs use the HF batch.
 
 Robustness: a batch with a non-finite input is refused with :class:`ValueError` when it is added
 (it is never trained on). A non-finite loss or gradient skips the step — weights and optimiser
@@ -230,8 +233,15 @@ class Trainer:
             groups, lr=train_cfg.lr, weight_decay=train_cfg.weight_decay
         )
         self.generator = torch.Generator().manual_seed(self.seed)
-        self.buffer = ReplayBuffer(train_cfg.buffer_size)
-        self.counters = {"iteration": 0, "skipped": 0, "refreshes": 0, "samples_added": 0}
+        self.buffer = ReplayBuffer(train_cfg.buffer_size)  # HF samples
+        self.lf_buffer = ReplayBuffer(train_cfg.buffer_size)  # LF samples (no label needed)
+        self.counters = {
+            "iteration": 0,
+            "skipped": 0,
+            "refreshes": 0,
+            "samples_added": 0,
+            "lf_samples_added": 0,
+        }
         self.history: list[StepRecord] = []
         self.evals: list[tuple[int, Metrics]] = []
 
@@ -247,10 +257,28 @@ class Trainer:
         self.buffer.add(samples)
         self.counters["samples_added"] += len(samples)
 
+    def add_lf(self, samples: Samples) -> None:
+        """Put LF samples (any anchors, labels ignored) into the LF buffer; ValueError as
+        :meth:`add`. Only meaningful with ``lf_target == "g1"`` (else refused)."""
+        if self.model_cfg.lf_target != "g1":
+            raise ValueError("LF samples need model.lf_target='g1' (they carry no HF label)")
+        if samples.context_len != self.model_cfg.context_len:
+            raise ValueError(
+                f"samples have context {samples.context_len}, "
+                f"the model expects {self.model_cfg.context_len}"
+            )
+        arrays = samples.arrays()
+        arrays["label"] = np.full_like(samples.label, np.nan)
+        arrays["has_label"] = np.zeros(len(samples), dtype=bool)
+        self.lf_buffer.add(Samples(**arrays))
+        self.counters["lf_samples_added"] += len(samples)
+
     # -- one iteration ---------------------------------------------------------------------
 
-    def _loss(self, batch: dict[str, torch.Tensor]) -> LossParts:
-        return self.model.loss(batch, self.generator)
+    def _loss(
+        self, batch: dict[str, torch.Tensor], low: dict[str, torch.Tensor] | None = None
+    ) -> LossParts:
+        return self.model.loss(batch, self.generator, low)
 
     def step(self, batch: Samples | None = None) -> StepRecord:
         """One Adam step on a buffer batch (or on ``batch``: validated, never if non-finite)."""
@@ -260,6 +288,10 @@ class Trainer:
             b["label"] = torch.nan_to_num(b["label"], nan=0.0)
         else:
             b = self.buffer.sample(self.cfg.batch_size, self.generator)
+        # Drawn only when there are LF samples, so offline curves are unchanged by the LF path.
+        low = None
+        if len(self.lf_buffer):
+            low = self.lf_buffer.sample(self.cfg.batch_size, self.generator)
         if not bool(b["has_label"].all()):
             b = {k: v[b["has_label"]] for k, v in b.items()}
             if b["anchor"].shape[0] == 0:
@@ -267,7 +299,7 @@ class Trainer:
         it = self.counters["iteration"] + 1
         params = self.model.trainable()
         self.optimizer.zero_grad(set_to_none=True)
-        parts = self._loss(b)
+        parts = self._loss(b, low)
         skipped = not bool(torch.isfinite(parts.loss))
         if not skipped:
             parts.loss.backward()

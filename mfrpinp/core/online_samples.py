@@ -1,0 +1,132 @@
+"""Online sample building for the trainer: the recent streams → new LF and HF samples.
+
+The trainer service receives wheel samples, fused (HF) states and the inference's published
+estimates one by one. Every ``trainer.build_every`` wheel samples this builder runs the shared
+feature builder (:mod:`mfrpinp.core.features`, the code offline training and inference use) over
+the last ``trainer.history_s`` seconds and returns only the samples it has not returned before
+(each target stamp once):
+
+* **HF samples** (``D^high``): anchors and labels are the HF states aligned to the wheel stamps
+  (:func:`~mfrpinp.core.features.samples_from_hf`); only labelled ones.
+* **LF samples** (``D^low``): anchors are the inference's own estimates at the wheel stamps
+  (an estimate is *for* a wheel stamp, ``target_stamp_ns``), no label — the LF NP's target is
+  g1 of the anchor, so it learns on the anchors it meets inside a recursion, HF or not.
+
+Pure: no bus, no clock.
+"""
+
+from __future__ import annotations
+
+import collections
+
+import numpy as np
+
+from mfrpinp.config import Config
+from mfrpinp.core.features import NS, Samples, align_states, build_samples, samples_from_hf
+
+
+class _Series:
+    """A time-ordered ``(stamp_ns, vector)`` history trimmed to a horizon."""
+
+    def __init__(self) -> None:
+        self.items: collections.deque[tuple[int, np.ndarray]] = collections.deque()
+
+    def add(self, t: int, v: np.ndarray) -> bool:
+        if self.items and t <= self.items[-1][0]:
+            return False  # late or duplicated: the builder only moves forward
+        self.items.append((int(t), np.asarray(v, dtype=np.float64)))
+        return True
+
+    def trim(self, horizon_ns: int) -> None:
+        while self.items and self.items[0][0] < horizon_ns:
+            self.items.popleft()
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        return (
+            np.array([t for t, _ in self.items], dtype=np.int64),
+            np.stack([v for _, v in self.items]),
+        )
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+
+class OnlineSampleBuilder:
+    """Recent wheels + HF states + estimates → new HF and LF samples (see module docstring)."""
+
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        self.wheels, self.hf, self.est = _Series(), _Series(), _Series()
+        self.last_hf_stamp = -1
+        self.last_lf_stamp = -1
+        self.since_build = 0
+
+    def _trim(self, now_ns: int) -> None:
+        horizon = now_ns - int(self.cfg.trainer.history_s * NS)
+        for s in (self.wheels, self.hf, self.est):
+            s.trim(horizon)
+
+    def add_wheels(self, t: int, omega: np.ndarray) -> tuple[Samples | None, Samples | None]:
+        """A wheel sample; every ``build_every`` of them, the new ``(HF, LF)`` samples."""
+        if not self.wheels.add(t, omega):
+            return None, None
+        self._trim(int(t))
+        self.since_build += 1
+        if self.since_build < self.cfg.trainer.build_every:
+            return None, None
+        self.since_build = 0
+        return self.build_hf(), self.build_lf()
+
+    def add_hf(self, t: int, state: np.ndarray) -> None:
+        self.hf.add(t, state)
+
+    def add_estimate(self, target_t: int, mean: np.ndarray) -> None:
+        self.est.add(target_t, mean)
+
+    def _enough(self, series: _Series) -> bool:
+        return len(self.wheels) >= self.cfg.model.context_len + 2 and len(series) >= 2
+
+    def build_hf(self) -> Samples | None:
+        if not self._enough(self.hf):
+            return None
+        mc = self.cfg.model
+        h_t, h_x = self.hf.arrays()
+        w_t, w_u = self._wheels_until(int(h_t[-1]))
+        s = samples_from_hf(
+            w_t, w_u, h_t, h_x, self.cfg.robot, mc.context_len, mc.hf_max_age_s, mc.max_step_s
+        )
+        s = self._new(s, s.has_label, self.last_hf_stamp)
+        if s is not None:
+            self.last_hf_stamp = int(s.stamp_ns.max())
+        return s
+
+    def build_lf(self) -> Samples | None:
+        if not self._enough(self.est):
+            return None
+        mc = self.cfg.model
+        e_t, e_x = self.est.arrays()
+        w_t, w_u = self._wheels_until(int(e_t[-1]))
+        # Estimates are stamped exactly at wheel stamps: age 0 (a tolerance of 1 ms).
+        anchors, valid = align_states(w_t, e_t, e_x, 1e-3)
+        none = np.zeros(valid.shape, dtype=bool)
+        s = build_samples(
+            w_t, w_u, anchors, valid, self.cfg.robot, mc.context_len,
+            labels=np.full_like(anchors, np.nan), label_valid=none, max_step_s=mc.max_step_s,
+        )  # fmt: skip
+        s = self._new(s, np.ones(len(s), dtype=bool), self.last_lf_stamp)
+        if s is not None:
+            self.last_lf_stamp = int(s.stamp_ns.max())
+        return s
+
+    def _wheels_until(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """Wheel samples stamped ≤ ``t_ns``. The HF state (or estimate) for a wheel stamp arrives
+        after it: a newer wheel sample would get an anchor or label extrapolated from an older
+        state, which the offline builder never sees. Those samples wait for the next build."""
+        w_t, w_u = self.wheels.arrays()
+        n = int(np.searchsorted(w_t, t_ns, side="right"))
+        return w_t[:n], w_u[:n]
+
+    @staticmethod
+    def _new(s: Samples, keep: np.ndarray, last: int) -> Samples | None:
+        keep = keep & (s.stamp_ns > last)
+        return s.select(np.flatnonzero(keep)) if np.any(keep) else None

@@ -1,0 +1,91 @@
+"""The trainer's online sample builder: the same samples as offline, each once; LF samples."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mfrpinp.config import load_config
+from mfrpinp.core import features as F  # noqa: N812
+from mfrpinp.core.online_samples import OnlineSampleBuilder
+from mfrpinp.core.sim import simulate
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config(
+        overrides=["model.context_len=4", "trainer.build_every=7", "trainer.history_s=2"], env={}
+    )
+
+
+@pytest.fixture(scope="module")
+def log(cfg):
+    return simulate(cfg, 12.0, seed=5)
+
+
+def _feed(cfg, log, estimates=None):
+    """Stream the log into a builder (HF state right after its wheel sample, as over the bus)."""
+    b = OnlineSampleBuilder(cfg)
+    w, tr = log.wheels, log.truth
+    truth = dict(zip(tr.stamp_ns.tolist(), tr.state, strict=True))
+    hf, lf = [], []
+    for t, u in zip(w.stamp_ns.tolist(), w.omega, strict=True):
+        if estimates is not None and t in estimates:
+            b.add_estimate(t, estimates[t])
+        h, low = b.add_wheels(t, u)
+        hf += [h] if h is not None else []
+        lf += [low] if low is not None else []
+        if t in truth:
+            b.add_hf(t, truth[t])
+    return hf, lf
+
+
+def test_hf_samples_match_the_offline_builder_each_stamp_once(cfg, log):
+    hf, _ = _feed(cfg, log)
+    online = F.Samples.concat(hf)
+    assert np.all(np.diff(online.stamp_ns) > 0)  # every target stamp once, in order
+    w, tr = log.wheels, log.truth
+    mc = cfg.model
+    offline = F.samples_from_hf(
+        w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, mc.context_len,
+        mc.hf_max_age_s, mc.max_step_s,
+    )  # fmt: skip
+    offline = offline.select(offline.has_label)
+    pos = np.searchsorted(offline.stamp_ns, online.stamp_ns)
+    assert np.array_equal(offline.stamp_ns[pos], online.stamp_ns)
+    assert len(online) > 0.9 * len(offline)  # only the very end and the warm-up are missing
+    for name in F.Samples.INPUTS + ("anchor", "label"):
+        # Equal up to float rounding (numpy's SIMD paths depend on the array length).
+        a, b = getattr(online, name), getattr(offline, name)[pos]
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, err_msg=name)
+
+
+def test_lf_samples_are_anchored_on_the_estimates_without_labels(cfg, log):
+    w = log.wheels
+    rng = np.random.default_rng(0)
+    est = {
+        int(t): s + rng.normal(0, 0.05, 6)
+        for t, s in zip(log.truth.stamp_ns.tolist(), log.truth.state, strict=True)
+    }
+    _, lf = _feed(cfg, log, est)
+    s = F.Samples.concat(lf)
+    assert len(s) > 0.8 * len(w.stamp_ns) and np.all(np.diff(s.stamp_ns) > 0)
+    assert not s.has_label.any() and np.all(np.isnan(s.label))
+    k = w.stamp_ns[np.searchsorted(w.stamp_ns, s.stamp_ns) - 1]  # the anchor's stamp t_k
+    # θ goes through wrap_angle: equal up to rounding.
+    np.testing.assert_allclose(s.anchor, np.stack([est[int(t)] for t in k]), rtol=0, atol=1e-12)
+    # The LF target (g1 of the anchor) is computed from the estimate, not from any HF state.
+    from mfrpinp.core.physics import g1
+
+    dt = s.tgt_x[:, 2]
+    g = F.to_increment(g1(s.anchor, s.tgt_x[:, :2], dt, cfg.robot), s.anchor)
+    np.testing.assert_allclose(s.prior_g1, g, atol=1e-12)
+
+
+def test_no_estimates_no_lf_samples_and_late_stamps_ignored(cfg, log):
+    b = OnlineSampleBuilder(cfg)
+    w = log.wheels
+    for t, u in zip(w.stamp_ns[:50].tolist(), w.omega[:50], strict=True):
+        h, low = b.add_wheels(t, u)
+        assert low is None
+    assert b.add_wheels(int(w.stamp_ns[10]), w.omega[10]) == (None, None)  # stale: ignored
