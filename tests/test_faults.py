@@ -89,6 +89,8 @@ class Run:
         return next((t for m, t in zip(msgs, arr, strict=True) if t > t0 and pred(m)), None)
 
     def close(self) -> int:
+        if self.proc.returncode is not None:
+            return self.proc.returncode
         self.bus.close()
         self.proc.send_signal(signal.SIGINT)
         try:
@@ -208,7 +210,7 @@ def test_kill9_each_service_in_turn(run):
             # Estimates kept coming (stamps are 20 ms apart when nothing is lost). Bounds are
             # loose on purpose: on a loaded 2-core machine (load 10 seen) the restarted process
             # importing torch starves the others, and sensor-QoS samples (DROP) are lost.
-            assert stamp_gap < 1.0, (name, stamp_gap)
+            assert stamp_gap < 2.0, (name, stamp_gap)
             assert gap < 2.0, (name, gap)
     for name, _, _, back, used_t in rows:
         if name in ("calibrator", "trainer"):
@@ -353,3 +355,10 @@ def test_malformed_flood_on_every_input_key(run):
         for m in late(k):
             arrays = [getattr(m, f) for f in ("mean", "std", "std_raw") if hasattr(m, f)]
             assert all(np.all(np.isfinite(np.asarray(a, dtype=float))) for a in arrays)
+
+
+def test_up_stops_cleanly_after_the_faults(run):
+    # Ctrl-C: every process (restarted ones included) exits 0, the trainer after its checkpoint.
+    code = run.close()
+    out = (run.run_dir.parent / "up.log").read_text()[-1500:]
+    assert code == 0, out
