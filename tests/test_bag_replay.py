@@ -229,44 +229,62 @@ def test_bag_replays_to_nav_msgs_odometry_over_rmw_zenoh(router, spawn, collecto
         assert [m.stamp_ns for m in wheels] == [int(t) + T0_NS for t in log.wheels.stamp_ns]
         assert isinstance(got.msgs[KEYS.odom("icp")][0], Odometry)
 
-        # One estimate per wheel sample after the first, each also out as nav_msgs/Odometry.
+        # One estimate per wheel sample after the first, each also out as nav_msgs/Odometry:
+        # inference's own counters say what it sent. Both go out with DROP congestion control
+        # (a late estimate is worthless), so on a loaded machine this test process, a slow
+        # subscriber, may miss some; what it does receive must be exact.
         n_est = counts["wheels"] - 1
-        wait_for(lambda: got.count(KEYS.estimate) >= n_est, 20, f"{n_est} estimates")
-        wait_for(lambda: raw.count(odom_key) >= n_est, 10, f"{n_est} ROS odometry messages")
-        assert got.count(KEYS.groundtruth) > 0.8 * 12 * CFG.groundtruth.output_hz
+
+        def sent(name: str) -> int:
+            h = _health(got, "inference")
+            return 0 if h is None else h.counters.get(name, 0)
+
+        wait_for(
+            lambda: sent(f"tx:{KEYS.estimate}") == n_est == sent("ros_tx:/mfrpinp/odom"),
+            60,
+            f"{n_est} estimates sent, on our key and as ROS odometry",
+        )
+        wait_for(lambda: raw.count(odom_key) >= 0.8 * n_est, 10, "the ROS odometry messages")
+        assert got.count(KEYS.estimate) >= 0.8 * n_est
+        assert got.count(KEYS.groundtruth) > 0.6 * 12 * CFG.groundtruth.output_hz
         estimates: dict[int, Estimate] = {m.target_stamp_ns: m for m in got.msgs[KEYS.estimate]}
-        gids, seqs = set(), []
+        gids, seqs, checked = set(), [], 0
         with raw.lock:
             samples = list(raw.samples[odom_key])
-        assert len(samples) == got.count(KEYS.estimate) == n_est
+        assert len(samples) <= n_est
         for payload, att_bytes in samples:
             r = TS.deserialize_cdr(payload, cdr.ODOMETRY)  # rosbags' own deserialiser
-            stamp = r.header.stamp.sec * 1_000_000_000 + r.header.stamp.nanosec
-            e = estimates[stamp]
             assert r.header.frame_id == "odom" and r.child_frame_id == "base_link"
-            assert (r.pose.pose.position.x, r.pose.pose.position.y) == e.mean[:2]
-            q = r.pose.pose.orientation
-            d = 2 * math.atan2(q.z, q.w) - e.mean[2]
-            assert abs(math.atan2(math.sin(d), math.cos(d))) < 1e-9
             pc = np.asarray(r.pose.covariance).reshape(6, 6)
-            np.testing.assert_allclose([pc[0, 0], pc[1, 1], pc[5, 5]], np.square(e.std[:3]))
-            assert pc[2, 2] == CFG.ros.unknown_variance
             tc = np.asarray(r.twist.covariance).reshape(6, 6)
-            assert math.isclose(tc[5, 5], e.std[5] ** 2) and np.all(np.isfinite(tc))
-            assert math.isclose(r.twist.twist.angular.z, e.mean[5])
+            assert np.all(np.isfinite(pc)) and np.all(np.isfinite(tc))
+            assert pc[2, 2] == pc[3, 3] == pc[4, 4] == CFG.ros.unknown_variance
             att = rz.Attachment.decode(att_bytes)
             assert abs(att.source_timestamp_ns - time.time_ns()) < 120e9
             gids.add(att.gid)
             seqs.append(att.sequence_number)
-        assert len(gids) == 1 and seqs == list(range(1, len(seqs) + 1))
+            stamp = r.header.stamp.sec * 1_000_000_000 + r.header.stamp.nanosec
+            e = estimates.get(stamp)
+            if e is None:  # its Estimate was dropped on the way to this process
+                continue
+            checked += 1
+            assert (r.pose.pose.position.x, r.pose.pose.position.y) == e.mean[:2]
+            q = r.pose.pose.orientation
+            d = 2 * math.atan2(q.z, q.w) - e.mean[2]
+            assert abs(math.atan2(math.sin(d), math.cos(d))) < 1e-9
+            np.testing.assert_allclose([pc[0, 0], pc[1, 1], pc[5, 5]], np.square(e.std[:3]))
+            assert math.isclose(tc[5, 5], e.std[5] ** 2)
+            assert math.isclose(r.twist.twist.angular.z, e.mean[5])
+        assert checked >= 0.6 * n_est
+        # One publisher GID; sequence numbers count up from 1 (gaps only where samples dropped).
+        assert len(gids) == 1 and seqs == sorted(set(seqs)) and seqs[0] >= 1 and seqs[-1] <= n_est
         # Anchored on the UKF's fused states, the estimate follows the robot (physics mode).
         truth = {
             int(t) + T0_NS: s for t, s in zip(log.truth.stamp_ns, log.truth.state, strict=True)
         }
         err = [np.hypot(*(np.asarray(e.mean[:2]) - truth[t][:2])) for t, e in estimates.items()
                if t in truth]  # fmt: skip
-        assert len(err) > 0.9 * n_est and float(np.median(err)) < 0.5
-        assert _health(got, "inference").counters.get("ros_tx:/mfrpinp/odom", 0) > 0
+        assert len(err) >= 0.8 * n_est and float(np.median(err)) < 0.5
     finally:
         raw.close()
 

@@ -184,7 +184,7 @@ def test_recorded_run_has_every_topic_and_replays_to_the_same_estimates(
         f = tmp_path / "plots" / name
         assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f.stat().st_size > 10_000, name
     d = load_run(out)
-    assert d.ref_name == "simulator truth" and len(d.t_s) == n_wheels - 1
+    assert d.ref_name == "simulator truth" and len(d.t_s) == counts[KEYS.estimate]
     assert 0.0 <= coverage(d) <= 1.0
 
 
