@@ -670,3 +670,65 @@ def plot(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     typer.echo("wrote " + ", ".join(str(f) for f in files))
+
+
+@app.command("eval")
+def eval_(
+    scenario: Annotated[
+        str,
+        typer.Option(
+            help="sim-stationary, sim-terrain-change, sim-hf-denied or warthog.",
+        ),
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output directory.")],
+    log: Annotated[
+        Path | None,
+        typer.Option("--log", help="warthog only: the log (default ../shared/datasets/…)."),
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seed: simulator, weights, batches.", min=0)] = 0,
+    iterations: Annotated[
+        int | None,
+        typer.Option(help="Iterations per learned model (default: train.iterations).", min=0),
+    ] = None,
+    duration: Annotated[
+        float | None, typer.Option(help="Simulated log length [s] (sim scenarios).", min=1.0)
+    ] = None,
+    labels: Annotated[
+        str, typer.Option(help="Training/one-step labels: ukf (fused states) or truth (sim).")
+    ] = "ukf",
+    quick: Annotated[
+        bool, typer.Option("--quick", help="Short log, short segments (smoke tests).")
+    ] = False,
+    progress: Annotated[
+        bool, typer.Option("--progress/--no-progress", help="Show progress bars.")
+    ] = True,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_level: LogLevelOpt = "info",
+) -> None:
+    """Train every learned comparator on a scenario under one budget, run all comparators on
+    its held-out part; write report.json, report.md, PNG plots and TUM trajectories."""
+    _setup(None, None, log_level, "eval")  # logging only: the scenario builds its own config
+    if labels not in ("ukf", "truth"):
+        raise typer.BadParameter("use ukf or truth", param_hint="--labels")
+    from mfrpinp.config import ConfigError
+    from mfrpinp.core.identify import IdentifyError
+    from mfrpinp.evaluation.runner import EvalInputError, run_eval
+    from mfrpinp.evaluation.scenarios import ScenarioError, build_scenario
+
+    try:
+        sc = build_scenario(
+            scenario, seed, quick, log, tuple(set_ or ()), config, duration
+        )
+        r = run_eval(sc, out, seed, iterations, progress, labels)
+    except (ScenarioError, EvalInputError, IdentifyError, ConfigError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    m = r["models"]
+    tp = {k: m[k].get("trajectory_rmse_position") or float("nan") for k in m}
+    typer.echo(
+        f"wrote {out}/report.md: one-step RMSE MFR-PINP {m['mfrpinp']['rmse_one_step']:.4g}, "
+        f"DKF {m['dkf']['rmse_one_step']:.4g}, g2 {m['g2']['rmse_one_step']:.4g}; trajectory "
+        f"position RMSE MFR-PINP {tp['mfrpinp']:.4g} m, DKF {tp['dkf']:.4g} m, LF-only UKF "
+        f"{tp['ukf_lf']:.4g} m ({r['seconds']:.0f} s)"
+    )

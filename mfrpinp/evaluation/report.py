@@ -1,0 +1,334 @@
+"""report.md (the paper's three tables for our run, and more) and the PNG plots of ``eval``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# The paper's figures (its Tables II-IV), for the side-by-side rows.
+PAPER = {
+    "lowest_rmse": {"mfrpinp": 0.154, "dkf": 0.958},
+    "lowest_nll": {"mfrpinp_sc": -1.274, "mfrpinp": -0.201, "dkf": -0.192},
+    "trajectory_rmse": {"mfrpinp": 1.164, "dkf": 2.015},
+}
+LABELS = {
+    "mfrpinp": "MFR-PINP",
+    "mfrpinp_sc": "MFR-PINP+SC",
+    "mfrpinp_aci": "MFR-PINP+ACI",
+    "dkf": "DKF",
+    "ukf_lf": "LF-only UKF",
+    "g1": "g1",
+    "g2": "g2",
+}
+STATES = ("x", "y", "θ", "ẋ", "ẏ", "θ̇")
+
+
+def _f(v: Any, fmt: str = ".4g") -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    return format(float(v), fmt)
+
+
+def headline(r: dict[str, Any]) -> str:
+    """The three paper tables for this run (markdown)."""
+    m = r["models"]
+    lines = [
+        "**Table II (paper) — lowest held-out one-step RMSE reached during training**",
+        "",
+        "| | MFR-PINP | DKF |",
+        "|---|---|---|",
+        f"| paper | {PAPER['lowest_rmse']['mfrpinp']} | {PAPER['lowest_rmse']['dkf']} |",
+        f"| this run | {_f(m['mfrpinp']['lowest_train_rmse'])} | "
+        f"{_f(m['dkf']['lowest_train_rmse'])} |",
+        "",
+        "**Table III (paper) — lowest held-out NLL reached during training**",
+        "",
+        "| | SC calibrated | Uncalibrated | DKF |",
+        "|---|---|---|---|",
+        f"| paper | {PAPER['lowest_nll']['mfrpinp_sc']} | {PAPER['lowest_nll']['mfrpinp']} | "
+        f"{PAPER['lowest_nll']['dkf']} |",
+        f"| this run | {_f(m['mfrpinp_sc']['lowest_train_nll'])} | "
+        f"{_f(m['mfrpinp']['lowest_train_nll'])} | {_f(m['dkf']['lowest_train_nll'])} |",
+        "",
+        "**Table IV (paper) — RMSE on the test trajectory (six states; position RMSE [m] in "
+        "brackets)**",
+        "",
+        "| | MFR-PINP | DKF | LF-only UKF | g2 |",
+        "|---|---|---|---|---|",
+        f"| paper | {PAPER['trajectory_rmse']['mfrpinp']} | {PAPER['trajectory_rmse']['dkf']} "
+        "| – | – |",
+        "| this run | "
+        + " | ".join(
+            f"{_f(m[k].get('trajectory_rmse_state'))} ({_f(m[k].get('trajectory_rmse_position'))})"
+            for k in ("mfrpinp", "dkf", "ukf_lf", "g2")
+        )
+        + " |",
+    ]
+    return "\n".join(lines)
+
+
+def _change_sentence(r: dict[str, Any]) -> str:
+    m = r["models"]
+    a, b = m["mfrpinp"]["lowest_train_rmse"], m["dkf"]["lowest_train_rmse"]
+    t_m, t_d = m["mfrpinp"].get("trajectory_rmse_state"), m["dkf"].get("trajectory_rmse_state")
+    n = (m["mfrpinp_sc"]["lowest_train_nll"], m["mfrpinp"]["lowest_train_nll"])
+    nd = m["dkf"]["lowest_train_nll"]
+    order = "holds" if n[0] < n[1] < nd else "does not hold"
+    parts = [
+        f"Against the paper: MFR-PINP's lowest one-step RMSE is {a / b:.2f}x the DKF's here "
+        f"(paper {PAPER['lowest_rmse']['mfrpinp'] / PAPER['lowest_rmse']['dkf']:.2f}x)",
+    ]
+    if t_m is not None and t_d:
+        parts.append(
+            f"its trajectory RMSE {t_m / t_d:.2f}x the DKF's (paper "
+            f"{PAPER['trajectory_rmse']['mfrpinp'] / PAPER['trajectory_rmse']['dkf']:.2f}x)"
+        )
+    parts.append(f"and the paper's NLL ordering SC < uncalibrated < DKF {order}")
+    s = ", ".join(parts) + "."
+    s += (
+        " Our absolute numbers are not the paper's: different robot and data (a simulator or the "
+        "Warthog log, not the paper's robot), one-step errors measured on held-out samples "
+        f"against {r['labels']} labels, and {r['iterations']} iterations at batch "
+        f"{r['batch_size']} instead of the paper's (unstated) budget."
+    )
+    return s
+
+
+def write_markdown(out: Path, r: dict[str, Any]) -> Path:
+    m = r["models"]
+    L = [
+        f"# Evaluation: {r['scenario']} (seed {r['seed']})",
+        "",
+        r["description"] + ".",
+        f"Samples: {r['samples']['train']} train / {r['samples']['calib']} calibration / "
+        f"{r['samples']['test']} test; {len(r['segments'])} test segments with "
+        f"{', '.join(r['segments'][0]['withheld']) if r['segments'] else '–'} withheld; "
+        f"trajectory reference: {r['reference']}; one-step labels: {r['labels']}; "
+        f"{r['iterations']} iterations at batch {r['batch_size']} for both learned models; "
+        f"α = {r['alpha']}. Run time {r['seconds']:.0f} s.",
+        "",
+        "## The paper's tables, for this run",
+        "",
+        headline(r),
+        "",
+        _change_sentence(r),
+        "",
+        "## All comparators",
+        "",
+        "| model | one-step RMSE | one-step NLL | traj. RMSE pos [m] | traj. RMSE 6-state | "
+        "joint coverage | step p50 / p99 [ms] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for k, lab in LABELS.items():
+        if k not in m:
+            continue
+        v = m[k]
+        lat = v.get("step_latency_ms") or {}
+        L.append(
+            f"| {lab} | {_f(v.get('rmse_one_step'))} | {_f(v.get('nll_one_step'))} | "
+            f"{_f(v.get('trajectory_rmse_position'))} | {_f(v.get('trajectory_rmse_state'))} | "
+            f"{_f(v.get('coverage_joint'), '.3f')} | {_f(lat.get('p50'), '.3f')} / "
+            f"{_f(lat.get('p99'), '.3f')} |"
+        )
+    L += [
+        "",
+        "## Coverage and interval width (one-step, test part)",
+        "",
+        "Intervals: MFR-PINP and DKF Gaussian boxes (Šidák z per state for a joint 1−α); "
+        "SC: μ ± q̂σ with q̂ from the calibration part; ACI: μ ± q̂_t σ, q̂_t adapted online over "
+        "the test stream. Rolling coverage over 200 steps.",
+        "",
+        "| model | joint | min rolling | "
+        + " | ".join(f"cov {s}" for s in STATES)
+        + " | "
+        + " | ".join(f"width {s}" for s in STATES)
+        + " |",
+        "|---|---|---|" + "---|" * 12,
+    ]
+    for k in ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci", "dkf"):
+        v = m[k]
+        L.append(
+            f"| {LABELS[k]} | {_f(v['coverage_joint'], '.3f')} | "
+            f"{_f(v.get('rolling_coverage_min'), '.3f')} | "
+            + " | ".join(_f(c, ".3f") for c in v["coverage_per_state"])
+            + " | "
+            + " | ".join(_f(c, ".3g") for c in v["mean_interval_width"])
+            + " |"
+        )
+    L += [
+        "",
+        "## Per-state errors",
+        "",
+        "One-step RMSE per state (test samples) and trajectory RMSE per state (test segments).",
+        "",
+        "| model | "
+        + " | ".join(f"1-step {s}" for s in STATES)
+        + " | "
+        + " | ".join(f"traj {s}" for s in STATES)
+        + " |",
+        "|---|" + "---|" * 12,
+    ]
+    for k, lab in LABELS.items():
+        if k == "mfrpinp_sc" or k == "mfrpinp_aci" or k not in m:
+            continue
+        v = m[k]
+        one = v.get("rmse_one_step_per_state") or [None] * 6
+        tr = v.get("trajectory_rmse_per_state") or [None] * 6
+        L.append(
+            f"| {lab} | "
+            + " | ".join(_f(c, ".3g") for c in one)
+            + " | "
+            + " | ".join(_f(c, ".3g") for c in tr)
+            + " |"
+        )
+    L += ["", "## Goals (issue #6)", "", "| goal | value | met |", "|---|---|---|"]
+    for g in r["goals"]:
+        L.append(f"| {g['goal']} | {_f(g['value'], '.3g')} | {_f(g['met'])} |")
+    if r.get("identified"):
+        idf = r["identified"]
+        L += [
+            "",
+            "## Identified robot parameters (training part)",
+            "",
+            "| parameter | value | 1-σ |",
+            "|---|---|---|",
+        ]
+        for k, v in idf["params"].items():
+            L.append(f"| {k} | {v:.5g} | {idf['std'][k]:.2g} |")
+    if r["notes"]:
+        L += ["", "## Notes", ""] + [f"- {n}" for n in r["notes"]]
+    L += [
+        "",
+        "Plots: `convergence_rmse.png`, `convergence_nll.png`, `trajectory.png`, "
+        "`rolling_coverage.png`; TUM files of every trajectory in `tum/`.",
+        "",
+    ]
+    p = out / "report.md"
+    p.write_text("\n".join(L))
+    return p
+
+
+def write_plots(
+    out: Path,
+    curves: dict[str, list],
+    traj: dict[str, np.ndarray],
+    ref: np.ndarray | None,
+    sigma: np.ndarray | None,
+    rolling: dict[str, np.ndarray],
+    rolling_t: np.ndarray,
+    alpha: float,
+    change_s: float | None,
+) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    it = curves["iteration"]
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    ax.plot(it, curves["mfrpinp_rmse"], "o-", ms=3, label="MFR-PINP (SC has the same mean)")
+    ax.plot(it, curves["dkf_rmse"], "s-", ms=3, c="tab:red", label="DKF")
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("held-out one-step RMSE (6 states)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "convergence_rmse.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    ax.plot(it, curves["mfrpinp_sc_nll"], "o-", ms=3, c="tab:green", label="MFR-PINP+SC")
+    ax.plot(it, curves["mfrpinp_nll"], "o-", ms=3, c="tab:blue", label="MFR-PINP (uncalibrated)")
+    ax.plot(it, curves["dkf_nll"], "s-", ms=3, c="tab:red", label="DKF")
+    allv = np.concatenate([curves[k] for k in ("mfrpinp_sc_nll", "mfrpinp_nll", "dkf_nll")])
+    allv = allv[np.isfinite(allv)]
+    if allv.size:
+        lo, hi = float(allv.min()), float(np.percentile(allv, 80))
+        pad = 0.1 * (hi - lo) + 1e-9
+        ax.set_ylim(lo - pad, hi + pad)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("held-out Gaussian NLL")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "convergence_nll.png", dpi=110)
+    plt.close(fig)
+
+    if ref is not None and "mfrpinp" in traj:
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 5))
+        a1.plot(ref[:, 0], ref[:, 1], c="tab:green", lw=2, label="reference")
+        m = traj["mfrpinp"]
+        a1.plot(m[:, 0], m[:, 1], c="tab:blue", label="MFR-PINP")
+        r = None
+        if sigma is not None and sigma.shape[0] == m.shape[0]:
+            s2 = np.nan_to_num(sigma[:, 0] ** 2 + sigma[:, 1] ** 2)
+            r = np.sqrt(np.cumsum(s2))
+            d = np.gradient(m[:, :2], axis=0)
+            nrm = np.linalg.norm(d, axis=1, keepdims=True)
+            n = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.where(nrm > 1e-12, nrm, 1.0)
+            up, dn = m[:, :2] + n * r[:, None], m[:, :2] - n * r[:, None]
+            poly = np.concatenate([up, dn[::-1]])
+            a1.fill(
+                poly[:, 0],
+                poly[:, 1],
+                color="tab:blue",
+                alpha=0.15,
+                lw=0,
+                label="MFR-PINP ±√Σσ² (one-step σ accumulated)",
+            )
+        for k, c in (("dkf", "tab:red"), ("ukf_lf", "tab:orange"), ("g2", "grey")):
+            if k in traj:
+                a1.plot(traj[k][:, 0], traj[k][:, 1], c=c, lw=1, label=LABELS[k])
+        a1.set_aspect("equal", adjustable="datalim")
+        a1.set_xlabel("x [m]")
+        a1.set_ylabel("y [m]")
+        a1.legend(fontsize=7)
+        a1.grid(alpha=0.3)
+        t = np.arange(ref.shape[0])
+        for k, c in (
+            ("mfrpinp", "tab:blue"),
+            ("dkf", "tab:red"),
+            ("ukf_lf", "tab:orange"),
+            ("g2", "grey"),
+        ):
+            if k in traj:
+                e = np.linalg.norm(traj[k][:, :2] - ref[:, :2], axis=1)
+                a2.plot(t, e, c=c, label=LABELS[k])
+        if r is not None:
+            a2.fill_between(t, 0, r, color="tab:blue", alpha=0.15, label="MFR-PINP band")
+        a2.set_xlabel("step in the first test segment")
+        a2.set_ylabel("position error [m]")
+        a2.legend(fontsize=7)
+        a2.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(out / "trajectory.png", dpi=110)
+        plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 4.2))
+    for k, c in (
+        ("mfrpinp_aci", "tab:purple"),
+        ("mfrpinp_sc", "tab:green"),
+        ("mfrpinp", "tab:blue"),
+        ("dkf", "tab:red"),
+    ):
+        v = rolling.get(k)
+        if v is not None and v.size:
+            tt = rolling_t[: v.size] if rolling_t.size >= v.size else np.arange(v.size)
+            ax.plot(tt, v, c=c, lw=1, label=LABELS[k])
+    ax.axhline(1 - alpha, c="k", ls="--", lw=1, label=f"target {1 - alpha:.2f}")
+    ax.axhline(0.85, c="k", ls=":", lw=1, label="0.85")
+    if change_s is not None:
+        ax.axvline(change_s, c="brown", lw=1, label="terrain change")
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("log time [s] (end of the 200-step window)")
+    ax.set_ylabel("rolling joint coverage")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(out / "rolling_coverage.png", dpi=110)
+    plt.close(fig)

@@ -1,0 +1,187 @@
+"""Evaluation scenarios: a log, its configuration, a time split and HF-withheld test segments.
+
+Every scenario splits its log in time: ``[0, train_end)`` trains the learned models,
+``[train_end, calib_end)`` calibrates the conformal quantile (never trained on), and
+``[calib_end, 1)`` is the held-out test part. Trajectory comparisons run on consecutive test
+*segments* of ``segment_s`` inside the test part, during which the high-fidelity streams
+(``withheld``) are removed from what the estimators and the LF-only UKF see: they start from the
+last fused state before the segment (data from the past) and run recursively.
+
+* ``sim-stationary`` — one terrain (friction 1.0) throughout.
+* ``sim-terrain-change`` — friction drops from 1.0 to 0.5 in the middle of the test part (the
+  training and calibration parts are all on the first terrain).
+* ``sim-hf-denied`` — LiDAR ICP and VO withheld for ``segment_s ≥ 60 s`` test segments.
+* ``warthog`` — the real Warthog log (``../shared/datasets`` or ``--log``), ICP withheld on the
+  test segments; robot parameters from :func:`mfrpinp.core.identify.identify` on the
+  training part's fused states.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mfrpinp.config import Config, load_config
+from mfrpinp.core.streams import SensorLog
+
+NS = 1_000_000_000
+SCENARIOS = ("sim-stationary", "sim-terrain-change", "sim-hf-denied", "warthog")
+REPO = Path(__file__).resolve().parents[2]
+
+
+class ScenarioError(ValueError):
+    """Unknown scenario, missing log, or a log too short for the scenario."""
+
+
+@dataclass
+class Scenario:
+    name: str
+    description: str
+    cfg: Config
+    log: SensorLog
+    train_end: float  # fractions of the log's wheel-time span
+    calib_end: float
+    segment_s: float
+    withheld: tuple[str, ...]
+    reference: str  # "truth" (simulator) or "ukf" (the full-sensor fused states)
+    notes: list[str] = field(default_factory=list)
+    terrain_change_s: float | None = None  # log time of a friction change, if any
+
+
+def _sim(cfg: Config, duration: float, seed: int) -> SensorLog:
+    from mfrpinp.core.sim import simulate
+
+    return simulate(cfg, duration, seed)
+
+
+def warthog_path(log: str | Path | None) -> Path:
+    """The Warthog CSV: ``log``, else ``$MFRPINP_WARTHOG``, else ``../shared/datasets``."""
+    if log is not None:
+        return Path(log)
+    env = os.environ.get("MFRPINP_WARTHOG")
+    if env:
+        return Path(env)
+    return REPO.parent / "shared" / "datasets" / "warthog-grass-a.csv"
+
+
+def build_scenario(
+    name: str,
+    seed: int = 0,
+    quick: bool = False,
+    log: str | Path | None = None,
+    overrides: tuple[str, ...] = (),
+    config: str | Path | None = None,
+    duration: float | None = None,
+) -> Scenario:
+    """The named scenario. ``quick``: a short log and short segments (for tests).
+
+    Raises:
+        ScenarioError: unknown name, missing/unreadable log, or too short a log.
+    """
+    builders: dict[str, Callable[..., Scenario]] = {
+        "sim-stationary": _stationary,
+        "sim-terrain-change": _terrain_change,
+        "sim-hf-denied": _hf_denied,
+        "warthog": _warthog,
+    }
+    if name not in builders:
+        raise ScenarioError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}")
+    if name != "warthog" and log is not None:
+        raise ScenarioError(f"--log is only used by the warthog scenario, not {name!r}")
+    return builders[name](seed, quick, log, overrides, config, duration)
+
+
+def _cfg(config: str | Path | None, sets: list[str]) -> Config:
+    return load_config(config, sets)
+
+
+def _check_duration(d: float, minimum: float, name: str) -> None:
+    if d < minimum:
+        raise ScenarioError(f"{name}: a {d:g} s log is too short (need >= {minimum:g} s)")
+
+
+def _stationary(seed, quick, log, overrides, config, duration) -> Scenario:
+    d = duration or (60.0 if quick else 300.0)
+    _check_duration(d, 30.0, "sim-stationary")
+    cfg = _cfg(config, ["sim.plant.terrain=[{duration_s: 100000, friction: 1.0}]", *overrides])
+    seg = 10.0 if quick else 30.0
+    return Scenario(
+        "sim-stationary",
+        "simulated robot, one terrain (friction 1.0); ICP/VO withheld on the trajectory segments",
+        cfg,
+        _sim(cfg, d, seed),
+        0.6,
+        0.7,
+        seg,
+        ("icp", "vo"),
+        "truth",
+    )
+
+
+def _terrain_change(seed, quick, log, overrides, config, duration) -> Scenario:
+    d = duration or (60.0 if quick else 300.0)
+    _check_duration(d, 30.0, "sim-terrain-change")
+    change = 0.85 * d  # the middle of the test part [0.7, 1.0)
+    terrain = f"[{{duration_s: {change}, friction: 1.0}}, {{duration_s: 100000, friction: 0.5}}]"
+    cfg = _cfg(config, [f"sim.plant.terrain={terrain}", *overrides])
+    seg = 10.0 if quick else 30.0
+    return Scenario(
+        "sim-terrain-change",
+        f"simulated robot; friction 1.0 -> 0.5 at t = {change:g} s, mid test part",
+        cfg,
+        _sim(cfg, d, seed),
+        0.6,
+        0.7,
+        seg,
+        ("icp", "vo"),
+        "truth",
+        terrain_change_s=change,
+    )
+
+
+def _hf_denied(seed, quick, log, overrides, config, duration) -> Scenario:
+    seg = 10.0 if quick else 60.0
+    d = duration or (60.0 if quick else 400.0)
+    _check_duration(d, 30.0, "sim-hf-denied")
+    cfg = _cfg(config, ["sim.plant.terrain=[{duration_s: 100000, friction: 1.0}]", *overrides])
+    return Scenario(
+        "sim-hf-denied",
+        f"simulated robot; LiDAR ICP and VO withheld for {seg:g} s test segments",
+        cfg,
+        _sim(cfg, d, seed),
+        0.6,
+        0.7,
+        seg,
+        ("icp", "vo"),
+        "truth",
+    )
+
+
+def _warthog(seed, quick, log, overrides, config, duration) -> Scenario:
+    from mfrpinp.io.logs import open_log
+    from mfrpinp.io.warthog import LogFormatError
+
+    path = warthog_path(log)
+    base = config if config is not None else REPO / "config" / "warthog.yaml"
+    cfg = _cfg(base, list(overrides))
+    try:
+        sl = open_log(path, cfg.replay)
+    except LogFormatError as exc:
+        raise ScenarioError(str(exc)) from None
+    if sl.icp is None or len(sl.icp.stamp_ns) < 20:
+        raise ScenarioError(f"{path}: the warthog scenario needs a log with ICP poses")
+    _check_duration(sl.duration_s(), 30.0, "warthog")
+    return Scenario(
+        "warthog",
+        f"real Clearpath Warthog log ({path.name}); ICP withheld on the test segments; robot "
+        "parameters identified on the training part",
+        cfg,
+        sl,
+        0.6,
+        0.7,
+        10.0 if quick else 30.0,
+        ("icp", "vo"),
+        "ukf",
+    )
