@@ -604,7 +604,7 @@ def record(
     from mfrpinp.io.mcap_record import Recorder
 
     with ServiceRuntime(cfg, "recorder") as rt:
-        rec = Recorder(cfg, out, bus=rt.bus)
+        rec = Recorder(cfg, out, session=rt.bus.session, counters=rt.bus.counters)
         rt.extra_counters.append(lambda: {"recorded": sum(rec.snapshot().values())})
         rt.status = "ok"
         rt.stop.wait(duration if duration > 0 else None)

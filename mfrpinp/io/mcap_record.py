@@ -13,14 +13,15 @@ Layout of a recording (MCAP, zstd chunks):
   bridge publishes, so Foxglove's 3D panel shows the estimate with its covariance. The channel's
   metadata says ``derived_from``; replay ignores it.
 
-Only valid schema messages are recorded: the recorder subscribes through :class:`Bus`, which
-rejects and counts malformed payloads. Replay validates every message again (nothing is
+Only valid schema messages are recorded: every payload is decoded and validated first; malformed
+ones are rejected and counted. Replay validates every message again (nothing is
 unpickled; JSON only) and refuses a file that is not MCAP with a :class:`RecordingError`.
 """
 
 from __future__ import annotations
 
 import base64
+import collections
 import fnmatch
 import json
 import logging
@@ -32,10 +33,12 @@ from pathlib import Path
 from typing import IO, Any
 
 import pydantic_core
+import zenoh
 
-from mfrpinp.bus.bus import Bus
+from mfrpinp.bus.bus import Counters, RateLimitedLog
+from mfrpinp.bus.session import open_session
 from mfrpinp.config import Config
-from mfrpinp.schemas import MESSAGE_TYPES, Estimate, Keys, Message, Weights
+from mfrpinp.schemas import MESSAGE_TYPES, DecodeError, Estimate, Keys, Message, Weights, decode
 
 log = logging.getLogger(__name__)
 
@@ -72,33 +75,53 @@ def from_json(type_name: str, data: bytes) -> Message:
 class Recorder:
     """Writes every message on ``<prefix>/<robot_id>/**`` to an MCAP file until :meth:`close`.
 
-    ``bus``: subscribe through this bus (a service's); default: open a session of our own.
-    All writes happen on that bus's dispatcher thread (one writer, no lock needed for it).
+    ``session``: subscribe on this Zenoh session (a service's); default: open one of our own.
+    ``counters``: where ``rx:<key expr>`` / ``rejected:<key expr>`` are counted (a service's
+    health counters); default: our own. As on the bus, the Zenoh callback only copies the sample
+    into an inbox; one writer thread validates (:func:`~mfrpinp.schemas.decode`: malformed
+    payloads are rejected and counted, never written) and writes. :meth:`close` stops the
+    subscription first, then writes everything still queued, then finishes the file.
     """
 
-    def __init__(self, cfg: Config, path: str | Path, bus: Bus | None = None) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        path: str | Path,
+        session: zenoh.Session | None = None,
+        counters: Counters | None = None,
+        max_queue: int = 1_000_000,
+    ) -> None:
         from mcap.writer import Writer
 
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.keys = Keys(cfg.key_prefix, cfg.robot_id)
         self._ros = cfg.ros
-        self._own_bus = bus is None
-        self.bus = bus if bus is not None else Bus(cfg.zenoh, name="recorder")
+        self._max_bytes = cfg.zenoh.max_payload_bytes
+        self.counters = counters if counters is not None else Counters()
+        self._own_session = session is None
+        self.session = session if session is not None else open_session(cfg.zenoh)
         self._fh: IO[bytes] = self.path.open("wb")
         self._writer = Writer(self._fh)
         self._writer.start(profile="", library="mfrpinp")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
-        # Writes happen on the bus's dispatcher thread; the lock keeps close() (another thread)
-        # from finishing the file under a write, and guards counts read by other threads.
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # guards counts (read by other threads)
         self.counts: Counter[str] = Counter()
-        self._closed = False
+        self.dropped = 0
         self._ros_channel: int | None = None
         if self._ros.topics.estimate:
             self._ros_channel = self._register_ros_estimate()
-        self.bus.subscribe(self.keys.all(), None, self._on_message, queue_depth=1_000_000)
+        self._cv = threading.Condition()
+        self._inbox: collections.deque[tuple[int, str, bytes]] = collections.deque()
+        self._max_queue = max_queue
+        self._stopping = False
+        self._rlog = RateLimitedLog(log)
+        self._sel = self.keys.all()
+        self._thread = threading.Thread(target=self._work, name="recorder", daemon=True)
+        self._thread.start()
+        self._sub = self.session.declare_subscriber(self._sel, self._on_sample)
+        self._closed = False
 
     def _register_ros_estimate(self) -> int | None:
         try:
@@ -110,6 +133,38 @@ class Recorder:
         return self._writer.register_channel(
             self._ros.topics.estimate, "cdr", sid, {"derived_from": self.keys.estimate}
         )
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh thread: copy, enqueue, return
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        item = (time.time_ns(), str(sample.key_expr), sample.payload.to_bytes())
+        with self._cv:
+            if len(self._inbox) >= self._max_queue:
+                self.dropped += 1  # bounded memory: a recorder that cannot keep up loses data
+                return
+            self._inbox.append(item)
+            self._cv.notify()
+
+    def _work(self) -> None:
+        while True:
+            with self._cv:
+                while not self._inbox and not self._stopping:
+                    self._cv.wait(0.5)
+                if not self._inbox:
+                    return  # stopping, and everything queued is written
+                now, key, payload = self._inbox.popleft()
+            try:
+                msg = decode(payload, None, self._max_bytes)
+            except DecodeError as exc:
+                self.counters.inc(f"rejected:{self._sel}")
+                self._rlog.warning(f"rec:{key}", "not recorded, bad message on %s: %s", key, exc)
+                continue
+            self.counters.inc(f"rx:{self._sel}")
+            try:
+                self._write(now, key, msg)
+            except Exception:  # noqa: BLE001 - one bad write must not stop the recording
+                self.counters.inc("record_errors")
+                log.exception("recording a message of %s failed", key)
 
     def _channel(self, key: str, msg: Message) -> int:
         cid = self._channels.get(key)
@@ -124,40 +179,44 @@ class Recorder:
             self._channels[key] = cid
         return cid
 
-    def _on_message(self, msg: Message, key: str) -> None:
-        now = time.time_ns()
-        data = to_json(msg)
-        ros_data = None
+    def _write(self, now: int, key: str, msg: Message) -> None:
+        self._writer.add_message(
+            self._channel(key, msg), now, to_json(msg), msg.stamp_ns, msg.seq & 0xFFFFFFFF
+        )
+        with self._lock:
+            self.counts[key] += 1
         if self._ros_channel is not None and isinstance(msg, Estimate):
             from mfrpinp.ros import cdr
 
             r = self._ros
-            ros_data = cdr.estimate_to_cdr(msg, r.frame_id, r.child_frame_id, r.unknown_variance)
-        with self._lock:
-            if self._closed:
-                return
-            self._writer.add_message(
-                self._channel(key, msg), now, data, msg.stamp_ns, msg.seq & 0xFFFFFFFF
-            )
-            self.counts[key] += 1
-            if ros_data is not None and self._ros_channel is not None:
-                self._writer.add_message(self._ros_channel, now, ros_data, msg.target_stamp_ns, 0)
-                self.counts[self._ros.topics.estimate] += 1
+            data = cdr.estimate_to_cdr(msg, r.frame_id, r.child_frame_id, r.unknown_variance)
+            self._writer.add_message(self._ros_channel, now, data, msg.target_stamp_ns, 0)
+            with self._lock:
+                self.counts[r.topics.estimate] += 1
 
     def snapshot(self) -> dict[str, int]:
         with self._lock:
             return dict(self.counts)
 
     def close(self) -> None:
-        """Stop receiving (what is queued is still written), then finish the file."""
-        if self._own_bus:
-            self.bus.close()  # drains the dispatcher's queue before it returns
-        with self._lock:
-            if self._closed:
-                return
-            self._closed = True
-            self._writer.finish()
-            self._fh.close()
+        """Stop receiving, write what is queued, finish the file (and close our session)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._sub.undeclare()
+        except Exception:  # noqa: BLE001 - a closed session has undeclared it already
+            log.debug("undeclare failed", exc_info=True)
+        with self._cv:
+            self._stopping = True
+            self._cv.notify_all()
+        self._thread.join()  # arrivals have stopped: the queue is finite
+        self._writer.finish()
+        self._fh.close()
+        if self._own_session:
+            self.session.close()
+        if self.dropped:
+            log.warning("recorder: %d messages dropped (queue full)", self.dropped)
         log.info("recorded %d messages to %s", sum(self.counts.values()), self.path)
 
     def __enter__(self) -> Recorder:
