@@ -194,8 +194,8 @@ def test_bag_replays_to_nav_msgs_odometry_over_rmw_zenoh(router, spawn, collecto
     odom_key = rz.topic_key(7, "/mfrpinp/odom", cdr.ODOMETRY)
     raw.listen(odom_key)
     try:
-        spawn("service", "groundtruth", *ov)
-        spawn("service", "inference", *ov, *ros)
+        gt = spawn("service", "groundtruth", *ov)
+        inf = spawn("service", "inference", *ov, *ros)
         wait_for(
             lambda: _health(got, "groundtruth") and _health(got, "inference"), 60, "services up"
         )
@@ -285,6 +285,11 @@ def test_bag_replays_to_nav_msgs_odometry_over_rmw_zenoh(router, spawn, collecto
         err = [np.hypot(*(np.asarray(e.mean[:2]) - truth[t][:2])) for t, e in estimates.items()
                if t in truth]  # fmt: skip
         assert len(err) >= 0.8 * n_est and float(np.median(err)) < 0.5
+        # With the bridge, inference still stops cleanly (its ROS publisher closes first).
+        for p in (inf, gt):
+            p.send_signal(signal.SIGTERM)
+        for p in (inf, gt):
+            assert p.wait(30) == 0, p.stderr.read().decode()[-2000:]
     finally:
         raw.close()
 

@@ -40,6 +40,10 @@ class RosPublisher:
         self._bridge = bridge
         self._gid = rz.make_gid(bridge.session_id, entity_id)
         self._seq = 0
+        # put() runs on a service's dispatcher thread while close() may run on its main thread:
+        # a put on an undeclared publisher is an error, so both take this lock.
+        self._lock = threading.Lock()
+        self._closed = False
         self._pub = bridge.session.declare_publisher(
             self.key,
             # Sensor-like stream: never block the estimator; newest wins (ROS best-effort-ish,
@@ -50,17 +54,23 @@ class RosPublisher:
         )
 
     def put(self, cdr_payload: bytes) -> None:
-        """Publish one serialised message (with the rmw_zenoh attachment in that mode)."""
-        self._seq += 1
-        if self._bridge.mode == "rmw_zenoh":
-            att = rz.Attachment(self._seq, time.time_ns(), self._gid).encode()
-            self._pub.put(cdr_payload, attachment=att)
-        else:
-            self._pub.put(cdr_payload)
+        """Publish one serialised message (with the rmw_zenoh attachment in that mode); a no-op
+        once the bridge is closed."""
+        with self._lock:
+            if self._closed:
+                return
+            self._seq += 1
+            if self._bridge.mode == "rmw_zenoh":
+                att = rz.Attachment(self._seq, time.time_ns(), self._gid).encode()
+                self._pub.put(cdr_payload, attachment=att)
+            else:
+                self._pub.put(cdr_payload)
         self._bridge.counters.inc(f"ros_tx:{self.topic}")
 
     def undeclare(self) -> None:
-        self._pub.undeclare()
+        with self._lock:
+            self._closed = True
+            self._pub.undeclare()
 
 
 @dataclass
