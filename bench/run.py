@@ -5,7 +5,8 @@
 Sections: sim (simulator speed), physics (g1/g2 batch throughput), codec (msgpack encode/decode),
 bus (one-way latency through a real router process on loopback at 50 Hz), groundtruth (UKF
 accuracy on sim and on the Warthog CSV at $MFRPINP_WARTHOG or ../shared/datasets, and cost),
-train (MFR-PINP training iterations/s at batch 2000).
+train (MFR-PINP training iterations/s at batch 2000), suite (`mfrpinp bench`: inference
+compute of MFR-PINP/DKF/UKF, max rate, it/s, services over Zenoh; writes bench.json).
 """
 
 from __future__ import annotations
@@ -288,7 +289,16 @@ def bench_inference(_: argparse.Namespace) -> None:
     )
 
 
+def bench_suite(args: argparse.Namespace) -> None:
+    """The issue-#6 figures (`mfrpinp bench --out`): one source, mfrpinp/benchmark.py."""
+    from mfrpinp.benchmark import run_bench
+
+    run_bench("bench.json", (), max(args.seconds, 10.0))
+    print("suite: wrote bench.json")
+
+
 SECTIONS = {
+    "suite": bench_suite,
     "inference": bench_inference,
     "sim": bench_sim,
     "physics": bench_physics,

@@ -732,3 +732,30 @@ def eval_(
         f"position RMSE MFR-PINP {tp['mfrpinp']:.4g} m, DKF {tp['dkf']:.4g} m, LF-only UKF "
         f"{tp['ukf_lf']:.4g} m ({r['seconds']:.0f} s)"
     )
+
+
+@app.command()
+def bench(
+    out: Annotated[Path, typer.Option("--out", "-o", help="JSON file to write.")],
+    only: Annotated[
+        list[str] | None,
+        typer.Option(help="Sections: inference, max_rate, train, system (repeatable)."),
+    ] = None,
+    seconds: Annotated[
+        float, typer.Option(help="Measurement window of the timed sections [s].", min=1.0)
+    ] = 30.0,
+    log_level: LogLevelOpt = "warning",
+) -> None:
+    """Benchmarks (not tests): per-step inference compute (MFR-PINP, DKF, UKF; one thread), the
+    highest sustained sensor rate, training it/s at batch 2000, and the five services over
+    Zenoh at 50 Hz while the trainer trains (sensor->estimate latency, resident memory)."""
+    _setup(None, None, log_level, "bench")
+    from mfrpinp.benchmark import SECTIONS, run_bench
+
+    bad = [s for s in (only or []) if s not in SECTIONS]
+    if bad:
+        known = ", ".join(SECTIONS)
+        typer.echo(f"error: unknown section(s) {', '.join(bad)}; use {known}", err=True)
+        raise typer.Exit(2)
+    run_bench(out, tuple(only or ()), seconds, typer.echo)
+    typer.echo(f"wrote {out}")

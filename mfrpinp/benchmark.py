@@ -1,0 +1,309 @@
+"""``mfrpinp bench --out FILE.json``: the benchmark figures as one JSON document (not tests).
+
+Sections (``--only`` picks some):
+
+* ``inference`` — per-step compute on one thread (``torch.set_num_threads(1)``), p50/p99 [ms]:
+  MFR-PINP through the online estimator (:class:`~mfrpinp.core.estimator.OnlineEstimator`:
+  feature window + forward + guard rails), the DKF through the same feature window, and the
+  encoders+IMU UKF per fused measurement (:class:`~mfrpinp.core.groundtruth.GroundTruthFuser`).
+  Untrained weights: the cost does not depend on their values.
+* ``max_rate`` — the highest wheel rate the estimator sustains without falling behind, in
+  process: the estimator is fed a stream at rate R (stamps 1/R apart) for a few seconds and
+  keeps up when its p99 step compute is below 1/R; R is doubled from 50 Hz until it does not,
+  then bisected.
+* ``train`` — MFR-PINP (and DKF) training iterations/s at batch 2000, one thread.
+* ``system`` — the five services as separate processes through a router on a free loopback
+  port, the simulated robot at 50 Hz in real time: sensor-publish → estimate-received latency
+  (the wheel sample's stamp is its publish time; latency = receive time of the estimate for it
+  minus that stamp) p50/p99 over the window in which the trainer is training (its iteration
+  counter rising), and each service's resident memory (VmRSS, MiB) at the end.
+
+The figures depend on the machine and its load; the JSON records the CPU count and load average.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SECTIONS = ("inference", "max_rate", "train", "system")
+
+
+def _pct(ms: list[float] | np.ndarray) -> dict[str, float | int]:
+    a = np.asarray(ms, dtype=float)
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p99": float(np.percentile(a, 99)),
+        "mean": float(a.mean()),
+        "n": int(a.size),
+    }
+
+
+def _setup(seconds: float):
+    import torch
+
+    from mfrpinp.config import Config
+    from mfrpinp.core.baselines import DkfTrainer
+    from mfrpinp.core.features import FeatureStats, samples_from_hf
+    from mfrpinp.core.model import Trainer
+    from mfrpinp.core.sim import simulate
+
+    torch.set_num_threads(1)
+    cfg = Config()
+    log = simulate(cfg, max(30.0, seconds), seed=0)
+    w, tr = log.wheels, log.truth
+    mc = cfg.model
+    s = samples_from_hf(
+        w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, mc.context_len, mc.hf_max_age_s
+    )
+    stats = FeatureStats.fit(s)
+    mf = Trainer(mc, cfg.train, stats)
+    dk = DkfTrainer(cfg.dkf, mc, cfg.train, stats)
+    return cfg, log, s, mf, dk
+
+
+def _estimator_steps(cfg, model, stamps: np.ndarray, omega: np.ndarray, x0: np.ndarray) -> list:
+    from mfrpinp.core.estimator import OnlineEstimator
+
+    est = OnlineEstimator(cfg)
+    est.set_model(model, 1)
+    est.on_hf(int(stamps[0]), x0)
+    ms = []
+    for t, u in zip(stamps.tolist(), omega, strict=True):
+        t0 = time.perf_counter()
+        est.on_wheels(int(t), u)
+        ms.append((time.perf_counter() - t0) * 1e3)
+    return ms[cfg.model.context_len + 2 :]
+
+
+def bench_inference(seconds: float = 20.0) -> dict[str, Any]:
+    from mfrpinp.core.baselines import dkf_predict_states
+    from mfrpinp.core.features import FeatureStream
+    from mfrpinp.core.groundtruth import GroundTruthFuser
+    from mfrpinp.core.streams import merged_events
+
+    cfg, log, _, mf, dk = _setup(seconds)
+    w, tr = log.wheels, log.truth
+    n = min(len(w.stamp_ns), int(seconds * cfg.rates.wheels_hz))
+    out: dict[str, Any] = {}
+    out["mfrpinp"] = _pct(_estimator_steps(cfg, mf.model, w.stamp_ns[:n], w.omega[:n], tr.state[0]))
+    # DKF: the same feature window, its forward, the estimate becomes the next anchor.
+    fs = FeatureStream(cfg.robot, cfg.model.context_len, cfg.model.max_step_s)
+    dk.model.eval()
+    x = tr.state[0].copy()
+    ms = []
+    for k in range(n - 1):
+        t0 = time.perf_counter()
+        fs.push(int(w.stamp_ns[k]), w.omega[k], x)
+        if fs.ready:
+            x = dkf_predict_states(dk.model, fs.sample(int(w.stamp_ns[k + 1])))["mu"][0]
+            ms.append((time.perf_counter() - t0) * 1e3)
+    out["dkf"] = _pct(ms)
+    lf = cfg.model_copy(
+        update={"groundtruth": cfg.groundtruth.model_copy(update={"sources": ("wheels", "imu")})}
+    )
+    fu = GroundTruthFuser(lf)
+    t_end = int(w.stamp_ns[n - 1])
+    ms = []
+    for ev in merged_events(log, ("wheels", "imu")):
+        if ev.stamp_ns > t_end:
+            break
+        t0 = time.perf_counter()
+        if ev.stream == "wheels":
+            fu.feed_wheels(ev.stamp_ns, w.omega[ev.index])
+        else:
+            im = log.imu
+            fu.feed_imu(ev.stamp_ns, im.gyro[ev.index], im.accel[ev.index], im.mag[ev.index])
+        ms.append((time.perf_counter() - t0) * 1e3)
+    out["ukf_lf_per_measurement"] = _pct(ms[2:])
+    out["threads"] = 1
+    return out
+
+
+def bench_max_rate(seconds: float = 3.0) -> dict[str, Any]:
+    """Highest wheel rate [Hz] the online estimator keeps up with (p99 compute < period)."""
+    cfg, log, _, mf, _ = _setup(10.0)
+    w, tr = log.wheels, log.truth
+    tried: dict[str, float] = {}
+
+    def keeps_up(rate: float) -> bool:
+        n = max(int(seconds * rate), 200)
+        reps = int(np.ceil(n / len(w.stamp_ns)))
+        omega = np.tile(w.omega, (reps, 1))[:n]
+        stamps = (np.arange(n) * (1e9 / rate)).astype(np.int64) + 1
+        c = cfg.model_copy(
+            update={"model": cfg.model.model_copy(update={"max_step_s": max(0.5, 2.0 / rate)})}
+        )
+        ms = _estimator_steps(c, mf.model, stamps, omega, tr.state[0])
+        p99 = float(np.percentile(ms, 99))
+        tried[f"{rate:.0f}"] = p99
+        return p99 < 1e3 / rate
+
+    lo, hi = 0.0, 50.0
+    while keeps_up(hi) and hi < 20000:
+        lo, hi = hi, hi * 2
+    for _ in range(5):
+        if lo == 0.0:
+            break
+        mid = 0.5 * (lo + hi)
+        if keeps_up(mid):
+            lo = mid
+        else:
+            hi = mid
+    return {"sustained_hz": lo, "p99_ms_by_rate": tried, "method": "in-process, p99 < period"}
+
+
+def bench_train(seconds: float = 10.0) -> dict[str, Any]:
+    cfg, _, s, mf, dk = _setup(60.0)
+    mf.add(s)
+    dk.add(s)
+    out: dict[str, Any] = {"batch_size": cfg.train.batch_size, "threads": 1}
+    for name, step in (("mfrpinp", mf.step), ("dkf", dk.step)):
+        step()
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds or n < 3:
+            step()
+            n += 1
+        out[f"{name}_iterations_per_s"] = n / (time.perf_counter() - t0)
+    return out
+
+
+def _rss_mib(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+def bench_system(seconds: float = 30.0, warmup_timeout_s: float = 240.0) -> dict[str, Any]:
+    """The services over Zenoh at 50 Hz while the trainer trains (module docstring)."""
+    from mfrpinp.bus.bus import Bus
+    from mfrpinp.config import load_config
+    from mfrpinp.launcher import process_specs, stop_all, wait_port
+    from mfrpinp.schemas import Estimate, Health
+
+    with socket.socket() as so:
+        so.bind(("127.0.0.1", 0))
+        port = so.getsockname()[1]
+    ep = f"tcp/127.0.0.1:{port}"
+    sets = [f'zenoh.connect=["{ep}"]', "trainer.warmup_samples=500"]
+    cfg = load_config(overrides=sets, env={})
+    tmp = Path(tempfile.mkdtemp(prefix="mfrpinp-bench-"))
+    duration = warmup_timeout_s + seconds + 30
+    specs = process_specs(1.0, duration, True, ep, str(tmp / "trainer"))
+    common = ["--log-level", "warning"] + [a for s in sets for a in ("--set", s)]
+    procs: dict[str, subprocess.Popen] = {}
+    lat: list[tuple[float, float, str]] = []  # (receive monotonic, latency ms, mode)
+    iters: list[tuple[float, int]] = []
+    lock = threading.Lock()
+
+    def on_est(m: Estimate, _k: str) -> None:
+        with lock:
+            lat.append((time.monotonic(), (time.time_ns() - m.target_stamp_ns) * 1e-6, m.mode))
+
+    def on_health(m: Health, _k: str) -> None:
+        with lock:
+            iters.append((time.monotonic(), int(m.counters.get("trainer.iteration", 0))))
+
+    try:
+        for spec in specs:
+            if spec.name == "sensors":
+                bus = Bus(cfg.zenoh, "bench-system")
+                from mfrpinp.schemas.keys import Keys
+
+                keys = Keys(cfg.key_prefix, cfg.robot_id)
+                bus.subscribe(keys.estimate, Estimate, on_est)
+                bus.subscribe(keys.health("trainer"), Health, on_health)
+                time.sleep(1.0)
+            log_fh = (tmp / f"{spec.name}.log").open("ab")
+            procs[spec.name] = subprocess.Popen(
+                [sys.executable, "-m", "mfrpinp", *spec.args, *common],
+                stdout=log_fh,
+                stderr=subprocess.STDOUT,
+            )
+            if spec.name == "router" and not wait_port("127.0.0.1", port, 15.0, procs["router"]):
+                raise RuntimeError("the router did not start")
+        t_wait = time.monotonic()
+        while time.monotonic() - t_wait < warmup_timeout_s:
+            with lock:
+                training = len(iters) >= 2 and iters[-1][1] > 0
+            if training:
+                break
+            time.sleep(0.5)
+        else:
+            raise RuntimeError("the trainer did not start training in time")
+        t0 = time.monotonic()
+        time.sleep(seconds)
+        t1 = time.monotonic()
+        rss = {name: _rss_mib(p.pid) for name, p in procs.items()}
+        with lock:
+            window = [(ms, mode) for t, ms, mode in lat if t0 <= t <= t1]
+            it = [(t, i) for t, i in iters if t0 - 2 <= t <= t1 + 2]
+        bus.close()
+    finally:
+        codes = stop_all(procs)
+    a = [ms for ms, _ in window]
+    modes = {m: sum(1 for _, mm in window if mm == m) for m in ("learned", "physics")}
+    it_gain = (it[-1][1] - it[0][1]) if len(it) >= 2 else 0
+    return {
+        "sensor_to_estimate_ms": _pct(a) if a else None,
+        "estimates_in_window": len(a),
+        "estimates_per_s": len(a) / seconds,
+        "modes": modes,
+        "trainer_iterations_in_window": it_gain,
+        "trainer_was_training": it_gain > 0,
+        "window_s": seconds,
+        "rss_mib": rss,
+        "exit_codes": codes,
+        "logs": str(tmp),
+    }
+
+
+def run_bench(
+    out: str | Path, only: tuple[str, ...] = (), seconds: float = 30.0, echo: Callable = print
+) -> dict[str, Any]:
+    """Run the sections (all by default), write ``out`` (JSON) after each, return the dict."""
+    sections: dict[str, Callable[[], dict[str, Any]]] = {
+        "inference": lambda: bench_inference(min(seconds, 20.0)),
+        "max_rate": lambda: bench_max_rate(),
+        "train": lambda: bench_train(min(seconds, 10.0)),
+        "system": lambda: bench_system(seconds),
+    }
+    names = [s for s in SECTIONS if not only or s in only]
+    res: dict[str, Any] = {
+        "machine": {
+            "cpus": os.cpu_count(),
+            "load_average_at_start": list(os.getloadavg()),
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+        },
+    }
+    out = Path(out)
+    for name in names:
+        t0 = time.perf_counter()
+        try:
+            res[name] = sections[name]()
+        except Exception as exc:  # a benchmark that cannot run is reported, not fatal
+            res[name] = {"error": f"{type(exc).__name__}: {exc}"}
+        res[name]["seconds"] = time.perf_counter() - t0
+        echo(f"{name}: {json.dumps(res[name])}")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(res, indent=2) + "\n")
+    res["machine"]["load_average_at_end"] = list(os.getloadavg())
+    out.write_text(json.dumps(res, indent=2) + "\n")
+    return res
