@@ -11,13 +11,15 @@ arrive, i.e. on scheduling).
 from __future__ import annotations
 
 import signal
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import wait_for
+from conftest import WARTHOG_HEAD, wait_for
 from mfrpinp.config import load_config
 from mfrpinp.core.sim import simulate
+from mfrpinp.io.logs import open_log
 from mfrpinp.io.mcap_record import (
     Recorder,
     RecordingError,
@@ -30,6 +32,7 @@ from mfrpinp.plot import coverage, load_run, plot_run
 from mfrpinp.schemas import Estimate, FusedState, Keys, Weights
 
 KEYS = Keys("mfrpinp", "sim0")
+WARTHOG_CFG = Path(__file__).resolve().parents[1] / "config" / "warthog.yaml"
 DURATION_S, SPEED = 8.0, 4.0
 
 
@@ -254,3 +257,22 @@ def test_plot_of_a_run_folder_and_a_recording_without_truth(tmp_path, router):
     files = plot_run(path, tmp_path / "p2")
     assert len(files) == 3
     assert coverage(d2) > 0.5  # the UKF reference is matched by nearest stamp (5 ms off)
+
+
+@pytest.mark.slow
+def test_record_option_on_a_service_captures_its_whole_output(router, spawn, tmp_path):
+    """`service sensors --record`: the recorder is ready before the first sample goes out, so
+    the MCAP holds exactly the replayed log (lossless replay of a recorded CSV)."""
+    cfg = load_config(WARTHOG_CFG, env={})
+    want = open_log(WARTHOG_HEAD, cfg.replay).counts()
+    out = tmp_path / "sensors.mcap"
+    p = spawn("service", "sensors", "--source", str(WARTHOG_HEAD), "--config", str(WARTHOG_CFG),
+              "--speed", "20", "--record", str(out), *router.overrides())  # fmt: skip
+    assert p.wait(60) == 0, p.stderr.read().decode()
+    keys = Keys(cfg.key_prefix, cfg.robot_id)
+    counts = recording_counts(out)
+    assert counts[keys.wheels] == want["wheels"]
+    assert counts[keys.imu] == want["imu"]
+    assert counts[keys.odom("icp")] == want["icp"]
+    first = next(m for _t, k, m in read_recording(out) if k == keys.wheels)
+    assert first.stamp_ns == int(open_log(WARTHOG_HEAD, cfg.replay).wheels.stamp_ns[0])

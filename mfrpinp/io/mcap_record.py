@@ -122,6 +122,12 @@ class Recorder:
         self._thread.start()
         self._sub = self.session.declare_subscriber(self._sel, self._on_sample)
         self._closed = False
+        # A query round trip through the router: it handles a link's messages in order, so once
+        # the (empty) answer is back the router knows our subscription, and a service started
+        # after this (`--record` on `service`/`up`) gets it with the router's declarations
+        # instead of publishing its first samples before anyone records them.
+        for _ in self.session.get(f"{self.keys.base}/health/_recorder_sync", timeout=2.0):
+            pass
 
     def _register_ros_estimate(self) -> int | None:
         try:
