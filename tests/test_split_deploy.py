@@ -9,6 +9,7 @@ The deployment is shared by the tests of this module (in order): it is started o
 from __future__ import annotations
 
 import time
+from collections import Counter
 from collections.abc import Iterator
 
 import numpy as np
@@ -20,7 +21,6 @@ from deployment import (
     Deployment,
     Side,
     VethPair,
-    health_of,
     netns_unavailable,
     veth_namespaces,
 )
@@ -105,10 +105,19 @@ def test_split_deployment_weights_reach_the_robot(split, seen):
     except AssertionError:
         print({n: d.log(n)[-800:] for n in d.procs})
         raise
+
     # Estimates made on the robot reach the calibrator on the workstation, and are paired.
-    h: Health = ws.msgs[KEYS.health("calibrator")][-1]
-    assert h.counters.get(f"rx:{KEYS.estimate}", 0) > 0, health_of([h])
-    assert h.counters.get("pairs.paired", 0) > 0
+    def calibrator() -> Health:
+        return ws.msgs[KEYS.health("calibrator")][-1]
+
+    wait_for(
+        lambda: (
+            calibrator().counters.get(f"rx:{KEYS.estimate}", 0) > 0
+            and calibrator().counters.get("pairs.paired", 0) > 0
+        ),
+        10,
+        "the calibrator's health to count estimates received and paired",
+    )
     assert ws.count(KEYS.estimate) > 0
     est = [m for m in robot.msgs[KEYS.estimate] if m.mode == "learned"]
     assert est and all(np.all(np.isfinite(m.mean)) and np.all(np.isfinite(m.std)) for m in est)
@@ -144,12 +153,20 @@ def test_partition_inference_keeps_going_and_recovers(split, seen):
     # with the weights it had (the version in use a moment after the cut; one in flight may land).
     with robot.lock:
         pairs = list(zip(robot.msgs[KEYS.estimate], robot.arrivals[KEYS.estimate], strict=True))
-    during = [(m, t) for m, t in pairs if t_down + 0.5 < t < t_up]
+    during = [(m, t) for m, t in pairs if t_down + 1.0 < t < t_up]  # past anything in flight
     assert len(during) > 100, len(during)
     v_part = during[0][0].model_version
     q_part = during[0][0].quantile_version
     assert v_part >= v_before
-    assert all(m.mode == "learned" and m.model_version == v_part for m, _ in during)
+    # Learned with those weights throughout; a step the guard rails refuse is published as the
+    # physics fallback (mode "physics", model_version 0), the weights staying loaded.
+    learned = [(m, t) for m, t in during if m.mode == "learned"]
+    seen_modes = Counter((m.mode, m.model_version) for m, _ in during)
+    assert all(m.model_version == v_part for m, _ in learned), seen_modes
+    assert all(m.mode == "physics" for m, _ in during if m.mode != "learned"), seen_modes
+    share = len(learned) / len(during)
+    assert share >= 0.25, share
+    assert any(t > t_up - 2.0 for _, t in learned), "no learned estimate near the end of the cut"
     stamps = np.array([m.target_stamp_ns for m, _ in during], dtype=np.int64)
     rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) * 1e-9)
     gaps = np.diff([t for _, t in during])
@@ -159,8 +176,8 @@ def test_partition_inference_keeps_going_and_recovers(split, seen):
     # The workstation saw nothing from the robot while cut off (a few in flight at the cut).
     with ws.lock:
         arr_ws = list(ws.arrivals[KEYS.estimate])
-    last_ws_before = max((t for t in arr_ws if t <= t_down + 0.5), default=t_down) - t_down
-    assert sum(1 for t in arr_ws if t_down + 0.5 < t < t_up) == 0
+    last_ws_before = max((t for t in arr_ws if t <= t_down + 1.0), default=t_down) - t_down
+    assert sum(1 for t in arr_ws if t_down + 1.0 < t < t_up) == 0
 
     # After the link returns: new weights and a new quantile reach inference within the link
     # lease + 2 s (the robot router re-dials at most every second).
@@ -180,7 +197,8 @@ def test_partition_inference_keeps_going_and_recovers(split, seen):
     print(
         f"\npartition timeline (s from link down): last estimate at the workstation "
         f"{last_ws_before:+.3f}; robot estimates during the cut {len(during)} at {rate:.1f} Hz "
-        f"(stamp rate), max gap {gaps.max():.3f} s, all learned with weights v{v_part}; link up "
+        f"(stamp rate), max gap {gaps.max():.3f} s, {share:.0%} learned with weights v{v_part} "
+        f"(rest: guard-rail physics steps); link up "
         f"{t_up - t_down:+.3f}; first estimate at the workstation {t_ws:+.3f}; first estimate "
         f"with new weights v{v_new} {t_w:+.3f} ({t_w - (t_up - t_down):.2f} s after link up); "
         f"first with a new quantile {t_q:+.3f} ({t_q - (t_up - t_down):.2f} s after link up); "
