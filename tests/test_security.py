@@ -21,7 +21,7 @@ import zenoh
 from deployment import KEYS, SMALL, Deployment, Side, gen_certs
 
 from conftest import Collected, free_port, wait_for
-from mfrpinp.bus.bus import Bus
+from mfrpinp.bus.bus import BULK, Bus
 from mfrpinp.bus.session import zenoh_config
 from mfrpinp.config import Config, ConfigError, ZenohConfig, load_config
 from mfrpinp.core.features import F_DIM, RES_DIM, STATE_DIM, X_DIM, FeatureStats
@@ -33,6 +33,9 @@ from mfrpinp.schemas.messages import NamedArray, weights_sha256
 pytestmark = pytest.mark.slow
 
 CFG = load_config(overrides=SMALL, env={})
+# Every put blocks rather than drops under congestion (as weights do in the system): a refusal
+# must be the access control's doing, not a full queue's.
+BLOCK = zenoh.CongestionControl.BLOCK
 
 
 def _weights(cfg: Config, version: int, seed: int = 0) -> Weights:
@@ -119,8 +122,8 @@ def test_only_trainer_and_calibrator_identities_are_accepted(deploy, seen, tmp_p
     try:
         # The legitimate path works (so the refusals below mean something).
         w1 = _weights(CFG, 1)
-        trainer.publisher(KEYS.weights).put(w1)
-        calibrator.publisher(KEYS.quantile).put(_quantile(1, 1.7))
+        trainer.publisher(KEYS.weights, BULK).put(w1)
+        calibrator.publisher(KEYS.quantile, BULK).put(_quantile(1, 1.7))
         wait_for(
             lambda: (
                 _counter(seen, "weights_accepted") == 1
@@ -171,11 +174,11 @@ def test_only_trainer_and_calibrator_identities_are_accepted(deploy, seen, tmp_p
             s = _try_open(_as(d, side, user))
             assert s is not None, f"{user} could not connect"
             sessions.append(s)
-            s.put(KEYS.weights, evil_w)
+            s.put(KEYS.weights, evil_w, congestion_control=BLOCK)
             if user != "calibrator":
-                s.put(KEYS.quantile, evil_q)
+                s.put(KEYS.quantile, evil_q, congestion_control=BLOCK)
         # The trainer may not publish a quantile either.
-        trainer.session.put(KEYS.quantile, evil_q)
+        trainer.session.put(KEYS.quantile, evil_q, congestion_control=BLOCK)
         # An impostor answering late-joiner queries for weights is not heard either.
         impostor = _try_open(_as(d, d.workstation, "groundtruth"))
         assert impostor is not None
@@ -186,7 +189,7 @@ def test_only_trainer_and_calibrator_identities_are_accepted(deploy, seen, tmp_p
         qbl.undeclare()
 
         # A marker from the real trainer after the attacks: once it is in, the attacks are done.
-        trainer.publisher(KEYS.weights).put(_weights(CFG, 2))
+        trainer.publisher(KEYS.weights, BULK).put(_weights(CFG, 2))
         wait_for(lambda: _counter(seen, "weights_accepted") == 2, 20, "the trainer's weights v2")
         t = time.monotonic()
         wait_for(lambda: time.monotonic() - t > 1.5, 2, "in-flight messages to land")
@@ -239,7 +242,7 @@ def test_bad_weights_are_rejected_and_counted(deploy, seen):
             a[k]["data"] = np.full(len(a[k]["data"]) // 4, np.nan, "<f4").tobytes()
 
         non_finite = _raw_with_arrays(good, nan)
-        pub = trainer.session.declare_publisher(KEYS.weights)
+        pub = trainer.session.declare_publisher(KEYS.weights, congestion_control=BLOCK)
         decode_rejects = [encode(bad_hash), non_finite]  # refused by the codec
         model_rejects = [encode(other_robot), encode(other_arch), missing]  # by the model check
         for payload in [*decode_rejects, *model_rejects]:
