@@ -362,3 +362,26 @@ def test_up_stops_cleanly_after_the_faults(run):
     code = run.close()
     out = (run.run_dir.parent / "up.log").read_text()[-1500:]
     assert code == 0, out
+
+
+def test_supervisor_restarts_abnormal_exits_only(tmp_path):
+    """The supervisor alone: a process that fails is restarted with back-off, a clean exit is
+    left alone, and processes.json says so."""
+    from mfrpinp.launcher import ProcessSpec, Supervisor, _spawn
+
+    specs = [ProcessSpec("fails", ("no-such-command",)), ProcessSpec("done", ("config",))]
+    procs = {s.name: _spawn(s, [], tmp_path) for s in specs}
+    logged: list[str] = []
+    sup = Supervisor(specs, [], tmp_path, procs, tmp_path / "processes.json", logged.append)
+    first = procs["fails"].pid
+    wait_for(lambda: procs["done"].poll() == 0 and procs["fails"].poll() is not None, 60, "exits")
+    wait_for(lambda: "fails" in sup.check(), 10, "the restart of the failed process")
+    state = json.loads((tmp_path / "processes.json").read_text())
+    assert state["fails"]["restarts"] == 1 and state["fails"]["last_exit"] == 2
+    assert state["fails"]["pid"] == procs["fails"].pid != first
+    assert state["done"]["restarts"] == 0 and state["done"]["last_exit"] is None
+    assert any("fails exited with status 2; restarting in 0.5 s" in m for m in logged), logged
+    # A second failure within the minute waits twice as long.
+    procs["fails"].wait(60)
+    sup.check()
+    assert any("restarting in 1.0 s" in m for m in logged), logged
