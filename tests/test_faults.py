@@ -136,11 +136,13 @@ def _used(r: Run, name: str, t_in: float, v_w: int) -> float | None:
         msgs, arr = r.arrivals(KEYS.quantile)
         new = {(q.version, q.q_hat) for q, t in zip(msgs, arr, strict=True) if t > t_in}
         return r.first_after(KEYS.estimate, t_back, lambda m: (m.quantile_version, m.q_hat) in new)
-    if name == "trainer":  # weights of the resumed trainer, newer than those in use before
+    if name == "trainer":
+        # Weights of the resumed trainer: a version it published, other than the one in use at
+        # the kill (it resumes from its last checkpoint, so its versions may repeat older ones).
         msgs, arr = r.arrivals(KEYS.weights)
         new = {w.version for w, t in zip(msgs, arr, strict=True) if t > t_in}
         return r.first_after(
-            KEYS.estimate, t_back, lambda m: m.model_version > v_w and m.model_version in new
+            KEYS.estimate, t_back, lambda m: m.model_version != v_w and m.model_version in new
         )
     if name == "inference":  # learned again at once (late-joiner query for the weights)
         return r.first_after(KEYS.estimate, t_back, lambda m: m.mode == "learned")
@@ -175,9 +177,12 @@ def test_kill9_each_service_in_turn(run):
         # The killed service resumes: its own output again, then the system uses it.
         wait_for(lambda: _back(r, name, t_in) is not None, 60, f"{name} to publish again")  # noqa: B023
         t_back = _back(r, name, t_in)
+        # A restarted simulator restamps from the wall clock, which at --speed 2 lies behind the
+        # stamps already seen: groundtruth and inference ignore it as stale for that long.
+        lead_s = max(0.0, (r.seen.msgs[KEYS.estimate][-1].target_stamp_ns - time.time_ns()) * 1e-9)
         wait_for(
             lambda: _used(r, name, t_in, v_w) is not None,  # noqa: B023
-            60,
+            60 + (lead_s if name == "sensors" else 0.0),
             f"estimates using the restarted {name}",
         )
         t_used = _used(r, name, t_in, v_w)
@@ -199,6 +204,8 @@ def test_kill9_each_service_in_turn(run):
             if n != name:
                 assert r.first_after(KEYS.health(n), t_kill) is not None, f"{n} went silent"
         rows.append((name, gap, stamp_gap, t_back - t_kill, t_used - t_kill))
+        if name == "sensors":
+            print(f"\n(sensors: the simulator's stamps led the wall clock by {lead_s:.1f} s)")
     print(
         "\nservice killed | estimate gap, wall [s] | estimate gap, stamps [s] | "
         "back (first output) [s] | in use [s]"
