@@ -87,7 +87,9 @@ def _change_sentence(r: dict[str, Any]) -> str:
             f"its trajectory RMSE {t_m / t_d:.2f}x the DKF's (paper "
             f"{PAPER['trajectory_rmse']['mfrpinp'] / PAPER['trajectory_rmse']['dkf']:.2f}x)"
         )
-    parts.append(f"and the paper's NLL ordering SC < uncalibrated < DKF {order}")
+    parts.append(
+        f"and the paper's ordering of the lowest NLLs (Table III) SC < uncalibrated < DKF {order}"
+    )
     s = ", ".join(parts) + "."
     s += (
         " Our absolute numbers are not the paper's: different robot and data (a simulator or the "

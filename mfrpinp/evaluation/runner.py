@@ -619,7 +619,7 @@ def goals(r: dict[str, Any]) -> list[dict[str, Any]]:
     q = ratio(m["mfrpinp"]["rmse_one_step"], m["g2"]["rmse_one_step"])
     add("one-step RMSE <= 0.7x g2", q, None if q is None else q <= 0.7)
     n_sc, n_un, n_d = (m[k]["nll_one_step"] for k in ("mfrpinp_sc", "mfrpinp", "dkf"))
-    add("NLL SC < uncalibrated < DKF", None, bool(n_sc < n_un < n_d))
+    add("final one-step NLL: SC < uncalibrated < DKF", None, bool(n_sc < n_un < n_d))
     tp = {k: m[k].get("trajectory_rmse_position") for k in m}
     if r["scenario"] == "sim-hf-denied":
         q = ratio(tp["mfrpinp"], tp["dkf"])
