@@ -59,9 +59,7 @@ def test_identify_cli_writes_a_loadable_snippet(sim, tmp_path):
     _, log = sim
     p = save_log(log, tmp_path / "sim.npz")
     out = tmp_path / "robot.yaml"
-    r = CliRunner().invoke(
-        app, ["identify", "--log", str(p), "--hf", "truth", "--out", str(out)]
-    )
+    r = CliRunner().invoke(app, ["identify", "--log", str(p), "--hf", "truth", "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert "C_alpha" in r.output and "+-" in r.output
     cfg = load_config(out)
