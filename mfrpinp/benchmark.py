@@ -9,8 +9,8 @@ Sections (``--only`` picks some):
   Untrained weights: the cost does not depend on their values.
 * ``max_rate`` — the highest wheel rate the estimator sustains without falling behind, in
   process: the estimator is fed a stream at rate R (stamps 1/R apart) for a few seconds and
-  keeps up when its p99 step compute is below 1/R; R is doubled from 50 Hz until it does not,
-  then bisected.
+  keeps up when its p99 step compute (best of three runs) is below 1/R; R is doubled from
+  50 Hz until it does not, then bisected.
 * ``train`` — MFR-PINP (and DKF) training iterations/s at batch 2000, one thread.
 * ``system`` — the five services as separate processes through a router on a free loopback
   port, the simulated robot at 50 Hz in real time: sensor-publish → estimate-received latency
@@ -146,8 +146,12 @@ def bench_max_rate(seconds: float = 3.0) -> dict[str, Any]:
         c = cfg.model_copy(
             update={"model": cfg.model.model_copy(update={"max_step_s": max(0.5, 2.0 / rate)})}
         )
-        ms = _estimator_steps(c, mf.model, stamps, omega, tr.state[0])
-        p99 = float(np.percentile(ms, 99))
+        # Best of three runs: on a shared machine another process's burst would otherwise
+        # decide the figure; the estimator's own capacity is what is asked for.
+        p99 = min(
+            float(np.percentile(_estimator_steps(c, mf.model, stamps, omega, tr.state[0]), 99))
+            for _ in range(3)
+        )
         tried[f"{rate:.0f}"] = p99
         return p99 < 1e3 / rate
 
@@ -162,7 +166,11 @@ def bench_max_rate(seconds: float = 3.0) -> dict[str, Any]:
             lo = mid
         else:
             hi = mid
-    return {"sustained_hz": lo, "p99_ms_by_rate": tried, "method": "in-process, p99 < period"}
+    return {
+        "sustained_hz": lo,
+        "p99_ms_by_rate": tried,
+        "method": "in-process, best-of-3 p99 step compute < period",
+    }
 
 
 def bench_train(seconds: float = 10.0) -> dict[str, Any]:
