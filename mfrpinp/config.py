@@ -232,6 +232,17 @@ class ModelConfig(_Section):
     max_step_s: float = Field(
         0.5, gt=0, le=60, description="longer gaps between wheel samples are not one step"
     )
+    imu_features: bool = Field(
+        True, description="IMU yaw rate and specific force (x, y) in the model's inputs"
+    )
+    imu_max_age_s: float = Field(
+        0.1, gt=0, le=10, description="oldest IMU sample (before a wheel stamp) used for it"
+    )
+
+    @property
+    def imu_age(self) -> float | None:
+        """The IMU alignment age, or None when IMU features are off."""
+        return self.imu_max_age_s if self.imu_features else None
 
     @model_validator(mode="after")
     def _heads_divide_width(self) -> ModelConfig:

@@ -26,7 +26,13 @@ from typing import Any, Literal
 import numpy as np
 
 from mfrpinp.config import Config
-from mfrpinp.core.features import FeatureStats, Samples, samples_from_hf, split_heldout
+from mfrpinp.core.features import (
+    FeatureStats,
+    Samples,
+    log_imu_features,
+    samples_from_hf,
+    split_heldout,
+)
 from mfrpinp.core.streams import SensorLog
 
 log = logging.getLogger(__name__)
@@ -113,6 +119,7 @@ def log_samples(
         cfg.model.context_len,
         cfg.model.hf_max_age_s,
         cfg.model.max_step_s,
+        imu=log_imu_features(sensor_log.wheels.stamp_ns, sensor_log.imu, cfg.model.imu_age),
     )
     return s.select(s.has_label), source
 

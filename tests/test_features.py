@@ -265,3 +265,65 @@ def test_long_gaps_are_not_steps_in_batch_and_stream_alike(log):
             np.testing.assert_array_equal(one.tgt_x[0], batch.tgt_x[i])
             got.append(k)
     assert got == batch.index.tolist()
+
+
+# -- IMU features ----------------------------------------------------------------------------
+
+IMU_AGE = 0.1
+
+
+def _imu_feats(log, imu_ns=None, gyro=None):
+    imu = log.imu
+    imu_ns = imu.stamp_ns if imu_ns is None else imu_ns
+    gyro = imu.gyro[:, 2] if gyro is None else gyro
+    return F.align_imu(log.wheels.stamp_ns, imu_ns, gyro, imu.accel[:, :2], IMU_AGE)
+
+
+def test_align_imu_takes_the_latest_sample_not_after_and_respects_the_age():
+    q = np.array([100, 200, 300, 1_000_000_000], dtype=np.int64)
+    t = np.array([90, 200, 250], dtype=np.int64)
+    f = F.align_imu(q, t, np.array([1.0, 2.0, 3.0]), np.zeros((3, 2)), 0.5)
+    np.testing.assert_array_equal(f[:, 0], [1.0, 2.0, 3.0, 0.0])  # 200 → its own, never 250
+    np.testing.assert_array_equal(f[:, 3], [1, 1, 1, 0])  # 1 s later: too old → missing
+    assert np.all(F.align_imu(q, t[:0], np.zeros(0), np.zeros((0, 2)), 0.5) == 0)
+
+
+def test_imu_stamped_after_k_never_changes_the_sample_for_k_plus_1(log):
+    w, tr = log.wheels, log.truth
+    base = F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, P, N, MAX_AGE,
+                             imu=_imu_feats(log))  # fmt: skip
+    k = 300
+    gyro = log.imu.gyro[:, 2].copy()
+    gyro[log.imu.stamp_ns > w.stamp_ns[k]] = 123.0  # change every IMU sample after t_k
+    pert = F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, P, N, MAX_AGE,
+                             imu=_imu_feats(log, gyro=gyro))  # fmt: skip
+    i = _row(base, k)
+    for name in F.Samples.INPUTS:
+        np.testing.assert_array_equal(getattr(pert, name)[i], getattr(base, name)[i], name)
+    # ... and it does enter the sample once it is stamped ≤ t_k.
+    j = _row(base, k + 1)
+    assert pert.tgt_x[j, 4] == 123.0 and base.tgt_x[j, 4] != 123.0
+    assert np.all(base.tgt_x[:, 7] == 1.0)  # the simulator's IMU is always fresh
+
+
+def test_streaming_equals_batch_with_imu(log):
+    w, tr, imu = log.wheels, log.truth, log.imu
+    batch = F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, P, N, MAX_AGE,
+                              imu=_imu_feats(log))  # fmt: skip
+    anchors, _ = F.align_states(w.stamp_ns, tr.stamp_ns, tr.state, MAX_AGE)
+    fs = F.FeatureStream(P, N, imu_max_age_s=IMU_AGE)
+    i_next, seen = 0, 0
+    for k in range(len(w.stamp_ns) - 1):
+        # IMU samples arrive in stamp order, each before the next wheel sample after it.
+        while i_next < len(imu.stamp_ns) and imu.stamp_ns[i_next] <= w.stamp_ns[k]:
+            fs.push_imu(int(imu.stamp_ns[i_next]), imu.gyro[i_next, 2], imu.accel[i_next, :2])
+            i_next += 1
+        fs.push(int(w.stamp_ns[k]), w.omega[k], anchors[k])
+        if not fs.ready:
+            continue
+        one = fs.sample(int(w.stamp_ns[k + 1]))
+        i = _row(batch, k)
+        for name in (*F.Samples.INPUTS, "anchor"):
+            np.testing.assert_array_equal(one.arrays()[name][0], batch.arrays()[name][i], name)
+        seen += 1
+    assert seen == len(batch)

@@ -29,7 +29,11 @@ def _feed(cfg, log, estimates=None):
     w, tr = log.wheels, log.truth
     truth = dict(zip(tr.stamp_ns.tolist(), tr.state, strict=True))
     hf, lf = [], []
+    imu, i_next = log.imu, 0
     for t, u in zip(w.stamp_ns.tolist(), w.omega, strict=True):
+        while i_next < len(imu.stamp_ns) and imu.stamp_ns[i_next] <= t:
+            b.add_imu(int(imu.stamp_ns[i_next]), imu.gyro[i_next, 2], imu.accel[i_next, :2])
+            i_next += 1
         if estimates is not None and t in estimates:
             b.add_estimate(t, estimates[t])
         h, low = b.add_wheels(t, u)
@@ -49,7 +53,9 @@ def test_hf_samples_match_the_offline_builder_each_stamp_once(cfg, log):
     offline = F.samples_from_hf(
         w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, mc.context_len,
         mc.hf_max_age_s, mc.max_step_s,
+        imu=F.log_imu_features(w.stamp_ns, log.imu, mc.imu_age),
     )  # fmt: skip
+    assert np.all(offline.tgt_x[:, 7] == 1.0)  # IMU features on and used
     offline = offline.select(offline.has_label)
     pos = np.searchsorted(offline.stamp_ns, online.stamp_ns)
     assert np.array_equal(offline.stamp_ns[pos], online.stamp_ns)

@@ -108,6 +108,7 @@ def test_online_system(router, spawn, collector, tmp_path):
     rmse_l = float(np.sqrt(np.mean(learned**2)))
     rmse_p = float(np.sqrt(np.mean(physics**2)))
     print(f"HF denied 16 s: position RMSE learned {rmse_l:.3f} m, physics fallback {rmse_p:.3f} m")
+    print("inference:", {k: v for k, v in _health(got, "inference").counters.items() if "." in k})
     assert rmse_l < 1.0, (rmse_l, rmse_p)  # guard rails: no divergence
     assert not np.allclose(learned, physics)  # the shadow really is a separate recursion
     assert rmse_l < rmse_p, f"learned {rmse_l:.3f} m is not better than physics {rmse_p:.3f} m"

@@ -57,7 +57,9 @@ class OnlineEstimator:
     def __init__(self, cfg: Config) -> None:
         self.cfg = cfg
         # max_step_s as in training: a longer wheel gap is not one step (the ring restarts).
-        self.stream = FeatureStream(cfg.robot, cfg.model.context_len, cfg.model.max_step_s)
+        self.stream = FeatureStream(
+            cfg.robot, cfg.model.context_len, cfg.model.max_step_s, cfg.model.imu_age
+        )
         self.model = None
         self.model_version = 0
         self._predict = None
@@ -78,6 +80,11 @@ class OnlineEstimator:
         model.eval()
         self.model, self.model_version = model, int(version)
         self._predict = predict_states
+
+    def on_imu(self, t_ns: int, gyro: np.ndarray, accel: np.ndarray) -> None:
+        """An IMU sample (body-frame gyro [3] rad/s, specific force [3] m/s²): model input."""
+        gyro, accel = np.asarray(gyro, dtype=float), np.asarray(accel, dtype=float)
+        self.stream.push_imu(int(t_ns), float(gyro[2]), accel[:2])
 
     def on_hf(self, t_ns: int, state: np.ndarray) -> None:
         """A high-fidelity (fused) state: re-anchor the newest step on it."""
@@ -150,7 +157,11 @@ class OnlineEstimator:
         if np.all(np.isfinite(shadow)):
             self._x_phys = shadow
         if self.model is not None and self.stream.ready and dt <= self.cfg.model.max_step_s:
-            pred = self._predict(self.model, self.stream.sample(t_ns))
+            sample = self.stream.sample(t_ns)
+            if self.cfg.model.imu_features and sample.tgt_x[0, -1] == 0:
+                # No IMU sample fresh enough: the model sees zeros and the flag (counted).
+                self.counters["imu_stale"] = self.counters.get("imu_stale", 0) + 1
+            pred = self._predict(self.model, sample)
             mean, std = pred["mu"][0], pred["sigma"][0]
             ok = bool(np.all(np.isfinite(mean)) and np.all(np.isfinite(std)) and np.all(std > 0))
             kin = np.asarray(g1(self._x, self._u, dt, self.cfg.robot), dtype=float)

@@ -28,16 +28,20 @@ Everything learned is expressed as an *increment in the body frame of the anchor
 position and heading; θ differences are wrapped. The context window holds the ``N`` transitions
 ``j−1 → j`` for ``j = k−N+1 … k`` (so ``N+1`` steps ``k−N … k`` are needed):
 
-* ``ctx_x``   ``[N, 4]``  ``[ω_L, ω_R, Δ, τ]`` of transition ``j−1→j``: ``u_{j−1}``,
-  ``Δ = t_j − t_{j−1}`` [s] and its start relative to the anchor, ``τ = t_{j−1} − t_k`` [s] (≤ 0;
-  without it the permutation-invariant NPs could not tell the newest point from the oldest)
+* ``ctx_x``   ``[N, 8]``  ``[ω_L, ω_R, Δ, τ, g_z, a_x, a_y, m]`` of transition ``j−1→j``:
+  ``u_{j−1}``, ``Δ = t_j − t_{j−1}`` [s] and its start relative to the anchor,
+  ``τ = t_{j−1} − t_k`` [s] (≤ 0; without it the permutation-invariant NPs could not tell the
+  newest point from the oldest), and the IMU at ``t_{j−1}`` (:func:`align_imu`): body yaw rate
+  ``g_z`` [rad/s], specific force ``a_x, a_y`` [m/s²], ``m = 1`` (0 and zeros when no IMU sample
+  is fresh enough, or IMU features are off). The IMU measures the yaw rate and lateral
+  acceleration that skid-steer slip makes the wheel kinematics get wrong.
 * ``ctx_f``   ``[N, 3]``  g2 slip forces ``[F_x, F_y, M_z]`` at ``(x̂_{j−1}, u_{j−1})``
 * ``ctx_lf``  ``[N, 6]``  LF state ``x^low_j = g1(x̂_{j−1}, u_{j−1}, Δ)``, increment from ``x̂_{j−1}``
 * ``ctx_res`` ``[N, 12]`` observed residuals ``[inc(x̂_j) − inc(g1_j), inc(x̂_j) − inc(g2_j)]``
 
 and the target (query) point:
 
-* ``tgt_x`` ``[4]`` ``[ω_L, ω_R, Δk, 0]`` (``u_k``, τ = 0); ``tgt_f`` ``[3]`` forces at
+* ``tgt_x`` ``[8]`` ``[ω_L, ω_R, Δk, 0, IMU at t_k]`` (``u_k``, τ = 0); ``tgt_f`` ``[3]`` forces at
   ``(x̂_k, u_k)``
 * ``prior_g1`` / ``prior_g2`` ``[6]``: increments of ``g1/g2(x̂_k, u_k, Δk)`` from ``x̂_k``
   (``x^low_{k+1} = g1(x̂_k, u_k, Δk)`` is also the LF target ``y_T^low``)
@@ -50,6 +54,7 @@ from training samples only and stored with the model's checkpoint.
 
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass, fields
 from typing import Any
@@ -58,10 +63,12 @@ import numpy as np
 
 from mfrpinp.config import RobotParams
 from mfrpinp.core.physics import g1, g2, g2_forces, wrap_angle
+from mfrpinp.core.streams import ImuStream
 
 NS = 1_000_000_000
 STATE_DIM = 6
-X_DIM = 4  # [ω_L, ω_R, Δ, τ]
+IMU_DIM = 4  # [gyro_z, accel_x, accel_y, valid]
+X_DIM = 4 + IMU_DIM  # [ω_L, ω_R, Δ, τ, gyro_z, accel_x, accel_y, imu_valid]
 F_DIM = 3  # [F_x, F_y, M_z]
 RES_DIM = 12  # residuals w.r.t. g1 and g2
 INCREMENT_NAMES = ("dx_b", "dy_b", "dtheta", "vx_b", "vy_b", "theta_dot")
@@ -175,17 +182,68 @@ def align_states(
     return out, valid
 
 
+def align_imu(
+    query_ns: np.ndarray, imu_ns: np.ndarray, gyro_z: np.ndarray, accel_xy: np.ndarray,
+    max_age_s: float,
+) -> np.ndarray:  # fmt: skip
+    """IMU features ``[K, 4]`` = ``[g_z, a_x, a_y, 1]`` of the latest IMU sample stamped ≤ each
+    query instant (never a later one), or zeros where none is at most ``max_age_s`` old.
+
+    Args:
+        query_ns: ``[K]`` int64 instants (wheel stamps), increasing.
+        imu_ns: ``[M]`` int64 IMU stamps, strictly increasing.
+        gyro_z: ``[M]`` body yaw rate [rad/s]; accel_xy: ``[M, 2]`` specific force [m/s²].
+            Non-finite rows count as missing.
+    """
+    query_ns = np.asarray(query_ns, dtype=np.int64)
+    out = np.zeros((query_ns.shape[0], IMU_DIM))
+    imu_ns = np.asarray(imu_ns, dtype=np.int64)
+    vals = np.concatenate(
+        [np.asarray(gyro_z, dtype=np.float64)[:, None], np.asarray(accel_xy, dtype=np.float64)],
+        axis=1,
+    ).reshape(-1, 3)
+    finite = np.all(np.isfinite(vals), axis=1)
+    imu_ns, vals = imu_ns[finite], vals[finite]
+    if imu_ns.size == 0:
+        return out
+    idx = np.searchsorted(imu_ns, query_ns, side="right") - 1
+    idx_c = np.clip(idx, 0, None)
+    ok = (idx >= 0) & ((query_ns - imu_ns[idx_c]).astype(np.float64) / NS <= max_age_s)
+    out[ok, :3] = vals[idx_c[ok]]
+    out[ok, 3] = 1.0
+    return out
+
+
+def log_imu_features(
+    wheel_ns: np.ndarray, imu: ImuStream | None, max_age_s: float | None
+) -> np.ndarray | None:
+    """IMU features ``[K, 4]`` at a log's wheel stamps, or None (no IMU, or ``max_age_s`` None:
+    IMU features off)."""
+    if imu is None or max_age_s is None:
+        return None
+    return align_imu(wheel_ns, imu.stamp_ns, imu.gyro[:, 2], imu.accel[:, :2], max_age_s)
+
+
 # -- per-step quantities (shared by the batch and streaming builders) -----------------------
 
 
 def _transition(
-    anchor: np.ndarray, omega: np.ndarray, dt_s: np.ndarray, robot: RobotParams
+    anchor: np.ndarray,
+    omega: np.ndarray,
+    dt_s: np.ndarray,
+    robot: RobotParams,
+    imu: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
-    """Inputs of the step from ``anchor`` [..., 6] under ``omega`` [..., 2] for ``dt_s`` [...]."""
+    """Inputs of the step from ``anchor`` [..., 6] under ``omega`` [..., 2] for ``dt_s`` [...],
+    with the IMU features ``imu`` [..., 4] at the step's start (None: no IMU, zeros)."""
     p1 = g1(anchor, omega, dt_s, robot)
     p2 = g2(anchor, omega, dt_s, robot)
+    if imu is None:
+        imu = np.zeros((*dt_s.shape, IMU_DIM))
     return {
-        "x": np.concatenate([omega, dt_s[..., None], np.zeros_like(dt_s)[..., None]], axis=-1),
+        "x": np.concatenate(
+            [omega, dt_s[..., None], np.zeros_like(dt_s)[..., None], imu], axis=-1
+        ),
         "f": g2_forces(anchor, omega, robot),
         "g1": to_increment(p1, anchor),
         "g2": to_increment(p2, anchor),
@@ -209,7 +267,7 @@ class Samples:
     """A batch of B samples (float64 unless noted; shapes in the module docstring).
 
     Attributes:
-        ctx_x: ``[B, N, 4]``; ctx_f: ``[B, N, 3]``; ctx_lf: ``[B, N, 6]``; ctx_res: ``[B, N, 12]``.
+        ctx_x: ``[B, N, 8]``; ctx_f: ``[B, N, 3]``; ctx_lf: ``[B, N, 6]``; ctx_res: ``[B, N, 12]``.
         tgt_x: ``[B, 4]``; tgt_f: ``[B, 3]``; prior_g1, prior_g2, anchor: ``[B, 6]``.
         label: ``[B, 6]`` HF increment at k+1 (NaN where ``has_label`` is false).
         has_label: ``[B]`` bool. stamp_ns: ``[B]`` int64, the target instant ``t_{k+1}``.
@@ -280,6 +338,7 @@ def build_samples(
     labels: np.ndarray | None = None,
     label_valid: np.ndarray | None = None,
     max_step_s: float | None = None,
+    imu: np.ndarray | None = None,
 ) -> Samples:
     """Every sample of a log at once (vectorised; identical to :class:`FeatureStream`).
 
@@ -295,6 +354,7 @@ def build_samples(
         max_step_s: longest step (context or target) a sample may contain; a longer gap between
             wheel samples (a dropout, or a logger that only records changes) is not one step.
             ``None``: no limit.
+        imu: ``[K, 4]`` IMU features at the wheel stamps (:func:`align_imu`), or None (zeros).
 
     Returns:
         One sample for every ``k`` in ``[N, K−2]`` whose steps ``k−N … k`` have valid anchors
@@ -321,7 +381,9 @@ def build_samples(
     safe_a = np.where(step_ok[:, None], anchors, 0.0)
     safe_u = np.where(step_ok[:, None], omega, 0.0)
     # Transition j → j+1 for j = 0 … K−2, driven by u_j over dt_j.
-    tr = _transition(safe_a[:-1], safe_u[:-1], dt, robot)
+    if imu is not None and np.asarray(imu).shape != (K, IMU_DIM):
+        raise ValueError(f"imu features must be [K, {IMU_DIM}] at the wheel stamps")
+    tr = _transition(safe_a[:-1], safe_u[:-1], dt, robot, None if imu is None else imu[:-1])
     obs = _observed(tr, safe_a[:-1], safe_a[1:])
     # Window of sample k: transitions j−1 → j for j = k−N+1 … k, i.e. rows k−N … k−1.
     win = ks[:, None] + np.arange(-N, 0)[None, :]
@@ -383,10 +445,15 @@ def samples_from_hf(
     context_len: int,
     max_age_s: float,
     max_step_s: float | None = None,
+    imu: np.ndarray | None = None,
 ) -> Samples:
-    """Training samples of one log: anchors and labels are the aligned HF states."""
+    """Training samples of one log: anchors and labels are the aligned HF states.
+
+    ``imu``: ``[K, 4]`` IMU features at the wheel stamps (:func:`align_imu`), or None."""
     anchors, valid = align_states(wheel_ns, hf_ns, hf_state, max_age_s)
-    return build_samples(wheel_ns, omega, anchors, valid, robot, context_len, max_step_s=max_step_s)
+    return build_samples(
+        wheel_ns, omega, anchors, valid, robot, context_len, max_step_s=max_step_s, imu=imu
+    )
 
 
 class FeatureStream:
@@ -400,16 +467,35 @@ class FeatureStream:
     query further than that ahead — the same samples :func:`build_samples` leaves out.
     """
 
+    IMU_HISTORY = 256  # IMU samples kept (seconds at IMU rates; the window needs ~N steps)
+
     def __init__(
-        self, robot: RobotParams, context_len: int, max_step_s: float | None = None
+        self,
+        robot: RobotParams,
+        context_len: int,
+        max_step_s: float | None = None,
+        imu_max_age_s: float | None = None,
     ) -> None:
+        """``imu_max_age_s``: IMU features on (:func:`align_imu` with that age), None: off."""
         if context_len < 1:
             raise ValueError(f"context_len must be >= 1, got {context_len}")
         self.robot, self.N = robot, int(context_len)
         self.max_step_ns = None if max_step_s is None else int(round(max_step_s * NS))
+        self.imu_max_age_s = imu_max_age_s
         self._t: list[int] = []
         self._u: list[np.ndarray] = []
         self._a: list[np.ndarray] = []
+        self._imu_t: collections.deque[int] = collections.deque(maxlen=self.IMU_HISTORY)
+        self._imu_v: collections.deque[np.ndarray] = collections.deque(maxlen=self.IMU_HISTORY)
+
+    def push_imu(self, stamp_ns: int, gyro_z: float, accel_xy: np.ndarray) -> None:
+        """An IMU sample (stale or non-finite ones are ignored). Used at :meth:`sample` time for
+        the steps stamped at or after it, exactly as :func:`align_imu` does offline."""
+        v = np.array([gyro_z, *np.asarray(accel_xy, dtype=np.float64).reshape(2)])
+        if (self._imu_t and int(stamp_ns) <= self._imu_t[-1]) or not np.all(np.isfinite(v)):
+            return
+        self._imu_t.append(int(stamp_ns))
+        self._imu_v.append(v)
 
     def reset(self) -> None:
         """Forget all steps (e.g. after a gap or an invalid input)."""
@@ -457,7 +543,11 @@ class FeatureStream:
         t = np.array([*self._t, int(next_stamp_ns)], dtype=np.int64)
         u, a = np.stack(self._u), np.stack(self._a)
         dt = np.diff(t).astype(np.float64) / NS  # N+1 steps
-        tr = _transition(a, u, dt, self.robot)  # rows 0..N: transitions j → j+1
+        imu = None
+        if self.imu_max_age_s is not None and self._imu_t:
+            v = np.stack(self._imu_v)
+            imu = align_imu(t[:-1], np.array(self._imu_t), v[:, 0], v[:, 1:], self.imu_max_age_s)
+        tr = _transition(a, u, dt, self.robot, imu)  # rows 0..N: transitions j → j+1
         obs = _observed({k: v[:-1] for k, v in tr.items()}, a[:-1], a[1:])
         N = self.N
         ctx_x = tr["x"][:N].copy()

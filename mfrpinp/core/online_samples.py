@@ -22,7 +22,14 @@ import collections
 import numpy as np
 
 from mfrpinp.config import Config
-from mfrpinp.core.features import NS, Samples, align_states, build_samples, samples_from_hf
+from mfrpinp.core.features import (
+    NS,
+    Samples,
+    align_imu,
+    align_states,
+    build_samples,
+    samples_from_hf,
+)
 
 
 class _Series:
@@ -56,14 +63,14 @@ class OnlineSampleBuilder:
 
     def __init__(self, cfg: Config) -> None:
         self.cfg = cfg
-        self.wheels, self.hf, self.est = _Series(), _Series(), _Series()
+        self.wheels, self.hf, self.est, self.imu = _Series(), _Series(), _Series(), _Series()
         self.last_hf_stamp = -1
         self.last_lf_stamp = -1
         self.since_build = 0
 
     def _trim(self, now_ns: int) -> None:
         horizon = now_ns - int(self.cfg.trainer.history_s * NS)
-        for s in (self.wheels, self.hf, self.est):
+        for s in (self.wheels, self.hf, self.est, self.imu):
             s.trim(horizon)
 
     def add_wheels(self, t: int, omega: np.ndarray) -> tuple[Samples | None, Samples | None]:
@@ -83,6 +90,19 @@ class OnlineSampleBuilder:
     def add_estimate(self, target_t: int, mean: np.ndarray) -> None:
         self.est.add(target_t, mean)
 
+    def add_imu(self, t: int, gyro_z: float, accel_xy: np.ndarray) -> None:
+        v = np.array([gyro_z, *np.asarray(accel_xy, dtype=np.float64).reshape(2)])
+        if np.all(np.isfinite(v)):
+            self.imu.add(t, v)
+
+    def _imu_at(self, w_t: np.ndarray) -> np.ndarray | None:
+        """IMU features at the wheel stamps, as :func:`~mfrpinp.core.features.align_imu`."""
+        age = self.cfg.model.imu_age
+        if age is None or not len(self.imu):
+            return None
+        i_t, i_v = self.imu.arrays()
+        return align_imu(w_t, i_t, i_v[:, 0], i_v[:, 1:], age)
+
     def _enough(self, series: _Series) -> bool:
         return len(self.wheels) >= self.cfg.model.context_len + 2 and len(series) >= 2
 
@@ -93,8 +113,9 @@ class OnlineSampleBuilder:
         h_t, h_x = self.hf.arrays()
         w_t, w_u = self._wheels_until(int(h_t[-1]))
         s = samples_from_hf(
-            w_t, w_u, h_t, h_x, self.cfg.robot, mc.context_len, mc.hf_max_age_s, mc.max_step_s
-        )
+            w_t, w_u, h_t, h_x, self.cfg.robot, mc.context_len, mc.hf_max_age_s, mc.max_step_s,
+            imu=self._imu_at(w_t),
+        )  # fmt: skip
         s = self._new(s, s.has_label, self.last_hf_stamp)
         if s is not None:
             self.last_hf_stamp = int(s.stamp_ns.max())
@@ -112,6 +133,7 @@ class OnlineSampleBuilder:
         s = build_samples(
             w_t, w_u, anchors, valid, self.cfg.robot, mc.context_len,
             labels=np.full_like(anchors, np.nan), label_valid=none, max_step_s=mc.max_step_s,
+            imu=self._imu_at(w_t),
         )  # fmt: skip
         s = self._new(s, np.ones(len(s), dtype=bool), self.last_lf_stamp)
         if s is not None:

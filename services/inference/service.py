@@ -22,7 +22,7 @@ from mfrpinp.bus.service import ServiceRuntime
 from mfrpinp.config import Config
 from mfrpinp.core.estimator import OnlineEstimator
 from mfrpinp.io.checkpoint import CheckpointError, model_from_weights
-from mfrpinp.schemas import Estimate, FusedState, Quantile, Weights, Wheels
+from mfrpinp.schemas import Estimate, FusedState, Imu, Quantile, Weights, Wheels
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +76,10 @@ def run(cfg: Config, install_signals: bool = True) -> int:
         def on_hf(m: FusedState, _k: str) -> None:
             with lock:
                 est.on_hf(m.stamp_ns, np.asarray(m.mean))
+
+        def on_imu(m: Imu, _k: str) -> None:
+            with lock:
+                est.on_imu(m.stamp_ns, np.asarray(m.gyro), np.asarray(m.accel))
 
         def on_wheels(m: Wheels, _k: str) -> None:
             nonlocal seq
@@ -136,6 +140,8 @@ def run(cfg: Config, install_signals: bool = True) -> int:
 
         rt.bus.subscribe(rt.keys.wheels, Wheels, on_wheels, SENSOR)
         rt.bus.subscribe(rt.keys.groundtruth, FusedState, on_hf, SENSOR)
+        if cfg.model.imu_features:
+            rt.bus.subscribe(rt.keys.imu, Imu, on_imu, SENSOR)
         rt.bus.subscribe(rt.keys.weights, Weights, on_weights, BULK)
         rt.bus.subscribe(rt.keys.quantile, Quantile, on_quantile, BULK)
         rt.extra_counters.append(counters)

@@ -43,7 +43,7 @@ from mfrpinp.io.checkpoint import (
     save_checkpoint,
 )
 from mfrpinp.io.replay import load_replay, save_replay
-from mfrpinp.schemas import Estimate, FusedState, Weights, Wheels
+from mfrpinp.schemas import Estimate, FusedState, Imu, Weights, Wheels
 from mfrpinp.training_run import TrainingInputError, log_samples
 
 log = logging.getLogger(__name__)
@@ -263,6 +263,9 @@ def run(
         def on_estimate(m: Estimate, _k: str) -> None:
             builder.add_estimate(m.target_stamp_ns, np.asarray(m.mean))
 
+        def on_imu(m: Imu, _k: str) -> None:
+            builder.add_imu(m.stamp_ns, float(m.gyro[2]), np.asarray(m.accel)[:2])
+
         def counters() -> dict[str, int]:
             c, g = st.health()
             rt.gauges.update(g)
@@ -271,6 +274,8 @@ def run(
         rt.bus.subscribe(rt.keys.wheels, Wheels, on_wheels, SENSOR)
         rt.bus.subscribe(rt.keys.groundtruth, FusedState, on_hf, SENSOR)
         rt.bus.subscribe(rt.keys.estimate, Estimate, on_estimate, SENSOR)
+        if cfg.model.imu_features:
+            rt.bus.subscribe(rt.keys.imu, Imu, on_imu, SENSOR)
         rt.bus.serve_latest(rt.keys.weights, lambda: st.latest)
         rt.extra_counters.append(counters)
         rt.info["state_dir"] = str(state_dir) if state_dir else "none"

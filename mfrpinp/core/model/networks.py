@@ -1,18 +1,20 @@
 """MFR-PINP networks: the low-fidelity NP, the residual NP and their fusion (paper §III-A).
 
 Notation: ``B`` batch, ``N`` context points, ``W`` width (``ModelConfig.hidden``), ``Z`` latent
-size, ``X = 4`` (``[ω_L, ω_R, Δ, τ]``), ``F = 3`` (g2 forces), ``S = 6`` (state increments). All
-features come from :mod:`mfrpinp.core.features` (raw, physical); :class:`MFRPINP` standardises
-them with its :class:`~mfrpinp.core.features.FeatureStats` buffers, computes in float32 and
-returns increments in physical units (body frame of the anchor, see
-:func:`~mfrpinp.core.features.to_increment`).
+size, ``X = 8`` (``[ω_L, ω_R, Δ, τ]`` and the IMU's ``[g_z, a_x, a_y, valid]``), ``F = 3`` (g2
+forces), ``S = 6`` (state increments). All features come from :mod:`mfrpinp.core.features`
+(raw, physical); :class:`MFRPINP` standardises them with its
+:class:`~mfrpinp.core.features.FeatureStats` buffers, computes in float32 and returns increments
+in physical units (body frame of the anchor, see :func:`~mfrpinp.core.features.to_increment`).
 
 Choices the paper leaves open, made here (and why):
 
-* **Target input.** ``x_T = [u_k, Δk, τ = 0]`` (the paper writes ``x_T = Δk``): queries and
-  keys of the cross-attention must live in one space, so context inputs
-  ``x_C = [u_{j−1}, Δ_{j−1}, τ_j]`` carry the same numbers, ``τ`` being the point's time
-  relative to ``t_k``. One MLP maps both to keys/queries (as in the ANP).
+* **Target input.** ``x_T = [u_k, Δk, τ = 0, IMU_k]`` (the paper writes ``x_T = Δk``): queries
+  and keys of the cross-attention must live in one space, so context inputs
+  ``x_C = [u_{j−1}, Δ_{j−1}, τ_j, IMU_{j−1}]`` carry the same numbers, ``τ`` being the point's
+  time relative to ``t_k``. One MLP maps both to keys/queries (as in the ANP). The IMU (the
+  paper's LF data are encoders *and* IMU) gives the measured yaw rate and specific force at the
+  step's start (``model.imu_features``).
 * **LF label.** ``lf_target="g1"`` (default, the paper): the LF NP learns ``g1``'s step from LF
   data, so it needs no HF state; its σ sits at the floor. ``"hf"`` (LF NP predicts the HF state
   from wheel data) gave the same fused RMSE but a much worse fused NLL (−18 vs −52 on sim),
