@@ -87,3 +87,47 @@ def test_bad_pairs_refused():
         cal.add(np.zeros(6), np.zeros(6), np.zeros(6))
     with pytest.raises(ValueError):
         ConformalCalibrator(alpha=1.5)
+
+
+def test_coverage_of_a_trained_model_on_a_simulated_stream():
+    """Real estimates: MFR-PINP trained on the first part of a simulated log (UKF labels, as
+    online), then every held-out one-step estimate is scored by the calibrator *before* its
+    label joins the window (out-of-sample, as the calibrator service does)."""
+    import torch
+
+    from mfrpinp.config import Config, ModelConfig, TrainConfig
+    from mfrpinp.core import features as F  # noqa: N812
+    from mfrpinp.core.groundtruth import fuse_log
+    from mfrpinp.core.model import Trainer
+    from mfrpinp.core.model.trainer import predict_states
+    from mfrpinp.core.sim import simulate
+
+    torch.set_num_threads(1)
+    cfg = Config(model=ModelConfig(context_len=4, hidden=16, heads=2, latent_dim=4))
+    log = simulate(cfg, 110.0, seed=21)
+    hf = fuse_log(log, cfg)
+    s = F.samples_from_hf(
+        log.wheels.stamp_ns, log.wheels.omega, hf.stamp_ns, hf.state, cfg.robot, 4, 0.05,
+        imu=F.log_imu_features(log.wheels.stamp_ns, log.imu, cfg.model.imu_age),
+    )  # fmt: skip
+    s = s.select(s.has_label)
+    train, held = F.split_heldout(s, 0.7)
+    tr = Trainer(cfg.model, TrainConfig(batch_size=500, seed=0), F.FeatureStats.fit(train))
+    tr.add(train)
+    for _ in range(60):
+        tr.step()
+    pred = predict_states(tr.model, held)
+    y = held.label_state()
+    cal = ConformalCalibrator(alpha=0.1, window=500)
+    covered = []
+    for yi, mu, sd in zip(y, pred["mu"], pred["sigma"], strict=True):
+        q = cal.q_hat()
+        if q is not None:
+            e = np.abs(yi - mu)
+            e[2] = abs(math.remainder(yi[2] - mu[2], 2 * math.pi))
+            covered.append(bool(np.all(e <= q * sd)))
+        cal.add(yi, mu, sd)
+    covered = np.array(covered)
+    print(f"joint coverage {covered.mean():.3f} over {len(covered)} held-out estimates")
+    assert len(covered) >= 2000
+    assert abs(covered.mean() - 0.9) <= 0.03, covered.mean()
