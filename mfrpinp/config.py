@@ -63,6 +63,14 @@ class RatesConfig(_Section):
     icp_hz: float = Field(10.0, gt=0, le=200)
     vo_hz: float = Field(5.0, gt=0, le=200)
     health_hz: float = Field(1.0, gt=0, le=50)
+    clock_reset_s: float = Field(
+        2.0,
+        gt=0,
+        le=3600,
+        description="a sensor stamp this far behind the newest means its source restarted "
+        "(a log replayed from the start, a driver's clock reset): the estimators start afresh "
+        "instead of dropping everything as stale until the clock catches up [s]",
+    )
 
 
 class TerrainSegment(_Section):

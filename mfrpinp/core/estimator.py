@@ -12,6 +12,9 @@ trainer's samples come from. Only data stamped ≤ k enter; ``t_{k+1}`` contribu
   older), it is propagated with g2 through the inputs recorded since its stamp up to the newest
   step, and replaces that step's anchor: data from the past, so allowed, and robust to however
   late the fused state arrives. Without HF (denied) it runs purely recursively.
+* Wheel stamps more than ``rates.clock_reset_s`` behind the newest mean the source restarted
+  (a log replayed again, a driver's clock reset): a fresh recursion starts; smaller steps back
+  are stale or duplicated samples and are dropped.
 * A wheel gap longer than ``max_gap_s`` restarts the context window; one longer than
   ``model.max_step_s`` (the longest step the model was trained on) is stepped with g2 and
   restarts the window too (the same samples the trainer leaves out).
@@ -72,6 +75,7 @@ class OnlineEstimator:
         self._steps: collections.deque[tuple[int, np.ndarray]] = collections.deque()
         self.counters = {"steps": 0, "learned": 0, "physics": 0, "reanchors": 0, "restarts": 0}
         self._physics_std = np.asarray(cfg.inference.physics_std, dtype=float)
+        self._last_imu_t: int | None = None
 
     def set_model(self, model, version: int) -> None:
         """Swap the model (between two steps: the caller serialises calls)."""
@@ -84,7 +88,20 @@ class OnlineEstimator:
     def on_imu(self, t_ns: int, gyro: np.ndarray, accel: np.ndarray) -> None:
         """An IMU sample (body-frame gyro [3] rad/s, specific force [3] m/s²): model input."""
         gyro, accel = np.asarray(gyro, dtype=float), np.asarray(accel, dtype=float)
+        last = self._last_imu_t
+        restarted = last is not None and t_ns < last - int(self.cfg.rates.clock_reset_s * NS)
+        if restarted:
+            self.stream.reset(imu=True)  # the IMU's clock restarted
+        self._last_imu_t = int(t_ns) if last is None or restarted else max(int(t_ns), last)
         self.stream.push_imu(int(t_ns), float(gyro[2]), accel[:2])
+
+    def _clock_reset(self) -> None:
+        """The wheel source restarted (stamps jumped back by more than ``clock_reset_s``):
+        start a fresh recursion; the next HF state defines the frame again. The model stays."""
+        self.stream.reset()
+        self._t, self._u = None, None
+        self._steps.clear()
+        self.counters["clock_resets"] = self.counters.get("clock_resets", 0) + 1
 
     def on_hf(self, t_ns: int, state: np.ndarray) -> None:
         """A high-fidelity (fused) state: re-anchor the newest step on it."""
@@ -123,6 +140,8 @@ class OnlineEstimator:
         omega = np.asarray(omega, dtype=float).reshape(2)
         t_ns = int(t_ns)
         out: StepEstimate | None = None
+        if self._t is not None and t_ns < self._t - int(self.cfg.rates.clock_reset_s * NS):
+            self._clock_reset()
         if self._t is not None and t_ns <= self._t:
             return None  # stale or duplicated stamp: the recursion only moves forward
         if self._t is not None and (t_ns - self._t) > self.cfg.inference.max_gap_s * NS:

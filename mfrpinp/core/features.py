@@ -497,11 +497,15 @@ class FeatureStream:
         self._imu_t.append(int(stamp_ns))
         self._imu_v.append(v)
 
-    def reset(self) -> None:
-        """Forget all steps (e.g. after a gap or an invalid input)."""
+    def reset(self, imu: bool = False) -> None:
+        """Forget all steps (e.g. after a gap or an invalid input), and with ``imu`` the IMU
+        history too (a clock reset: older stamps would hide the new ones)."""
         self._t.clear()
         self._u.clear()
         self._a.clear()
+        if imu:
+            self._imu_t.clear()
+            self._imu_v.clear()
 
     def push(self, stamp_ns: int, omega: np.ndarray, anchor: np.ndarray) -> None:
         """Append step k. A non-increasing stamp or a non-finite value resets the ring first."""

@@ -55,12 +55,25 @@ class GroundTruthFuser:
         self._next_tick: int | None = None
         self._last_used_ns: int | None = None
         self.skipped: dict[str, int] = {}
+        self.clock_resets = 0
+        self._reset_ns = int(cfg.rates.clock_reset_s * _NS)
+
+    def _check_clock(self, t_ns: int) -> None:
+        """A stamp ``rates.clock_reset_s`` behind the filter means the sources restarted (a log
+        replayed again, a driver's clock reset): start a fresh filter instead of rejecting
+        every sample as out of order until the old clock is caught up."""
+        if self.ukf.time_ns is None or t_ns >= self.ukf.time_ns - self._reset_ns:
+            return
+        self.ukf = PlanarUkf(self.cfg.ukf)
+        self._last_wheels, self._next_tick, self._last_used_ns = None, None, None
+        self.clock_resets += 1
 
     # -- inputs --------------------------------------------------------------------------
     def feed_wheels(self, t_ns: int, omega: Sequence[float]) -> list[InertialEstimate]:
         """``omega`` = [ω_L, ω_R] rad/s, converted to (v, θ̇) with the robot's g1 kinematics."""
         if not self._wanted("wheels"):
             return []
+        self._check_clock(t_ns)
         omega = np.asarray(omega, dtype=float)
         if np.all(np.isfinite(omega)):
             self._last_wheels = (t_ns, omega)
@@ -78,6 +91,7 @@ class GroundTruthFuser:
     ) -> list[InertialEstimate]:
         if not self._wanted("imu"):
             return []
+        self._check_clock(t_ns)
         yaw = None if mag is None else mag_heading(mag)
         outs = self._hold(t_ns) + self.due_before(t_ns)
         self._used(t_ns, self.ukf.update_imu("imu", t_ns, gyro=gyro, accel=accel, yaw=yaw))
@@ -93,6 +107,7 @@ class GroundTruthFuser:
         """A pose ``[x, y, θ]`` with its ``[3, 3]`` covariance from ICP or VO."""
         if not self._wanted(source):
             return []
+        self._check_clock(t_ns)
         outs = self._hold(t_ns) + self.due_before(t_ns)
         self._used(t_ns, self.ukf.update_pose(source, t_ns, pose, np.asarray(pose_cov)))
         return outs
@@ -159,6 +174,7 @@ class GroundTruthFuser:
         for name, n in self.skipped.items():
             flat[f"{name}.not_fused"] = n
         flat["wheels.held"] = self.held
+        flat["clock_resets"] = self.clock_resets
         return flat
 
 

@@ -1,0 +1,108 @@
+"""The online estimator (pure core): physics fallback, stale stamps, clock resets, gaps, IMU."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mfrpinp.config import load_config
+from mfrpinp.core.estimator import OnlineEstimator
+from mfrpinp.core.groundtruth import GroundTruthFuser
+from mfrpinp.core.physics import g2
+from mfrpinp.core.sim import simulate
+from mfrpinp.core.streams import merged_events
+
+CFG = load_config(overrides=["model.context_len=4"], env={})
+NS = 1_000_000_000
+
+
+@pytest.fixture(scope="module")
+def log():
+    return simulate(CFG, 12.0, seed=8)
+
+
+def _drive(est: OnlineEstimator, log, shift_ns: int = 0, until_s: float | None = None):
+    """Wheels then the HF (truth) state of the same stamp, as over the bus; IMU in stamp order."""
+    w, tr, imu = log.wheels, log.truth, log.imu
+    truth = dict(zip(tr.stamp_ns.tolist(), tr.state, strict=True))
+    outs, j = [], 0
+    t_end = None if until_s is None else int(w.stamp_ns[0] + until_s * NS)
+    for t, u in zip(w.stamp_ns.tolist(), w.omega, strict=True):
+        if t_end is not None and t > t_end:
+            break
+        while j < len(imu.stamp_ns) and imu.stamp_ns[j] <= t:
+            est.on_imu(int(imu.stamp_ns[j]) + shift_ns, imu.gyro[j], imu.accel[j])
+            j += 1
+        outs.append(est.on_wheels(t + shift_ns, u))
+        if t in truth:
+            est.on_hf(t + shift_ns, truth[t])
+    return outs
+
+
+def test_physics_fallback_is_g2_from_the_previous_estimate(log):
+    est = OnlineEstimator(CFG)
+    outs = _drive(est, log, until_s=2.0)
+    assert outs[0] is None and all(o is not None for o in outs[1:])
+    assert {o.mode for o in outs[1:]} == {"physics"}
+    w = log.wheels
+    # Re-anchored on truth after every step: each estimate is one g2 step from the truth.
+    for k in (10, 50, 90):
+        o = outs[k + 1]
+        dt = (w.stamp_ns[k + 1] - w.stamp_ns[k]) / NS
+        x = g2(log.truth.state[k], w.omega[k], dt, CFG.robot)
+        np.testing.assert_allclose(o.mean, x, atol=1e-9)
+        np.testing.assert_array_equal(o.std_raw, CFG.inference.physics_std)
+        np.testing.assert_array_equal(o.prior, o.mean)  # no model: the shadow is the estimate
+
+
+def test_stale_and_duplicated_stamps_are_dropped(log):
+    est = OnlineEstimator(CFG)
+    outs = _drive(est, log, until_s=1.0)
+    t_last = int(log.wheels.stamp_ns[len(outs) - 1])
+    assert est.on_wheels(t_last, np.ones(2)) is None  # duplicate
+    assert est.on_wheels(t_last - NS // 2, np.ones(2)) is None  # 0.5 s back: stale
+    assert est.counters.get("clock_resets", 0) == 0
+    assert est.on_wheels(t_last + NS // 50, np.ones(2)) is not None  # the recursion goes on
+
+
+def test_a_restarted_source_restarts_the_recursion(log):
+    est = OnlineEstimator(CFG)
+    first = _drive(est, log, shift_ns=60 * NS)  # the source ran once, 60 s later in its clock
+    again = _drive(est, log)  # ... and restarts from its beginning
+    assert est.counters["clock_resets"] == 1
+    assert again[0] is None and all(o is not None for o in again[1:])  # not stuck as stale
+    # The fresh recursion is the same as a fresh estimator's (the old one left no trace).
+    fresh = _drive(OnlineEstimator(CFG), log)
+    for a, b in zip(again[1:], fresh[1:], strict=True):
+        np.testing.assert_array_equal(a.mean, b.mean)
+    assert len(first) == len(again)
+
+
+def test_a_gap_longer_than_max_step_is_stepped_with_physics(log):
+    est = OnlineEstimator(CFG)
+    outs = _drive(est, log, until_s=1.0)
+    t = int(log.wheels.stamp_ns[len(outs) - 1])
+    gap = int(0.45 * NS)  # < inference.max_gap_s, so no restart, but it is a long step
+    o = est.on_wheels(t + gap, np.array([5.0, 5.0]))
+    assert o is not None and o.mode == "physics" and np.all(np.isfinite(o.mean))
+
+
+def test_ground_truth_fuser_restarts_on_a_clock_reset(log):
+    def run(fuser, shift_ns=0):
+        n = 0
+        for ev in merged_events(log):
+            i, t = ev.index, ev.stamp_ns + shift_ns
+            if ev.stream == "wheels":
+                n += len(fuser.feed_wheels(t, log.wheels.omega[i]))
+            elif ev.stream == "imu":
+                n += len(fuser.feed_imu(t, log.imu.gyro[i], log.imu.accel[i]))
+            else:
+                o = getattr(log, ev.stream)
+                n += len(fuser.feed_odom(ev.stream, t, o.pose[i], o.pose_cov[i]))
+        return n
+
+    fuser = GroundTruthFuser(CFG)
+    n1 = run(fuser, shift_ns=60 * NS)
+    n2 = run(fuser)  # replayed from the start: a fresh filter, the same outputs again
+    assert fuser.counters()["clock_resets"] == 1
+    assert n1 > 500 and n2 == n1
