@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import signal
 import socket
 import subprocess
 import sys
@@ -170,18 +171,22 @@ class Supervisor:
 
 
 def stop_all(procs: dict[str, subprocess.Popen], timeout_s: float = 15.0) -> dict[str, int | None]:
-    """SIGTERM every child (reverse start order), then SIGKILL what is left after the timeout
-    (generous: the trainer writes its checkpoint on SIGTERM)."""
-    for p in reversed(list(procs.values())):
-        if p.poll() is None:
-            p.terminate()
-    deadline = time.monotonic() + timeout_s
-    for p in procs.values():
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            p.wait(max(0.0, deadline - time.monotonic()))
-        if p.poll() is None:
-            p.kill()
-            p.wait()
+    """SIGTERM every service (reverse start order), then the router once they are gone — a
+    router closing under clients that are still closing their sessions was seen to hang —
+    and SIGKILL what is left after the timeout (generous: the trainer checkpoints on SIGTERM)."""
+    services = {n: p for n, p in procs.items() if n != "router"}
+    routers = {n: p for n, p in procs.items() if n == "router"}
+    for group in (services, routers):
+        for p in reversed(list(group.values())):
+            if p.poll() is None:
+                p.terminate()
+        deadline = time.monotonic() + timeout_s
+        for p in group.values():
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(max(0.0, deadline - time.monotonic()))
+            if p.poll() is None:
+                p.kill()
+                p.wait()
     return {name: p.returncode for name, p in procs.items()}
 
 
@@ -260,7 +265,8 @@ def run_up(
     if figs is not None:
         console.print(f"run folder: {run_dir} (estimates.csv, metrics.json, trajectory.png, logs/)")
         console.print_json(data=figs)
-    bad = {n: c for n, c in codes.items() if c not in (0, None)}
+    # -SIGTERM: stopped by our SIGTERM before its handler was installed (still starting up).
+    bad = {n: c for n, c in codes.items() if c not in (0, None, -signal.SIGTERM)}
     if bad:
         console.print(f"[yellow]exit codes:[/] {bad} (see {run_dir / 'logs'})")
     return 0 if not bad else 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import threading
 
@@ -10,6 +11,7 @@ from mfrpinp.bus.session import open_session
 from mfrpinp.config import Config, ConfigError
 
 log = logging.getLogger(__name__)
+CLOSE_TIMEOUT_S = 5.0
 
 
 def run_router(cfg: Config, listen: list[str], connect: list[str] | None = None) -> int:
@@ -42,5 +44,13 @@ def run_router(cfg: Config, listen: list[str], connect: list[str] | None = None)
     try:
         stop.wait()
     finally:
-        session.close()
+        # A router holds no state; a close that hangs (clients vanishing mid-close) must not
+        # keep the process alive until something SIGKILLs it.
+        closer = threading.Thread(target=session.close, daemon=True)
+        closer.start()
+        closer.join(CLOSE_TIMEOUT_S)
+        if closer.is_alive():
+            log.warning("router session close hung for %.0f s; exiting anyway", CLOSE_TIMEOUT_S)
+            logging.shutdown()
+            os._exit(0)
     return 0
