@@ -119,15 +119,20 @@ def _nll_per_state(err: np.ndarray, std: np.ndarray) -> list[float]:
     return [float(x) for x in np.mean(0.5 * (np.log(2 * math.pi * v) + err**2 / v), axis=0)]
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def predict_states(model: MFRPINP, samples: Samples, chunk: int = 8192) -> dict[str, np.ndarray]:
-    """Inertial one-step predictions ``[B, 6]`` (float64): ``mu, sigma, mu_low, sigma_low``."""
+    """Inertial one-step predictions ``[B, 6]`` (float64): ``mu, sigma, mu_low, sigma_low``.
+
+    Called once per step online: the train/eval toggle (a walk over every submodule) only
+    happens when the model is in training mode, and a batch that fits one chunk is not copied.
+    """
     was_training = model.training
-    model.eval()
+    if was_training:
+        model.eval()
     out: dict[str, list[np.ndarray]] = {"mu": [], "sigma": [], "mu_low": [], "sigma_low": []}
     try:
         for i in range(0, len(samples), chunk):
-            part = samples.select(slice(i, i + chunk))
+            part = samples if len(samples) <= chunk else samples.select(slice(i, i + chunk))
             p = model.predict(to_tensors(part))
             a = part.anchor
             out["mu"].append(from_increment(p.mu.double().numpy(), a))
@@ -135,7 +140,8 @@ def predict_states(model: MFRPINP, samples: Samples, chunk: int = 8192) -> dict[
             out["mu_low"].append(from_increment(p.mu_low.double().numpy(), a))
             out["sigma_low"].append(std_from_increment(p.sigma_low.double().numpy(), a))
     finally:
-        model.train(was_training)
+        if was_training:
+            model.train()
     return {k: np.concatenate(v) if v else np.zeros((0, 6)) for k, v in out.items()}
 
 
