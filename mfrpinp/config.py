@@ -246,6 +246,10 @@ class ModelConfig(_Section):
     imu_max_age_s: float = Field(
         0.1, gt=0, le=10, description="oldest IMU sample (before a wheel stamp) used for it"
     )
+    imu_skip: bool = Field(
+        True,
+        description="residual mean += gamma * (gyro yaw step/rate - g2's), gamma learned from 0",
+    )
 
     @property
     def imu_age(self) -> float | None:

@@ -43,7 +43,10 @@ def log():
 
 def _samples(log, n: int = TINY.context_len) -> F.Samples:
     w, tr = log.wheels, log.truth
-    return F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, Config().robot, n, 0.05)
+    imu = F.log_imu_features(w.stamp_ns, log.imu, TINY.imu_age)
+    return F.samples_from_hf(
+        w.stamp_ns, w.omega, tr.stamp_ns, tr.state, Config().robot, n, 0.05, imu=imu
+    )
 
 
 @pytest.fixture(scope="module")
@@ -154,7 +157,13 @@ def test_no_future_leakage_in_model_output(log, samples, stats):
         omega, hf = w.omega.copy(), tr.state.copy()
         omega[w.stamp_ns > w.stamp_ns[k]] = rng.normal(scale=30.0, size=omega[k + 1 :].shape)
         hf[tr.stamp_ns > w.stamp_ns[k]] = rng.normal(scale=30.0, size=hf[k + 1 :].shape)
-        pert = F.samples_from_hf(w.stamp_ns, omega, tr.stamp_ns, hf, Config().robot, 4, 0.05)
+        gyro = log.imu.gyro[:, 2].copy()
+        later = log.imu.stamp_ns > w.stamp_ns[k]
+        gyro[later] = rng.normal(scale=30.0, size=int(later.sum()))
+        imu = F.align_imu(w.stamp_ns, log.imu.stamp_ns, gyro, log.imu.accel[:, :2], 0.1)
+        pert = F.samples_from_hf(
+            w.stamp_ns, omega, tr.stamp_ns, hf, Config().robot, 4, 0.05, imu=imu
+        )
         rows_a, rows_b = samples.index <= k, pert.index <= k
         a, b = to_tensors(samples.select(rows_a)), to_tensors(pert.select(rows_b))
         b["label"] = torch.full_like(b["label"], 1e6)  # predict must never read the label
@@ -451,7 +460,7 @@ def test_physics_gains_have_their_own_learning_rate(stats):
     groups = t.optimizer.param_groups
     assert len(groups) == 2
     gains = {id(p) for p in t.model.gain_parameters()}
-    assert {id(p) for p in groups[1]["params"]} == gains and len(gains) == 2
+    assert {id(p) for p in groups[1]["params"]} == gains and len(gains) == 3  # α, β, γ
     assert groups[1]["lr"] == 0.05 and groups[1]["weight_decay"] == 0.0
     assert groups[0]["lr"] == SMALL_TRAIN.lr and not gains & {id(p) for p in groups[0]["params"]}
     n_all = len(t.model.trainable())

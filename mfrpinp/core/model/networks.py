@@ -32,6 +32,11 @@ Choices the paper leaves open, made here (and why):
   higher after 300 iterations on noise-free labels). Its best value depends on the labels:
   ≈ 1 for the simulator's truth, ≈ 0 (−0.3 for θ̇) for UKF-fused states, whose one-step
   changes are dominated by unpredictable ICP/VO corrections — hence learned, from 0.
+* **IMU path** (``imu_skip``, not in the paper): ``μ_R += γ ⊙ d_imu`` where ``d_imu`` holds,
+  for θ and θ̇ only, the gyro's yaw step ``g_z·Δk`` and rate ``g_z`` minus g2's (zero where no
+  fresh IMU sample), ``γ`` learned per state from 0 at ``gain_lr``. Skid-steer slip makes g2's
+  yaw wrong exactly when the gyro sees it; a product ``g_z·Δk`` is hard for a small ReLU MLP to
+  learn from its two factors, so it gets this linear path, like ``α`` and ``β``.
 * **σ floor.** ``σ = s ⊙ (f + (1 − f)·softplus(raw))`` with ``f = sigma_floor`` (default
   0.02): σ is never below 2 % of g2's typical one-step error in each state, so the NLL cannot
   collapse. (A floor of 0.1 in these units bound on simulated data — the LF NP sits at its floor
@@ -193,6 +198,8 @@ class ResidualNP(nn.Module):
         self.decoder = mlp(X_DIM + F_DIM + Z + A + STATE_DIM, W, cfg.decoder_layers, 2 * STATE_DIM)
         self.gain = nn.Parameter(torch.ones(STATE_DIM)) if cfg.residual_skip else None
         self.persist = nn.Parameter(torch.zeros(STATE_DIM)) if cfg.residual_persistence else None
+        # Gains [θ, θ̇] on the gyro's correction to g2's yaw (see the module docstring).
+        self.imu_gain = nn.Parameter(torch.zeros(2)) if cfg.imu_features and cfg.imu_skip else None
 
     def attend(self, x_t: torch.Tensor, x_c: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
         """Deterministic path ``[B, W]`` (query x_T^high ``[B, X+F]``, keys x_C^high), or
@@ -287,7 +294,7 @@ class MFRPINP(nn.Module):
 
     def gain_parameters(self) -> list[nn.Parameter]:
         """The residual NP's per-state physics gains (``α``, ``β``), trained at ``gain_lr``."""
-        return [p for p in (self.res.gain, self.res.persist) if p is not None]
+        return [p for p in (self.res.gain, self.res.persist, self.res.imu_gain) if p is not None]
 
     # -- building blocks -------------------------------------------------------------------
 
@@ -336,6 +343,16 @@ class MFRPINP(nn.Module):
             last = b["ctx_res"][:, -1, STATE_DIM:]
             ratio = b["tgt_x"][:, 2:3] / b["ctx_x"][:, -1, 2:3]
             mu = mu + self.res.persist * ratio * last
+        if self.res.imu_gain is not None:
+            # The gyro's yaw step and rate vs g2's, where the IMU sample is fresh (flag).
+            dk, gz, ok = b["tgt_x"][:, 2], b["tgt_x"][:, 4], b["tgt_x"][:, X_DIM - 1]
+            g2p = b["prior_g2"]
+            d_theta = ok * (gz * dk - g2p[:, 2])
+            d_rate = ok * (gz - g2p[:, 5])
+            zeros = torch.zeros_like(d_theta)
+            d_imu = torch.stack([zeros, zeros, d_theta, zeros, zeros, d_rate], dim=-1)
+            z2, g = self.res.imu_gain.new_zeros(2), self.res.imu_gain
+            mu = mu + torch.cat([z2, g[:1], z2, g[1:]]) * d_imu
         return mu, self._sigma(out[..., STATE_DIM:])
 
     def _low_mean(self, delta: torch.Tensor, b: dict[str, torch.Tensor]) -> torch.Tensor:
