@@ -157,3 +157,32 @@ def test_usage_errors(tmp_path):
     assert r.exit_code == 2 and "too short" in r.output
     r = run(app, ["eval", "--scenario", "sim-stationary", "--out", str(tmp_path), "--log", "x"])
     assert r.exit_code == 2
+
+
+def test_recursion_window_equals_the_batch_builder():
+    """The trajectory recursion feeds the shared FeatureStream (IMU included) exactly as the
+    batch builder sees the same anchors: its first sample is the batch sample, bit for bit."""
+    import numpy as np
+
+    from mfrpinp.core.features import align_states, log_imu_features, samples_from_hf
+    from mfrpinp.evaluation.runner import _recursive
+
+    sc = build_scenario("sim-stationary", quick=True, duration=30)
+    cfg, sl = sc.cfg, sc.log
+    w, tr = sl.wheels, sl.truth
+    seen = []
+
+    def pred(one):
+        seen.append(one)
+        return one.anchor[0], np.ones(6)
+
+    anchors, _ = align_states(w.stamp_ns, tr.stamp_ns, tr.state, 1e-3)
+    _recursive(pred, None, w.stamp_ns, w.omega, anchors, 100, 110, cfg, sl.imu)
+    imu = log_imu_features(w.stamp_ns, sl.imu, cfg.model.imu_age)
+    b = samples_from_hf(
+        w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, cfg.model.context_len, 1e-3,
+        cfg.model.max_step_s, imu=imu,
+    )  # fmt: skip
+    row = b.select(b.index == 100)
+    for name in ("ctx_x", "ctx_f", "ctx_lf", "ctx_res", "tgt_x", "tgt_f", "prior_g2"):
+        assert np.array_equal(getattr(row, name), getattr(seen[0], name)), name

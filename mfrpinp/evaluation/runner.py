@@ -54,6 +54,7 @@ from mfrpinp.core.features import (
     Samples,
     align_states,
     gaussian_nll,
+    log_imu_features,
     paper_rmse,
     rmse_by_state,
     samples_from_hf,
@@ -182,6 +183,7 @@ def _recursive(
     i0: int,
     i1: int,
     cfg: Config,
+    imu: Any = None,
 ) -> tuple[np.ndarray, np.ndarray, list[float], int]:
     """Run one estimator recursively from the anchor at wheel index ``i0`` to ``i1``.
 
@@ -191,12 +193,30 @@ def _recursive(
     models get the online estimator's guard rails (:func:`_plausible`); a refused step, or one
     the window cannot cover (a wheel gap longer than ``model.max_step_s``), is a g2 step,
     counted in the returned int. ``physics`` (g1 or g2) is used when ``predict`` is None.
+    ``imu`` (the log's IMU stream): its samples stamped ≤ each step enter the window in stamp
+    order when ``model.imu_features`` is on (the IMU is not withheld: it is low fidelity).
 
     Returns ``(states [i1−i0+1, 6], σ [i1−i0+1, 6] (NaN where none), per-step ms, fallbacks)``.
     """
     N = cfg.model.context_len
-    fs = FeatureStream(cfg.robot, N, cfg.model.max_step_s)
+    use_imu = imu is not None and cfg.model.imu_features
+    fs = FeatureStream(cfg.robot, N, cfg.model.max_step_s, cfg.model.imu_age if use_imu else None)
+    ji = [0]
+
+    def imu_until(t: int) -> None:
+        # Every IMU sample stamped <= t, in stamp order (what the online estimator receives).
+        if not use_imu:
+            return
+        st = imu.stamp_ns
+        while ji[0] < st.size and int(st[ji[0]]) <= t:
+            fs.push_imu(int(st[ji[0]]), float(imu.gyro[ji[0], 2]), imu.accel[ji[0], :2])
+            ji[0] += 1
+
+    if use_imu:
+        lo = int(wheel_ns[max(0, i0 - N)]) - int(cfg.model.imu_max_age_s * NS) - 1
+        ji[0] = int(np.searchsorted(imu.stamp_ns, lo))
     for j in range(max(0, i0 - N), i0 + 1):
+        imu_until(int(wheel_ns[j]))
         if np.all(np.isfinite(anchors[j])):
             fs.push(int(wheel_ns[j]), omega[j], anchors[j])
     x = anchors[i0].copy()
@@ -216,6 +236,7 @@ def _recursive(
             if predict is not None:
                 fallbacks += 1
             mu = _physics(physics or g2, x, omega[k], dt, cfg)
+        imu_until(t_next)
         fs.push(t_next, omega[k + 1], mu)
         ms.append((time.perf_counter() - t0) * 1e3)
         x = mu
@@ -300,8 +321,17 @@ def run_eval(
     else:
         hf_ns, hf_x = fused.stamp_ns, fused.state
     mc = cfg.model
+    imu_feat = log_imu_features(w.stamp_ns, sl.imu, mc.imu_age)
     s = samples_from_hf(
-        w.stamp_ns, w.omega, hf_ns, hf_x, cfg.robot, mc.context_len, mc.hf_max_age_s, mc.max_step_s
+        w.stamp_ns,
+        w.omega,
+        hf_ns,
+        hf_x,
+        cfg.robot,
+        mc.context_len,
+        mc.hf_max_age_s,
+        mc.max_step_s,
+        imu=imu_feat,
     )
     s = s.select(s.has_label)
     sp = _split(s, w.stamp_ns, sc)
@@ -462,7 +492,9 @@ def run_eval(
         }
         seg_states = {}
         for name, (pred, phys) in runs.items():
-            st, sd, ms, fb = _recursive(pred, phys, w.stamp_ns, w.omega, anchors, i0, i1, cfg)
+            st, sd, ms, fb = _recursive(
+                pred, phys, w.stamp_ns, w.omega, anchors, i0, i1, cfg, sl.imu
+            )
             seg_states[name] = st
             lat[name].extend(ms)
             if name in fallbacks:
