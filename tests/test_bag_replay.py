@@ -332,6 +332,12 @@ def test_live_ros_topics_come_in_through_the_bridge(router, spawn, collector, mo
             if i % 5 == 0:
                 o = Odometry(stamp_ns=t, seq=i, source="icp", pose=(i, 0, 0), pose_cov=np.eye(3))
                 pubs["icp"].put(cdr.odometry_to_cdr(o), attachment=att)
+            # One step at a time: the bridge feeds sensor queues that keep the newest sample
+            # (as on a robot), so a burst faster than a loaded machine drains would lose some.
+            wait_for(
+                lambda i=i: got.count(KEYS.imu) > i and got.count(KEYS.wheels) > i, 10,
+                f"step {i} through the bridge",
+            )  # fmt: skip
         pubs["imu"].put(b"\x00\x01\x00\x00\x01", attachment=att)  # malformed CDR
         pubs["imu"].put(cdr.imu_to_cdr(imu), attachment=b"short")  # bad attachment
         wait_for(
