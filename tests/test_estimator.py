@@ -106,3 +106,15 @@ def test_ground_truth_fuser_restarts_on_a_clock_reset(log):
     n2 = run(fuser)  # replayed from the start: a fresh filter, the same outputs again
     assert fuser.counters()["clock_resets"] == 1
     assert n1 > 500 and n2 == n1
+
+
+def test_newest_residual_is_observed_only_between_hf_anchors(log):
+    est = OnlineEstimator(CFG)
+    _drive(est, log, until_s=1.0)  # HF (truth) after every wheel sample: re-anchored
+    assert est.stream.newest_residual_observed()
+    w = log.wheels
+    t = int(w.stamp_ns[51])
+    est.on_wheels(t + 20_000_000, w.omega[51])  # no HF for this one: anchored on an estimate
+    assert not est.stream.newest_residual_observed()
+    est.on_wheels(t + 40_000_000, w.omega[51])
+    assert not est.stream.newest_residual_observed()  # a recursion: our own corrections

@@ -186,7 +186,8 @@ def test_training_beats_physics_baselines_on_held_out_data():
     sim = simulate(cfg, 300.0, seed=1)
     mc = ModelConfig(context_len=5, hidden=32, heads=2, latent_dim=8)
     w, tr = sim.wheels, sim.truth
-    s = F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, 5, 0.05)
+    imu = F.log_imu_features(w.stamp_ns, sim.imu, mc.imu_age)
+    s = F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, 5, 0.05, imu=imu)
     train, held = F.split_heldout(s, 0.2)
     t = Trainer(mc, TrainConfig(batch_size=1000, seed=0), F.FeatureStats.fit(train))
     t.add(train)

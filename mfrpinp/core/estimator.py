@@ -180,7 +180,8 @@ class OnlineEstimator:
             if self.cfg.model.imu_features and sample.tgt_x[0, -1] == 0:
                 # No IMU sample fresh enough: the model sees zeros and the flag (counted).
                 self.counters["imu_stale"] = self.counters.get("imu_stale", 0) + 1
-            pred = self._predict(self.model, sample)
+            observed = np.array([self.stream.newest_residual_observed()])
+            pred = self._predict(self.model, sample, residual_observed=observed)
             mean, std = pred["mu"][0], pred["sigma"][0]
             ok = bool(np.all(np.isfinite(mean)) and np.all(np.isfinite(std)) and np.all(std > 0))
             kin = np.asarray(g1(self._x, self._u, dt, self.cfg.robot), dtype=float)

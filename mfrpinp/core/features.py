@@ -485,6 +485,7 @@ class FeatureStream:
         self._t: list[int] = []
         self._u: list[np.ndarray] = []
         self._a: list[np.ndarray] = []
+        self._hf: list[bool] = []  # is the step's anchor an HF state (not an estimate)?
         self._imu_t: collections.deque[int] = collections.deque(maxlen=self.IMU_HISTORY)
         self._imu_v: collections.deque[np.ndarray] = collections.deque(maxlen=self.IMU_HISTORY)
 
@@ -503,6 +504,7 @@ class FeatureStream:
         self._t.clear()
         self._u.clear()
         self._a.clear()
+        self._hf.clear()
         if imu:
             self._imu_t.clear()
             self._imu_v.clear()
@@ -523,14 +525,22 @@ class FeatureStream:
         self._t.append(int(stamp_ns))
         self._u.append(omega)
         self._a.append(anchor)
+        self._hf.append(False)
         if len(self._t) > self.N + 1:
-            del self._t[0], self._u[0], self._a[0]
+            del self._t[0], self._u[0], self._a[0], self._hf[0]
 
     def replace_anchor(self, anchor: np.ndarray) -> None:
         """Replace the newest step's anchor (e.g. re-anchor on a fresh HF state)."""
         if not self._a:
             raise RuntimeError("no step to re-anchor")
         self._a[-1] = np.asarray(anchor, dtype=np.float64).reshape(STATE_DIM)
+        self._hf[-1] = True
+
+    def newest_residual_observed(self) -> bool:
+        """Whether the newest transition's anchors (steps k−1 and k) are both HF states, i.e.
+        its residual in the context was *observed*; inside a recursion it is the model's own
+        previous correction."""
+        return len(self._hf) >= 2 and self._hf[-1] and self._hf[-2]
 
     @property
     def ready(self) -> bool:

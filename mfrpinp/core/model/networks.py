@@ -342,6 +342,8 @@ class MFRPINP(nn.Module):
             # Newest observed g2 residual (transition k−1 → k), rescaled to this step's Δk.
             last = b["ctx_res"][:, -1, STATE_DIM:]
             ratio = b["tgt_x"][:, 2:3] / b["ctx_x"][:, -1, 2:3]
+            if "residual_observed" in b:  # inside a recursion: our own correction, not data
+                ratio = ratio * b["residual_observed"][:, None]
             mu = mu + self.res.persist * ratio * last
         if self.res.imu_gain is not None:
             # The gyro's yaw step and rate vs g2's, where the IMU sample is fresh (flag).

@@ -120,8 +120,18 @@ def _nll_per_state(err: np.ndarray, std: np.ndarray) -> list[float]:
 
 
 @torch.inference_mode()
-def predict_states(model: MFRPINP, samples: Samples, chunk: int = 8192) -> dict[str, np.ndarray]:
+def predict_states(
+    model: MFRPINP,
+    samples: Samples,
+    chunk: int = 8192,
+    residual_observed: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
     """Inertial one-step predictions ``[B, 6]`` (float64): ``mu, sigma, mu_low, sigma_low``.
+
+    ``residual_observed`` ``[B]`` bool: whether each sample's newest context residual was
+    observed (HF anchors at k−1 and k; default: all, as in training). Where it is not — inside
+    a recursion — the persistence term ``β·ρ_k`` is left out: ρ_k would be the model's own
+    previous correction, and re-applying it compounds (seen: HF-denied drift 1.27 m vs 0.27 m).
 
     Called once per step online: the train/eval toggle (a walk over every submodule) only
     happens when the model is in training mode, and a batch that fits one chunk is not copied.
@@ -132,8 +142,14 @@ def predict_states(model: MFRPINP, samples: Samples, chunk: int = 8192) -> dict[
     out: dict[str, list[np.ndarray]] = {"mu": [], "sigma": [], "mu_low": [], "sigma_low": []}
     try:
         for i in range(0, len(samples), chunk):
-            part = samples if len(samples) <= chunk else samples.select(slice(i, i + chunk))
-            p = model.predict(to_tensors(part))
+            whole = len(samples) <= chunk
+            part = samples if whole else samples.select(slice(i, i + chunk))
+            b = to_tensors(part)
+            if residual_observed is not None:
+                obs = np.asarray(residual_observed, dtype=bool).reshape(-1)
+                obs = obs if whole else obs[i : i + chunk]
+                b["residual_observed"] = torch.as_tensor(obs, dtype=torch.float32)
+            p = model.predict(b)
             a = part.anchor
             out["mu"].append(from_increment(p.mu.double().numpy(), a))
             out["sigma"].append(std_from_increment(p.sigma.double().numpy(), a))
