@@ -178,7 +178,8 @@ def test_kill9_each_service_in_turn(run):
         wait_for(lambda: _back(r, name, t_in) is not None, 60, f"{name} to publish again")  # noqa: B023
         t_back = _back(r, name, t_in)
         # A restarted simulator restamps from the wall clock, which at --speed 2 lies behind the
-        # stamps already seen: groundtruth and inference ignore it as stale for that long.
+        # stamps already seen; groundtruth and inference treat a jump back of more than
+        # rates.clock_reset_s as a restarted source (the margin is kept for smaller leads).
         lead_s = max(0.0, (r.seen.msgs[KEYS.estimate][-1].target_stamp_ns - time.time_ns()) * 1e-9)
         wait_for(
             lambda: _used(r, name, t_in, v_w) is not None,  # noqa: B023
