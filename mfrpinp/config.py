@@ -361,6 +361,12 @@ class InferenceConfig(_Section):
     max_yaw_rate_deviation_rad_s: float = Field(
         3.0, gt=0, description="... or whose yaw rate differs from g1's (wheels) by more"
     )
+    max_velocity_correction_scales: float = Field(
+        10.0,
+        gt=0,
+        description="... or whose velocity differs from the g2 step's by more than this many "
+        "of the model's out_scale (RMS one-step g2 error in training; healthy: <= ~1.2)",
+    )
     threads: int = Field(1, ge=1, le=64, description="torch threads")
 
 
@@ -390,8 +396,9 @@ class ZenohConfig(_Section):
         None, description="CA certificate (PEM) that must sign every TLS peer's certificate"
     )
     tls_cert: str | None = Field(
-        None, description="this node's certificate (PEM); with tls_key: mutual TLS, its CN is "
-        "the identity the peer's access control sees"
+        None,
+        description="this node's certificate (PEM); with tls_key: mutual TLS, its CN is "
+        "the identity the peer's access control sees",
     )
     tls_key: str | None = Field(None, description="private key (PEM) of tls_cert")
     tls_verify_name: bool = Field(
@@ -490,8 +497,10 @@ class RosConfig(_Section):
         1024 * 1024, ge=1024, description="larger CDR payloads are refused before decoding"
     )
     unknown_variance: float = Field(
-        1e6, gt=0, description="variance written for the states we do not estimate (z, roll,"
-        " pitch and their rates) in nav_msgs/Odometry covariances"
+        1e6,
+        gt=0,
+        description="variance written for the states we do not estimate (z, roll,"
+        " pitch and their rates) in nav_msgs/Odometry covariances",
     )
 
     @model_validator(mode="after")

@@ -118,3 +118,45 @@ def test_newest_residual_is_observed_only_between_hf_anchors(log):
     assert not est.stream.newest_residual_observed()
     est.on_wheels(t + 40_000_000, w.omega[51])
     assert not est.stream.newest_residual_observed()  # a recursion: our own corrections
+
+
+def test_guard_rails_refuse_a_velocity_correction_far_beyond_the_training_scale():
+    """A learned step whose velocity correction to the g2 step exceeds
+    ``max_velocity_correction_scales`` × out_scale (body frame) is refused; one within it, and
+    any when no out_scale is known, passes; non-finite or σ ≤ 0 never does."""
+    from mfrpinp.core.estimator import plausible_step
+    from mfrpinp.core.features import from_increment, to_increment
+    from mfrpinp.core.physics import g1
+
+    x = np.array([1.0, 2.0, 0.7, 0.3, 0.25, 0.2])  # heading 0.7: body ≠ inertial axes
+    u, dt = np.array([3.0, 3.5]), 0.02
+    phys, kin = g2(x, u, dt, CFG.robot), g1(x, u, dt, CFG.robot)
+    scale = np.full(6, 0.01)
+    k = CFG.inference.max_velocity_correction_scales
+    std = np.full(6, 0.1)
+
+    def corrected(dvy_b: float) -> np.ndarray:
+        inc = to_increment(phys, x)
+        inc[4] += dvy_b  # lateral body velocity
+        return from_increment(inc, x)
+
+    assert plausible_step(corrected(0.5 * k * 0.01), std, phys, kin, x, CFG, scale)
+    assert not plausible_step(corrected(1.5 * k * 0.01), std, phys, kin, x, CFG, scale)
+    assert plausible_step(corrected(1.5 * k * 0.01), std, phys, kin, x, CFG, None)
+    assert not plausible_step(corrected(0.0), np.zeros(6), phys, kin, x, CFG, scale)
+    bad = corrected(0.0)
+    bad[3] = np.nan
+    assert not plausible_step(bad, std, phys, kin, x, CFG, scale)
+
+
+def test_the_estimator_takes_the_correction_scale_from_the_model(log):
+    from mfrpinp.core.features import FeatureStats
+    from mfrpinp.core.model.networks import MFRPINP
+    from mfrpinp.training_run import log_samples
+
+    samples, _ = log_samples(log, CFG, "truth")
+    model = MFRPINP(CFG.model, FeatureStats.fit(samples))
+    est = OnlineEstimator(CFG)
+    est.set_model(model, 3)
+    assert np.array_equal(est._out_scale, model.out_scale.double().numpy())
+    assert np.allclose(est._out_scale, FeatureStats.fit(samples).out_scale, rtol=1e-6)

@@ -161,7 +161,9 @@ def test_usage_errors(tmp_path):
 
 def test_recursion_window_equals_the_batch_builder():
     """The trajectory recursion feeds the shared FeatureStream (IMU included) exactly as the
-    batch builder sees the same anchors: its first sample is the batch sample, bit for bit."""
+    batch builder sees the same anchors: its first sample is the batch sample, bit for bit. Only
+    that first sample's newest context residual is observed (two fused anchors); afterwards it
+    is the recursion's own, so the persistence term must be off."""
     import numpy as np
 
     from mfrpinp.core.features import align_states, log_imu_features, samples_from_hf
@@ -172,8 +174,11 @@ def test_recursion_window_equals_the_batch_builder():
     w, tr = sl.wheels, sl.truth
     seen = []
 
-    def pred(one):
+    observed = []
+
+    def pred(one, obs):
         seen.append(one)
+        observed.append(obs)
         return one.anchor[0], np.ones(6)
 
     anchors, _ = align_states(w.stamp_ns, tr.stamp_ns, tr.state, 1e-3)
@@ -186,3 +191,4 @@ def test_recursion_window_equals_the_batch_builder():
     row = b.select(b.index == 100)
     for name in ("ctx_x", "ctx_f", "ctx_lf", "ctx_res", "tgt_x", "tgt_f", "prior_g2"):
         assert np.array_equal(getattr(row, name), getattr(seen[0], name)), name
+    assert observed == [True] + [False] * (len(observed) - 1) and len(observed) == 10

@@ -2,8 +2,9 @@
 
 One run (the simulator sped up) checks, in order: weights and quantile versions and the
 estimate rate; with high-fidelity data denied, the learned recursion beats the physics fallback
-run on the same data; a late-joining inference; kill -9 of the trainer and its resume from
-checkpoint; a burst of malformed payloads on every key.
+run on the same data (the paper's 6-state RMSE against the simulator's truth); a late-joining
+inference; kill -9 of the trainer and its resume from checkpoint; a burst of malformed payloads
+on every key.
 """
 
 from __future__ import annotations
@@ -108,8 +109,6 @@ def test_online_system(router, spawn, collector, tmp_path):
     assert len(e_l) > 300
     rmse_l = float(np.sqrt(np.mean(np.sum(e_l[:, :2] ** 2, axis=1))))
     rmse_p = float(np.sqrt(np.mean(np.sum(e_p[:, :2] ** 2, axis=1))))
-    # The paper's metric: RMSE over the six states. On an easy stretch (slow, straight) g2's
-    # position can be as good (0.27 vs 0.30 m seen); its heading never is (IMU-aware model).
     six_l, six_p = paper_rmse(e_l), paper_rmse(e_p)
     print(
         f"HF denied 16 s: position RMSE learned {rmse_l:.3f} m, physics fallback {rmse_p:.3f} m;"
@@ -119,10 +118,14 @@ def test_online_system(router, spawn, collector, tmp_path):
     print("inference:", {k: v for k, v in _health(got, "inference").counters.items() if "." in k})
     assert np.all(np.isfinite(e_l)) and np.all(np.isfinite(e_p))
     assert not np.allclose(e_l, e_p)  # the shadow really is a separate recursion
-    # NOT asserted, because it is not reliably true yet: that the learned recursion beats the
-    # physics fallback. Seen on clean-clone CI runs (6-state RMSE, learned vs physics): 0.260 vs
-    # 1.187, but also a learned divergence, 6.10 vs 2.85 (position 6.06 vs 1.50 m, 163 steps
-    # refused by the guard rails).
+    # The issue's criterion, in the paper's metric. Seen over 25 runs of this test (idle and
+    # loaded machine): learned 0.30-1.03 vs physics 1.24-2.77. Position alone is not always
+    # better (0.95 vs 0.80 m once): on a slow stretch g2's position can be as good while its
+    # heading is off by ~1.5 rad. One earlier clean-clone run diverged (6.10 vs 2.85, 163
+    # guard-rail refusals, velocity drifting); the per-step velocity-correction guard
+    # (inference.max_velocity_correction_scales) is meant to refuse such steps early (that
+    # divergence has not been reproduced since, so this is not shown).
+    assert six_l < six_p, (six_l, six_p)
     procs["groundtruth"] = spawn("service", "groundtruth", *ov)
 
     # 3. Late joiner: a fresh inference gets the latest weights at once.

@@ -22,8 +22,12 @@ trainer's samples come from. Only data stamped ≤ k enter; ``t_{k+1}`` contribu
   non-finite, has σ ≤ 0, strays more than ``max_step_deviation_m`` from the g2 position for
   the same step, or whose velocity / yaw rate differ from the wheel kinematics (g1, which does
   not depend on the anchor, so a diverging recursion cannot vouch for itself) by more than
-  ``max_velocity_deviation_m_s`` / ``max_yaw_rate_deviation_rad_s`` is replaced by the g2
-  estimate (counted as ``model_rejected``).
+  ``max_velocity_deviation_m_s`` / ``max_yaw_rate_deviation_rad_s``, or whose velocity
+  correction to the g2 step (body frame) exceeds ``max_velocity_correction_scales`` times the
+  model's ``out_scale`` (the RMS one-step g2 error it was trained on: healthy recursions stay
+  below ~1.2 of it per step, a model gone astray jumps far beyond) is replaced by the g2
+  estimate (counted as ``model_rejected``). All of this is :func:`plausible_step`, which the
+  evaluation's recursions use too.
   If even that is non-finite, nothing is published for the step and the recursion keeps its
   last good state (``nonfinite_step``). Nothing non-finite ever leaves this class.
 """
@@ -37,10 +41,37 @@ from dataclasses import dataclass
 import numpy as np
 
 from mfrpinp.config import Config
-from mfrpinp.core.features import FeatureStream
+from mfrpinp.core.features import FeatureStream, to_increment
 from mfrpinp.core.physics import g1, g2
 
 NS = 1_000_000_000
+
+
+def plausible_step(
+    mean: np.ndarray,
+    std: np.ndarray,
+    phys: np.ndarray,
+    kin: np.ndarray,
+    anchor: np.ndarray,
+    cfg: Config,
+    out_scale: np.ndarray | None = None,
+) -> bool:
+    """The guard rails (module docstring) for one learned step ``mean``/``std`` ``[6]`` from
+    ``anchor`` ``[6]``, given the g2 (``phys``) and g1 (``kin``) steps from the same anchor.
+    ``out_scale`` ``[6]``: the model's correction unit (None: that check is skipped, e.g. for
+    a model without one)."""
+    ic = cfg.inference
+    if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std)) and np.all(std > 0)):
+        return False
+    ok = (
+        np.hypot(*(mean[:2] - phys[:2])) <= ic.max_step_deviation_m
+        and np.hypot(*(mean[3:5] - kin[3:5])) <= ic.max_velocity_deviation_m_s
+        and abs(mean[5] - kin[5]) <= ic.max_yaw_rate_deviation_rad_s
+    )
+    if ok and out_scale is not None:
+        dv = to_increment(mean, anchor)[3:5] - to_increment(phys, anchor)[3:5]
+        ok = bool(np.all(np.abs(dv) <= ic.max_velocity_correction_scales * out_scale[3:5]))
+    return bool(ok)
 
 
 @dataclass(frozen=True)
@@ -66,6 +97,7 @@ class OnlineEstimator:
         self.model = None
         self.model_version = 0
         self._predict = None
+        self._out_scale: np.ndarray | None = None
         self._t: int | None = None  # newest step's stamp
         self._u: np.ndarray | None = None  # newest step's input
         self._x = np.zeros(6)  # estimate at the newest step
@@ -83,6 +115,8 @@ class OnlineEstimator:
 
         model.eval()
         self.model, self.model_version = model, int(version)
+        scale = getattr(model, "out_scale", None)
+        self._out_scale = None if scale is None else scale.detach().double().numpy().copy()
         self._predict = predict_states
 
     def on_imu(self, t_ns: int, gyro: np.ndarray, accel: np.ndarray) -> None:
@@ -159,15 +193,6 @@ class OnlineEstimator:
             self._steps.popleft()
         return out
 
-    def _plausible(self, mean: np.ndarray, phys: np.ndarray, kin: np.ndarray) -> bool:
-        """The learned step stays near g2's position and the wheels' kinematics (g1)."""
-        ic = self.cfg.inference
-        return bool(
-            np.hypot(*(mean[:2] - phys[:2])) <= ic.max_step_deviation_m
-            and np.hypot(*(mean[3:5] - kin[3:5])) <= ic.max_velocity_deviation_m_s
-            and abs(mean[5] - kin[5]) <= ic.max_yaw_rate_deviation_rad_s
-        )
-
     def _step(self, t_ns: int) -> StepEstimate | None:
         self.counters["steps"] += 1
         dt = (t_ns - self._t) / NS
@@ -183,9 +208,8 @@ class OnlineEstimator:
             observed = np.array([self.stream.newest_residual_observed()])
             pred = self._predict(self.model, sample, residual_observed=observed)
             mean, std = pred["mu"][0], pred["sigma"][0]
-            ok = bool(np.all(np.isfinite(mean)) and np.all(np.isfinite(std)) and np.all(std > 0))
             kin = np.asarray(g1(self._x, self._u, dt, self.cfg.robot), dtype=float)
-            if ok and self._plausible(mean, phys, kin):
+            if plausible_step(mean, std, phys, kin, self._x, self.cfg, self._out_scale):
                 self.counters["learned"] += 1
                 return StepEstimate(
                     t_ns, mean, std, "learned", self.model_version, self._t, self._x_phys.copy()

@@ -241,9 +241,7 @@ def _transition(
     if imu is None:
         imu = np.zeros((*dt_s.shape, IMU_DIM))
     return {
-        "x": np.concatenate(
-            [omega, dt_s[..., None], np.zeros_like(dt_s)[..., None], imu], axis=-1
-        ),
+        "x": np.concatenate([omega, dt_s[..., None], np.zeros_like(dt_s)[..., None], imu], axis=-1),
         "f": g2_forces(anchor, omega, robot),
         "g1": to_increment(p1, anchor),
         "g2": to_increment(p2, anchor),
@@ -509,8 +507,9 @@ class FeatureStream:
             self._imu_t.clear()
             self._imu_v.clear()
 
-    def push(self, stamp_ns: int, omega: np.ndarray, anchor: np.ndarray) -> None:
-        """Append step k. A non-increasing stamp or a non-finite value resets the ring first."""
+    def push(self, stamp_ns: int, omega: np.ndarray, anchor: np.ndarray, hf: bool = False) -> None:
+        """Append step k. A non-increasing stamp or a non-finite value resets the ring first.
+        ``hf``: the anchor is an HF state, not an estimate (:meth:`newest_residual_observed`)."""
         omega = np.asarray(omega, dtype=np.float64).reshape(2)
         anchor = np.asarray(anchor, dtype=np.float64).reshape(STATE_DIM)
         gap = self._t and self.max_step_ns is not None and stamp_ns - self._t[-1] > self.max_step_ns
@@ -525,7 +524,7 @@ class FeatureStream:
         self._t.append(int(stamp_ns))
         self._u.append(omega)
         self._a.append(anchor)
-        self._hf.append(False)
+        self._hf.append(bool(hf))
         if len(self._t) > self.N + 1:
             del self._t[0], self._u[0], self._a[0], self._hf[0]
 

@@ -48,6 +48,7 @@ from mfrpinp.core.conformal import (
     residuals,
     split_conformal_quantile,
 )
+from mfrpinp.core.estimator import plausible_step
 from mfrpinp.core.features import (
     FeatureStats,
     FeatureStream,
@@ -159,23 +160,8 @@ def _physics(g: Callable, x: np.ndarray, u: np.ndarray, dt: float, cfg: Config) 
     return x
 
 
-def _plausible(mean: np.ndarray, x: np.ndarray, u: np.ndarray, dt: float, cfg: Config) -> bool:
-    """The online estimator's guard rails (``inference`` config section, see
-    :mod:`mfrpinp.core.estimator`): a learned step must stay near g2's position and the wheel
-    kinematics' (g1) velocity and yaw rate, else the physics step replaces it."""
-    ic = cfg.inference
-    phys = np.asarray(g2(x, u, dt, cfg.robot), dtype=float)
-    kin = np.asarray(g1(x, u, dt, cfg.robot), dtype=float)
-    return bool(
-        np.all(np.isfinite(mean))
-        and np.hypot(*(mean[:2] - phys[:2])) <= ic.max_step_deviation_m
-        and np.hypot(*(mean[3:5] - kin[3:5])) <= ic.max_velocity_deviation_m_s
-        and abs(mean[5] - kin[5]) <= ic.max_yaw_rate_deviation_rad_s
-    )
-
-
 def _recursive(
-    predict: Callable[[Samples], tuple[np.ndarray, np.ndarray]] | None,
+    predict: Callable[[Samples, bool], tuple[np.ndarray, np.ndarray]] | None,
     physics: Callable | None,
     wheel_ns: np.ndarray,
     omega: np.ndarray,
@@ -184,13 +170,18 @@ def _recursive(
     i1: int,
     cfg: Config,
     imu: Any = None,
+    out_scale: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, list[float], int]:
     """Run one estimator recursively from the anchor at wheel index ``i0`` to ``i1``.
 
-    ``predict`` (a learned model: one-row :class:`Samples` → inertial ``(μ [6], σ [6])``) runs
+    ``predict`` (a learned model: one-row :class:`Samples` and whether its newest context
+    residual was observed, i.e. ``residual_observed`` of
+    :func:`~mfrpinp.core.model.trainer.predict_states` → inertial ``(μ [6], σ [6])``) runs
     on the shared :class:`FeatureStream`, warmed with the fused anchors of the ``N`` steps
-    before ``i0`` (past data); afterwards each estimate is the next step's anchor. Both learned
-    models get the online estimator's guard rails (:func:`_plausible`); a refused step, or one
+    before ``i0`` (past data, HF); afterwards each estimate is the next step's anchor. Both
+    learned models get the online estimator's guard rails
+    (:func:`~mfrpinp.core.estimator.plausible_step`, with ``out_scale`` the model's correction
+    unit or None); a refused step, or one
     the window cannot cover (a wheel gap longer than ``model.max_step_s``), is a g2 step,
     counted in the returned int. ``physics`` (g1 or g2) is used when ``predict`` is None.
     ``imu`` (the log's IMU stream): its samples stamped ≤ each step enter the window in stamp
@@ -218,7 +209,7 @@ def _recursive(
     for j in range(max(0, i0 - N), i0 + 1):
         imu_until(int(wheel_ns[j]))
         if np.all(np.isfinite(anchors[j])):
-            fs.push(int(wheel_ns[j]), omega[j], anchors[j])
+            fs.push(int(wheel_ns[j]), omega[j], anchors[j], hf=True)
     x = anchors[i0].copy()
     out, sig, ms = [x.copy()], [np.full(6, np.nan)], []
     fallbacks = 0
@@ -229,8 +220,10 @@ def _recursive(
         sd = np.full(6, np.nan)
         mu = None
         if predict is not None and fs.ready and dt <= cfg.model.max_step_s:
-            mu, sd = predict(fs.sample(t_next))
-            if not _plausible(mu, x, omega[k], dt, cfg):
+            mu, sd = predict(fs.sample(t_next), fs.newest_residual_observed())
+            phys = np.asarray(g2(x, omega[k], dt, cfg.robot), dtype=float)
+            kin = np.asarray(g1(x, omega[k], dt, cfg.robot), dtype=float)
+            if not plausible_step(mu, sd, phys, kin, x, cfg, out_scale):
                 mu, sd = None, np.full(6, np.nan)
         if mu is None:
             if predict is not None:
@@ -463,14 +456,15 @@ def run_eval(
     anchors, _ = align_states(w.stamp_ns, fused.stamp_ns, fused.state, 0.1)
     lfu, lfu_ok = align_states(w.stamp_ns, fused_denied.stamp_ns, fused_denied.state, 0.1)
 
-    def mf_predict(one: Samples) -> tuple[np.ndarray, np.ndarray]:
-        p = predict_states(mf.model, one)
+    def mf_predict(one: Samples, observed: bool) -> tuple[np.ndarray, np.ndarray]:
+        p = predict_states(mf.model, one, residual_observed=np.array([observed]))
         return p["mu"][0], p["sigma"][0]
 
-    def dkf_predict(one: Samples) -> tuple[np.ndarray, np.ndarray]:
+    def dkf_predict(one: Samples, _observed: bool) -> tuple[np.ndarray, np.ndarray]:
         p = dkf_predict_states(dk.model, one)
         return p["mu"][0], p["sigma"][0]
 
+    mf_scale = mf.model.out_scale.detach().double().numpy()
     traj: dict[str, list[np.ndarray]] = {k: [] for k in ("mfrpinp", "dkf", "g1", "g2", "ukf_lf")}
     sig_traj: list[np.ndarray] = []
     ref_traj: list[np.ndarray] = []
@@ -492,8 +486,9 @@ def run_eval(
         }
         seg_states = {}
         for name, (pred, phys) in runs.items():
+            scale = mf_scale if name == "mfrpinp" else None
             st, sd, ms, fb = _recursive(
-                pred, phys, w.stamp_ns, w.omega, anchors, i0, i1, cfg, sl.imu
+                pred, phys, w.stamp_ns, w.omega, anchors, i0, i1, cfg, sl.imu, scale
             )
             seg_states[name] = st
             lat[name].extend(ms)
