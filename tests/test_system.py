@@ -41,13 +41,14 @@ def _health(got, service: str) -> Health | None:
 
 
 def _state_errors(got, estimates) -> tuple[np.ndarray, np.ndarray]:
-    """Errors ``[n, 6]`` (θ wrapped) vs the simulator's truth of the learned estimates and of
-    the physics fallback's shadow (``prior_mean``) on the same steps."""
+    """Errors ``[n, 6]`` (θ wrapped) vs the simulator's truth of the estimates (all of them
+    after weights: a step the guard rails refused is a g2 step from the learned state, part of
+    the learned system) and of the physics fallback's shadow (``prior_mean``) on the same steps."""
     truth = {m.stamp_ns: np.asarray(m.mean) for m in got.msgs.get(KEYS.sim_truth, [])}
     learned, physics = [], []
     for m in estimates:
         y = truth.get(m.target_stamp_ns)
-        if y is None or m.mode != "learned":
+        if y is None:
             continue
         learned.append(state_error(np.asarray(m.mean), y))
         physics.append(state_error(np.asarray(m.prior_mean), y))
@@ -104,8 +105,14 @@ def test_online_system(router, spawn, collector, tmp_path):
     t_denied = time.monotonic()
     wait_for(lambda: time.monotonic() - t_denied > 8.0, 9, "8 s without high-fidelity states")
     denied = got.msgs[KEYS.estimate][n_est + 25 :]  # skip HF states still in flight
-    assert len(got.msgs[KEYS.groundtruth]) - n_gt < 5
+    refused = sum(m.mode != "learned" for m in denied)
     e_l, e_p = _state_errors(got, denied)
+    print(
+        f"HF denied: {len(denied)} estimates, {refused} refused by the guard rails,"
+        f" {len(e_l)} matched to truth; inference:",
+        {k: v for k, v in _health(got, "inference").counters.items() if "." in k},
+    )
+    assert len(got.msgs[KEYS.groundtruth]) - n_gt < 5
     assert len(e_l) > 300
     rmse_l = float(np.sqrt(np.mean(np.sum(e_l[:, :2] ** 2, axis=1))))
     rmse_p = float(np.sqrt(np.mean(np.sum(e_p[:, :2] ** 2, axis=1))))
@@ -115,14 +122,13 @@ def test_online_system(router, spawn, collector, tmp_path):
         f" 6-state RMSE learned {six_l:.3f}, physics {six_p:.3f}; heading RMSE learned "
         f"{np.sqrt(np.mean(e_l[:, 2] ** 2)):.3f}, physics {np.sqrt(np.mean(e_p[:, 2] ** 2)):.3f}"
     )
-    print("inference:", {k: v for k, v in _health(got, "inference").counters.items() if "." in k})
     assert np.all(np.isfinite(e_l)) and np.all(np.isfinite(e_p))
     assert not np.allclose(e_l, e_p)  # the shadow really is a separate recursion
-    # The issue's criterion, in the paper's metric. Seen over 25 runs of this test (idle and
-    # loaded machine): learned 0.30-1.03 vs physics 1.24-2.77. Position alone is not always
-    # better (0.95 vs 0.80 m once): on a slow stretch g2's position can be as good while its
-    # heading is off by ~1.5 rad. One earlier clean-clone run diverged (6.10 vs 2.85, 163
-    # guard-rail refusals, velocity drifting); the per-step velocity-correction guard
+    # The issue's criterion, in the paper's metric. Seen over 44 runs of this test (idle and
+    # loaded machine): learned 0.26-1.16 vs physics 0.92-3.00. Position alone is not always
+    # better (13 of 38 runs, e.g. 0.95 vs 0.80 m): on a slow stretch g2's position can be as
+    # good while its heading is off by ~1.5 rad. One earlier clean-clone run diverged (6.10 vs
+    # 2.85, 163 guard-rail refusals, velocity drifting); the per-step velocity-correction guard
     # (inference.max_velocity_correction_scales) is meant to refuse such steps early (that
     # divergence has not been reproduced since, so this is not shown).
     assert six_l < six_p, (six_l, six_p)
