@@ -285,6 +285,13 @@ class TrainConfig(_Section):
     )
     max_eval_samples: int = Field(5000, ge=1, description="held-out samples per evaluation")
     grad_clip: float = Field(0.0, ge=0, description="max global gradient norm (0: no clipping)")
+    imu_dropout: float = Field(
+        0.05,
+        ge=0,
+        lt=1,
+        description="fraction of training points (targets and context points) whose IMU "
+        "features are hidden (zeros, flag 0), as online when an IMU sample is late or missing",
+    )
     seed: int = Field(0, ge=0)
 
 

@@ -525,3 +525,51 @@ def test_trainer_keeps_two_fifo_buffers_and_draws_lf_batches(log, samples, stats
     bad = Trainer(TINY.model_copy(update={"lf_target": "hf"}), SMALL_TRAIN, stats)
     with pytest.raises(ValueError, match="lf_target"):
         bad.add_lf(lf)
+
+
+# -- a late or missing IMU sample ------------------------------------------------------------
+
+
+def _imu_hidden_at_target(s: F.Samples) -> F.Samples:
+    a = s.arrays()
+    a["tgt_x"] = a["tgt_x"].copy()
+    a["tgt_x"][:, F.X_DIM - F.IMU_DIM :] = 0.0  # what FeatureStream gives with no fresh IMU
+    return F.Samples(**a)
+
+
+def test_a_stale_imu_sample_does_not_blow_up_the_prediction(log):
+    """Logs with a healthy IMU have the fresh flag always 1; normalised by its data std (the
+    1e-6 floor) one stale sample online would enter the network as -1e6 (seen: error 120 vs
+    0.002). The flag is normalised to ±1, and IMU dropout in training shows the model the
+    stale case: with the target's IMU hidden, held-out predictions stay better than g2's."""
+    s = _samples(log)
+    train, held = F.split_heldout(s, 0.2)
+    stats = F.FeatureStats.fit(train)
+    assert stats.x_mean[-1] == 0.5 and stats.x_std[-1] == 0.5  # flag 1 -> +1, 0 -> -1
+    t = Trainer(TINY, SMALL_TRAIN, stats)
+    t.add(train)
+    for _ in range(60):
+        t.step()
+    base = physics_baselines(Config().robot, held, train)
+    fresh, stale = evaluate(t.model, held), evaluate(t.model, _imu_hidden_at_target(held))
+    assert stale.rmse < base["g2"]["rmse"], (stale.rmse, fresh.rmse, base["g2"]["rmse"])
+
+
+def test_imu_dropout_hides_whole_points_and_nothing_else(samples):
+    from mfrpinp.core.model.trainer import hide_imu
+
+    b = to_tensors(samples)
+    before = {k: v.clone() for k, v in b.items()}
+    out = hide_imu(b, 0.3, torch.Generator().manual_seed(0))
+    assert all(torch.equal(b[k], before[k]) for k in b)  # the input batch is untouched
+    imu = slice(F.X_DIM - F.IMU_DIM, None)
+    for key in ("tgt_x", "ctx_x"):
+        x, y = before[key], out[key]
+        assert torch.equal(x[..., : F.X_DIM - F.IMU_DIM], y[..., : F.X_DIM - F.IMU_DIM])
+        hidden = (y[..., imu] == 0).all(-1)
+        kept = (y[..., imu] == x[..., imu]).all(-1)
+        assert bool((hidden | kept).all())  # a point loses all of its IMU features or none
+        frac = float(hidden.double().mean())
+        assert 0.2 < frac < 0.4, (key, frac)
+    same = hide_imu(b, 0.0, torch.Generator().manual_seed(0))
+    assert all(torch.equal(same[k], before[k]) for k in b)

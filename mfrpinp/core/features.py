@@ -619,6 +619,10 @@ class FeatureStats:
             return a.mean(0), np.maximum(a.std(0), 1e-6)
 
         xm, xs = ms(np.concatenate([s.ctx_x, s.tgt_x[:, None]], axis=1))
+        # The IMU-fresh flag is binary and, in logs with a healthy IMU, always 1: its data std
+        # would be the 1e-6 floor, and a single late IMU sample online (flag 0) would enter the
+        # network as -1e6 (seen: such steps kicked HF-denied recursions into divergence).
+        xm[X_DIM - 1], xs[X_DIM - 1] = 0.5, 0.5
         fm, fs = ms(np.concatenate([s.ctx_f, s.tgt_f[:, None]], axis=1))
         lm, ls = ms(s.prior_g1)
         rm, rs = ms(s.ctx_res)

@@ -30,6 +30,8 @@ import torch
 
 from mfrpinp.config import ModelConfig, RobotParams, TrainConfig
 from mfrpinp.core.features import (
+    IMU_DIM,
+    X_DIM,
     FeatureStats,
     Samples,
     from_increment,
@@ -41,6 +43,23 @@ from mfrpinp.core.features import (
 )
 from mfrpinp.core.model.networks import MFRPINP, LossParts, to_tensors
 from mfrpinp.core.physics import g1, g2
+
+
+def hide_imu(
+    b: dict[str, torch.Tensor], p: float, generator: torch.Generator
+) -> dict[str, torch.Tensor]:
+    """A copy of batch ``b`` where each point (the target and every context point,
+    independently) has its IMU features ``[g_z, a_x, a_y, flag]`` zeroed with probability
+    ``p``: what the features are online when no IMU sample is fresh enough (a late or lost
+    sample), so the model has seen it. Tensors of ``b`` are not modified."""
+    out = dict(b)
+    for key in ("tgt_x", "ctx_x"):
+        x = b[key]
+        hide = torch.rand(x.shape[:-1], generator=generator) < p
+        keep = torch.ones_like(x)
+        keep[..., X_DIM - IMU_DIM :] = (~hide).to(x.dtype)[..., None]
+        out[key] = x * keep
+    return out
 
 
 class ReplayBuffer:
@@ -318,6 +337,10 @@ class Trainer:
             b = {k: v[b["has_label"]] for k, v in b.items()}
             if b["anchor"].shape[0] == 0:
                 raise RuntimeError("no labelled rows in the batch")
+        if self.model_cfg.imu_features and self.cfg.imu_dropout > 0:
+            b = hide_imu(b, self.cfg.imu_dropout, self.generator)
+            if low is not None:
+                low = hide_imu(low, self.cfg.imu_dropout, self.generator)
         it = self.counters["iteration"] + 1
         params = self.model.trainable()
         self.optimizer.zero_grad(set_to_none=True)
