@@ -128,9 +128,8 @@ def test_online_system(router, spawn, collector, tmp_path):
     # loaded machine): learned 0.26-1.16 vs physics 0.92-3.00. Position alone is not always
     # better (13 of 38 runs, e.g. 0.95 vs 0.80 m): on a slow stretch g2's position can be as
     # good while its heading is off by ~1.5 rad. One earlier clean-clone run diverged (6.10 vs
-    # 2.85, 163 guard-rail refusals, velocity drifting); the per-step velocity-correction guard
-    # (inference.max_velocity_correction_scales) is meant to refuse such steps early (that
-    # divergence has not been reproduced since, so this is not shown).
+    # 2.85, velocity drifting, 2 stale IMU steps): a stale IMU sample used to enter the network
+    # as -1e6 (fixed: flag normalised to ±1, IMU dropout in training; see test_model).
     assert six_l < six_p, (six_l, six_p)
     procs["groundtruth"] = spawn("service", "groundtruth", *ov)
 
