@@ -555,6 +555,21 @@ def test_a_stale_imu_sample_does_not_blow_up_the_prediction(log):
     assert stale.rmse < base["g2"]["rmse"], (stale.rmse, fresh.rmse, base["g2"]["rmse"])
 
 
+def test_a_log_with_perfectly_regular_steps_does_not_make_a_late_step_blow_up(samples):
+    """Stamps exactly on a fixed grid (std 0): a doubled step online enters the network at
+    ~10, not at the 1e-6 floor's 2e4."""
+    a = samples.arrays()
+    a["ctx_x"], a["tgt_x"] = a["ctx_x"].copy(), a["tgt_x"].copy()
+    a["ctx_x"][..., 2] = a["tgt_x"][:, 2] = 0.02
+    regular = F.Samples(**a)
+    stats = F.FeatureStats.fit(regular)
+    assert stats.x_std[2] >= 0.002
+    late = to_tensors(regular.select(slice(0, 4)))
+    late["tgt_x"][:, 2] = 0.04
+    xt = _model(stats)._inputs(late)["xt"]
+    assert float(xt[:, 2].abs().max()) <= 10.0 + 1e-6
+
+
 def test_imu_dropout_hides_whole_points_and_nothing_else(samples):
     from mfrpinp.core.model.trainer import hide_imu
 

@@ -623,6 +623,10 @@ class FeatureStats:
         # would be the 1e-6 floor, and a single late IMU sample online (flag 0) would enter the
         # network as -1e6 (seen: such steps kicked HF-denied recursions into divergence).
         xm[X_DIM - 1], xs[X_DIM - 1] = 0.5, 0.5
+        # Likewise a log with perfectly regular stamps (a fixed-rate logger or simulator) has a
+        # step Δ of std ~0; one late or lost sample online would then blow up. Floor its std at
+        # 10 % of the mean step, so a doubled step is ~10 σ, not 1e4.
+        xs[2] = max(xs[2], 0.1 * abs(xm[2]))
         fm, fs = ms(np.concatenate([s.ctx_f, s.tgt_f[:, None]], axis=1))
         lm, ls = ms(s.prior_g1)
         rm, rs = ms(s.ctx_res)
