@@ -717,9 +717,7 @@ def eval_(
     from mfrpinp.evaluation.scenarios import ScenarioError, build_scenario
 
     try:
-        sc = build_scenario(
-            scenario, seed, quick, log, tuple(set_ or ()), config, duration
-        )
+        sc = build_scenario(scenario, seed, quick, log, tuple(set_ or ()), config, duration)
         r = run_eval(sc, out, seed, iterations, progress, labels)
     except (ScenarioError, EvalInputError, IdentifyError, ConfigError) as exc:
         typer.echo(f"error: {exc}", err=True)

@@ -350,9 +350,53 @@ class InferenceConfig(_Section):
         description="HF states older than this (vs the newest step) are unused; younger ones "
         "are propagated with g2 through the recorded inputs to the newest step",
     )
-    physics_std: tuple[float, float, float, float, float, float] = Field(
-        (0.05, 0.05, 0.02, 0.2, 0.2, 0.2),
-        description="sigma_raw reported with the g2 physics fallback (no learned uncertainty)",
+    physics_process_std: tuple[float, float, float, float, float, float] = Field(
+        (0.02, 0.02, 0.02, 0.3, 0.3, 0.3),
+        description="process noise of a g2 (physics) step in the filter, [unit/sqrt(s)]: "
+        "Q = diag(std^2) * dt. The physics fallback's uncertainty is this, propagated (never "
+        "the learned model's q-hat)",
+    )
+    process_noise_scale: float = Field(
+        1.0,
+        gt=0,
+        le=1e3,
+        description="a learned step's process noise Q is (scale * the model's sigma)^2",
+    )
+    initial_std: tuple[float, float, float, float, float, float] = Field(
+        (10.0, 10.0, 3.2, 2.0, 2.0, 2.0),
+        description="std of the state before the first high-fidelity state defines the frame",
+    )
+    hf_default_std: tuple[float, float, float, float, float, float] = Field(
+        (0.05, 0.05, 0.02, 0.1, 0.1, 0.05),
+        description="std assumed for a high-fidelity state that comes without a covariance",
+    )
+    hf_update_states: tuple[Literal["x", "y", "theta", "xdot", "ydot", "thetadot"], ...] = Field(
+        ("x", "y", "theta", "xdot", "ydot"),
+        min_length=1,
+        description="components of an HF state fused by the update. Not the yaw rate by "
+        "default: a fused state's yaw rate is the gyro's (every wheels+IMU+LiDAR UKF fuses it), "
+        "so fusing it again would double-count the gyro and hide its bias",
+    )
+    hf_reset_d2: float = Field(
+        1e3,
+        gt=0,
+        description="an HF state further than this squared Mahalanobis distance from the "
+        "estimate replaces it (the recursion had diverged, or the frame moved)",
+    )
+    fuse_gyro: bool = Field(
+        True,
+        description="fuse the gyro yaw rate as a measurement of yaw rate + bias (noise: the "
+        "ukf.sensors.imu vyaw noise_std)",
+    )
+    gyro_bias: bool = Field(
+        True,
+        description="estimate the gyro's yaw-rate bias as a filter state (observable while HF "
+        "states arrive, held through a denial); the model is fed the de-biased gyro",
+    )
+    gyro_bias_init_std: float = Field(0.01, ge=0, description="initial bias std [rad/s]")
+    gyro_bias_rw: float = Field(5e-4, ge=0, description="bias random walk [rad/s/sqrt(s)]")
+    gyro_gate_d2: float = Field(
+        25.0, gt=0, description="a gyro sample further than this (squared Mahalanobis) is refused"
     )
     max_gap_s: float = Field(
         0.5, gt=0, description="a wheel gap longer than this restarts the recursion"

@@ -1,17 +1,30 @@
-"""The online estimator (DESIGN §3 "Estimator semantics"), pure: no bus, no clock.
+"""The online estimator (DESIGN §3 "Estimator semantics"): a Kalman filter around the learned
+step. Pure: no bus, no clock, no torch of its own (the model is called through ``predict``).
 
-At each wheel sample ``k+1`` (stamp ``t_{k+1}``) it produces the state estimate for ``t_{k+1}``
-from the previous estimate ``x̂_k``, the input ``u_k`` held over ``[t_k, t_{k+1})`` and the
-context window of steps ``≤ k`` — built by the shared :class:`FeatureStream`, the same code the
-trainer's samples come from. Only data stamped ≤ k enter; ``t_{k+1}`` contributes its time.
+State: the planar mean ``[x, y, θ, ẋ, ẏ, θ̇]`` plus the gyro's yaw-rate bias ``b`` (7 states),
+with a 7×7 covariance P. What is published is the first six and their 6×6 block.
 
-* Before a model is set, the estimate is the g2 physics prior, flagged ``physics``, with the
-  configured nominal σ.
-* With a model, it is the fused MFR-PINP prediction (``learned``) with its σ_raw.
-* When a high-fidelity state arrives (stamped ≤ the newest step, at most ``reanchor_max_age_s``
-  older), it is propagated with g2 through the inputs recorded since its stamp up to the newest
-  step, and replaces that step's anchor: data from the past, so allowed, and robust to however
-  late the fused state arrives. Without HF (denied) it runs purely recursively.
+* **Predict** at each wheel sample ``k+1`` (stamp ``t_{k+1}``) from the estimate at ``t_k``, the
+  input ``u_k`` held over ``[t_k, t_{k+1})`` and the context window of steps ``≤ k`` — built by
+  the shared :class:`FeatureStream`, the same code the trainer's samples come from. Only data
+  stamped ≤ t_k enter; ``t_{k+1}`` contributes its time. The mean is the fused MFR-PINP step
+  (``learned``) or, before weights arrive or when the guard rails refuse a step, the g2 prior
+  (``physics``). ``P ← F P Fᵀ + Q`` with F the Jacobian of g2 with respect to the anchor
+  (central differences of the numpy g2: no autograd on the robot; the learned step is g2 plus a
+  correction whose anchor sensitivity is small next to g2's kinematics), and Q the learned
+  step's own one-step covariance (``(process_noise_scale · σ_inc)²`` rotated from the body
+  increment into the inertial frame) or, for a physics step, ``diag(physics_process_std²)·Δ`` —
+  the fallback's uncertainty is its own, never the learned model's q̂.
+* **Gyro**: before each prediction, the newest IMU sample stamped ≤ t_k updates the state as a
+  measurement of ``θ̇ + b`` (noise: the UKF's configured gyro noise; gated). While HF states
+  arrive the bias is observable (the HF heading and yaw rate pin θ̇), and it is held — with its
+  random walk in P — through a denial; the model is fed the de-biased gyro.
+* **Update** on a high-fidelity (fused) state with its own covariance R: a Kalman update, not a
+  snap. A late HF state (stamped ≤ the newest step, at most ``reanchor_max_age_s`` older) is
+  data from the past: it is propagated with g2 through the inputs recorded since its stamp,
+  its R inflated by the physics process noise over that time, and fused at the newest step.
+  One further than ``hf_reset_d2`` (Mahalanobis²) replaces the estimate (a diverged recursion
+  or a moved frame). Without HF (denied) it runs purely recursively and P grows.
 * Wheel stamps more than ``rates.clock_reset_s`` behind the newest mean the source restarted
   (a log replayed again, a driver's clock reset): a fresh recursion starts; smaller steps back
   are stale or duplicated samples and are dropped.
@@ -24,24 +37,25 @@ trainer's samples come from. Only data stamped ≤ k enter; ``t_{k+1}`` contribu
   not depend on the anchor, so a diverging recursion cannot vouch for itself) by more than
   ``max_velocity_deviation_m_s`` / ``max_yaw_rate_deviation_rad_s``, or whose velocity
   correction to the g2 step (body frame) exceeds ``max_velocity_correction_scales`` times the
-  model's ``out_scale`` (the RMS one-step g2 error it was trained on: healthy recursions stay
-  below ~1.2 of it per step, a model gone astray jumps far beyond) is replaced by the g2
-  estimate (counted as ``model_rejected``). All of this is :func:`plausible_step`, which the
-  evaluation's recursions use too.
+  model's ``out_scale`` (the RMS one-step g2 error it was trained on) is replaced by the g2
+  step (counted as ``model_rejected``). All of this is :func:`plausible_step`.
   If even that is non-finite, nothing is published for the step and the recursion keeps its
-  last good state (``nonfinite_step``). Nothing non-finite ever leaves this class.
+  last good state (``nonfinite_step``); P is kept symmetric PSD (:func:`kalman.sanitize`).
+  Nothing non-finite ever leaves this class.
 """
 
 from __future__ import annotations
 
 import collections
 import contextlib
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from mfrpinp.config import Config
 from mfrpinp.core.features import FeatureStream, to_increment
+from mfrpinp.core.kalman import increment_covariance, kalman_update, numeric_jacobian, sanitize
 from mfrpinp.core.physics import g1, g2
 
 NS = 1_000_000_000
@@ -78,72 +92,171 @@ def plausible_step(
 class StepEstimate:
     stamp_ns: int  # the instant the estimate is for (the new wheel sample's stamp)
     mean: np.ndarray  # [6] inertial [x, y, θ, ẋ, ẏ, θ̇]
-    std_raw: np.ndarray  # [6] uncalibrated σ
+    std_raw: np.ndarray  # [6] uncalibrated σ: sqrt(diag(cov))
     mode: str  # "learned" | "physics"
     model_version: int
     from_stamp_ns: int  # newest data stamp used (step k)
     prior: np.ndarray  # [6] the physics fallback's estimate on the same data (shadow g2 run)
+    cov: np.ndarray  # [6, 6] the filter's propagated covariance of ``mean`` (uncalibrated)
+    hf_age_s: float | None  # time since the last HF update [s] (None: never had one)
+    gyro_bias: float = 0.0  # the filter's yaw-rate bias estimate [rad/s]
+
+
+# (μ [6], σ_inc [6]) of one step from a one-row sample; ``observed``: newest residual observed.
+Predict = Callable[[object, bool], tuple[np.ndarray, np.ndarray]]
+
+N_STATE = 7  # [x, y, θ, ẋ, ẏ, θ̇, gyro bias]
+_H_HF = np.eye(6, N_STATE)
+_H_GYRO = np.array([[0.0, 0, 0, 0, 0, 1, 1]])
+
+
+def mfrpinp_predictor(model) -> Predict:
+    """The :data:`Predict` of an MFR-PINP model (its torch forward, one step)."""
+    from mfrpinp.core.model.trainer import predict_states
+
+    model.eval()
+
+    def predict(sample, observed: bool) -> tuple[np.ndarray, np.ndarray]:
+        p = predict_states(model, sample, residual_observed=np.array([observed]))
+        return p["mu"][0], p["sigma_inc"][0]
+
+    return predict
 
 
 class OnlineEstimator:
-    """Recursive one-step estimator over wheel samples; see the module docstring."""
+    """Recursive filter over wheel samples; see the module docstring."""
 
     def __init__(self, cfg: Config) -> None:
         self.cfg = cfg
+        ic = cfg.inference
         # max_step_s as in training: a longer wheel gap is not one step (the ring restarts).
         self.stream = FeatureStream(
             cfg.robot, cfg.model.context_len, cfg.model.max_step_s, cfg.model.imu_age
         )
         self.model = None
         self.model_version = 0
-        self._predict = None
+        self._predict: Predict | None = None
         self._out_scale: np.ndarray | None = None
         self._t: int | None = None  # newest step's stamp
         self._u: np.ndarray | None = None  # newest step's input
-        self._x = np.zeros(6)  # estimate at the newest step
+        self._x = np.zeros(N_STATE)  # filter state at the newest step
+        self._P = self._initial_cov()
+        self._hf_t: int | None = None  # stamp of the newest HF state fused
         # A shadow of the physics fallback, run on the same inputs and re-anchored on the same HF
         # states: the estimate this service would publish with no model, for comparison.
         self._x_phys = np.zeros(6)
         self._steps: collections.deque[tuple[int, np.ndarray]] = collections.deque()
         self.counters = {"steps": 0, "learned": 0, "physics": 0, "reanchors": 0, "restarts": 0}
-        self._physics_std = np.asarray(cfg.inference.physics_std, dtype=float)
+        self._q_phys = np.asarray(ic.physics_process_std, dtype=float) ** 2
+        self._hf_R = np.diag(np.asarray(ic.hf_default_std, dtype=float) ** 2)
+        names = ("x", "y", "theta", "xdot", "ydot", "thetadot")
+        self._hf_rows = [names.index(n) for n in ic.hf_update_states]
+        self._H_hf = _H_HF[self._hf_rows]
+        from mfrpinp.core.ukf.settings import RL_COMPONENTS
+
+        imu = cfg.ukf.sensors.get("imu")
+        gstd = 0.02 if imu is None else float(imu.noise_std[RL_COMPONENTS.index("vyaw")])
+        self._gyro_R = np.array([[gstd**2]])
         self._last_imu_t: int | None = None
+        self._gyro: tuple[int, float] | None = None  # newest gyro sample (stamp, yaw rate)
+        self._gyro_used = -1  # stamp of the gyro sample fused last
 
-    def set_model(self, model, version: int) -> None:
-        """Swap the model (between two steps: the caller serialises calls)."""
-        from mfrpinp.core.model.trainer import predict_states
+    def _initial_cov(self) -> np.ndarray:
+        ic = self.cfg.inference
+        d = np.array([*ic.initial_std, ic.gyro_bias_init_std if ic.gyro_bias else 0.0]) ** 2
+        return np.diag(np.maximum(d, 1e-12))
 
-        model.eval()
+    def set_model(self, model, version: int, predict: Predict | None = None) -> None:
+        """Swap the model (between two steps: the caller serialises calls). ``predict``: how to
+        run it (default: an MFR-PINP model, :func:`mfrpinp_predictor`)."""
         self.model, self.model_version = model, int(version)
         scale = getattr(model, "out_scale", None)
         self._out_scale = None if scale is None else scale.detach().double().numpy().copy()
-        self._predict = predict_states
+        self._predict = predict if predict is not None else mfrpinp_predictor(model)
+
+    @property
+    def gyro_bias(self) -> float:
+        return float(self._x[6])
 
     def on_imu(self, t_ns: int, gyro: np.ndarray, accel: np.ndarray) -> None:
-        """An IMU sample (body-frame gyro [3] rad/s, specific force [3] m/s²): model input."""
+        """An IMU sample (body-frame gyro [3] rad/s, specific force [3] m/s²): model input and,
+        with ``fuse_gyro``, a yaw-rate measurement (fused at the next step)."""
         gyro, accel = np.asarray(gyro, dtype=float), np.asarray(accel, dtype=float)
         last = self._last_imu_t
         restarted = last is not None and t_ns < last - int(self.cfg.rates.clock_reset_s * NS)
         if restarted:
             self.stream.reset(imu=True)  # the IMU's clock restarted
+            self._gyro, self._gyro_used = None, -1
         self._last_imu_t = int(t_ns) if last is None or restarted else max(int(t_ns), last)
-        self.stream.push_imu(int(t_ns), float(gyro[2]), accel[:2])
+        if np.isfinite(gyro[2]) and (self._gyro is None or int(t_ns) > self._gyro[0]):
+            self._gyro = (int(t_ns), float(gyro[2]))
+        # The model sees the de-biased yaw rate (the bias is a filter state, held in a denial).
+        gz = float(gyro[2]) - (self.gyro_bias if self.cfg.inference.gyro_bias else 0.0)
+        self.stream.push_imu(int(t_ns), gz, accel[:2])
 
     def _clock_reset(self) -> None:
         """The wheel source restarted (stamps jumped back by more than ``clock_reset_s``):
         start a fresh recursion; the next HF state defines the frame again. The model stays."""
         self.stream.reset()
-        self._t, self._u = None, None
+        self._t, self._u, self._hf_t = None, None, None
         self._steps.clear()
+        b, pb = self._x[6], self._P[6, 6]
+        self._P = self._initial_cov()
+        self._x[6], self._P[6, 6] = b, pb  # the gyro is the same gyro
+        self._gyro_used = -1
         self.counters["clock_resets"] = self.counters.get("clock_resets", 0) + 1
 
-    def on_hf(self, t_ns: int, state: np.ndarray) -> None:
-        """A high-fidelity (fused) state: re-anchor the newest step on it."""
+    def _fuse_gyro(self) -> None:
+        """Fuse the newest gyro sample stamped ≤ the newest step (once), if fresh enough."""
+        ic = self.cfg.inference
+        if not ic.fuse_gyro or self._gyro is None or self._t is None:
+            return
+        ts, gz = self._gyro
+        too_old = self._t - ts > self.cfg.model.imu_max_age_s * NS
+        if ts <= self._gyro_used or ts > self._t or too_old:
+            return
+        self._gyro_used = ts
+        H = _H_GYRO if ic.gyro_bias else _H_GYRO * np.array([1, 1, 1, 1, 1, 1, 0])
+        x, P, d2 = kalman_update(self._x, self._P, np.array([gz]), H, self._gyro_R)
+        if d2 > ic.gyro_gate_d2 or not np.all(np.isfinite(x)):
+            self.counters["gyro_gated"] = self.counters.get("gyro_gated", 0) + 1
+            return
+        self._set(x, P)
+
+    def _set(self, x: np.ndarray, P: np.ndarray) -> None:
+        """Adopt a new filter state if it is finite (else keep the last good one)."""
+        try:
+            P = sanitize(P)
+        except ValueError:
+            self.counters["nonfinite_cov"] = self.counters.get("nonfinite_cov", 0) + 1
+            return
+        if not np.all(np.isfinite(x)):
+            self.counters["nonfinite_step"] = self.counters.get("nonfinite_step", 0) + 1
+            return
+        if not self.cfg.inference.gyro_bias:
+            x[6], P[6, :], P[:, 6] = 0.0, 0.0, 0.0
+            P[6, 6] = 1e-12
+        self._x, self._P = x, P
+
+    def on_hf(self, t_ns: int, state: np.ndarray, cov: np.ndarray | None = None) -> None:
+        """A high-fidelity (fused) state ``[6]`` with its covariance ``[6, 6]`` (None: the
+        configured ``hf_default_std``): fused at the newest step by a Kalman update."""
         state = np.asarray(state, dtype=float)
+        R = self._hf_R if cov is None else np.asarray(cov, dtype=float).reshape(6, 6)
         if not self.cfg.inference.reanchor or not np.all(np.isfinite(state)):
             return
+        if not np.all(np.isfinite(R)) or np.any(np.diag(R) < 0):
+            self.counters["hf_rejected"] = self.counters.get("hf_rejected", 0) + 1
+            return
+        R = 0.5 * (R + R.T) + np.eye(6) * 1e-12
         if self._t is None:
-            self._x = state.copy()  # first HF state: it defines the frame we estimate in
+            # First HF state: it defines the frame we estimate in.
+            x = np.concatenate([state, self._x[6:]])
+            P = self._P.copy()
+            P[:6, :] = 0.0
+            P[:, :6] = 0.0
+            P[:6, :6] = R
+            self._set(x, P)
             self._x_phys = state.copy()
             return
         t_ns = int(t_ns)
@@ -162,11 +275,27 @@ class OnlineEstimator:
             # which skid-steer slip makes wrong (seen: one-step yaw-rate error 0.25 rad/s).
             x = np.asarray(g2(x, u, (t - cur) / NS, self.cfg.robot), dtype=float)
             cur, u = t, u_next
-        self._x = x
+        if not np.all(np.isfinite(x)):
+            return
+        R = R + np.diag(self._q_phys) * (age / NS)
+        rows = self._hf_rows
+        ang = tuple(j for j, r in enumerate(rows) if r == 2)
+        xf, Pf, d2 = kalman_update(
+            self._x, self._P, x[rows], self._H_hf, R[np.ix_(rows, rows)], angle_rows=ang
+        )
+        if d2 > self.cfg.inference.hf_reset_d2:
+            xf = np.concatenate([x, self._x[6:]])
+            Pf = self._P.copy()
+            Pf[:6, :] = 0.0
+            Pf[:, :6] = 0.0
+            Pf[:6, :6] = R
+            self.counters["hf_resets"] = self.counters.get("hf_resets", 0) + 1
+        self._set(xf, Pf)
+        self._hf_t = t_ns if self._hf_t is None else max(self._hf_t, t_ns)
         self._x_phys = x.copy()
         # The ring may have just been reset by bad input: then the next push uses _x.
         with contextlib.suppress(RuntimeError):
-            self.stream.replace_anchor(self._x)
+            self.stream.replace_anchor(self._x[:6])
         self.counters["reanchors"] += 1
 
     def on_wheels(self, t_ns: int, omega: np.ndarray) -> StepEstimate | None:
@@ -181,51 +310,77 @@ class OnlineEstimator:
         if self._t is not None and (t_ns - self._t) > self.cfg.inference.max_gap_s * NS:
             self.stream.reset()
             self.counters["restarts"] += 1
+            # Nothing is known of the gap: the state is held and its uncertainty grows.
+            gap = (t_ns - self._t) / NS
+            self._set(self._x.copy(), self._P + np.diag([*self._q_phys, 0.0]) * gap)
         elif self._t is not None:
+            self._fuse_gyro()
             out = self._step(t_ns)
-            if out is not None:
-                self._x = out.mean
         self._t, self._u = t_ns, omega
-        self.stream.push(t_ns, omega, self._x)
+        self.stream.push(t_ns, omega, self._x[:6])
         self._steps.append((t_ns, omega))
         horizon = t_ns - int(self.cfg.inference.reanchor_max_age_s * NS) - int(NS)
         while self._steps and self._steps[0][0] < horizon:
             self._steps.popleft()
         return out
 
+    def _jacobian(self, x6: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """``[7, 7]``: g2's Jacobian w.r.t. the anchor, identity on the bias."""
+        robot = self.cfg.robot
+        F = np.eye(N_STATE)
+        eps = np.array([1e-5, 1e-5, 1e-6, 1e-5, 1e-5, 1e-6])
+        F[:6, :6] = numeric_jacobian(lambda X: g2(X, u, dt, robot), x6, eps)
+        return F
+
     def _step(self, t_ns: int) -> StepEstimate | None:
         self.counters["steps"] += 1
         dt = (t_ns - self._t) / NS
-        phys = np.asarray(g2(self._x, self._u, dt, self.cfg.robot), dtype=float)
+        x6 = self._x[:6]
+        phys = np.asarray(g2(x6, self._u, dt, self.cfg.robot), dtype=float)
         shadow = np.asarray(g2(self._x_phys, self._u, dt, self.cfg.robot), dtype=float)
         if np.all(np.isfinite(shadow)):
             self._x_phys = shadow
-        if self.model is not None and self.stream.ready and dt <= self.cfg.model.max_step_s:
+        mean, q6, mode = None, None, "physics"
+        if self._predict is not None and self.stream.ready and dt <= self.cfg.model.max_step_s:
             sample = self.stream.sample(t_ns)
             if self.cfg.model.imu_features and sample.tgt_x[0, -1] == 0:
                 # No IMU sample fresh enough: the model sees zeros and the flag (counted).
                 self.counters["imu_stale"] = self.counters.get("imu_stale", 0) + 1
-            observed = np.array([self.stream.newest_residual_observed()])
-            pred = self._predict(self.model, sample, residual_observed=observed)
-            mean, std = pred["mu"][0], pred["sigma"][0]
-            kin = np.asarray(g1(self._x, self._u, dt, self.cfg.robot), dtype=float)
-            if plausible_step(mean, std, phys, kin, self._x, self.cfg, self._out_scale):
+            mu, std_inc = self._predict(sample, self.stream.newest_residual_observed())
+            kin = np.asarray(g1(x6, self._u, dt, self.cfg.robot), dtype=float)
+            std = np.abs(std_inc) + 0.0
+            if plausible_step(mu, std, phys, kin, x6, self.cfg, self._out_scale):
+                mean, mode = mu, "learned"
+                s = self.cfg.inference.process_noise_scale * std_inc
+                q6 = increment_covariance(s, float(x6[2]))
                 self.counters["learned"] += 1
-                return StepEstimate(
-                    t_ns, mean, std, "learned", self.model_version, self._t, self._x_phys.copy()
-                )
-            self.counters["model_rejected"] = self.counters.get("model_rejected", 0) + 1
-        if not np.all(np.isfinite(phys)):
-            self.counters["nonfinite_step"] = self.counters.get("nonfinite_step", 0) + 1
+            else:
+                self.counters["model_rejected"] = self.counters.get("model_rejected", 0) + 1
+        if mean is None:
+            if not np.all(np.isfinite(phys)):
+                self.counters["nonfinite_step"] = self.counters.get("nonfinite_step", 0) + 1
+                return None
+            mean, q6 = phys, np.diag(self._q_phys * dt)
+            self.counters["physics"] += 1
+        F = self._jacobian(x6, self._u, dt)
+        Q = np.zeros((N_STATE, N_STATE))
+        Q[:6, :6] = q6
+        Q[6, 6] = self.cfg.inference.gyro_bias_rw**2 * dt
+        x = np.concatenate([mean, self._x[6:]])
+        before = self._x
+        self._set(x, F @ self._P @ F.T + Q)
+        if self._x is before:  # refused as non-finite: nothing to publish
             return None
-        self.counters["physics"] += 1
-        # Before any model, _x and the shadow evolve identically: prior == mean.
+        P6 = self._P[:6, :6].copy()
         return StepEstimate(
             t_ns,
-            phys,
-            self._physics_std.copy(),
-            "physics",
+            self._x[:6].copy(),
+            np.sqrt(np.diag(P6)),
+            mode,
             self.model_version,
             self._t,
             self._x_phys.copy(),
+            P6,
+            None if self._hf_t is None else (t_ns - self._hf_t) / NS,
+            float(self._x[6]),
         )

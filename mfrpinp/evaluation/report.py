@@ -268,8 +268,8 @@ def write_plots(
         a1.plot(m[:, 0], m[:, 1], c="tab:blue", label="MFR-PINP")
         r = None
         if sigma is not None and sigma.shape[0] == m.shape[0]:
-            s2 = np.nan_to_num(sigma[:, 0] ** 2 + sigma[:, 1] ** 2)
-            r = np.sqrt(np.cumsum(s2))
+            # The published band: q̂ × the filter's propagated σ (a radius over x and y).
+            r = np.nan_to_num(np.hypot(sigma[:, 0], sigma[:, 1]))
             d = np.gradient(m[:, :2], axis=0)
             nrm = np.linalg.norm(d, axis=1, keepdims=True)
             n = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.where(nrm > 1e-12, nrm, 1.0)
@@ -281,7 +281,7 @@ def write_plots(
                 color="tab:blue",
                 alpha=0.15,
                 lw=0,
-                label="MFR-PINP ±√Σσ² (one-step σ accumulated)",
+                label="MFR-PINP+SC published band (q̂·σ of the filter's P)",
             )
         for k, c in (("dkf", "tab:red"), ("ukf_lf", "tab:orange"), ("g2", "grey")):
             if k in traj:
@@ -302,7 +302,7 @@ def write_plots(
                 e = np.linalg.norm(traj[k][:, :2] - ref[:, :2], axis=1)
                 a2.plot(t, e, c=c, label=LABELS[k])
         if r is not None:
-            a2.fill_between(t, 0, r, color="tab:blue", alpha=0.15, label="MFR-PINP band")
+            a2.fill_between(t, 0, r, color="tab:blue", alpha=0.15, label="published band (radius)")
         a2.set_xlabel("step in the first test segment")
         a2.set_ylabel("position error [m]")
         a2.legend(fontsize=7)

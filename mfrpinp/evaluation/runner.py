@@ -18,12 +18,24 @@ Comparators (``models.<name>`` in report.json):
 Metrics. *One-step* (``rmse_one_step``, ``nll_one_step``, coverage, widths): on the held-out
 test samples of the shared feature builder, anchors and labels being the full-sensor fused
 states (the learned models' training-label source), so every model predicts the same steps.
-*Trajectory* (``trajectory_rmse_position``, ``trajectory_rmse_state``): on the HF-withheld test
-segments, each estimator recursive from the fused state at the segment start, against the
-reference (simulator truth, or the full-sensor UKF on real logs). ``lowest_train_*``: the lowest
-held-out one-step RMSE / NLL reached at the evaluations during training (the paper's Tables
-I–II). ``step_latency_ms``: per-step compute of each estimator in the trajectory recursion (one
-thread).
+*Trajectory*: each HF-withheld test segment is a denial: the shipped estimator
+(:class:`~mfrpinp.core.estimator.OnlineEstimator`, through
+:func:`~mfrpinp.core.estimator_replay.replay_estimator`) runs from ``Scenario.warmup_s`` before
+it with the full-sensor fused states, which are withheld inside the segment. ``mfrpinp`` and
+``dkf`` are that filter around each learned step; ``filter_g2`` is the same filter around g2
+alone (what the filter adds without learning). ``g1``/``g2`` are dead reckoning from the fused
+state at the segment start; ``ukf_lf`` the UKF with the HF streams withheld there. Figures:
+``trajectory_rmse_position``/``_state``/``_per_state`` against the reference (simulator truth,
+or the full-sensor UKF on real logs), and for the filters the coverage of the band each would
+publish (``trajectory_coverage_joint``, ``_position``, ``coverage_by_horizon_s`` by time into
+the denial): MFR-PINP+SC's band is ``q̂ · σ`` of the propagated P, q̂ being the split-conformal
+quantile of joint-box scores of the same estimator over denials in the calibration part against
+the full-sensor fused states (what a robot has; never the truth); the others are Gaussian
+boxes (Šidák z). ``lowest_train_*``: the lowest one-step RMSE / NLL reached at the evaluations
+during training, on the *calibration* split (the paper's Tables I–II; selection never looks at
+the test part): each learned model keeps the weights of its lowest calibration RMSE
+(``selected_iteration``). ``step_latency_ms``: per-step compute of each estimator in the
+trajectory recursion (one thread).
 """
 
 from __future__ import annotations
@@ -48,10 +60,9 @@ from mfrpinp.core.conformal import (
     residuals,
     split_conformal_quantile,
 )
-from mfrpinp.core.estimator import plausible_step
+from mfrpinp.core.estimator_replay import replay_estimator
 from mfrpinp.core.features import (
     FeatureStats,
-    FeatureStream,
     Samples,
     align_states,
     gaussian_nll,
@@ -71,6 +82,7 @@ log = logging.getLogger(__name__)
 
 LEARNED = ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci", "dkf")
 ALL_MODELS = ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci", "dkf", "ukf_lf", "g1", "g2")
+ESTIMATORS = ("mfrpinp", "dkf", "filter_g2")  # run through the shipped OnlineEstimator
 STATE_NAMES = ("x", "y", "theta", "xdot", "ydot", "thetadot")
 ROLLING_WINDOW = 200
 
@@ -160,82 +172,61 @@ def _physics(g: Callable, x: np.ndarray, u: np.ndarray, dt: float, cfg: Config) 
     return x
 
 
-def _recursive(
-    predict: Callable[[Samples, bool], tuple[np.ndarray, np.ndarray]] | None,
-    physics: Callable | None,
-    wheel_ns: np.ndarray,
-    omega: np.ndarray,
-    anchors: np.ndarray,
-    i0: int,
-    i1: int,
+def _dead_reckoning(
+    g: Callable, wheel_ns: np.ndarray, omega: np.ndarray, x0: np.ndarray, i0: int, i1: int,
     cfg: Config,
-    imu: Any = None,
-    out_scale: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, list[float], int]:
-    """Run one estimator recursively from the anchor at wheel index ``i0`` to ``i1``.
-
-    ``predict`` (a learned model: one-row :class:`Samples` and whether its newest context
-    residual was observed, i.e. ``residual_observed`` of
-    :func:`~mfrpinp.core.model.trainer.predict_states` → inertial ``(μ [6], σ [6])``) runs
-    on the shared :class:`FeatureStream`, warmed with the fused anchors of the ``N`` steps
-    before ``i0`` (past data, HF); afterwards each estimate is the next step's anchor. Both
-    learned models get the online estimator's guard rails
-    (:func:`~mfrpinp.core.estimator.plausible_step`, with ``out_scale`` the model's correction
-    unit or None); a refused step, or one
-    the window cannot cover (a wheel gap longer than ``model.max_step_s``), is a g2 step,
-    counted in the returned int. ``physics`` (g1 or g2) is used when ``predict`` is None.
-    ``imu`` (the log's IMU stream): its samples stamped ≤ each step enter the window in stamp
-    order when ``model.imu_features`` is on (the IMU is not withheld: it is low fidelity).
-
-    Returns ``(states [i1−i0+1, 6], σ [i1−i0+1, 6] (NaN where none), per-step ms, fallbacks)``.
-    """
-    N = cfg.model.context_len
-    use_imu = imu is not None and cfg.model.imu_features
-    fs = FeatureStream(cfg.robot, N, cfg.model.max_step_s, cfg.model.imu_age if use_imu else None)
-    ji = [0]
-
-    def imu_until(t: int) -> None:
-        # Every IMU sample stamped <= t, in stamp order (what the online estimator receives).
-        if not use_imu:
-            return
-        st = imu.stamp_ns
-        while ji[0] < st.size and int(st[ji[0]]) <= t:
-            fs.push_imu(int(st[ji[0]]), float(imu.gyro[ji[0], 2]), imu.accel[ji[0], :2])
-            ji[0] += 1
-
-    if use_imu:
-        lo = int(wheel_ns[max(0, i0 - N)]) - int(cfg.model.imu_max_age_s * NS) - 1
-        ji[0] = int(np.searchsorted(imu.stamp_ns, lo))
-    for j in range(max(0, i0 - N), i0 + 1):
-        imu_until(int(wheel_ns[j]))
-        if np.all(np.isfinite(anchors[j])):
-            fs.push(int(wheel_ns[j]), omega[j], anchors[j], hf=True)
-    x = anchors[i0].copy()
-    out, sig, ms = [x.copy()], [np.full(6, np.nan)], []
-    fallbacks = 0
+) -> tuple[np.ndarray, list[float]]:  # fmt: skip
+    """g1 or g2 dead reckoning from ``x0`` at wheel row ``i0`` to ``i1``: states ``[i1−i0+1, 6]``
+    and per-step ms. (A baseline, not an estimator: no filter, no IMU.)"""
+    x = np.asarray(x0, dtype=float).copy()
+    out, ms = [x.copy()], []
     for k in range(i0, i1):
-        t_next = int(wheel_ns[k + 1])
-        dt = (t_next - int(wheel_ns[k])) / NS
         t0 = time.perf_counter()
-        sd = np.full(6, np.nan)
-        mu = None
-        if predict is not None and fs.ready and dt <= cfg.model.max_step_s:
-            mu, sd = predict(fs.sample(t_next), fs.newest_residual_observed())
-            phys = np.asarray(g2(x, omega[k], dt, cfg.robot), dtype=float)
-            kin = np.asarray(g1(x, omega[k], dt, cfg.robot), dtype=float)
-            if not plausible_step(mu, sd, phys, kin, x, cfg, out_scale):
-                mu, sd = None, np.full(6, np.nan)
-        if mu is None:
-            if predict is not None:
-                fallbacks += 1
-            mu = _physics(physics or g2, x, omega[k], dt, cfg)
-        imu_until(t_next)
-        fs.push(t_next, omega[k + 1], mu)
+        x = _physics(g, x, omega[k], (int(wheel_ns[k + 1]) - int(wheel_ns[k])) / NS, cfg)
         ms.append((time.perf_counter() - t0) * 1e3)
-        x = mu
         out.append(x.copy())
-        sig.append(sd)
-    return np.asarray(out), np.asarray(sig), ms, fallbacks
+    return np.asarray(out), ms
+
+
+HORIZONS_S = (1, 5, 10, 30, 60)
+
+
+def trajectory_coverage(err: np.ndarray, half: np.ndarray, into_s: np.ndarray) -> dict[str, Any]:
+    """Coverage of published boxes ``μ ± half`` over trajectory steps.
+
+    ``err`` / ``half``: ``[K, 6]`` (θ wrapped); ``into_s`` ``[K]``: time since the denial began.
+    ``coverage_by_horizon_s["h"]`` covers the steps with ``into_s`` in ``(previous h, h]``
+    (a bin left out when no step falls in it).
+    """
+    inside = np.abs(err) <= half
+    joint = np.all(inside, axis=1)
+    by: dict[str, float] = {}
+    lo = -np.inf
+    for h in HORIZONS_S:
+        m = (into_s > lo) & (into_s <= h)
+        if m.any():
+            by[str(h)] = float(np.mean(joint[m]))
+        lo = h
+    return {
+        "trajectory_coverage_joint": float(np.mean(joint)) if joint.size else None,
+        "trajectory_coverage_position": float(np.mean(inside[:, 0] & inside[:, 1]))
+        if joint.size
+        else None,
+        "trajectory_coverage_per_state": [float(v) for v in np.mean(inside, axis=0)],
+        "trajectory_mean_band_width": [float(v) for v in np.mean(2 * half, axis=0)],
+        "coverage_by_horizon_s": by,
+    }
+
+
+def dkf_predictor(model: Any) -> Callable[[Samples, bool], tuple[np.ndarray, np.ndarray]]:
+    """The estimator's ``predict`` for the DKF: its mean and the σ of its own covariance in
+    increment space."""
+
+    def predict(one: Samples, _observed: bool) -> tuple[np.ndarray, np.ndarray]:
+        p = dkf_predict_states(model, one)
+        return p["mu"][0], np.sqrt(np.maximum(np.diagonal(p["cov"][0]), 0.0))
+
+    return predict
 
 
 # -- the run ----------------------------------------------------------------------------------
@@ -336,7 +327,6 @@ def run_eval(
             )
     stats = FeatureStats.fit(sp.train)
     alpha = cfg.calibrator.alpha
-    test_eval = _even(sp.test, cfg.train.max_eval_samples)
     calib_eval = _even(sp.calib, cfg.train.max_eval_samples)
 
     # 2. Train MFR-PINP and the DKF: same samples, optimiser, batch, iterations and seed.
@@ -348,23 +338,33 @@ def run_eval(
     curves.update({"mfrpinp_sc_nll": [], "dkf_rmse": [], "dkf_nll": [], "q_hat": []})
     train_s = {"mfrpinp": 0.0, "dkf": 0.0}
 
+    # Curves and checkpoint selection on the calibration split only (never the test part):
+    # each learned model keeps the weights of its evaluation with the lowest calibration RMSE.
+    best: dict[str, tuple[float, int, dict[str, torch.Tensor] | None]] = {
+        "mfrpinp": (math.inf, 0, None),
+        "dkf": (math.inf, 0, None),
+    }
+
+    def keep(name: str, it: int, rmse: float, model: torch.nn.Module) -> None:
+        if math.isfinite(rmse) and rmse < best[name][0]:
+            best[name] = (rmse, it, {k: v.detach().clone() for k, v in model.state_dict().items()})
+
     def record(it: int) -> None:
-        y = test_eval.label_state()
-        p = predict_states(mf.model, test_eval)
-        e = state_error(p["mu"], y)
+        y = calib_eval.label_state()
         pc = predict_states(mf.model, calib_eval)
-        q = split_conformal_quantile(
-            joint_scores(calib_eval.label_state(), pc["mu"], pc["sigma"]), alpha
-        )
-        d = dkf_predict_states(dk.model, test_eval)
+        e = state_error(pc["mu"], y)
+        q = split_conformal_quantile(joint_scores(y, pc["mu"], pc["sigma"]), alpha)
+        d = dkf_predict_states(dk.model, calib_eval)
         ed = state_error(d["mu"], y)
         curves["iteration"].append(it)
         curves["mfrpinp_rmse"].append(paper_rmse(e))
-        curves["mfrpinp_nll"].append(gaussian_nll(e, p["sigma"]))
-        curves["mfrpinp_sc_nll"].append(gaussian_nll(e, q * p["sigma"]))
+        curves["mfrpinp_nll"].append(gaussian_nll(e, pc["sigma"]))
+        curves["mfrpinp_sc_nll"].append(gaussian_nll(e, q * pc["sigma"]))
         curves["q_hat"].append(q)
         curves["dkf_rmse"].append(paper_rmse(ed))
         curves["dkf_nll"].append(gaussian_nll(ed, d["sigma"]))
+        keep("mfrpinp", it, curves["mfrpinp_rmse"][-1], mf.model)
+        keep("dkf", it, curves["dkf_rmse"][-1], dk.model)
 
     record(0)
     every = max(1, min(cfg.train.eval_every, max(1, iterations // 10)))
@@ -382,6 +382,15 @@ def run_eval(
                 mfrpinp=f"{curves['mfrpinp_rmse'][-1]:.3g}", dkf=f"{curves['dkf_rmse'][-1]:.3g}"
             )
     bar.close()
+    for name, model in (("mfrpinp", mf.model), ("dkf", dk.model)):
+        if best[name][2] is not None:
+            model.load_state_dict(best[name][2])
+    selected_iteration, dkf_selected_iteration = best["mfrpinp"][1], best["dkf"][1]
+    if selected_iteration < iterations:
+        notes.append(
+            f"checkpoint selection on the calibration split kept MFR-PINP's iteration "
+            f"{selected_iteration} and the DKF's {dkf_selected_iteration} of {iterations}"
+        )
 
     # 3. One-step metrics on the test samples.
     models: dict[str, dict[str, Any]] = {}
@@ -448,59 +457,83 @@ def run_eval(
     models["dkf"]["lowest_train_rmse"] = float(np.min(curves["dkf_rmse"]))
     models["dkf"]["lowest_train_nll"] = float(np.min(curves["dkf_nll"]))
 
-    # 4. Trajectories on the HF-withheld test segments.
+    # 4. Trajectories on the HF-withheld test segments, by the shipped estimator.
     if sl.truth is not None and sc.reference == "truth":
         ref, ref_ok = align_states(w.stamp_ns, sl.truth.stamp_ns, sl.truth.state, 1e-3)
     else:
         ref, ref_ok = align_states(w.stamp_ns, fused.stamp_ns, fused.state, 0.1)
-    anchors, _ = align_states(w.stamp_ns, fused.stamp_ns, fused.state, 0.1)
+    # The calibration reference is what a robot has: the full-sensor fused states, read with
+    # the training label operator (align_states), never the simulator's truth.
+    cref, cref_ok = align_states(w.stamp_ns, fused.stamp_ns, fused.state, mc.hf_max_age_s)
     lfu, lfu_ok = align_states(w.stamp_ns, fused_denied.stamp_ns, fused_denied.state, 0.1)
+    mf.model.eval()
+    estimators: dict[str, tuple[Any, Any]] = {
+        "mfrpinp": (mf.model, None),
+        "dkf": (dk.model, dkf_predictor(dk.model)),
+        "filter_g2": (None, None),
+    }
 
-    def mf_predict(one: Samples, observed: bool) -> tuple[np.ndarray, np.ndarray]:
-        p = predict_states(mf.model, one, residual_observed=np.array([observed]))
-        return p["mu"][0], p["sigma"][0]
+    def run_denial(name: str, i0: int, i1: int) -> Any:
+        model, pred = estimators[name]
+        t0, t1 = int(w.stamp_ns[i0]), int(w.stamp_ns[i1])
+        return replay_estimator(
+            cfg, w.stamp_ns, w.omega, sl.imu, fused.stamp_ns, fused.state, fused.cov,
+            t0 - int(sc.warmup_s * NS), t1, deny_from=t0, model=model, predict=pred,
+        )  # fmt: skip
 
-    def dkf_predict(one: Samples, _observed: bool) -> tuple[np.ndarray, np.ndarray]:
-        p = dkf_predict_states(dk.model, one)
-        return p["mu"][0], p["sigma"][0]
-
-    mf_scale = mf.model.out_scale.detach().double().numpy()
-    traj: dict[str, list[np.ndarray]] = {k: [] for k in ("mfrpinp", "dkf", "g1", "g2", "ukf_lf")}
-    sig_traj: list[np.ndarray] = []
+    # 4a. Calibrate the published band on denials in the calibration part (same estimator,
+    # same denial length where the part allows): joint-box scores on the propagated σ.
+    cal_segs = _calib_segments(w.stamp_ns, sc)
+    q_traj: dict[str, float] = {}
+    for name in ("mfrpinp", "dkf"):
+        scores = []
+        for i0, i1 in cal_segs:
+            r = run_denial(name, i0, i1)
+            m = (r.index >= i0) & cref_ok[r.index]
+            scores.append(joint_scores(cref[r.index[m]], r.mean[m], r.std[m]))
+        allsc = np.concatenate(scores) if scores else np.zeros(0)
+        if allsc.size < ConformalCalibrator(alpha).min_scores:
+            raise EvalInputError(f"{sc.name}: too few calibration steps for the trajectory band")
+        q_traj[name] = split_conformal_quantile(allsc, alpha)
+    z = sidak_z(alpha)
+    traj: dict[str, list[np.ndarray]] = {k: [] for k in (*ESTIMATORS, "g1", "g2", "ukf_lf")}
+    std_traj: dict[str, list[np.ndarray]] = {k: [] for k in ESTIMATORS}
+    den_traj: list[np.ndarray] = []
     ref_traj: list[np.ndarray] = []
-    lat: dict[str, list[float]] = {k: [] for k in ("mfrpinp", "dkf", "g1", "g2")}
+    lat: dict[str, list[float]] = {k: [] for k in ("mfrpinp", "dkf", "filter_g2", "g1", "g2")}
     fallbacks = {"mfrpinp": 0, "dkf": 0}
     seg_info = []
     tum_dir = out / "tum"
+    anchors, _ = align_states(w.stamp_ns, fused.stamp_ns, fused.state, 0.1)
     for si, (i0, i1) in enumerate(tqdm(segs, desc=f"{sc.name}: segments", disable=not progress)):
         if not np.all(np.isfinite(anchors[i0])):
             notes.append(f"segment {si} skipped: no fused state at its start")
             continue
         idx = np.arange(i0, i1 + 1)
-        ok = ref_ok[idx]
-        runs = {
-            "mfrpinp": (mf_predict, None),
-            "dkf": (dkf_predict, None),
-            "g1": (None, g1),
-            "g2": (None, g2),
-        }
-        seg_states = {}
-        for name, (pred, phys) in runs.items():
-            scale = mf_scale if name == "mfrpinp" else None
-            st, sd, ms, fb = _recursive(
-                pred, phys, w.stamp_ns, w.omega, anchors, i0, i1, cfg, sl.imu, scale
-            )
+        seg_states: dict[str, np.ndarray] = {}
+        seg_std: dict[str, np.ndarray] = {}
+        for name in ESTIMATORS:
+            r = run_denial(name, i0, i1)
+            st = np.full((idx.size, 6), np.nan)
+            sd = np.full((idx.size, 6), np.nan)
+            m = r.index >= i0
+            st[r.index[m] - i0], sd[r.index[m] - i0] = r.mean[m], r.std[m]
+            seg_states[name], seg_std[name] = st, sd
+            lat[name].extend(r.ms[m].tolist())
+            if name in fallbacks:
+                fallbacks[name] += int(np.sum(~r.learned[m]))
+        for name, g in (("g1", g1), ("g2", g2)):
+            st, ms = _dead_reckoning(g, w.stamp_ns, w.omega, anchors[i0], i0, i1, cfg)
             seg_states[name] = st
             lat[name].extend(ms)
-            if name in fallbacks:
-                fallbacks[name] += fb
-            if name == "mfrpinp":
-                sig_traj.append(sd[ok])
-        lf = np.where(lfu_ok[idx, None], lfu[idx], np.nan)
-        seg_states["ukf_lf"] = lf
+        seg_states["ukf_lf"] = np.where(lfu_ok[idx, None], lfu[idx], np.nan)
+        ok = ref_ok[idx] & np.all(np.isfinite(seg_states["mfrpinp"]), axis=1)
         for name, st in seg_states.items():
             traj[name].append(st[ok])
             write_tum(tum_dir / f"seg{si:02d}_{name}.tum", w.stamp_ns[idx][ok], st[ok])
+        for name in ESTIMATORS:
+            std_traj[name].append(seg_std[name][ok])
+        den_traj.append((w.stamp_ns[idx][ok] - int(w.stamp_ns[i0])) / NS)
         ref_traj.append(ref[idx][ok])
         write_tum(tum_dir / f"seg{si:02d}_reference.tum", w.stamp_ns[idx][ok], ref[idx][ok])
         seg_info.append(
@@ -515,7 +548,9 @@ def run_eval(
     ukf_ms = _ukf_step_latency(denied, cfg, segs[0], w.stamp_ns)
     lat["ukf_lf"] = ukf_ms
     R = np.concatenate(ref_traj) if ref_traj else np.zeros((0, 6))
-    for name in ALL_MODELS:
+    D = np.concatenate(den_traj) if den_traj else np.zeros(0)
+    models["filter_g2"] = {"rmse_one_step": None, "nll_one_step": None}
+    for name in (*ALL_MODELS, "filter_g2"):
         src = "mfrpinp" if name.startswith("mfrpinp") else name
         if not traj[src]:
             continue
@@ -528,10 +563,23 @@ def run_eval(
         models[name]["trajectory_rmse_state"] = paper_rmse(e) if good.any() else None
         models[name]["trajectory_rmse_per_state"] = [float(v) for v in rmse_by_state(e)]
         models[name]["step_latency_ms"] = _percentiles(lat.get(src, []))
+        if src in std_traj and name != "mfrpinp_aci":
+            # The band each would publish: SC scales the filter's σ by the trajectory q̂
+            # calibrated above; the others are Gaussian boxes (Šidák z) on their own σ.
+            S = np.concatenate(std_traj[src])[good]
+            mult = q_traj[src] if name == "mfrpinp_sc" else (z if src != "dkf" else z)
+            models[name].update(trajectory_coverage(e, mult * S, D[good]))
+    models["mfrpinp_sc"]["q_hat_one_step"] = q_sc
+    models["mfrpinp_sc"]["q_hat"] = q_traj["mfrpinp"]
+    models["dkf"]["q_hat_trajectory"] = q_traj["dkf"]
     for name in fallbacks:
         models[name]["trajectory_physics_fallback_steps"] = fallbacks[name]
+    for name in ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci"):
+        models[name]["selected_iteration"] = selected_iteration
+    models["dkf"]["selected_iteration"] = dkf_selected_iteration
     models["mfrpinp"]["train_seconds"] = train_s["mfrpinp"]
     models["dkf"]["train_seconds"] = train_s["dkf"]
+    sig_first = q_traj["mfrpinp"] * std_traj["mfrpinp"][0] if std_traj["mfrpinp"] else None
 
     report: dict[str, Any] = {
         "scenario": sc.name,
@@ -560,7 +608,7 @@ def run_eval(
         curves,
         first,
         ref_traj[0] if ref_traj else None,
-        sig_traj[0] if sig_traj else None,
+        sig_first,
         rolling,
         (stamps_test[ROLLING_WINDOW - 1 :] - int(w.stamp_ns[0])) / NS
         if len(stamps_test) >= ROLLING_WINDOW
@@ -572,11 +620,29 @@ def run_eval(
     return report
 
 
-def _segments(wheel_ns: np.ndarray, sc: Scenario) -> list[tuple[int, int]]:
-    """Wheel-index ranges ``(i0, i1)`` of consecutive ``segment_s`` windows in the test part."""
+def _calib_segments(wheel_ns: np.ndarray, sc: Scenario) -> list[tuple[int, int]]:
+    """Denial windows in the calibration part: ``segment_s`` long, or the whole part when it is
+    shorter (then longer horizons are calibrated by the shape of the propagated P alone)."""
     t0, t1 = int(wheel_ns[0]), int(wheel_ns[-1])
-    start = t0 + int((t1 - t0) * sc.calib_end)
-    seg = int(sc.segment_s * NS)
+    a, b = t0 + int((t1 - t0) * sc.train_end), t0 + int((t1 - t0) * sc.calib_end)
+    seg = min(sc.segment_s, (b - a) / NS)
+    return _segments(wheel_ns, sc, a, b, seg)
+
+
+def _segments(
+    wheel_ns: np.ndarray,
+    sc: Scenario,
+    start: int | None = None,
+    t1: int | None = None,
+    segment_s: float | None = None,
+) -> list[tuple[int, int]]:
+    """Wheel-index ranges ``(i0, i1)`` of consecutive ``segment_s`` windows in ``[start, t1]``
+    (default: the test part)."""
+    t0 = int(wheel_ns[0])
+    t1 = int(wheel_ns[-1]) if t1 is None else t1
+    if start is None:
+        start = t0 + int((int(wheel_ns[-1]) - t0) * sc.calib_end)
+    seg = int((sc.segment_s if segment_s is None else segment_s) * NS)
     out = []
     while start + seg <= t1:
         i0 = int(np.searchsorted(wheel_ns, start))

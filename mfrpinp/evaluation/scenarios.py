@@ -48,6 +48,9 @@ class Scenario:
     reference: str  # "truth" (simulator) or "ukf" (the full-sensor fused states)
     notes: list[str] = field(default_factory=list)
     terrain_change_s: float | None = None  # log time of a friction change, if any
+    # Each denial starts this long before its window: the estimator runs with HF states over
+    # it (past data), as a robot's estimator has been running when its LiDAR is lost.
+    warmup_s: float = 20.0
 
 
 def _sim(cfg: Config, duration: float, seed: int) -> SensorLog:

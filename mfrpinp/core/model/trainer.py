@@ -145,7 +145,9 @@ def predict_states(
     chunk: int = 8192,
     residual_observed: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
-    """Inertial one-step predictions ``[B, 6]`` (float64): ``mu, sigma, mu_low, sigma_low``.
+    """Inertial one-step predictions ``[B, 6]`` (float64): ``mu, sigma, mu_low, sigma_low``,
+    and ``sigma_inc``: the fused σ in the model's own body-increment space (what the online
+    filter rotates into a full process-noise covariance).
 
     ``residual_observed`` ``[B]`` bool: whether each sample's newest context residual was
     observed (HF anchors at k−1 and k; default: all, as in training). Where it is not — inside
@@ -158,7 +160,13 @@ def predict_states(
     was_training = model.training
     if was_training:
         model.eval()
-    out: dict[str, list[np.ndarray]] = {"mu": [], "sigma": [], "mu_low": [], "sigma_low": []}
+    out: dict[str, list[np.ndarray]] = {
+        "mu": [],
+        "sigma": [],
+        "mu_low": [],
+        "sigma_low": [],
+        "sigma_inc": [],
+    }
     try:
         for i in range(0, len(samples), chunk):
             whole = len(samples) <= chunk
@@ -172,6 +180,7 @@ def predict_states(
             a = part.anchor
             out["mu"].append(from_increment(p.mu.double().numpy(), a))
             out["sigma"].append(std_from_increment(p.sigma.double().numpy(), a))
+            out["sigma_inc"].append(p.sigma.double().numpy())
             out["mu_low"].append(from_increment(p.mu_low.double().numpy(), a))
             out["sigma_low"].append(std_from_increment(p.sigma_low.double().numpy(), a))
     finally:

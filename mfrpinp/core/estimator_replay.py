@@ -1,0 +1,121 @@
+"""Drive the shipped :class:`~mfrpinp.core.estimator.OnlineEstimator` over a recorded log.
+
+The evaluation and the benchmark use this, so their figures are the robot's estimator's: the
+same filter, fed the same messages in stamp order as the inference service is over the bus
+(at equal stamps: IMU, then wheels, then the HF state). An HF state stamped ``s`` is delivered
+at ``s + groundtruth.reorder_s``, as the ground-truth service releases it: it is late data,
+fused through the estimator's late-state path. HF states inside a *denied* window are withheld,
+which is what a robot sees when its LiDAR and cameras are lost. Pure: no I/O, no bus.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mfrpinp.config import Config
+from mfrpinp.core.estimator import OnlineEstimator, Predict
+from mfrpinp.core.streams import ImuStream
+
+_IMU, _WHEELS, _HF = 0, 1, 2
+
+
+@dataclass
+class EstimatorRun:
+    """Estimates at wheel rows ``index`` (wheel-stream rows, increasing).
+
+    ``mean [K, 6]``, ``cov [K, 6, 6]`` (uncalibrated, propagated), ``learned [K]`` bool,
+    ``hf_age_s [K]`` (NaN before any HF state), ``denied_s [K]`` time since the denial began
+    (NaN outside a denial), ``ms [K]`` compute per step, ``gyro_bias [K]`` the filter's bias
+    estimate [rad/s], and the estimator's counters.
+    """
+
+    index: np.ndarray
+    mean: np.ndarray
+    cov: np.ndarray
+    learned: np.ndarray
+    hf_age_s: np.ndarray
+    denied_s: np.ndarray
+    ms: np.ndarray
+    gyro_bias: np.ndarray
+    counters: dict[str, int]
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(np.maximum(np.diagonal(self.cov, axis1=1, axis2=2), 0.0))
+
+
+def replay_estimator(
+    cfg: Config,
+    wheel_ns: np.ndarray,
+    omega: np.ndarray,
+    imu: ImuStream | None,
+    hf_ns: np.ndarray,
+    hf_state: np.ndarray,
+    hf_cov: np.ndarray | None,
+    t_from: int,
+    t_to: int,
+    deny_from: int | None = None,
+    model=None,
+    predict: Predict | None = None,
+) -> EstimatorRun:
+    """Run a fresh estimator over ``[t_from, t_to]`` (ns) of a log.
+
+    Args:
+        wheel_ns / omega: ``[K]`` int64 stamps and ``[K, 2]`` wheel speeds [rad/s].
+        imu: the IMU stream (None: none), fed when ``fuse_gyro`` or IMU features want it.
+        hf_ns / hf_state / hf_cov: ``[M]``, ``[M, 6]``, ``[M, 6, 6]`` (None: default R) HF states.
+        deny_from: HF states stamped after this are withheld (None: never).
+        model / predict: the learned model and how to run it (None: the physics filter).
+    """
+    import time
+
+    est = OnlineEstimator(cfg)
+    if model is not None:
+        est.set_model(model, 1, predict)
+    ev: list[tuple[int, int, int]] = []
+    wi = np.nonzero((wheel_ns >= t_from) & (wheel_ns <= t_to))[0]
+    ev += [(int(wheel_ns[i]), _WHEELS, int(i)) for i in wi]
+    if imu is not None:
+        ii = np.nonzero((imu.stamp_ns >= t_from - 2 * 10**8) & (imu.stamp_ns <= t_to))[0]
+        ev += [(int(imu.stamp_ns[i]), _IMU, int(i)) for i in ii]
+    hi = np.nonzero((hf_ns >= t_from) & (hf_ns <= t_to))[0]
+    if deny_from is not None:
+        hi = hi[hf_ns[hi] <= deny_from]
+    lag = int(cfg.groundtruth.reorder_s * 1e9)
+    ev += [(int(hf_ns[i]) + lag, _HF, int(i)) for i in hi]
+    ev.sort()
+    rows: list[tuple] = []
+    for t, kind, i in ev:
+        if kind == _IMU:
+            est.on_imu(t, imu.gyro[i], imu.accel[i])
+        elif kind == _HF:
+            est.on_hf(int(hf_ns[i]), hf_state[i], None if hf_cov is None else hf_cov[i])
+        else:
+            t0 = time.perf_counter()
+            out = est.on_wheels(t, omega[i])
+            ms = (time.perf_counter() - t0) * 1e3
+            if out is None:
+                continue
+            den = np.nan if deny_from is None or t <= deny_from else (t - deny_from) / 1e9
+            age = np.nan if out.hf_age_s is None else out.hf_age_s
+            rows.append((i, out.mean, out.cov, out.mode == "learned", age, den, ms, out.gyro_bias))
+    if not rows:
+        z = np.zeros((0, 6))
+        return EstimatorRun(
+            np.zeros(0, np.int64), z, np.zeros((0, 6, 6)), np.zeros(0, bool), np.zeros(0),
+            np.zeros(0), np.zeros(0), np.zeros(0), dict(est.counters),
+        )  # fmt: skip
+    cols = list(zip(*rows, strict=True))
+    return EstimatorRun(
+        index=np.asarray(cols[0], dtype=np.int64),
+        mean=np.stack(cols[1]),
+        cov=np.stack(cols[2]),
+        learned=np.asarray(cols[3], dtype=bool),
+        hf_age_s=np.asarray(cols[4], dtype=float),
+        denied_s=np.asarray(cols[5], dtype=float),
+        ms=np.asarray(cols[6], dtype=float),
+        gyro_bias=np.asarray(cols[7], dtype=float),
+        counters=dict(est.counters),
+    )
