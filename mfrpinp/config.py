@@ -393,6 +393,12 @@ class InferenceConfig(_Section):
         description="estimate the gyro's yaw-rate bias as a filter state (observable while HF "
         "states arrive, held through a denial); the model is fed the de-biased gyro",
     )
+    learned_heading: bool = Field(
+        False,
+        description="take the heading step and yaw rate from the learned model; off: from the "
+        "filter's g2 step on its gyro-fused yaw rate (the gyro measures yaw rate directly; "
+        "the model was trained on the raw, biased gyro and cannot know today's bias)",
+    )
     gyro_bias_init_std: float = Field(0.01, ge=0, description="initial bias std [rad/s]")
     gyro_bias_rw: float = Field(5e-4, ge=0, description="bias random walk [rad/s/sqrt(s)]")
     gyro_gate_d2: float = Field(

@@ -1,38 +1,38 @@
-"""Pairing estimates with truth: interpolation, out-of-sample rule."""
-
-import math
+"""Pairing estimates with truth: the training label operator, out-of-sample rule."""
 
 import numpy as np
-import pytest
 
-from mfrpinp.core.pairing import EstimateTruthPairer, interpolate_state
-
-
-def test_interpolation_wraps_theta():
-    a, b = np.zeros(6), np.zeros(6)
-    a[2], b[2] = math.pi - 0.1, -math.pi + 0.1
-    a[0], b[0] = 0.0, 1.0
-    mid = interpolate_state(0, a, 10, b, 5)
-    assert mid[0] == pytest.approx(0.5)
-    assert abs(abs(mid[2]) - math.pi) < 1e-9  # through π, not through 0
+from mfrpinp.core.features import align_states
+from mfrpinp.core.pairing import EstimateTruthPairer
 
 
-def test_pairs_only_out_of_sample_estimates():
-    p = EstimateTruthPairer(max_gap_ns=100)
-    assert p.add_estimate(15, np.ones(6), np.ones(6))
-    assert p.add_truth(10, np.zeros(6)) == []
-    pairs = p.add_truth(20, np.full(6, 2.0))
-    assert len(pairs) == 1 and pairs[0].stamp_ns == 15
-    np.testing.assert_allclose(pairs[0].truth[[0, 1, 3, 4, 5]], 1.0)
-    # An estimate arriving after its truth is paired at once from the buffer.
-    late = p.add_estimate(18, np.ones(6), np.ones(6))
-    assert late.stamp_ns == 18 and p.counters["late_paired"] == 1
-    np.testing.assert_allclose(late.truth[0], 1.6)
-    # Exact stamp match pairs without interpolation.
-    assert p.add_estimate(30, np.ones(6), np.ones(6))
-    (pair,) = p.add_truth(30, np.full(6, 3.0))
-    np.testing.assert_allclose(pair.truth, 3.0)
-    # A truth gap longer than max_gap_ns is not interpolated across.
-    assert p.add_estimate(200, np.ones(6), np.ones(6))
-    assert p.add_truth(400, np.zeros(6)) == []
+def _truth(x: float, vx: float) -> np.ndarray:
+    s = np.zeros(6)
+    s[0], s[3] = x, vx
+    return s
+
+
+def test_pairs_read_the_truth_with_the_training_label_operator():
+    p = EstimateTruthPairer(max_age_s=0.05)
+    ms = 1_000_000
+    assert p.add_estimate(15 * ms, np.ones(6), np.ones(6))
+    assert p.add_truth(10 * ms, _truth(0.0, 2.0)) == []
+    # The next truth is far off (a LiDAR correction): it must not leak into the label.
+    (pair,) = p.add_truth(20 * ms, _truth(5.0, 2.0))
+    assert pair.stamp_ns == 15 * ms
+    want, ok = align_states(np.array([15 * ms]), np.array([10 * ms]), _truth(0.0, 2.0)[None], 0.05)
+    assert ok[0]
+    np.testing.assert_allclose(pair.truth, want[0])
+    np.testing.assert_allclose(pair.truth[0], 0.01)  # 2 m/s for 5 ms, not towards 5.0
+    # An estimate arriving after its truth is paired at once from the buffer, same operator.
+    late = p.add_estimate(18 * ms, np.ones(6), np.ones(6))
+    assert late.stamp_ns == 18 * ms and p.counters["late_paired"] == 1
+    np.testing.assert_allclose(late.truth[0], 0.016)
+    # Exact stamp match: the truth itself.
+    assert p.add_estimate(30 * ms, np.ones(6), np.ones(6))
+    (pair,) = p.add_truth(30 * ms, _truth(3.0, 0.0))
+    np.testing.assert_allclose(pair.truth, _truth(3.0, 0.0))
+    # A truth older than max_age_s before the target gives no label.
+    assert p.add_estimate(200 * ms, np.ones(6), np.ones(6))
+    assert p.add_truth(400 * ms, np.zeros(6)) == []
     assert p.counters["unpairable"] == 1

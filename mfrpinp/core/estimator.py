@@ -54,7 +54,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mfrpinp.config import Config
-from mfrpinp.core.features import FeatureStream, to_increment
+from mfrpinp.core.features import FeatureStream, from_increment, to_increment
 from mfrpinp.core.kalman import increment_covariance, kalman_update, numeric_jacobian, sanitize
 from mfrpinp.core.physics import g1, g2
 
@@ -351,7 +351,16 @@ class OnlineEstimator:
             std = np.abs(std_inc) + 0.0
             if plausible_step(mu, std, phys, kin, x6, self.cfg, self._out_scale):
                 mean, mode = mu, "learned"
-                s = self.cfg.inference.process_noise_scale * std_inc
+                s = self.cfg.inference.process_noise_scale * np.asarray(std_inc, dtype=float)
+                if not self.cfg.inference.learned_heading:
+                    # Heading and yaw rate from the filter's own g2 step (gyro-fused θ̇), the
+                    # rest from the model: both as body increments from the same anchor.
+                    inc = to_increment(mu, x6)
+                    inc_p = to_increment(phys, x6)
+                    inc[[2, 5]] = inc_p[[2, 5]]
+                    mean = from_increment(inc, x6)
+                    s = s.copy()
+                    s[[2, 5]] = np.sqrt(self._q_phys[[2, 5]] * dt)
                 q6 = increment_covariance(s, float(x6[2]))
                 self.counters["learned"] += 1
             else:
