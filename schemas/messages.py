@@ -223,6 +223,12 @@ class Estimate(Message):
     ``latency_us``: compute time of this estimate [µs], ``>= 0``.
     ``prior_mean``: shape (6,) what the g2 physics fallback estimates on the very same data (a
     shadow recursion re-anchored like the estimate), for comparison (optional).
+    ``cov_raw``: shape (6, 6) the estimator's propagated (uncalibrated) covariance of ``mean``;
+    ``std_raw`` is the square root of its diagonal (optional: older producers lack it).
+    ``hf_age_s``: time since the estimator last fused a high-fidelity state [s] (None: never);
+    it grows through an HF denial.
+    A ``physics`` estimate carries ``q_hat = 1``: the fallback's σ is its own, never the
+    learned model's calibration.
     """
 
     target_stamp_ns: NonNegInt = Field(description="stamp the estimate is for [ns]")
@@ -235,6 +241,8 @@ class Estimate(Message):
     mode: Literal["learned", "physics"]
     latency_us: NonNegFloat = Field(0.0, description="compute latency [µs]")
     prior_mean: Vec6 | None = Field(None, description="the physics fallback on the same data")
+    cov_raw: Cov6 | None = Field(None, description="propagated covariance, shape (6, 6)")
+    hf_age_s: NonNegFloat | None = Field(None, description="time since the last HF state [s]")
 
     @model_validator(mode="after")
     def _std_is_calibrated(self) -> Estimate:

@@ -39,20 +39,115 @@ def _drive(est: OnlineEstimator, log, shift_ns: int = 0, until_s: float | None =
     return outs
 
 
-def test_physics_fallback_is_g2_from_the_previous_estimate(log):
-    est = OnlineEstimator(CFG)
-    outs = _drive(est, log, until_s=2.0)
+def test_physics_fallback_is_g2_from_the_filtered_state(log):
+    """With a near-exact HF state on all six components and the gyro off, the filter's update
+    is (almost) the HF state, so each physics estimate is one g2 step from the truth; its σ is
+    the propagated covariance's, the physics process noise, never a model's q̂."""
+    cfg = load_config(
+        overrides=[
+            "model.context_len=4",
+            "inference.fuse_gyro=false",
+            "inference.hf_update_states=[x, y, theta, xdot, ydot, thetadot]",
+        ],
+        env={},
+    )
+    est = OnlineEstimator(cfg)
+    w, tr = log.wheels, log.truth
+    truth = dict(zip(tr.stamp_ns.tolist(), tr.state, strict=True))
+    outs = []
+    for t, u in zip(w.stamp_ns.tolist(), w.omega, strict=True):
+        if t > w.stamp_ns[0] + 2 * NS:
+            break
+        outs.append(est.on_wheels(t, u))
+        if t in truth:
+            est.on_hf(t, truth[t], np.eye(6) * 1e-14)
     assert outs[0] is None and all(o is not None for o in outs[1:])
     assert {o.mode for o in outs[1:]} == {"physics"}
-    w = log.wheels
-    # Re-anchored on truth after every step: each estimate is one g2 step from the truth.
     for k in (10, 50, 90):
         o = outs[k + 1]
         dt = (w.stamp_ns[k + 1] - w.stamp_ns[k]) / NS
-        x = g2(log.truth.state[k], w.omega[k], dt, CFG.robot)
-        np.testing.assert_allclose(o.mean, x, atol=1e-9)
-        np.testing.assert_array_equal(o.std_raw, CFG.inference.physics_std)
-        np.testing.assert_array_equal(o.prior, o.mean)  # no model: the shadow is the estimate
+        x = g2(log.truth.state[k], w.omega[k], dt, cfg.robot)
+        np.testing.assert_allclose(o.mean, x, atol=1e-6)
+        np.testing.assert_allclose(o.std_raw, np.sqrt(np.diag(o.cov)))
+        # One physics step of process noise on top of a near-zero P.
+        q = np.asarray(cfg.inference.physics_process_std) ** 2 * dt
+        np.testing.assert_allclose(np.diag(o.cov), q, rtol=0.05, atol=1e-9)
+        np.testing.assert_allclose(o.prior, o.mean, atol=1e-9)  # no model: shadow ≈ estimate
+
+
+def test_covariance_is_symmetric_psd_and_grows_through_a_denial(log):
+    est = OnlineEstimator(CFG)
+    outs = _drive(est, log, until_s=4.0)  # HF after every wheel sample
+    w = log.wheels
+    n = len(outs)
+    stds, ages = [], []
+    j = int(np.searchsorted(log.imu.stamp_ns, w.stamp_ns[n - 1], side="right"))
+    for i in range(n, n + 300):  # 6 s without HF
+        t = int(w.stamp_ns[i])
+        while j < len(log.imu.stamp_ns) and log.imu.stamp_ns[j] <= t:
+            est.on_imu(int(log.imu.stamp_ns[j]), log.imu.gyro[j], log.imu.accel[j])
+            j += 1
+        o = est.on_wheels(t, w.omega[i])
+        assert o is not None and np.all(np.isfinite(o.mean)) and np.all(np.isfinite(o.cov))
+        np.testing.assert_allclose(o.cov, o.cov.T, atol=1e-15)
+        assert np.linalg.eigvalsh(o.cov).min() >= 0
+        stds.append(np.hypot(o.std_raw[0], o.std_raw[1]))
+        ages.append(o.hf_age_s)
+    assert np.all(np.diff(stds) > 0)  # position uncertainty only grows without HF
+    assert ages[-1] > 5.5 and np.all(np.diff(ages) > 0)
+    # The next HF state is fused: the position σ collapses back towards the HF's.
+    t = int(w.stamp_ns[n + 299])
+    est.on_hf(t, log.truth.state[n + 299], np.eye(6) * 1e-4)
+    o = est.on_wheels(int(w.stamp_ns[n + 300]), w.omega[n + 300])
+    assert np.hypot(o.std_raw[0], o.std_raw[1]) < 0.2 * stds[-1]
+
+
+def test_an_hf_state_is_fused_by_its_covariance_not_snapped(log):
+    def offset_after(cov_scale: float) -> float:
+        est = OnlineEstimator(CFG)
+        _drive(est, log, until_s=2.0)
+        t = est._t
+        x = est._x[:6].copy()
+        x[0] += 1.0  # an HF state 1 m ahead in x
+        est.on_hf(t, x, np.eye(6) * cov_scale)
+        return float(est._x[0] - (x[0] - 1.0))
+
+    tight, loose = offset_after(1e-8), offset_after(1.0)
+    assert tight > 0.99  # a near-certain HF state wins
+    assert 0.0 < loose < 0.5  # an uncertain one moves the estimate only part of the way
+    est = OnlineEstimator(CFG)
+    _drive(est, log, until_s=1.0)
+    before = est._x.copy()
+    bad = np.eye(6)
+    bad[0, 0] = np.nan
+    est.on_hf(est._t, before[:6] + 1.0, bad)
+    np.testing.assert_array_equal(est._x, before)  # refused, counted
+    assert est.counters["hf_rejected"] == 1
+
+
+def test_the_gyro_bias_is_learned_while_hf_arrives_and_held_in_a_denial():
+    bias = 0.03  # rad/s, constant
+    cfg = load_config(
+        overrides=[
+            "model.context_len=4",
+            "sim.noise.gyro_bias_init_rad_s=0",
+            "sim.noise.gyro_bias_rw_rad_s2=0",
+        ],
+        env={},
+    )
+    sl = simulate(cfg, 30.0, seed=3)
+    sl.imu.gyro[:, 2] += bias
+    est = OnlineEstimator(cfg)
+    outs = _drive(est, sl, until_s=25.0)
+    assert abs(est.gyro_bias - bias) < 0.3 * bias
+    # The filter's yaw rate is the de-biased gyro, not the raw one.
+    o = [x for x in outs if x is not None][-1]
+    i = int(np.searchsorted(sl.truth.stamp_ns, o.stamp_ns))
+    assert abs(o.mean[5] - sl.truth.state[i, 5]) < 0.5 * bias
+    off = load_config(overrides=["model.context_len=4", "inference.gyro_bias=false"], env={})
+    est2 = OnlineEstimator(off)
+    _drive(est2, sl, until_s=25.0)
+    assert est2.gyro_bias == 0.0
 
 
 def test_stale_and_duplicated_stamps_are_dropped(log):

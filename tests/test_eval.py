@@ -159,36 +159,37 @@ def test_usage_errors(tmp_path):
     assert r.exit_code == 2
 
 
-def test_recursion_window_equals_the_batch_builder():
-    """The trajectory recursion feeds the shared FeatureStream (IMU included) exactly as the
-    batch builder sees the same anchors: its first sample is the batch sample, bit for bit. Only
-    that first sample's newest context residual is observed (two fused anchors); afterwards it
-    is the recursion's own, so the persistence term must be off."""
+def test_trajectories_run_the_shipped_estimator_with_hf_withheld_in_the_denial():
+    """The eval's recursion is :class:`OnlineEstimator` (through ``replay_estimator``): HF
+    states are fused before the denial and none inside it (``hf_age_s`` grows from its start,
+    ``denied_s`` counts from it), the predictor sees an observed newest residual only while HF
+    states arrive, and the propagated σ grows through the denial."""
     import numpy as np
 
-    from mfrpinp.core.features import align_states, log_imu_features, samples_from_hf
-    from mfrpinp.evaluation.runner import _recursive
+    from mfrpinp.core.estimator_replay import replay_estimator
 
     sc = build_scenario("sim-stationary", quick=True, duration=30)
     cfg, sl = sc.cfg, sc.log
     w, tr = sl.wheels, sl.truth
-    seen = []
-
     observed = []
 
     def pred(one, obs):
-        seen.append(one)
-        observed.append(obs)
-        return one.anchor[0], np.ones(6)
+        observed.append((int(one.stamp_ns[0]), obs))
+        return one.anchor[0], np.full(6, 1e-3)
 
-    anchors, _ = align_states(w.stamp_ns, tr.stamp_ns, tr.state, 1e-3)
-    _recursive(pred, None, w.stamp_ns, w.omega, anchors, 100, 110, cfg, sl.imu)
-    imu = log_imu_features(w.stamp_ns, sl.imu, cfg.model.imu_age)
-    b = samples_from_hf(
-        w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, cfg.model.context_len, 1e-3,
-        cfg.model.max_step_s, imu=imu,
+    ns = 1_000_000_000
+    t_deny = int(w.stamp_ns[0]) + 10 * ns
+    r = replay_estimator(
+        cfg, w.stamp_ns, w.omega, sl.imu, tr.stamp_ns, tr.state, None,
+        int(w.stamp_ns[0]), t_deny + 5 * ns, deny_from=t_deny, model=object(), predict=pred,
     )  # fmt: skip
-    row = b.select(b.index == 100)
-    for name in ("ctx_x", "ctx_f", "ctx_lf", "ctx_res", "tgt_x", "tgt_f", "prior_g2"):
-        assert np.array_equal(getattr(row, name), getattr(seen[0], name)), name
-    assert observed == [True] + [False] * (len(observed) - 1) and len(observed) == 10
+    inside = np.isfinite(r.denied_s)
+    assert inside.sum() > 200 and (~inside).sum() > 400
+    np.testing.assert_allclose(r.hf_age_s[inside], r.denied_s[inside], atol=0.05)
+    assert np.nanmax(r.hf_age_s[~inside][100:]) < 0.1  # HF fused all along before
+    seen = dict(observed)
+    after = [o for t, o in seen.items() if t > t_deny + 2 * cfg.groundtruth.reorder_s * ns]
+    before = [o for t, o in seen.items() if t < t_deny]
+    assert after and not any(after) and np.mean(before) > 0.9
+    pos = np.hypot(r.std[inside, 0], r.std[inside, 1])
+    assert np.all(np.diff(pos) > 0)

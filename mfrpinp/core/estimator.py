@@ -200,10 +200,8 @@ class OnlineEstimator:
         self.stream.reset()
         self._t, self._u, self._hf_t = None, None, None
         self._steps.clear()
-        b, pb = self._x[6], self._P[6, 6]
-        self._P = self._initial_cov()
-        self._x[6], self._P[6, 6] = b, pb  # the gyro is the same gyro
-        self._gyro_used = -1
+        self._x, self._P = np.zeros(N_STATE), self._initial_cov()
+        self._gyro, self._gyro_used = None, -1
         self.counters["clock_resets"] = self.counters.get("clock_resets", 0) + 1
 
     def _fuse_gyro(self) -> None:
@@ -283,13 +281,15 @@ class OnlineEstimator:
         xf, Pf, d2 = kalman_update(
             self._x, self._P, x[rows], self._H_hf, R[np.ix_(rows, rows)], angle_rows=ang
         )
-        if d2 > self.cfg.inference.hf_reset_d2:
+        if self._hf_t is None or d2 > self.cfg.inference.hf_reset_d2:
+            # The first HF state defines the frame; a far one means we diverged: take it.
             xf = np.concatenate([x, self._x[6:]])
             Pf = self._P.copy()
             Pf[:6, :] = 0.0
             Pf[:, :6] = 0.0
             Pf[:6, :6] = R
-            self.counters["hf_resets"] = self.counters.get("hf_resets", 0) + 1
+            if self._hf_t is not None:
+                self.counters["hf_resets"] = self.counters.get("hf_resets", 0) + 1
         self._set(xf, Pf)
         self._hf_t = t_ns if self._hf_t is None else max(self._hf_t, t_ns)
         self._x_phys = x.copy()

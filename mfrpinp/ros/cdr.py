@@ -400,14 +400,23 @@ def wheels_from_joint_state_cdr(
 def estimate_covariances(
     e: Estimate, unknown_variance: float = UNKNOWN_VARIANCE
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Flat (36,) pose and twist covariances of an estimate (calibrated σ, body-frame twist)."""
-    s = np.asarray(e.std, dtype=float)
+    """Flat (36,) pose and twist covariances of an estimate (calibrated, body-frame twist).
+
+    With the estimator's propagated covariance (``cov_raw``) the full (x, y, θ) pose block and
+    the velocity block are used, scaled by ``q_hat²``; without it, the per-state σ."""
     theta = float(e.mean[2])
-    pose3 = np.diag([s[0] ** 2, s[1] ** 2, s[2] ** 2])
     c, sn = math.cos(theta), math.sin(theta)
     R = np.array([[c, -sn], [sn, c]])  # body -> inertial
-    lin = R.T @ np.diag([s[3] ** 2, s[4] ** 2]) @ R
     twist3 = np.zeros((3, 3))
+    if e.cov_raw is not None:
+        C = np.asarray(e.cov_raw, dtype=float) * e.q_hat**2
+        pose3 = C[:3, :3].copy()
+        twist3[:2, :2] = R.T @ C[3:5, 3:5] @ R
+        twist3[2, 2] = C[5, 5]
+        return embed_cov(pose3, unknown_variance), embed_cov(twist3, unknown_variance)
+    s = np.asarray(e.std, dtype=float)
+    pose3 = np.diag([s[0] ** 2, s[1] ** 2, s[2] ** 2])
+    lin = R.T @ np.diag([s[3] ** 2, s[4] ** 2]) @ R
     twist3[:2, :2] = lin
     twist3[2, 2] = s[5] ** 2
     return embed_cov(pose3, unknown_variance), embed_cov(twist3, unknown_variance)

@@ -75,7 +75,7 @@ def run(cfg: Config, install_signals: bool = True) -> int:
 
         def on_hf(m: FusedState, _k: str) -> None:
             with lock:
-                est.on_hf(m.stamp_ns, np.asarray(m.mean))
+                est.on_hf(m.stamp_ns, np.asarray(m.mean), np.asarray(m.cov))
 
         def on_imu(m: Imu, _k: str) -> None:
             with lock:
@@ -89,16 +89,21 @@ def run(cfg: Config, install_signals: bool = True) -> int:
             if out is None:
                 return
             std_raw = out.std_raw
+            # The calibrator scores learned estimates only: its q̂ is theirs, the physics
+            # fallback's σ (its own propagated covariance) is published as it is.
+            q_hat = q["q_hat"] if out.mode == "learned" else 1.0
             msg = Estimate(
                 stamp_ns=out.from_stamp_ns,
                 seq=seq,
                 target_stamp_ns=out.stamp_ns,
                 mean=out.mean,
                 std_raw=std_raw,
-                std=q["q_hat"] * std_raw,
-                q_hat=q["q_hat"],
+                std=q_hat * std_raw,
+                q_hat=q_hat,
+                cov_raw=out.cov,
+                hf_age_s=out.hf_age_s,
                 model_version=out.model_version if out.mode == "learned" else 0,
-                quantile_version=q["version"],
+                quantile_version=q["version"] if out.mode == "learned" else 0,
                 mode=out.mode,
                 latency_us=(time.perf_counter() - t0) * 1e6,
                 prior_mean=out.prior,
