@@ -158,7 +158,9 @@ class OnlineEstimator:
         gstd = 0.02 if imu is None else float(imu.noise_std[RL_COMPONENTS.index("vyaw")])
         self._gyro_R = np.array([[gstd**2]])
         self._last_imu_t: int | None = None
-        self._gyro: tuple[int, float] | None = None  # newest gyro sample (stamp, yaw rate)
+        # Recent gyro samples (stamp, yaw rate): the newest one stamped ≤ the newest step is
+        # fused at the next prediction (later ones are future data for that step).
+        self._gyro: collections.deque[tuple[int, float]] = collections.deque(maxlen=64)
         self._gyro_used = -1  # stamp of the gyro sample fused last
 
     def _initial_cov(self) -> np.ndarray:
@@ -186,10 +188,11 @@ class OnlineEstimator:
         restarted = last is not None and t_ns < last - int(self.cfg.rates.clock_reset_s * NS)
         if restarted:
             self.stream.reset(imu=True)  # the IMU's clock restarted
-            self._gyro, self._gyro_used = None, -1
+            self._gyro.clear()
+            self._gyro_used = -1
         self._last_imu_t = int(t_ns) if last is None or restarted else max(int(t_ns), last)
-        if np.isfinite(gyro[2]) and (self._gyro is None or int(t_ns) > self._gyro[0]):
-            self._gyro = (int(t_ns), float(gyro[2]))
+        if np.isfinite(gyro[2]) and (not self._gyro or int(t_ns) > self._gyro[-1][0]):
+            self._gyro.append((int(t_ns), float(gyro[2])))
         # The model sees the de-biased yaw rate (the bias is a filter state, held in a denial).
         gz = float(gyro[2]) - (self.gyro_bias if self.cfg.inference.gyro_bias else 0.0)
         self.stream.push_imu(int(t_ns), gz, accel[:2])
@@ -201,15 +204,19 @@ class OnlineEstimator:
         self._t, self._u, self._hf_t = None, None, None
         self._steps.clear()
         self._x, self._P = np.zeros(N_STATE), self._initial_cov()
-        self._gyro, self._gyro_used = None, -1
+        self._gyro.clear()
+        self._gyro_used = -1
         self.counters["clock_resets"] = self.counters.get("clock_resets", 0) + 1
 
     def _fuse_gyro(self) -> None:
         """Fuse the newest gyro sample stamped ≤ the newest step (once), if fresh enough."""
         ic = self.cfg.inference
-        if not ic.fuse_gyro or self._gyro is None or self._t is None:
+        if not ic.fuse_gyro or not self._gyro or self._t is None:
             return
-        ts, gz = self._gyro
+        usable = [g for g in self._gyro if g[0] <= self._t]
+        if not usable:
+            return
+        ts, gz = usable[-1]
         too_old = self._t - ts > self.cfg.model.imu_max_age_s * NS
         if ts <= self._gyro_used or ts > self._t or too_old:
             return
