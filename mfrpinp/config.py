@@ -292,6 +292,16 @@ class TrainConfig(_Section):
         description="fraction of training points (targets and context points) whose IMU "
         "features are hidden (zeros, flag 0), as online when an IMU sample is late or missing",
     )
+    recursion_rounds: int = Field(
+        2,
+        ge=0,
+        le=20,
+        description="offline: times during training (evenly spaced) that samples anchored on "
+        "the estimator's own recursion over denials of the training part are added "
+        "(mfrpinp.core.recursion_samples); 0: HF-anchored samples only",
+    )
+    recursion_deny_s: float = Field(20.0, gt=0, description="... denial length [s]")
+    recursion_warm_s: float = Field(10.0, ge=0, description="... HF warm-up before each [s]")
     seed: int = Field(0, ge=0)
 
 

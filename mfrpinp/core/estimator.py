@@ -142,6 +142,11 @@ class OnlineEstimator:
         self._x = np.zeros(N_STATE)  # filter state at the newest step
         self._P = self._initial_cov()
         self._hf_t: int | None = None  # stamp of the newest HF state fused
+        # Consecutive fused (HF) states are not independent measurements (each holds all the
+        # data before it), so after many updates P says far less than the error the newest HF
+        # state itself carries (seen: coverage 0.47 in a denial's first second). That error
+        # is kept apart: the last fused state's R, propagated with F, published as P + _P_hf.
+        self._P_hf = np.zeros((6, 6))
         # A shadow of the physics fallback, run on the same inputs and re-anchored on the same HF
         # states: the estimate this service would publish with no model, for comparison.
         self._x_phys = np.zeros(6)
@@ -204,6 +209,7 @@ class OnlineEstimator:
         self._t, self._u, self._hf_t = None, None, None
         self._steps.clear()
         self._x, self._P = np.zeros(N_STATE), self._initial_cov()
+        self._P_hf = np.zeros((6, 6))
         self._gyro.clear()
         self._gyro_used = -1
         self.counters["clock_resets"] = self.counters.get("clock_resets", 0) + 1
@@ -298,6 +304,10 @@ class OnlineEstimator:
             if self._hf_t is not None:
                 self.counters["hf_resets"] = self.counters.get("hf_resets", 0) + 1
         self._set(xf, Pf)
+        # The fused state's own error stays in the estimate (the filter cannot see it): it is
+        # published on top of P and propagated with it (see _P_hf).
+        self._P_hf = np.zeros((6, 6))
+        self._P_hf[np.ix_(rows, rows)] = R[np.ix_(rows, rows)]
         self._hf_t = t_ns if self._hf_t is None else max(self._hf_t, t_ns)
         self._x_phys = x.copy()
         # The ring may have just been reset by bad input: then the next push uses _x.
@@ -387,7 +397,10 @@ class OnlineEstimator:
         self._set(x, F @ self._P @ F.T + Q)
         if self._x is before:  # refused as non-finite: nothing to publish
             return None
-        P6 = self._P[:6, :6].copy()
+        F6 = F[:6, :6]
+        self._P_hf = F6 @ self._P_hf @ F6.T
+        self._P_hf = 0.5 * (self._P_hf + self._P_hf.T)
+        P6 = self._P[:6, :6] + self._P_hf
         return StepEstimate(
             t_ns,
             self._x[:6].copy(),

@@ -270,6 +270,10 @@ class Samples:
         label: ``[B, 6]`` HF increment at k+1 (NaN where ``has_label`` is false).
         has_label: ``[B]`` bool. stamp_ns: ``[B]`` int64, the target instant ``t_{k+1}``.
         index: ``[B]`` int64, ``k`` (row of the wheel stream the sample is anchored at).
+        residual_observed: ``[B]`` bool, whether the newest context residual was *observed*
+            (HF anchors at k−1 and k); False for samples anchored on a recursion's own states,
+            where it is the estimator's own correction (the persistence term is then off).
+            Default: all True.
     """
 
     ctx_x: np.ndarray
@@ -285,8 +289,13 @@ class Samples:
     has_label: np.ndarray
     stamp_ns: np.ndarray
     index: np.ndarray
+    residual_observed: np.ndarray | None = None
 
     INPUTS = ("ctx_x", "ctx_f", "ctx_lf", "ctx_res", "tgt_x", "tgt_f", "prior_g1", "prior_g2")
+
+    def __post_init__(self) -> None:
+        if self.residual_observed is None:
+            object.__setattr__(self, "residual_observed", np.ones(len(self), dtype=bool))
 
     def __len__(self) -> int:
         return int(self.anchor.shape[0])
@@ -579,6 +588,7 @@ class FeatureStream:
             has_label=np.zeros(1, dtype=bool),
             stamp_ns=np.array([int(next_stamp_ns)], dtype=np.int64),
             index=np.array([-1], dtype=np.int64),
+            residual_observed=np.array([self.newest_residual_observed()]),
         )
 
 

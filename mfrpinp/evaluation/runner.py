@@ -75,6 +75,7 @@ from mfrpinp.core.features import (
 from mfrpinp.core.groundtruth import fuse_log
 from mfrpinp.core.model import Trainer, physics_baselines, predict_states
 from mfrpinp.core.physics import g1, g2
+from mfrpinp.core.recursion_samples import denial_windows, recursion_samples
 from mfrpinp.evaluation.scenarios import NS, Scenario
 from mfrpinp.io.tum import position_ape, write_tum
 
@@ -366,10 +367,43 @@ def run_eval(
         keep("mfrpinp", it, curves["mfrpinp_rmse"][-1], mf.model)
         keep("dkf", it, curves["dkf_rmse"][-1], dk.model)
 
+    # Trained as served: at evenly spaced iterations, samples anchored on each model's own
+    # recursion (the shipped filter) over denials of the training part join its buffer.
+    tc = cfg.train
+    rounds = {
+        int(round(iterations * (j + 1) / (tc.recursion_rounds + 1)))
+        for j in range(tc.recursion_rounds)
+    } - {0}
+    rec_windows = denial_windows(
+        int(w.stamp_ns[0]), sp.t_train_end - NS, tc.recursion_deny_s, tc.recursion_warm_s
+    )
+    rec_added = {"mfrpinp": 0, "dkf": 0}
+
+    def add_recursion_samples() -> None:
+        for name, trainer, pred in (
+            ("mfrpinp", mf, None),
+            ("dkf", dk, dkf_predictor(dk.model)),
+        ):
+            trainer.model.eval()
+            rs = recursion_samples(
+                cfg, w.stamp_ns, w.omega, sl.imu, fused.stamp_ns, fused.state, fused.cov,
+                rec_windows, tc.recursion_warm_s, trainer.model, pred,
+            )  # fmt: skip
+            trainer.model.train()
+            if len(rs):
+                trainer.add(rs)
+                rec_added[name] += len(rs)
+
     record(0)
     every = max(1, min(cfg.train.eval_every, max(1, iterations // 10)))
     bar = tqdm(range(1, iterations + 1), desc=f"{sc.name}: train", disable=not progress)
     for it in bar:
+        if it in rounds and rec_windows:
+            t0 = time.perf_counter()
+            add_recursion_samples()
+            train_s["recursion_samples"] = train_s.get("recursion_samples", 0.0) + (
+                time.perf_counter() - t0
+            )
         t0 = time.perf_counter()
         mf.step()
         t1 = time.perf_counter()
@@ -577,6 +611,8 @@ def run_eval(
     for name in ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci"):
         models[name]["selected_iteration"] = selected_iteration
     models["dkf"]["selected_iteration"] = dkf_selected_iteration
+    models["mfrpinp"]["recursion_samples"] = rec_added["mfrpinp"]
+    models["dkf"]["recursion_samples"] = rec_added["dkf"]
     models["mfrpinp"]["train_seconds"] = train_s["mfrpinp"]
     models["dkf"]["train_seconds"] = train_s["dkf"]
     sig_first = q_traj["mfrpinp"] * std_traj["mfrpinp"][0] if std_traj["mfrpinp"] else None

@@ -249,6 +249,9 @@ def to_tensors(s: Samples, device: torch.device | str = "cpu") -> dict[str, torc
     out["label"] = torch.as_tensor(s.label, dtype=torch.float32, device=device)
     out["has_label"] = torch.as_tensor(s.has_label, device=device)
     out["anchor"] = torch.as_tensor(s.anchor, dtype=torch.float64, device=device)
+    out["residual_observed"] = torch.as_tensor(
+        s.residual_observed, dtype=torch.float32, device=device
+    )
     return out
 
 

@@ -87,6 +87,9 @@ class ReplayBuffer:
             self._data = {k: v.new_zeros((self.capacity, *v.shape[1:])) for k, v in t.items()}
         elif t["ctx_x"].shape[1:] != self._data["ctx_x"].shape[1:]:
             raise ValueError("samples have a different context length than the buffer")
+        for k, v in t.items():
+            if k not in self._data:  # a buffer restored from before this field: observed
+                self._data[k] = v.new_ones((self.capacity, *v.shape[1:]))
         n = len(samples)
         idx = (self._next + torch.arange(n)) % self.capacity
         for k, v in t.items():
