@@ -686,6 +686,14 @@ def eval_(
         typer.Option("--log", help="warthog only: the log (default ../shared/datasets/…)."),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed: simulator, weights, batches.", min=0)] = 0,
+    seeds: Annotated[
+        int,
+        typer.Option(
+            help="Run seeds seed … seed+N−1 (each in OUT/seed<k>/) and write OUT/seeds.json: "
+            "mean and spread of the headline ratios.",
+            min=1,
+        ),
+    ] = 1,
     iterations: Annotated[
         int | None,
         typer.Option(help="Iterations per learned model (default: train.iterations).", min=0),
@@ -713,15 +721,27 @@ def eval_(
         raise typer.BadParameter("use ukf or truth", param_hint="--labels")
     from mfrpinp.config import ConfigError
     from mfrpinp.core.identify import IdentifyError
+    from mfrpinp.evaluation.report import seed_summary
     from mfrpinp.evaluation.runner import EvalInputError, run_eval
     from mfrpinp.evaluation.scenarios import ScenarioError, build_scenario
 
+    reports = []
     try:
-        sc = build_scenario(scenario, seed, quick, log, tuple(set_ or ()), config, duration)
-        r = run_eval(sc, out, seed, iterations, progress, labels)
+        for k in range(seed, seed + seeds):
+            sc = build_scenario(scenario, k, quick, log, tuple(set_ or ()), config, duration)
+            where = out if seeds == 1 else out / f"seed{k}"
+            reports.append(run_eval(sc, where, k, iterations, progress, labels))
     except (ScenarioError, EvalInputError, IdentifyError, ConfigError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+    if seeds > 1:
+        import json
+
+        summary = seed_summary(reports)
+        (out / "seeds.json").write_text(json.dumps(summary, indent=2) + "\n")
+        for name, v in summary["ratios"].items():
+            typer.echo(f"{name}: mean {v['mean']:.3f}, std {v['std']:.3f} over seeds {v['seeds']}")
+    r = reports[-1]
     m = r["models"]
     tp = {k: m[k].get("trajectory_rmse_position") or float("nan") for k in m}
     typer.echo(

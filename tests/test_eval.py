@@ -116,7 +116,7 @@ def test_warthog_from_any_path(tmp_path):
     _validate(json.loads((tmp_path / "report.json").read_text()))
     assert r["reference"] == "ukf"
     assert r["identified"] is None or r["identified"]["params"]["r_w"] > 0
-    assert any("goal" in g and "g1, g2" in g["goal"] for g in r["goals"])
+    assert any("min(LF-only UKF, g2)" in g["goal"] for g in r["goals"])
 
 
 def test_deterministic_for_a_seed(tmp_path):
@@ -191,5 +191,7 @@ def test_trajectories_run_the_shipped_estimator_with_hf_withheld_in_the_denial()
     after = [o for t, o in seen.items() if t > t_deny + 2 * cfg.groundtruth.reorder_s * ns]
     before = [o for t, o in seen.items() if t < t_deny]
     assert after and not any(after) and np.mean(before) > 0.9
-    pos = np.hypot(r.std[inside, 0], r.std[inside, 1])
+    # (The HF states stamped just before the denial arrive in its first steps, late.)
+    late = inside & (r.denied_s > 2 * cfg.groundtruth.reorder_s)
+    pos = np.hypot(r.std[late, 0], r.std[late, 1])
     assert np.all(np.diff(pos) > 0)

@@ -21,6 +21,7 @@ LABELS = {
     "ukf_lf": "LF-only UKF",
     "g1": "g1",
     "g2": "g2",
+    "filter_g2": "filter around g2",
 }
 STATES = ("x", "y", "θ", "ẋ", "ẏ", "θ̇")
 
@@ -187,7 +188,41 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
             + " | ".join(_f(c, ".3g") for c in tr)
             + " |"
         )
-    L += ["", "## Goals (issue #6)", "", "| goal | value | met |", "|---|---|---|"]
+    ref = (
+        "the simulator's true states"
+        if r["reference"] == "truth"
+        else "the full-sensor UKF (encoders, IMU, ICP) — it fuses the same wheels and gyro"
+    )
+    L += [
+        "",
+        "## The published band through an HF denial (trajectory segments)",
+        "",
+        f"Each segment is an HF denial run by the shipped estimator; reference: {ref}. The band "
+        "is μ ± mult·σ of the filter's propagated covariance: q̂ (MFR-PINP+SC, split conformal "
+        "over denials in the calibration part against the fused states) or the Gaussian Šidák "
+        "z (the others). Coverage: share of steps whose reference lies inside the box on all "
+        "six states (joint) or on x and y; by horizon: steps whose time into the denial lies "
+        "in (previous, h] seconds.",
+        "",
+        "| model | mult | joint | position | "
+        + " | ".join(f"≤{h} s" for h in ("1", "5", "10", "30", "60"))
+        + " | selected iteration |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for k in ("mfrpinp", "mfrpinp_sc", "dkf", "filter_g2"):
+        v = m.get(k, {})
+        if "trajectory_coverage_joint" not in v:
+            continue
+        by = v.get("coverage_by_horizon_s", {})
+        mult = v.get("q_hat") if k == "mfrpinp_sc" else None
+        L.append(
+            f"| {LABELS.get(k, k)} | {_f(mult, '.3g') if mult else 'z'} | "
+            f"{_f(v['trajectory_coverage_joint'], '.3f')} | "
+            f"{_f(v['trajectory_coverage_position'], '.3f')} | "
+            + " | ".join(_f(by.get(h), ".3f") for h in ("1", "5", "10", "30", "60"))
+            + f" | {_f(v.get('selected_iteration'))} |"
+        )
+    L += ["", "## Goals (issue #13)", "", "| goal | value | met |", "|---|---|---|"]
     for g in r["goals"]:
         L.append(f"| {g['goal']} | {_f(g['value'], '.3g')} | {_f(g['met'])} |")
     if r.get("identified"):
@@ -334,3 +369,42 @@ def write_plots(
     fig.tight_layout()
     fig.savefig(out / "rolling_coverage.png", dpi=110)
     plt.close(fig)
+
+
+def seed_summary(reports: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean and spread (population std) over seeds of the headline ratios of one scenario:
+    trajectory position RMSE of MFR-PINP+SC over the LF-only UKF, over min(LF-only UKF, g2),
+    over the DKF; one-step RMSE over g2; the SC band's joint trajectory coverage and q̂."""
+
+    def get(r: dict[str, Any], name: str) -> float | None:
+        m = r["models"]
+        tp = {k: m[k].get("trajectory_rmse_position") for k in m}
+        one = {k: m[k].get("rmse_one_step") for k in m}
+
+        def ratio(a: float | None, b: float | None) -> float | None:
+            return None if a is None or not b else a / b
+
+        best = min((v for v in (tp.get("ukf_lf"), tp.get("g2")) if v is not None), default=None)
+        return {
+            "trajectory_position_vs_ukf_lf": ratio(tp.get("mfrpinp_sc"), tp.get("ukf_lf")),
+            "trajectory_position_vs_best_lf": ratio(tp.get("mfrpinp_sc"), best),
+            "trajectory_position_vs_dkf": ratio(tp.get("mfrpinp_sc"), tp.get("dkf")),
+            "one_step_rmse_vs_g2": ratio(one.get("mfrpinp"), one.get("g2")),
+            "trajectory_coverage_joint": m["mfrpinp_sc"].get("trajectory_coverage_joint"),
+            "q_hat": m["mfrpinp_sc"].get("q_hat"),
+        }[name]
+
+    names = (
+        "trajectory_position_vs_ukf_lf", "trajectory_position_vs_best_lf",
+        "trajectory_position_vs_dkf", "one_step_rmse_vs_g2", "trajectory_coverage_joint", "q_hat",
+    )  # fmt: skip
+    out: dict[str, Any] = {"scenario": reports[0]["scenario"], "ratios": {}}
+    for n in names:
+        vals = [v for v in (get(r, n) for r in reports) if v is not None]
+        out["ratios"][n] = {
+            "mean": float(np.mean(vals)) if vals else None,
+            "std": float(np.std(vals)) if vals else None,
+            "values": vals,
+            "seeds": [r["seed"] for r in reports],
+        }
+    return out

@@ -733,7 +733,7 @@ def _jsonable(o: Any) -> Any:
 
 
 def goals(r: dict[str, Any]) -> list[dict[str, Any]]:
-    """The issue's goals that this scenario can measure, each with its value and met or not."""
+    """The goals of issue #13 that this scenario can measure, each with its value and met."""
     m = r["models"]
     out: list[dict[str, Any]] = []
 
@@ -743,30 +743,30 @@ def goals(r: dict[str, Any]) -> list[dict[str, Any]]:
     def add(goal: str, value: float | None, met: bool | None) -> None:
         out.append({"goal": goal, "value": value, "met": met})
 
-    q = ratio(m["mfrpinp"]["rmse_one_step"], m["dkf"]["rmse_one_step"])
-    add("one-step RMSE <= 0.5x DKF", q, None if q is None else q <= 0.5)
+    tp = {k: m[k].get("trajectory_rmse_position") for k in m}
+    sc = m["mfrpinp_sc"]
+    if r["scenario"] == "warthog":
+        best = min((tp[k] for k in ("g2", "ukf_lf") if tp.get(k) is not None), default=None)
+        q = ratio(tp["mfrpinp_sc"], best)
+        add(
+            "trajectory position RMSE <= 0.8x min(LF-only UKF, g2)",
+            q,
+            None if q is None else q <= 0.8,
+        )
+    else:
+        q = ratio(tp["mfrpinp_sc"], tp["ukf_lf"])
+        add("trajectory position RMSE <= 0.8x LF-only UKF", q, None if q is None else q <= 0.8)
+    q = ratio(tp["mfrpinp_sc"], tp["dkf"])
+    add("trajectory position RMSE <= 0.6x DKF", q, None if q is None else q <= 0.6)
     q = ratio(m["mfrpinp"]["rmse_one_step"], m["g2"]["rmse_one_step"])
     add("one-step RMSE <= 0.7x g2", q, None if q is None else q <= 0.7)
-    n_sc, n_un, n_d = (m[k]["nll_one_step"] for k in ("mfrpinp_sc", "mfrpinp", "dkf"))
-    add("final one-step NLL: SC < uncalibrated < DKF", None, bool(n_sc < n_un < n_d))
-    tp = {k: m[k].get("trajectory_rmse_position") for k in m}
-    if r["scenario"] == "sim-hf-denied":
-        q = ratio(tp["mfrpinp"], tp["dkf"])
-        add("HF-denied trajectory RMSE <= 0.6x DKF", q, None if q is None else q <= 0.6)
-        q = ratio(tp["mfrpinp"], tp["ukf_lf"])
-        add("HF-denied trajectory RMSE <= 0.8x LF-only UKF", q, None if q is None else q <= 0.8)
-    if r["scenario"] == "sim-stationary":
-        c = m["mfrpinp_sc"]["coverage_joint"]
-        add("joint coverage (SC, alpha 0.1) in [0.88, 0.92]", c, 0.88 <= c <= 0.92)
-    if r["scenario"] == "sim-terrain-change":
-        c = m["mfrpinp_aci"]["rolling_coverage_min"]
-        add(f"rolling coverage (ACI, {ROLLING_WINDOW} steps) >= 0.85 throughout", c, c >= 0.85)
-    if r["scenario"] == "warthog":
-        best = min(tp[k] for k in ("g1", "g2", "ukf_lf") if tp[k] is not None)
-        q = ratio(tp["mfrpinp"], best)
-        add(
-            "ICP-withheld trajectory better than g1, g2 and LF-only UKF", q, q is not None and q < 1
-        )
+    if r["reference"] == "truth":
+        c = sc.get("trajectory_coverage_joint")
+        by = sc.get("coverage_by_horizon_s", {})
+        ok = c is not None and 0.85 <= c <= 0.95 and all(0.85 <= v <= 0.95 for v in by.values())
+        add("trajectory joint coverage of the truth in [0.85, 0.95], every horizon", c, ok)
+    qh = sc.get("q_hat")
+    add("q-hat of the SC model in [0.5, 3]", qh, None if qh is None else 0.5 <= qh <= 3)
     p99 = m["mfrpinp"]["step_latency_ms"]["p99"]
-    add("inference p99 <= 2 ms per step", p99, None if p99 is None else p99 <= 2.0)
+    add("estimator p99 <= 2 ms per step", p99, None if p99 is None else p99 <= 2.0)
     return out
