@@ -337,10 +337,48 @@ def run_eval(
     dk.add(sp.train)
     curves: dict[str, list] = {"iteration": [], "mfrpinp_rmse": [], "mfrpinp_nll": []}
     curves.update({"mfrpinp_sc_nll": [], "dkf_rmse": [], "dkf_nll": [], "q_hat": []})
+    curves.update({"mfrpinp_denial_rmse": [], "dkf_denial_rmse": []})
     train_s = {"mfrpinp": 0.0, "dkf": 0.0}
 
+    # The calibration reference is what a robot has: the full-sensor fused states, read with
+    # the training label operator (align_states), never the simulator's truth.
+    cref, cref_ok = align_states(w.stamp_ns, fused.stamp_ns, fused.state, mc.hf_max_age_s)
+    estimators: dict[str, tuple[Any, Any]] = {
+        "mfrpinp": (mf.model, None),
+        "dkf": (dk.model, dkf_predictor(dk.model)),
+        "filter_g2": (None, None),
+    }
+
+    def run_denial(name: str, i0: int, i1: int) -> Any:
+        model, pred = estimators[name]
+        t0, t1 = int(w.stamp_ns[i0]), int(w.stamp_ns[i1])
+        return replay_estimator(
+            cfg, w.stamp_ns, w.omega, sl.imu, fused.stamp_ns, fused.state, fused.cov,
+            t0 - int(sc.warmup_s * NS), t1, deny_from=t0, model=model, predict=pred,
+        )  # fmt: skip
+
+    # Denials in the calibration part (same estimator, same denial length where the part
+    # allows): checkpoint selection and the published band's calibration use them.
+    cal_segs = _calib_segments(w.stamp_ns, sc)
+
+    def denial_rmse(name: str, trainer: Any) -> float:
+        """Position RMSE of the estimator around this model over the calibration denials,
+        against the fused states: the served figure, on data it never trained on."""
+        if not cal_segs:
+            return math.nan
+        trainer.model.eval()
+        errs = []
+        for i0, i1 in cal_segs:
+            r = run_denial(name, i0, i1)
+            m = (r.index >= i0) & cref_ok[r.index]
+            errs.append(r.mean[m, :2] - cref[r.index[m], :2])
+        trainer.model.train()
+        e = np.concatenate(errs)
+        return float(np.sqrt(np.mean(np.sum(e**2, axis=1)))) if e.size else math.nan
+
     # Curves and checkpoint selection on the calibration split only (never the test part):
-    # each learned model keeps the weights of its evaluation with the lowest calibration RMSE.
+    # each learned model keeps the weights of its evaluation with the lowest position RMSE
+    # over the calibration denials (the served figure; one-step RMSE when there are none).
     best: dict[str, tuple[float, int, dict[str, torch.Tensor] | None]] = {
         "mfrpinp": (math.inf, 0, None),
         "dkf": (math.inf, 0, None),
@@ -364,8 +402,13 @@ def run_eval(
         curves["q_hat"].append(q)
         curves["dkf_rmse"].append(paper_rmse(ed))
         curves["dkf_nll"].append(gaussian_nll(ed, d["sigma"]))
-        keep("mfrpinp", it, curves["mfrpinp_rmse"][-1], mf.model)
-        keep("dkf", it, curves["dkf_rmse"][-1], dk.model)
+        for name, trainer, one_step in (
+            ("mfrpinp", mf, curves["mfrpinp_rmse"][-1]),
+            ("dkf", dk, curves["dkf_rmse"][-1]),
+        ):
+            served = denial_rmse(name, trainer)
+            curves[f"{name}_denial_rmse"].append(served)
+            keep(name, it, served if math.isfinite(served) else one_step, trainer.model)
 
     # Trained as served: at evenly spaced iterations, samples anchored on each model's own
     # recursion (the shipped filter) over denials of the training part join its buffer.
@@ -395,7 +438,7 @@ def run_eval(
                 rec_added[name] += len(rs)
 
     record(0)
-    every = max(1, min(cfg.train.eval_every, max(1, iterations // 10)))
+    every = max(1, min(cfg.train.eval_every, max(1, iterations // 6)))
     bar = tqdm(range(1, iterations + 1), desc=f"{sc.name}: train", disable=not progress)
     for it in bar:
         if it in rounds and rec_windows:
@@ -496,28 +539,12 @@ def run_eval(
         ref, ref_ok = align_states(w.stamp_ns, sl.truth.stamp_ns, sl.truth.state, 1e-3)
     else:
         ref, ref_ok = align_states(w.stamp_ns, fused.stamp_ns, fused.state, 0.1)
-    # The calibration reference is what a robot has: the full-sensor fused states, read with
-    # the training label operator (align_states), never the simulator's truth.
-    cref, cref_ok = align_states(w.stamp_ns, fused.stamp_ns, fused.state, mc.hf_max_age_s)
     lfu, lfu_ok = align_states(w.stamp_ns, fused_denied.stamp_ns, fused_denied.state, 0.1)
     mf.model.eval()
-    estimators: dict[str, tuple[Any, Any]] = {
-        "mfrpinp": (mf.model, None),
-        "dkf": (dk.model, dkf_predictor(dk.model)),
-        "filter_g2": (None, None),
-    }
+    dk.model.eval()
 
-    def run_denial(name: str, i0: int, i1: int) -> Any:
-        model, pred = estimators[name]
-        t0, t1 = int(w.stamp_ns[i0]), int(w.stamp_ns[i1])
-        return replay_estimator(
-            cfg, w.stamp_ns, w.omega, sl.imu, fused.stamp_ns, fused.state, fused.cov,
-            t0 - int(sc.warmup_s * NS), t1, deny_from=t0, model=model, predict=pred,
-        )  # fmt: skip
-
-    # 4a. Calibrate the published band on denials in the calibration part (same estimator,
-    # same denial length where the part allows): joint-box scores on the propagated σ.
-    cal_segs = _calib_segments(w.stamp_ns, sc)
+    # 4a. Calibrate the published band on the calibration denials: joint-box scores on the
+    # propagated σ.
     q_traj: dict[str, float] = {}
     for name in ("mfrpinp", "dkf"):
         scores = []
