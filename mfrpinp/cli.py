@@ -423,6 +423,16 @@ def up(
         ),
     ] = None,
     record: RecordOpt = None,
+    deny_hf: Annotated[
+        str | None,
+        typer.Option(
+            "--deny-hf",
+            metavar="PERIOD:LENGTH",
+            help="Withhold LiDAR ICP and VO for the last LENGTH s of every PERIOD s of robot "
+            "time (e.g. 60:15); the dashboard compares the last denial's position error "
+            "(learned, LF-only UKF, physics) and the band's coverage of the truth.",
+        ),
+    ] = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -432,6 +442,15 @@ def up(
     Every part is its own process on loopback, meeting at the config's connect endpoint
     (tcp/127.0.0.1:7447 by default). Ctrl-C stops everything.
     """
+    set_ = list(set_ or [])
+    if deny_hf is not None:
+        try:
+            period, length = (float(v) for v in deny_hf.split(":"))
+        except ValueError:
+            raise typer.BadParameter("use PERIOD:LENGTH in seconds, e.g. 60:15") from None
+        if not 0 < length < period:
+            raise typer.BadParameter("need 0 < LENGTH < PERIOD", param_hint="--deny-hf")
+        set_ += [f"sim.deny_hf_period_s={period:g}", f"sim.deny_hf_s={length:g}"]
     cfg = _setup(config, set_, log_level, "up")
     from mfrpinp.launcher import run_up
 

@@ -156,6 +156,26 @@ class SimConfig(_Section):
     plant: PlantConfig = PlantConfig()
     teleop: TeleopConfig = TeleopConfig()
     noise: SensorNoiseConfig = SensorNoiseConfig()
+    deny_hf_period_s: float = Field(
+        0.0,
+        ge=0,
+        description="HF denial schedule of the sensors service: in every period of this many "
+        "seconds of log time, the last deny_hf_s seconds publish no LiDAR ICP / VO (0: never)",
+    )
+    deny_hf_s: float = Field(0.0, ge=0, description="... length of each denial [s]")
+
+    @model_validator(mode="after")
+    def _denial_fits(self) -> SimConfig:
+        if self.deny_hf_s > 0 and not 0 < self.deny_hf_s < self.deny_hf_period_s:
+            raise ValueError("sim.deny_hf_s must be shorter than sim.deny_hf_period_s (> 0)")
+        return self
+
+    def hf_denied(self, t_from_start_s: float) -> bool:
+        """Whether ICP/VO stamped ``t_from_start_s`` after the log's start are withheld."""
+        if self.deny_hf_s <= 0:
+            return False
+        p = self.deny_hf_period_s
+        return t_from_start_s % p >= p - self.deny_hf_s
 
 
 class ReplayConfig(_Section):
@@ -185,6 +205,14 @@ class GroundTruthConfig(_Section):
         ge=0,
         le=1,
         description="samples are held this long (stamp time) and fused in stamp order",
+    )
+    hf_fresh_s: float = Field(
+        1.0,
+        gt=0,
+        description="a fused state is published as high-fidelity (source 'ukf') only while an "
+        "ICP/VO measurement was fused at most this long before it; otherwise as 'ukf-lf' (the "
+        "LiDAR/cameras are gone: it is an encoders+IMU filter, which the estimator, trainer "
+        "and calibrator do not take as ground truth)",
     )
     hold_wheels: bool = Field(
         True,

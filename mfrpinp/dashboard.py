@@ -34,7 +34,10 @@ class SystemMonitor:
         self._truth: dict[int, np.ndarray] = {}
         self._truth_order: collections.deque[int] = collections.deque()
         self._waiting: collections.deque[Estimate] = collections.deque(maxlen=5000)
-        self._rows: list[tuple] = []  # (t, mode, model_v, mean6, std6, prior6, truth6)
+        # (t, mode, model_v, mean6, std6, prior6, truth6, hf_age_s or None)
+        self._rows: list[tuple] = []
+        # The ground-truth filter's encoders+IMU-only states (HF denied): the LF-only UKF.
+        self._lf: collections.deque[tuple[int, np.ndarray]] = collections.deque(maxlen=100_000)
         self._lat: collections.deque[float] = collections.deque(maxlen=WINDOW)
         self.quantile: Quantile | None = None
         self.health: dict[str, Health] = {}
@@ -46,6 +49,7 @@ class SystemMonitor:
         self._bus.subscribe(self.keys.estimate, Estimate, self._on_estimate, queue_depth=10_000)
         self._bus.subscribe(self.keys.sim_truth, FusedState, self._on_truth, queue_depth=10_000)
         self._bus.subscribe(self.keys.quantile, Quantile, self._on_quantile)
+        self._bus.subscribe(self.keys.groundtruth, FusedState, self._on_fused, queue_depth=10_000)
         self._bus.subscribe(self.keys.health_all(), Health, self._on_health)
 
     # -- bus handlers (dispatcher thread) ------------------------------------------------
@@ -58,6 +62,11 @@ class SystemMonitor:
                     self.first_learned_s = time.monotonic() - self._t0
             self._waiting.append(m)
             self._match()
+
+    def _on_fused(self, m: FusedState, _k: str) -> None:
+        if not m.high_fidelity:
+            with self._lock:
+                self._lf.append((m.stamp_ns, np.asarray(m.mean)))
 
     def _on_truth(self, m: FusedState, _k: str) -> None:
         with self._lock:
@@ -87,6 +96,7 @@ class SystemMonitor:
                     np.asarray(m.std),
                     prior,
                     y,
+                    m.hf_age_s,
                 )
             )
 
@@ -127,6 +137,10 @@ class SystemMonitor:
         if learned:
             cov = [bool(np.all(np.abs(residuals(r[6], r[3])) <= r[4])) for r in learned]
             out["coverage_vs_truth"] = float(np.mean(cov))
+        with self._lock:
+            all_rows = list(self._rows)
+            lf = list(self._lf)
+        out.update(denial_figures(all_rows, lf, self.cfg.groundtruth.hf_fresh_s))
         return out
 
     def render(self, procs: dict[str, Any] | None = None):
@@ -153,6 +167,17 @@ class SystemMonitor:
         t.add_row("position RMSE vs truth, learned", f"{fmt(f['rmse_pos_learned_m'])} m")
         t.add_row("  g2 physics, same steps", f"{fmt(f['rmse_pos_g2_same_steps_m'])} m")
         t.add_row("  physics fallback (before weights)", f"{fmt(f['rmse_pos_physics_mode_m'])} m")
+        if f.get("denials"):
+            t.add_row(
+                f"last HF denial ({fmt(f['last_denial_s'], '.0f')} s): position RMSE",
+                f"learned {fmt(f['last_denial_rmse_learned_m'])} m, LF-only UKF "
+                f"{fmt(f['last_denial_rmse_lf_ukf_m'])} m, physics "
+                f"{fmt(f['last_denial_rmse_physics_m'])} m",
+            )
+            t.add_row(
+                f"  coverage of the truth over {f['denials']} denials",
+                f"{fmt(f['denial_coverage'])} (target {1 - self.cfg.calibrator.alpha:.2f})",
+            )
         parts = [
             render_table(
                 self.topics.rows(), self.topics.alive(), f["elapsed_s"], self.cfg.key_prefix
@@ -191,7 +216,7 @@ class SystemMonitor:
                 )
                 + "\n"
             )
-            for t, mode, v, mu, sd, pr, y in rows:
+            for t, mode, v, mu, sd, pr, y, *_ in rows:
                 vals = [*mu, *sd, *pr, *y]
                 fh.write(f"{t},{mode},{v}," + ",".join(f"{x:.6g}" for x in vals) + "\n")
         figs = self.figures()
@@ -203,6 +228,58 @@ class SystemMonitor:
     def close(self) -> None:
         self._bus.close()
         self.topics.close()
+
+
+def denial_figures(
+    rows: list[tuple], lf: list[tuple[int, np.ndarray]], fresh_s: float
+) -> dict[str, Any]:
+    """Figures of the HF denials seen so far, from the dashboard's matched rows
+    ``(t, mode, model_v, mean, std, prior, truth, hf_age_s)`` and the LF-only UKF states
+    ``(stamp, mean)``: a step is *denied* when its estimate's ``hf_age_s`` exceeds
+    ``fresh_s``; denials are runs of denied steps (a gap of > 1 s between two splits them).
+
+    Returns ``denials`` (count), ``denial_coverage`` (share of denied steps whose truth lies in
+    the published box μ ± std, all six states), and for the last denial its length and the
+    position RMSE of the estimate (``learned``), of the physics shadow and of the LF-only UKF
+    (its latest state ≤ each step, moved by its velocity: the training label operator).
+    """
+    from mfrpinp.core.features import align_states
+
+    den = [r for r in rows if len(r) > 7 and r[7] is not None and r[7] > fresh_s]
+    out: dict[str, Any] = {"denials": 0}
+    if not den:
+        return out
+    t = np.array([r[0] for r in den], dtype=np.int64)
+    starts = np.concatenate([[0], np.nonzero(np.diff(t) > 10**9)[0] + 1])
+    last = den[starts[-1] :]
+    inside = [bool(np.all(np.abs(residuals(r[6], r[3])) <= r[4])) for r in den]
+
+    def rmse(est: np.ndarray, truth: np.ndarray) -> float | None:
+        ok = np.all(np.isfinite(est[:, :2]), axis=1)
+        if not ok.any():
+            return None
+        return float(np.sqrt(np.mean(np.sum((est[ok, :2] - truth[ok, :2]) ** 2, axis=1))))
+
+    y = np.array([r[6] for r in last])
+    lf_est = np.full((len(last), 6), np.nan)
+    if lf:
+        lt = np.array([s for s, _ in lf], dtype=np.int64)
+        order = np.argsort(lt)
+        lf_est, _ = align_states(
+            np.array([r[0] for r in last], dtype=np.int64),
+            lt[order],
+            np.stack([x for _, x in lf])[order],
+            0.05,
+        )
+    out.update(
+        denials=int(starts.size),
+        denial_coverage=float(np.mean(inside)),
+        last_denial_s=(last[-1][0] - last[0][0]) * 1e-9,
+        last_denial_rmse_learned_m=rmse(np.array([r[3] for r in last]), y),
+        last_denial_rmse_physics_m=rmse(np.array([r[5] for r in last]), y),
+        last_denial_rmse_lf_ukf_m=rmse(lf_est, y),
+    )
+    return out
 
 
 def _plot_trajectory(rows: list[tuple], path: Path) -> None:

@@ -202,12 +202,19 @@ class FusedState(Message):
     """A fused (ground-truth-grade) state, e.g. from the UKF.
 
     ``mean``: shape (6,) ``[x, y, θ, ẋ, ẏ, θ̇]`` inertial frame [m, m, rad, m/s, m/s, rad/s].
-    ``cov``: shape (6, 6) covariance of ``mean``. ``source``: producer name, e.g. ``"ukf"``.
+    ``cov``: shape (6, 6) covariance of ``mean``. ``source``: producer name, e.g. ``"ukf"``;
+    ``"ukf-lf"`` marks a state fused from encoders and IMU alone (no LiDAR/VO pose recently):
+    not ground truth (:attr:`high_fidelity` is False).
     """
 
     mean: Vec6 = Field(description="[x, y, θ, ẋ, ẏ, θ̇], shape (6,)")
     cov: Cov6 = Field(description="covariance of mean, shape (6, 6)")
     source: Name = "ukf"
+
+    @property
+    def high_fidelity(self) -> bool:
+        """False for an encoders+IMU-only state (``source`` ending in ``-lf``)."""
+        return not self.source.endswith("-lf")
 
 
 class Estimate(Message):

@@ -54,6 +54,7 @@ class GroundTruthFuser:
         self.held = 0
         self._next_tick: int | None = None
         self._last_used_ns: int | None = None
+        self.last_hf_ns: int | None = None  # stamp of the newest ICP/VO pose fused
         self.skipped: dict[str, int] = {}
         self.clock_resets = 0
         self._reset_ns = int(cfg.rates.clock_reset_s * _NS)
@@ -109,8 +110,18 @@ class GroundTruthFuser:
             return []
         self._check_clock(t_ns)
         outs = self._hold(t_ns) + self.due_before(t_ns)
-        self._used(t_ns, self.ukf.update_pose(source, t_ns, pose, np.asarray(pose_cov)))
+        outcome = self.ukf.update_pose(source, t_ns, pose, np.asarray(pose_cov))
+        self._used(t_ns, outcome)
+        if outcome.used or outcome.status == "seeded":
+            self.last_hf_ns = max(t_ns, self.last_hf_ns or t_ns)
         return outs
+
+    def is_high_fidelity(self, t_ns: int) -> bool:
+        """Whether an output stamped ``t_ns`` holds LiDAR/VO information: an ICP/VO pose was
+        fused at most ``groundtruth.hf_fresh_s`` before it. Otherwise the filter runs on the
+        encoders and IMU alone (HF denied), and its output is no ground truth."""
+        last = self.last_hf_ns
+        return last is not None and t_ns - last <= self.cfg.groundtruth.hf_fresh_s * _NS
 
     def _hold(self, t_ns: int) -> list[InertialEstimate]:
         """Re-fuse the last wheel reading at ``t_ns`` when the encoders have been silent."""

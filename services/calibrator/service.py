@@ -80,6 +80,9 @@ def run(cfg: Config, install_signals: bool = True) -> int:
                 pub.put(msg)
 
         def on_truth(m: FusedState, _k: str) -> None:
+            if not m.high_fidelity:  # an encoders+IMU state is no truth to calibrate against
+                rt.bus.counters.inc("truth_lf_only_ignored")
+                return
             with lock:
                 msg = consume(pairer.add_truth(m.stamp_ns, np.asarray(m.mean)), m.stamp_ns)
             if msg is not None:

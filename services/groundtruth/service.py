@@ -46,7 +46,9 @@ def run(cfg: Config, install_signals: bool = True) -> int:
                         seq=seq,
                         mean=o.mean,
                         cov=0.5 * (o.cov + o.cov.T),
-                        source=label,
+                        # A full-sensor filter with no LiDAR/VO pose for hf_fresh_s is an
+                        # encoders+IMU filter for now: say so (consumers skip it as truth).
+                        source=label if fuser.is_high_fidelity(o.stamp_ns) else "ukf-lf",
                     )
                 except ValidationError:
                     # The UKF guarantees finite SPD state; if that ever breaks we refuse to

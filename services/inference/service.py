@@ -74,6 +74,9 @@ def run(cfg: Config, install_signals: bool = True) -> int:
                 rt.gauges["q_hat"] = m.q_hat
 
         def on_hf(m: FusedState, _k: str) -> None:
+            if not m.high_fidelity:  # encoders+IMU only (HF denied): we fuse those ourselves
+                rt.bus.counters.inc("hf_lf_only_ignored")
+                return
             with lock:
                 est.on_hf(m.stamp_ns, np.asarray(m.mean), np.asarray(m.cov))
 

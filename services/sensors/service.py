@@ -81,7 +81,11 @@ def run(
             last = max(int(data.wheels.stamp_ns[-1]), int(data.imu.stamp_ns[-1]))
             offset = (time.time_ns() - first) if restamp else lap * (last - first + 1)
             wall0 = time.monotonic()
+            hf_keys = {rt.keys.odom("icp"), rt.keys.odom("vo")}
             for stamp, key, msg in iter_messages(data, rt.keys, offset):
+                if key in hf_keys and cfg.sim.hf_denied((stamp - offset - first) * 1e-9):
+                    rt.bus.counters.inc("hf_denied")  # the schedule of sim.deny_hf_*
+                    continue
                 due = wall0 + (stamp - offset - first) * 1e-9 / speed
                 delay = due - time.monotonic()
                 if delay > 0 and rt.stop.wait(delay):

@@ -258,6 +258,9 @@ def run(
                 st.add(lf, "low")
 
         def on_hf(m: FusedState, _k: str) -> None:
+            if not m.high_fidelity:  # encoders+IMU only (HF denied): not a label
+                rt.bus.counters.inc("hf_lf_only_ignored")
+                return
             builder.add_hf(m.stamp_ns, np.asarray(m.mean))
 
         def on_estimate(m: Estimate, _k: str) -> None:
