@@ -66,9 +66,7 @@ def test_denial_figures_compare_the_last_denial_and_count_coverage():
     f = denial_figures(rows, lf, fresh_s=1.0)
     assert f["denials"] == 1
     denied = [r for r in rows if r[7] is not None and r[7] > 1.0]
-    assert f["denial_coverage"] == pytest.approx(
-        np.mean([r[0] < 200 * NS // 50 for r in denied])
-    )
+    assert f["denial_coverage"] == pytest.approx(np.mean([r[0] < 200 * NS // 50 for r in denied]))
     assert f["last_denial_rmse_learned_m"] == pytest.approx(0.1)
     assert f["last_denial_rmse_physics_m"] == pytest.approx(0.3)
     assert f["last_denial_rmse_lf_ukf_m"] == pytest.approx(0.2)
