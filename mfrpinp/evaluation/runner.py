@@ -84,6 +84,7 @@ log = logging.getLogger(__name__)
 LEARNED = ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci", "dkf")
 ALL_MODELS = ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci", "dkf", "ukf_lf", "g1", "g2")
 ESTIMATORS = ("mfrpinp", "dkf", "filter_g2")  # run through the shipped OnlineEstimator
+PROCESS_NOISE_SCALES = (1.0, 2.0, 4.0, 8.0)  # × inference.process_noise_scale, tried on calib
 STATE_NAMES = ("x", "y", "theta", "xdot", "ydot", "thetadot")
 ROLLING_WINDOW = 200
 
@@ -349,11 +350,14 @@ def run_eval(
         "filter_g2": (None, None),
     }
 
-    def run_denial(name: str, i0: int, i1: int) -> Any:
+    served_cfg: dict[str, Config] = {}  # per model: the config its estimator is served with
+
+    def run_denial(name: str, i0: int, i1: int, cfg_: Config | None = None) -> Any:
         model, pred = estimators[name]
         t0, t1 = int(w.stamp_ns[i0]), int(w.stamp_ns[i1])
         return replay_estimator(
-            cfg, w.stamp_ns, w.omega, sl.imu, fused.stamp_ns, fused.state, fused.cov,
+            cfg_ or served_cfg.get(name, cfg), w.stamp_ns, w.omega, sl.imu, fused.stamp_ns,
+            fused.state, fused.cov,
             t0 - int(sc.warmup_s * NS), t1, deny_from=t0, model=model, predict=pred,
         )  # fmt: skip
 
@@ -543,20 +547,41 @@ def run_eval(
     mf.model.eval()
     dk.model.eval()
 
-    # 4a. Calibrate the published band on the calibration denials: joint-box scores on the
-    # propagated σ.
-    q_traj: dict[str, float] = {}
-    for name in ("mfrpinp", "dkf"):
-        scores = []
-        for i0, i1 in cal_segs:
-            r = run_denial(name, i0, i1)
-            m = (r.index >= i0) & cref_ok[r.index]
-            scores.append(joint_scores(cref[r.index[m]], r.mean[m], r.std[m]))
-        allsc = np.concatenate(scores) if scores else np.zeros(0)
-        if allsc.size < ConformalCalibrator(alpha).min_scores:
-            raise EvalInputError(f"{sc.name}: too few calibration steps for the trajectory band")
-        q_traj[name] = split_conformal_quantile(allsc, alpha)
+    # 4a. Fix σ, then calibrate the band, on the calibration denials. The learned step's
+    # process noise is (scale · its one-step σ)²: a one-step σ from HF anchors understates a
+    # recursion's, so the scale is chosen from PROCESS_NOISE_SCALES as the one whose
+    # split-conformal q̂ (joint-box scores on the propagated σ) is closest to the Gaussian
+    # Šidák z — σ right, not a q̂ that papers over it — and q̂ then calibrates what is left.
     z = sidak_z(alpha)
+    q_traj: dict[str, float] = {}
+    q_scale: dict[str, float] = {}
+    for name in ("mfrpinp", "dkf"):
+        best_q: tuple[float, float, float] | None = None  # (|log q/z|, scale, q)
+        for scale in PROCESS_NOISE_SCALES:
+            cfg_s = cfg.model_copy(
+                update={
+                    "inference": cfg.inference.model_copy(
+                        update={"process_noise_scale": cfg.inference.process_noise_scale * scale}
+                    )
+                }
+            )
+            scores = []
+            for i0, i1 in cal_segs:
+                r = run_denial(name, i0, i1, cfg_s)
+                m = (r.index >= i0) & cref_ok[r.index]
+                scores.append(joint_scores(cref[r.index[m]], r.mean[m], r.std[m]))
+            allsc = np.concatenate(scores) if scores else np.zeros(0)
+            if allsc.size < ConformalCalibrator(alpha).min_scores:
+                raise EvalInputError(
+                    f"{sc.name}: too few calibration steps for the trajectory band"
+                )
+            q = split_conformal_quantile(allsc, alpha)
+            gap = abs(math.log(q / z))
+            if best_q is None or gap < best_q[0]:
+                best_q = (gap, scale, q)
+                served_cfg[name] = cfg_s
+        assert best_q is not None
+        q_scale[name], q_traj[name] = best_q[1], best_q[2]
     traj: dict[str, list[np.ndarray]] = {k: [] for k in (*ESTIMATORS, "g1", "g2", "ukf_lf")}
     std_traj: dict[str, list[np.ndarray]] = {k: [] for k in ESTIMATORS}
     den_traj: list[np.ndarray] = []
@@ -633,6 +658,9 @@ def run_eval(
     models["mfrpinp_sc"]["q_hat_one_step"] = q_sc
     models["mfrpinp_sc"]["q_hat"] = q_traj["mfrpinp"]
     models["dkf"]["q_hat_trajectory"] = q_traj["dkf"]
+    for name in ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci"):
+        models[name]["process_noise_scale"] = q_scale["mfrpinp"]
+    models["dkf"]["process_noise_scale"] = q_scale["dkf"]
     for name in fallbacks:
         models[name]["trajectory_physics_fallback_steps"] = fallbacks[name]
     for name in ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci"):
