@@ -9,7 +9,11 @@ with a 7×7 covariance P. What is published is the first six and their 6×6 bloc
   the shared :class:`FeatureStream`, the same code the trainer's samples come from. Only data
   stamped ≤ t_k enter; ``t_{k+1}`` contributes its time. The mean is the fused MFR-PINP step
   (``learned``) or, before weights arrive or when the guard rails refuse a step, the g2 prior
-  (``physics``). ``P ← F P Fᵀ + Q`` with F the Jacobian of g2 with respect to the anchor
+  (``physics``). By default (``inference.learned_heading`` off) the learned step gives the
+  position and velocity increments and the filter's own g2 step the heading and yaw rate: the
+  gyro measures yaw rate directly, and the model, trained on the raw gyro, cannot know today's
+  bias (measured: heading RMSE over a 60 s denial 0.26 rad learned vs 0.19 with the
+  filter's). ``P ← F P Fᵀ + Q`` with F the Jacobian of g2 with respect to the anchor
   (central differences of the numpy g2: no autograd on the robot; the learned step is g2 plus a
   correction whose anchor sensitivity is small next to g2's kinematics), and Q the learned
   step's own one-step covariance (``(process_noise_scale · σ_inc)²`` rotated from the body
@@ -24,7 +28,11 @@ with a 7×7 covariance P. What is published is the first six and their 6×6 bloc
   data from the past: it is propagated with g2 through the inputs recorded since its stamp,
   its R inflated by the physics process noise over that time, and fused at the newest step.
   One further than ``hf_reset_d2`` (Mahalanobis²) replaces the estimate (a diverged recursion
-  or a moved frame). Without HF (denied) it runs purely recursively and P grows.
+  or a moved frame). Only pose and velocity are fused (``hf_update_states``): a fused state's
+  yaw rate is the gyro's. Without HF (denied) it runs purely recursively and P grows.
+* **Published covariance** = P + P_hf: consecutive fused states are not independent
+  measurements, so after many updates P understates the error the newest HF state itself
+  carries; P_hf is that state's R, propagated with F through a denial.
 * Wheel stamps more than ``rates.clock_reset_s`` behind the newest mean the source restarted
   (a log replayed again, a driver's clock reset): a fresh recursion starts; smaller steps back
   are stale or duplicated samples and are dropped.
