@@ -93,7 +93,10 @@ def build_scenario(
         raise ScenarioError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}")
     if name != "warthog" and log is not None:
         raise ScenarioError(f"--log is only used by the warthog scenario, not {name!r}")
-    return builders[name](seed, quick, log, overrides, config, duration)
+    sc = builders[name](seed, quick, log, overrides, config, duration)
+    if quick:
+        sc.warmup_s = 5.0  # short logs: a short HF-fed run-in before each denial
+    return sc
 
 
 def _cfg(config: str | Path | None, sets: list[str]) -> Config:
