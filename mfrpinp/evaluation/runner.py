@@ -31,11 +31,17 @@ publish (``trajectory_coverage_joint``, ``_position``, ``coverage_by_horizon_s``
 the denial): MFR-PINP+SC's band is ``q̂ · σ`` of the propagated P, q̂ being the split-conformal
 quantile of joint-box scores of the same estimator over denials in the calibration part against
 the full-sensor fused states (what a robot has; never the truth); the others are Gaussian
-boxes (Šidák z). ``lowest_train_*``: the lowest one-step RMSE / NLL reached at the evaluations
-during training, on the *calibration* split (the paper's Tables I–II; selection never looks at
-the test part): each learned model keeps the weights of its lowest calibration RMSE
-(``selected_iteration``). ``step_latency_ms``: per-step compute of each estimator in the
-trajectory recursion (one thread).
+boxes (Šidák z). Before q̂, the learned step's process-noise scale (``process_noise_scale``)
+is chosen on the same calibration denials so that q̂ is closest to the Šidák z (σ fixed first).
+
+Training and selection. Both learned models train on the HF-anchored samples and, at
+``train.recursion_rounds`` points, on samples anchored on their own recursion over denials of
+the training part (:mod:`mfrpinp.core.recursion_samples`; counted in ``recursion_samples``).
+``lowest_train_*``: the lowest one-step RMSE / NLL reached at the evaluations during training,
+on the *calibration* split (the paper's Tables I–II). Each learned model keeps the weights of
+the evaluation with the lowest position RMSE of its estimator over the calibration denials
+(``selected_iteration``): selection never looks at the test part. ``step_latency_ms``: per-step
+compute of each estimator in the trajectory recursion (one thread).
 """
 
 from __future__ import annotations
