@@ -4,7 +4,8 @@ Sections (``--only`` picks some):
 
 * ``inference`` — per-step compute on one thread (``torch.set_num_threads(1)``), p50/p99 [ms]:
   MFR-PINP through the online estimator (:class:`~mfrpinp.core.estimator.OnlineEstimator`:
-  feature window + forward + guard rails), the DKF through the same feature window, and the
+  feature window + forward + guard rails + the filter's covariance and gyro updates), the DKF
+  through the same estimator, and the
   encoders+IMU UKF per fused measurement (:class:`~mfrpinp.core.groundtruth.GroundTruthFuser`).
   Untrained weights: the cost does not depend on their values.
 * ``max_rate`` — the highest wheel rate the estimator sustains without falling behind, in
@@ -74,11 +75,13 @@ def _setup(seconds: float):
     return cfg, log, s, mf, dk
 
 
-def _estimator_steps(cfg, model, stamps: np.ndarray, omega: np.ndarray, x0: np.ndarray) -> list:
+def _estimator_steps(
+    cfg, model, stamps: np.ndarray, omega: np.ndarray, x0: np.ndarray, predict=None
+) -> list:
     from mfrpinp.core.estimator import OnlineEstimator
 
     est = OnlineEstimator(cfg)
-    est.set_model(model, 1)
+    est.set_model(model, 1, predict)
     est.on_hf(int(stamps[0]), x0)
     ms = []
     for t, u in zip(stamps.tolist(), omega, strict=True):
@@ -89,8 +92,7 @@ def _estimator_steps(cfg, model, stamps: np.ndarray, omega: np.ndarray, x0: np.n
 
 
 def bench_inference(seconds: float = 20.0) -> dict[str, Any]:
-    from mfrpinp.core.baselines import dkf_predict_states
-    from mfrpinp.core.features import FeatureStream
+    from mfrpinp.core.baselines import dkf_predictor
     from mfrpinp.core.groundtruth import GroundTruthFuser
     from mfrpinp.core.streams import merged_events
 
@@ -99,18 +101,12 @@ def bench_inference(seconds: float = 20.0) -> dict[str, Any]:
     n = min(len(w.stamp_ns), int(seconds * cfg.rates.wheels_hz))
     out: dict[str, Any] = {}
     out["mfrpinp"] = _pct(_estimator_steps(cfg, mf.model, w.stamp_ns[:n], w.omega[:n], tr.state[0]))
-    # DKF: the same feature window, its forward, the estimate becomes the next anchor.
-    fs = FeatureStream(cfg.robot, cfg.model.context_len, cfg.model.max_step_s)
-    dk.model.eval()
-    x = tr.state[0].copy()
-    ms = []
-    for k in range(n - 1):
-        t0 = time.perf_counter()
-        fs.push(int(w.stamp_ns[k]), w.omega[k], x)
-        if fs.ready:
-            x = dkf_predict_states(dk.model, fs.sample(int(w.stamp_ns[k + 1])))["mu"][0]
-            ms.append((time.perf_counter() - t0) * 1e3)
-    out["dkf"] = _pct(ms)
+    # DKF: the same estimator (one recursion) around its forward.
+    out["dkf"] = _pct(
+        _estimator_steps(
+            cfg, dk.model, w.stamp_ns[:n], w.omega[:n], tr.state[0], dkf_predictor(dk.model)
+        )
+    )
     lf = cfg.model_copy(
         update={"groundtruth": cfg.groundtruth.model_copy(update={"sources": ("wheels", "imu")})}
     )

@@ -59,7 +59,7 @@ import numpy as np
 import torch
 
 from mfrpinp.config import Config
-from mfrpinp.core.baselines import DkfTrainer, dkf_predict_states
+from mfrpinp.core.baselines import DkfTrainer, dkf_predict_states, dkf_predictor
 from mfrpinp.core.conformal import (
     ConformalCalibrator,
     joint_scores,
@@ -224,17 +224,6 @@ def trajectory_coverage(err: np.ndarray, half: np.ndarray, into_s: np.ndarray) -
         "trajectory_mean_band_width": [float(v) for v in np.mean(2 * half, axis=0)],
         "coverage_by_horizon_s": by,
     }
-
-
-def dkf_predictor(model: Any) -> Callable[[Samples, bool], tuple[np.ndarray, np.ndarray]]:
-    """The estimator's ``predict`` for the DKF: its mean and the σ of its own covariance in
-    increment space."""
-
-    def predict(one: Samples, _observed: bool) -> tuple[np.ndarray, np.ndarray]:
-        p = dkf_predict_states(model, one)
-        return p["mu"][0], np.sqrt(np.maximum(np.diagonal(p["cov"][0]), 0.0))
-
-    return predict
 
 
 # -- the run ----------------------------------------------------------------------------------

@@ -12,6 +12,7 @@ from mfrpinp.core.baselines.dkf import (
     DkfTrainer,
     dkf_evaluate,
     dkf_predict_states,
+    dkf_predictor,
 )
 
 __all__ = [
@@ -21,4 +22,5 @@ __all__ = [
     "DkfTrainer",
     "dkf_evaluate",
     "dkf_predict_states",
+    "dkf_predictor",
 ]

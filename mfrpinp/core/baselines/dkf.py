@@ -349,3 +349,15 @@ def dkf_evaluate(model: DeepKalmanFilter, samples: Samples) -> dict[str, Any]:
         "rmse_per_state": [float(x) for x in rmse_by_state(e)],
         "nll_per_state": [float(x) for x in nll_ps],
     }
+
+
+def dkf_predictor(model: DeepKalmanFilter):
+    """The online estimator's ``predict`` for the DKF (one-row samples → its mean ``[6]`` and
+    the σ of its own covariance in increment space ``[6]``), so the DKF runs inside the same
+    :class:`~mfrpinp.core.estimator.OnlineEstimator` as MFR-PINP."""
+
+    def predict(one: Samples, _observed: bool) -> tuple[np.ndarray, np.ndarray]:
+        p = dkf_predict_states(model, one)
+        return p["mu"][0], np.sqrt(np.maximum(np.diagonal(p["cov"][0]), 0.0))
+
+    return predict
