@@ -65,6 +65,7 @@ from mfrpinp.config import Config
 from mfrpinp.core.features import FeatureStream, from_increment, to_increment
 from mfrpinp.core.kalman import increment_covariance, kalman_update, numeric_jacobian, sanitize
 from mfrpinp.core.physics import g1, g2
+from mfrpinp.core.ukf.settings import RL_COMPONENTS
 
 NS = 1_000_000_000
 
@@ -165,8 +166,6 @@ class OnlineEstimator:
         names = ("x", "y", "theta", "xdot", "ydot", "thetadot")
         self._hf_rows = [names.index(n) for n in ic.hf_update_states]
         self._H_hf = _H_HF[self._hf_rows]
-        from mfrpinp.core.ukf.settings import RL_COMPONENTS
-
         imu = cfg.ukf.sensors.get("imu")
         gstd = 0.02 if imu is None else float(imu.noise_std[RL_COMPONENTS.index("vyaw")])
         self._gyro_R = np.array([[gstd**2]])

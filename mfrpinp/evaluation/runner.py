@@ -648,7 +648,7 @@ def run_eval(
             # The band each would publish: SC scales the filter's σ by the trajectory q̂
             # calibrated above; the others are Gaussian boxes (Šidák z) on their own σ.
             S = np.concatenate(std_traj[src])[good]
-            mult = q_traj[src] if name == "mfrpinp_sc" else (z if src != "dkf" else z)
+            mult = q_traj[src] if name == "mfrpinp_sc" else z
             models[name].update(trajectory_coverage(e, mult * S, D[good]))
     models["mfrpinp_sc"]["q_hat_one_step"] = q_sc
     models["mfrpinp_sc"]["q_hat"] = q_traj["mfrpinp"]
