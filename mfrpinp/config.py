@@ -206,6 +206,17 @@ class GroundTruthConfig(_Section):
         le=1,
         description="samples are held this long (stamp time) and fused in stamp order",
     )
+    hf_drift_m_per_m: float = Field(
+        0.002,
+        ge=0,
+        le=1,
+        description="the HF odometry's (ICP/VO, no loop closure) position drift against the "
+        "world per metre travelled [m/m]: published apart as the estimate's drift_std, which "
+        "no onboard calibration can see; 0 for a globally referenced source (RTK, a map)",
+    )
+    hf_yaw_drift_rad_per_m: float = Field(
+        0.0005, ge=0, le=1, description="the HF odometry's heading drift per metre [rad/m]"
+    )
     hf_fresh_s: float = Field(
         1.0,
         gt=0,

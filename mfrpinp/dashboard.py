@@ -18,7 +18,8 @@ import numpy as np
 
 from mfrpinp.bus.bus import Bus
 from mfrpinp.config import Config
-from mfrpinp.core.conformal import residuals
+from mfrpinp.core.conformal import residuals, sidak_z
+from mfrpinp.core.hf_drift import world_std
 from mfrpinp.monitor import TopicMonitor, render_table
 from mfrpinp.schemas import Estimate, FusedState, Health, Keys, Quantile
 
@@ -28,6 +29,7 @@ WINDOW = 500  # estimates in the rolling figures
 class SystemMonitor:
     def __init__(self, cfg: Config, run_dir: Path | None = None) -> None:
         self.cfg = cfg
+        self._z = sidak_z(cfg.calibrator.alpha)
         self.keys = Keys(cfg.key_prefix, cfg.robot_id)
         self.topics = TopicMonitor(cfg.zenoh, cfg.key_prefix)
         self._lock = threading.Lock()
@@ -87,13 +89,16 @@ class SystemMonitor:
                 return
             self._waiting.popleft()
             prior = np.asarray(m.prior_mean) if m.prior_mean is not None else np.asarray(m.mean)
+            # The band around the world-frame truth: the published box with the HF odometry's
+            # drift (a 1-σ figure, so at the joint box's Gaussian z) added in quadrature.
+            drift = None if m.drift_std is None else self._z * np.asarray(m.drift_std)
             self._rows.append(
                 (
                     m.target_stamp_ns,
                     m.mode,
                     m.model_version,
                     np.asarray(m.mean),
-                    np.asarray(m.std),
+                    world_std(np.asarray(m.std), drift),
                     prior,
                     y,
                     m.hf_age_s,

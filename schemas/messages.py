@@ -117,6 +117,8 @@ Vec6 = Annotated[tuple[float, ...], _shaped(6)]
 """Shape ``(6,)`` float vector."""
 NonNegVec6 = Annotated[tuple[float, ...], _shaped(6), AfterValidator(_non_negative)]
 """Shape ``(6,)`` float vector with every entry ``>= 0`` (standard deviations)."""
+NonNegVec3 = Annotated[tuple[float, ...], _shaped(3), AfterValidator(_non_negative)]
+"""Shape ``(3,)`` float vector with every entry ``>= 0`` (standard deviations)."""
 Cov3 = Annotated[tuple[tuple[float, ...], ...], _shaped(3, 3), AfterValidator(_covariance)]
 """Shape ``(3, 3)`` covariance: rows of floats, symmetric up to rounding, diagonal ``>= 0``."""
 Cov6 = Annotated[tuple[tuple[float, ...], ...], _shaped(6, 6), AfterValidator(_covariance)]
@@ -204,12 +206,14 @@ class FusedState(Message):
     ``mean``: shape (6,) ``[x, y, θ, ẋ, ẏ, θ̇]`` inertial frame [m, m, rad, m/s, m/s, rad/s].
     ``cov``: shape (6, 6) covariance of ``mean``. ``source``: producer name, e.g. ``"ukf"``;
     ``"ukf-lf"`` marks a state fused from encoders and IMU alone (no LiDAR/VO pose recently):
-    not ground truth (:attr:`high_fidelity` is False).
+    not ground truth (:attr:`high_fidelity` is False). ``distance_m``: distance travelled since
+    the filter started [m] (the HF odometry's drift grows with it; optional).
     """
 
     mean: Vec6 = Field(description="[x, y, θ, ẋ, ẏ, θ̇], shape (6,)")
     cov: Cov6 = Field(description="covariance of mean, shape (6, 6)")
     source: Name = "ukf"
+    distance_m: NonNegFloat | None = Field(None, description="distance travelled [m]")
 
     @property
     def high_fidelity(self) -> bool:
@@ -234,6 +238,10 @@ class Estimate(Message):
     ``std_raw`` is the square root of its diagonal (optional: older producers lack it).
     ``hf_age_s``: time since the estimator last fused a high-fidelity state [s] (None: never);
     it grows through an HF denial.
+    ``drift_std``: shape (3,) ``[x, y, θ]`` [m, m, rad] world-frame std of the HF odometry's own
+    drift (configured rate × distance travelled), which ``std`` leaves out because no onboard
+    calibration can see it: the band around the world-frame truth is ``sqrt(std² + drift_std²)``
+    on x, y, θ (``mfrpinp.core.hf_drift.world_std``); None from older producers.
     A ``physics`` estimate carries ``q_hat = 1``: the fallback's σ is its own, never the
     learned model's calibration.
     """
@@ -250,6 +258,7 @@ class Estimate(Message):
     prior_mean: Vec6 | None = Field(None, description="the physics fallback on the same data")
     cov_raw: Cov6 | None = Field(None, description="propagated covariance, shape (6, 6)")
     hf_age_s: NonNegFloat | None = Field(None, description="time since the last HF state [s]")
+    drift_std: NonNegVec3 | None = Field(None, description="HF odometry drift std, shape (3,)")
 
     @model_validator(mode="after")
     def _std_is_calibrated(self) -> Estimate:

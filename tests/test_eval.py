@@ -110,11 +110,14 @@ def test_sim_scenarios_run(tmp_path, name):
 
 def test_warthog_from_any_path(tmp_path):
     sc = build_scenario("warthog", seed=0, quick=True, log=FIXTURE, overrides=TINY)
-    # The 60 s fixture stands still for its first 42 s: move the split to where it drives.
-    sc.train_end, sc.calib_end, sc.segment_s = 0.85, 0.9, 5.0
+    # The 60 s fixture has no usable samples before 42 s (it stands still) and only ~130 after:
+    # the split is cut by usable samples, so calibration gets 30 % of them (cut by time,
+    # [24 s, 42 s) would hold none: "only 0 calib samples").
+    sc.train_end, sc.calib_end, sc.segment_s = 0.4, 0.7, 5.0
     r = run_eval(sc, tmp_path, seed=0, iterations=2, progress=False)
     _validate(json.loads((tmp_path / "report.json").read_text()))
-    assert r["reference"] == "ukf"
+    assert r["reference"] == "icp"
+    assert min(r["samples"].values()) > 0
     assert r["identified"] is None or r["identified"]["params"]["r_w"] > 0
     assert any("min(LF-only UKF, g2)" in g["goal"] for g in r["goals"])
 

@@ -32,6 +32,15 @@ from mfrpinp.core.physics import wrap_angle
 THETA = 2  # index of θ in the 6-state
 
 
+def sidak_z(alpha: float, dims: int = 6) -> float:
+    """Per-dimension Gaussian z for a joint box of coverage ``1 − α`` over ``dims`` independent
+    dimensions (Šidák): ``Φ⁻¹(1 − (1 − (1 − α)^{1/d}) / 2)``."""
+    from statistics import NormalDist
+
+    per = (1 - alpha) ** (1 / dims)
+    return NormalDist().inv_cdf(1 - (1 - per) / 2)
+
+
 def residuals(y: np.ndarray, mu: np.ndarray) -> np.ndarray:
     """``y − μ`` with the θ component wrapped. ``[..., 6]``."""
     r = np.asarray(y, dtype=float) - np.asarray(mu, dtype=float)

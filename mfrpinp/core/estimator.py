@@ -33,6 +33,11 @@ with a 7×7 covariance P. What is published is the first six and their 6×6 bloc
 * **Published covariance** = P + P_hf: consecutive fused states are not independent
   measurements, so after many updates P understates the error the newest HF state itself
   carries; P_hf is that state's R, propagated with F through a denial.
+* **Drift** of the HF odometry itself (its error against the world, shared by every fused
+  state and so invisible to P, P_hf and the calibrator) is published apart as ``drift_std``
+  ``[x, y, θ]``: the configured drift rates times the distance travelled since the HF
+  odometry's origin (the fused state's ``distance_m`` when it carries one, else this
+  estimator's own odometer since it started). See :mod:`mfrpinp.core.hf_drift`.
 * Wheel stamps more than ``rates.clock_reset_s`` behind the newest mean the source restarted
   (a log replayed again, a driver's clock reset): a fresh recursion starts; smaller steps back
   are stale or duplicated samples and are dropped.
@@ -56,13 +61,15 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from mfrpinp.config import Config
 from mfrpinp.core.features import FeatureStream, from_increment, to_increment
+from mfrpinp.core.hf_drift import Odometer, drift_std
 from mfrpinp.core.kalman import increment_covariance, kalman_update, numeric_jacobian, sanitize
 from mfrpinp.core.physics import g1, g2
 from mfrpinp.core.ukf.settings import RL_COMPONENTS
@@ -109,6 +116,8 @@ class StepEstimate:
     cov: np.ndarray  # [6, 6] the filter's propagated covariance of ``mean`` (uncalibrated)
     hf_age_s: float | None  # time since the last HF update [s] (None: never had one)
     gyro_bias: float = 0.0  # the filter's yaw-rate bias estimate [rad/s]
+    # [3] world-frame std of the HF odometry's own drift in [x, y, θ] (kept apart from cov)
+    drift_std: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 # (μ [6], σ_inc [6]) of one step from a one-row sample; ``observed``: newest residual observed.
@@ -174,6 +183,8 @@ class OnlineEstimator:
         # fused at the next prediction (later ones are future data for that step).
         self._gyro: collections.deque[tuple[int, float]] = collections.deque(maxlen=64)
         self._gyro_used = -1  # stamp of the gyro sample fused last
+        # Distance travelled since the HF odometry's origin: its drift grows with it.
+        self._odo = Odometer()
 
     def _initial_cov(self) -> np.ndarray:
         ic = self.cfg.inference
@@ -219,6 +230,7 @@ class OnlineEstimator:
         self._P_hf = np.zeros((6, 6))
         self._gyro.clear()
         self._gyro_used = -1
+        self._odo.reset()
         self.counters["clock_resets"] = self.counters.get("clock_resets", 0) + 1
 
     def _fuse_gyro(self) -> None:
@@ -256,10 +268,20 @@ class OnlineEstimator:
             P[6, 6] = 1e-12
         self._x, self._P = x, P
 
-    def on_hf(self, t_ns: int, state: np.ndarray, cov: np.ndarray | None = None) -> None:
+    def on_hf(
+        self,
+        t_ns: int,
+        state: np.ndarray,
+        cov: np.ndarray | None = None,
+        distance_m: float | None = None,
+    ) -> None:
         """A high-fidelity (fused) state ``[6]`` with its covariance ``[6, 6]`` (None: the
-        configured ``hf_default_std``): fused at the newest step by a Kalman update."""
+        configured ``hf_default_std``): fused at the newest step by a Kalman update.
+        ``distance_m``: the HF odometry's distance travelled since its origin [m], when it says
+        (sets this estimator's odometer, from which the published drift grows)."""
         state = np.asarray(state, dtype=float)
+        if distance_m is not None and math.isfinite(distance_m) and distance_m >= 0:
+            self._odo.reset(distance_m)
         R = self._hf_R if cov is None else np.asarray(cov, dtype=float).reshape(6, 6)
         if not self.cfg.inference.reanchor or not np.all(np.isfinite(state)):
             return
@@ -404,6 +426,7 @@ class OnlineEstimator:
         self._set(x, F @ self._P @ F.T + Q)
         if self._x is before:  # refused as non-finite: nothing to publish
             return None
+        self._odo.add(t_ns, self._x)
         F6 = F[:6, :6]
         self._P_hf = F6 @ self._P_hf @ F6.T
         self._P_hf = 0.5 * (self._P_hf + self._P_hf.T)
@@ -419,4 +442,5 @@ class OnlineEstimator:
             P6,
             None if self._hf_t is None else (t_ns - self._hf_t) / NS,
             float(self._x[6]),
+            drift_std(self._odo.distance_m, self.cfg),
         )

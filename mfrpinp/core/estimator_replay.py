@@ -28,7 +28,8 @@ class EstimatorRun:
     ``mean [K, 6]``, ``cov [K, 6, 6]`` (uncalibrated, propagated), ``learned [K]`` bool,
     ``hf_age_s [K]`` (NaN before any HF state), ``denied_s [K]`` time since the denial began
     (NaN outside a denial), ``ms [K]`` compute per step, ``gyro_bias [K]`` the filter's bias
-    estimate [rad/s], and the estimator's counters.
+    estimate [rad/s], ``drift_std [K, 3]`` the HF odometry's drift std in ``[x, y, θ]``
+    (:mod:`mfrpinp.core.hf_drift`), and the estimator's counters.
     """
 
     index: np.ndarray
@@ -40,6 +41,7 @@ class EstimatorRun:
     ms: np.ndarray
     gyro_bias: np.ndarray
     counters: dict[str, int]
+    drift_std: np.ndarray | None = None
 
     @property
     def std(self) -> np.ndarray:
@@ -59,6 +61,7 @@ def replay_estimator(
     deny_from: int | None = None,
     model=None,
     predict: Predict | None = None,
+    hf_distance: np.ndarray | None = None,
 ) -> EstimatorRun:
     """Run a fresh estimator over ``[t_from, t_to]`` (ns) of a log.
 
@@ -68,6 +71,8 @@ def replay_estimator(
         hf_ns / hf_state / hf_cov: ``[M]``, ``[M, 6]``, ``[M, 6, 6]`` (None: default R) HF states.
         deny_from: HF states stamped after this are withheld (None: never).
         model / predict: the learned model and how to run it (None: the physics filter).
+        hf_distance: ``[M]`` the HF odometry's distance travelled at each HF state [m]
+            (:func:`mfrpinp.core.hf_drift.travelled_m`; None: the estimator's own odometer).
     """
     import time
 
@@ -91,7 +96,12 @@ def replay_estimator(
         if kind == _IMU:
             est.on_imu(t, imu.gyro[i], imu.accel[i])
         elif kind == _HF:
-            est.on_hf(int(hf_ns[i]), hf_state[i], None if hf_cov is None else hf_cov[i])
+            est.on_hf(
+                int(hf_ns[i]),
+                hf_state[i],
+                None if hf_cov is None else hf_cov[i],
+                None if hf_distance is None else float(hf_distance[i]),
+            )
         else:
             t0 = time.perf_counter()
             out = est.on_wheels(t, omega[i])
@@ -100,12 +110,15 @@ def replay_estimator(
                 continue
             den = np.nan if deny_from is None or t <= deny_from else (t - deny_from) / 1e9
             age = np.nan if out.hf_age_s is None else out.hf_age_s
-            rows.append((i, out.mean, out.cov, out.mode == "learned", age, den, ms, out.gyro_bias))
+            rows.append(
+                (i, out.mean, out.cov, out.mode == "learned", age, den, ms, out.gyro_bias,
+                 out.drift_std)
+            )  # fmt: skip
     if not rows:
         z = np.zeros((0, 6))
         return EstimatorRun(
             np.zeros(0, np.int64), z, np.zeros((0, 6, 6)), np.zeros(0, bool), np.zeros(0),
-            np.zeros(0), np.zeros(0), np.zeros(0), dict(est.counters),
+            np.zeros(0), np.zeros(0), np.zeros(0), dict(est.counters), np.zeros((0, 3)),
         )  # fmt: skip
     cols = list(zip(*rows, strict=True))
     return EstimatorRun(
@@ -118,4 +131,5 @@ def replay_estimator(
         ms=np.asarray(cols[6], dtype=float),
         gyro_bias=np.asarray(cols[7], dtype=float),
         counters=dict(est.counters),
+        drift_std=np.stack(cols[8]),
     )

@@ -188,10 +188,15 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
             + " | ".join(_f(c, ".3g") for c in tr)
             + " |"
         )
-    ref = (
-        "the simulator's true states"
-        if r["reference"] == "truth"
-        else "the full-sensor UKF (encoders, IMU, ICP) — it fuses the same wheels and gyro"
+    ref = {
+        "truth": "the simulator's true states; the band adds the HF odometry's drift "
+        "(drift_std, from the configured drift rates and the distance travelled), which the "
+        "truth does not share",
+        "icp": "the log's raw ICP poses for x, y, θ (scored at the wheel steps nearest each "
+        "ICP stamp), the full-sensor UKF for the velocities",
+    }.get(
+        r["reference"],
+        "the full-sensor UKF (encoders, IMU, ICP) — it fuses the same wheels and gyro",
     )
     L += [
         "",

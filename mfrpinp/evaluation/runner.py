@@ -64,6 +64,7 @@ from mfrpinp.core.conformal import (
     ConformalCalibrator,
     joint_scores,
     residuals,
+    sidak_z,
     split_conformal_quantile,
 )
 from mfrpinp.core.estimator_replay import replay_estimator
@@ -79,6 +80,7 @@ from mfrpinp.core.features import (
     state_error,
 )
 from mfrpinp.core.groundtruth import fuse_log
+from mfrpinp.core.hf_drift import travelled_m, world_std
 from mfrpinp.core.model import Trainer, physics_baselines, predict_states
 from mfrpinp.core.physics import g1, g2
 from mfrpinp.core.recursion_samples import denial_windows, recursion_samples
@@ -99,15 +101,6 @@ class EvalInputError(ValueError):
     """The scenario's data cannot be evaluated (too few samples, no HF states …)."""
 
 
-def sidak_z(alpha: float, dims: int = 6) -> float:
-    """Per-dimension Gaussian z for a joint box of coverage ``1 − α`` over ``dims`` independent
-    dimensions (Šidák): ``Φ⁻¹(1 − (1 − (1 − α)^{1/d}) / 2)``."""
-    from statistics import NormalDist
-
-    per = (1 - alpha) ** (1 / dims)
-    return NormalDist().inv_cdf(1 - (1 - per) / 2)
-
-
 @dataclass
 class Split:
     train: Samples
@@ -118,12 +111,24 @@ class Split:
     t_end: int
 
 
-def _split(s: Samples, wheel_ns: np.ndarray, sc: Scenario) -> Split:
-    """Time split by the anchor's wheel index; parts are separated by ``N + 1`` steps so no
-    window or label of one part is a label of another."""
+def split_times(s: Samples, wheel_ns: np.ndarray, sc: Scenario) -> tuple[int, int]:
+    """Stamps [ns] where training ends and calibration ends: after the first ``sc.train_end``
+    and ``sc.calib_end`` shares of the *usable* samples (labelled, in time order), not of the
+    log's time — a real log whose robot stands still (or has no HF states) over a stretch
+    would otherwise leave a part empty. A log with too few samples falls back to time."""
     t0, t1 = int(wheel_ns[0]), int(wheel_ns[-1])
-    a = t0 + int((t1 - t0) * sc.train_end)
-    b = t0 + int((t1 - t0) * sc.calib_end)
+    ns = np.sort(np.asarray(wheel_ns)[np.asarray(s.index)]) if len(s) else np.zeros(0, np.int64)
+    if ns.size < 10:
+        return t0 + int((t1 - t0) * sc.train_end), t0 + int((t1 - t0) * sc.calib_end)
+    a, b = (int(ns[min(int(ns.size * f), ns.size - 1)]) for f in (sc.train_end, sc.calib_end))
+    return a, b
+
+
+def _split(s: Samples, wheel_ns: np.ndarray, cuts: tuple[int, int]) -> Split:
+    """Split at the stamps ``cuts`` (:func:`split_times`) by the anchor's wheel index; parts are
+    separated by ``N + 1`` steps so no window or label of one part is a label of another."""
+    t1 = int(wheel_ns[-1])
+    a, b = cuts
     ia, ib = (int(np.searchsorted(wheel_ns, t)) for t in (a, b))
     gap = s.context_len + 1
     return Split(
@@ -253,16 +258,30 @@ def run_eval(
     w = sl.wheels
     notes = list(sc.notes)
 
+    def usable_samples(cfg: Config, fused: Any) -> Samples:
+        if labels == "truth" and sl.truth is not None:
+            hf_ns, hf_x = sl.truth.stamp_ns, sl.truth.state
+        else:
+            hf_ns, hf_x = fused.stamp_ns, fused.state
+        mc = cfg.model
+        s = samples_from_hf(
+            w.stamp_ns, w.omega, hf_ns, hf_x, cfg.robot, mc.context_len, mc.hf_max_age_s,
+            mc.max_step_s, imu=log_imu_features(w.stamp_ns, sl.imu, mc.imu_age),
+        )  # fmt: skip
+        return s.select(s.has_label)
+
     # 1. Full-sensor fused states: the training labels (and the reference on real logs).
     with tqdm(total=3, desc=f"{sc.name}: fuse", disable=not progress, leave=False) as bar:
         fused = fuse_log(sl, cfg)
+        # The split is cut by usable samples (a real robot stands still or loses its LiDAR
+        # for stretches of a log), once, before identification uses the training part.
+        cuts = split_times(usable_samples(cfg, fused), w.stamp_ns, sc)
         bar.update()
         identified = None
         if sc.name == "warthog":
             from mfrpinp.core.identify import IdentifyError, identify
 
-            t_w0, t_w1 = int(w.stamp_ns[0]), int(w.stamp_ns[-1])
-            cut = t_w0 + int((t_w1 - t_w0) * sc.train_end)
+            cut = cuts[0]
             m = fused.stamp_ns < cut
             try:
                 res = identify(
@@ -287,7 +306,7 @@ def run_eval(
                 fused = fuse_log(sl, cfg)  # re-fuse with the identified r_w, L (wheel twist)
         bar.update()
         # HF withheld on every test segment: what the LF-only UKF comparator sees there.
-        segs = _segments(w.stamp_ns, sc)
+        segs = _segments(w.stamp_ns, sc, cuts[1])
         if not segs:
             raise EvalInputError(f"{sc.name}: the test part is shorter than one segment")
         denied = sl
@@ -297,25 +316,9 @@ def run_eval(
         fused_denied = fuse_log(denied, cfg)
         bar.update()
 
-    if labels == "truth" and sl.truth is not None:
-        hf_ns, hf_x = sl.truth.stamp_ns, sl.truth.state
-    else:
-        hf_ns, hf_x = fused.stamp_ns, fused.state
     mc = cfg.model
-    imu_feat = log_imu_features(w.stamp_ns, sl.imu, mc.imu_age)
-    s = samples_from_hf(
-        w.stamp_ns,
-        w.omega,
-        hf_ns,
-        hf_x,
-        cfg.robot,
-        mc.context_len,
-        mc.hf_max_age_s,
-        mc.max_step_s,
-        imu=imu_feat,
-    )
-    s = s.select(s.has_label)
-    sp = _split(s, w.stamp_ns, sc)
+    s = usable_samples(cfg, fused)
+    sp = _split(s, w.stamp_ns, cuts)
     for part in ("train", "calib", "test"):
         n_min = 2 if part != "calib" else ConformalCalibrator(cfg.calibrator.alpha).min_scores
         if len(getattr(sp, part)) < n_min:
@@ -346,6 +349,9 @@ def run_eval(
     }
 
     served_cfg: dict[str, Config] = {}  # per model: the config its estimator is served with
+    # The HF odometry's distance travelled at each fused state: its drift, which no onboard
+    # reference can see, grows with it (published apart as drift_std, mfrpinp.core.hf_drift).
+    fused_dist = travelled_m(fused.stamp_ns, fused.state)
 
     def run_denial(name: str, i0: int, i1: int, cfg_: Config | None = None) -> Any:
         model, pred = estimators[name]
@@ -354,11 +360,12 @@ def run_eval(
             cfg_ or served_cfg.get(name, cfg), w.stamp_ns, w.omega, sl.imu, fused.stamp_ns,
             fused.state, fused.cov,
             t0 - int(sc.warmup_s * NS), t1, deny_from=t0, model=model, predict=pred,
+            hf_distance=fused_dist,
         )  # fmt: skip
 
     # Denials in the calibration part (same estimator, same denial length where the part
     # allows): checkpoint selection and the published band's calibration use them.
-    cal_segs = _calib_segments(w.stamp_ns, sc)
+    cal_segs = _calib_segments(w.stamp_ns, sc, cuts)
 
     def denial_rmse(name: str, trainer: Any) -> float:
         """Position RMSE of the estimator around this model over the calibration denials,
@@ -536,6 +543,8 @@ def run_eval(
     # 4. Trajectories on the HF-withheld test segments, by the shipped estimator.
     if sl.truth is not None and sc.reference == "truth":
         ref, ref_ok = align_states(w.stamp_ns, sl.truth.stamp_ns, sl.truth.state, 1e-3)
+    elif sc.reference == "icp" and sl.icp is not None:
+        ref, ref_ok = icp_reference(w.stamp_ns, sl.icp, fused)
     else:
         ref, ref_ok = align_states(w.stamp_ns, fused.stamp_ns, fused.state, 0.1)
     lfu, lfu_ok = align_states(w.stamp_ns, fused_denied.stamp_ns, fused_denied.state, 0.1)
@@ -579,6 +588,7 @@ def run_eval(
         q_scale[name], q_traj[name] = best_q[1], best_q[2]
     traj: dict[str, list[np.ndarray]] = {k: [] for k in (*ESTIMATORS, "g1", "g2", "ukf_lf")}
     std_traj: dict[str, list[np.ndarray]] = {k: [] for k in ESTIMATORS}
+    drift_traj: dict[str, list[np.ndarray]] = {k: [] for k in ESTIMATORS}
     den_traj: list[np.ndarray] = []
     ref_traj: list[np.ndarray] = []
     lat: dict[str, list[float]] = {k: [] for k in ("mfrpinp", "dkf", "filter_g2", "g1", "g2")}
@@ -593,13 +603,16 @@ def run_eval(
         idx = np.arange(i0, i1 + 1)
         seg_states: dict[str, np.ndarray] = {}
         seg_std: dict[str, np.ndarray] = {}
+        seg_drift: dict[str, np.ndarray] = {}
         for name in ESTIMATORS:
             r = run_denial(name, i0, i1)
             st = np.full((idx.size, 6), np.nan)
             sd = np.full((idx.size, 6), np.nan)
+            dr = np.full((idx.size, 3), np.nan)
             m = r.index >= i0
             st[r.index[m] - i0], sd[r.index[m] - i0] = r.mean[m], r.std[m]
-            seg_states[name], seg_std[name] = st, sd
+            dr[r.index[m] - i0] = r.drift_std[m]
+            seg_states[name], seg_std[name], seg_drift[name] = st, sd, dr
             lat[name].extend(r.ms[m].tolist())
             if name in fallbacks:
                 fallbacks[name] += int(np.sum(~r.learned[m]))
@@ -614,6 +627,7 @@ def run_eval(
             write_tum(tum_dir / f"seg{si:02d}_{name}.tum", w.stamp_ns[idx][ok], st[ok])
         for name in ESTIMATORS:
             std_traj[name].append(seg_std[name][ok])
+            drift_traj[name].append(seg_drift[name][ok])
         den_traj.append((w.stamp_ns[idx][ok] - int(w.stamp_ns[i0])) / NS)
         ref_traj.append(ref[idx][ok])
         write_tum(tum_dir / f"seg{si:02d}_reference.tum", w.stamp_ns[idx][ok], ref[idx][ok])
@@ -649,7 +663,20 @@ def run_eval(
             # calibrated above; the others are Gaussian boxes (Šidák z) on their own σ.
             S = np.concatenate(std_traj[src])[good]
             mult = q_traj[src] if name == "mfrpinp_sc" else z
-            models[name].update(trajectory_coverage(e, mult * S, D[good]))
+            # Against the simulator's truth the band is the world band: the calibrated σ
+            # with the HF odometry's drift (z·drift_std) in quadrature, because the truth
+            # does not share that drift. A reference made from the HF odometry (fused
+            # states, ICP poses) shares it, so there the band is the calibrated one alone.
+            drift = z * np.concatenate(drift_traj[src])[good]
+            odom = trajectory_coverage(e, mult * S, D[good])
+            world = trajectory_coverage(e, world_std(mult * S, drift), D[good])
+            models[name].update(world if sc.reference == "truth" else odom)
+            models[name]["trajectory_coverage_joint_without_drift"] = odom[
+                "trajectory_coverage_joint"
+            ]
+            models[name]["trajectory_drift_std_mean"] = [
+                float(v) for v in np.mean(drift / z, axis=0)
+            ]
     models["mfrpinp_sc"]["q_hat_one_step"] = q_sc
     models["mfrpinp_sc"]["q_hat"] = q_traj["mfrpinp"]
     models["dkf"]["q_hat_trajectory"] = q_traj["dkf"]
@@ -706,11 +733,40 @@ def run_eval(
     return report
 
 
-def _calib_segments(wheel_ns: np.ndarray, sc: Scenario) -> list[tuple[int, int]]:
+def icp_reference(wheel_ns: np.ndarray, icp, fused) -> tuple[np.ndarray, np.ndarray]:
+    """The raw ICP poses as a trajectory reference at wheel rows: ``[K, 6]`` and ``ok [K]``.
+
+    A real log has no truth, and the full-sensor UKF fuses the same wheels and gyro as every
+    estimator it would judge; the LiDAR's own poses do not. Each ICP pose is put at the wheel
+    row nearest its stamp (within half a wheel period; only those rows are scored) as
+    ``[x, y, θ]``; the velocities there are the UKF's (ICP measures none), so position and
+    heading figures are against ICP, velocity figures against the UKF.
+    """
+    wheel_ns = np.asarray(wheel_ns, dtype=np.int64)
+    ref = np.full((wheel_ns.size, 6), np.nan)
+    ok = np.zeros(wheel_ns.size, dtype=bool)
+    if wheel_ns.size < 2 or len(icp.stamp_ns) == 0:
+        return ref, ok
+    half = int(np.median(np.diff(wheel_ns)) // 2)
+    vel, vel_ok = align_states(wheel_ns, fused.stamp_ns, fused.state, 0.1)
+    j = np.clip(np.searchsorted(wheel_ns, icp.stamp_ns), 1, wheel_ns.size - 1)
+    j = np.where(
+        np.abs(wheel_ns[j - 1] - icp.stamp_ns) <= np.abs(wheel_ns[j] - icp.stamp_ns), j - 1, j
+    )
+    near = (np.abs(wheel_ns[j] - icp.stamp_ns) <= half) & np.all(np.isfinite(icp.pose), axis=1)
+    j, pose = j[near], np.asarray(icp.pose, dtype=float)[near]
+    ref[j, :3] = pose
+    ref[j, 3:] = vel[j, 3:]
+    ok[j] = vel_ok[j]
+    return ref, ok
+
+
+def _calib_segments(
+    wheel_ns: np.ndarray, sc: Scenario, cuts: tuple[int, int]
+) -> list[tuple[int, int]]:
     """Denial windows in the calibration part: ``segment_s`` long, or the whole part when it is
     shorter (then longer horizons are calibrated by the shape of the propagated P alone)."""
-    t0, t1 = int(wheel_ns[0]), int(wheel_ns[-1])
-    a, b = t0 + int((t1 - t0) * sc.train_end), t0 + int((t1 - t0) * sc.calib_end)
+    a, b = cuts
     seg = min(sc.segment_s, (b - a) / NS)
     return _segments(wheel_ns, sc, a, b, seg)
 
@@ -718,16 +774,13 @@ def _calib_segments(wheel_ns: np.ndarray, sc: Scenario) -> list[tuple[int, int]]
 def _segments(
     wheel_ns: np.ndarray,
     sc: Scenario,
-    start: int | None = None,
+    start: int,
     t1: int | None = None,
     segment_s: float | None = None,
 ) -> list[tuple[int, int]]:
     """Wheel-index ranges ``(i0, i1)`` of consecutive ``segment_s`` windows in ``[start, t1]``
-    (default: the test part)."""
-    t0 = int(wheel_ns[0])
+    (default ``t1``: the log's end, so from the calibration cut: the test part)."""
     t1 = int(wheel_ns[-1]) if t1 is None else t1
-    if start is None:
-        start = t0 + int((int(wheel_ns[-1]) - t0) * sc.calib_end)
     seg = int((sc.segment_s if segment_s is None else segment_s) * NS)
     out = []
     while start + seg <= t1:

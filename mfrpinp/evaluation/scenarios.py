@@ -13,7 +13,8 @@ last fused state before the segment (data from the past) and run recursively.
 * ``sim-hf-denied`` — LiDAR ICP and VO withheld for ``segment_s ≥ 60 s`` test segments.
 * ``warthog`` — the real Warthog log (``../shared/datasets`` or ``--log``), ICP withheld on the
   test segments; robot parameters from :func:`mfrpinp.core.identify.identify` on the
-  training part's fused states.
+  training part's fused states; the trajectory reference is the log's raw ICP poses (the UKF
+  fuses the same wheels and gyro as the estimators it would judge).
 """
 
 from __future__ import annotations
@@ -45,7 +46,8 @@ class Scenario:
     calib_end: float
     segment_s: float
     withheld: tuple[str, ...]
-    reference: str  # "truth" (simulator) or "ukf" (the full-sensor fused states)
+    # "truth" (simulator), "icp" (the log's raw ICP poses) or "ukf" (the full-sensor fused states)
+    reference: str
     notes: list[str] = field(default_factory=list)
     terrain_change_s: float | None = None  # log time of a friction change, if any
     # Each denial starts this long before its window: the estimator runs with HF states over
@@ -189,5 +191,5 @@ def _warthog(seed, quick, log, overrides, config, duration) -> Scenario:
         0.7,
         10.0 if quick else 30.0,
         ("icp", "vo"),
-        "ukf",
+        "icp",
     )

@@ -403,7 +403,9 @@ def estimate_covariances(
     """Flat (36,) pose and twist covariances of an estimate (calibrated, body-frame twist).
 
     With the estimator's propagated covariance (``cov_raw``) the full (x, y, θ) pose block and
-    the velocity block are used, scaled by ``q_hat²``; without it, the per-state σ."""
+    the velocity block are used, scaled by ``q_hat²``; without it, the per-state σ. The HF
+    odometry's drift (``drift_std``) is added to the pose diagonal: the pose is in the frame
+    that odometry started in, and its drift is an error against it."""
     theta = float(e.mean[2])
     c, sn = math.cos(theta), math.sin(theta)
     R = np.array([[c, -sn], [sn, c]])  # body -> inertial
@@ -413,12 +415,13 @@ def estimate_covariances(
         pose3 = C[:3, :3].copy()
         twist3[:2, :2] = R.T @ C[3:5, 3:5] @ R
         twist3[2, 2] = C[5, 5]
-        return embed_cov(pose3, unknown_variance), embed_cov(twist3, unknown_variance)
-    s = np.asarray(e.std, dtype=float)
-    pose3 = np.diag([s[0] ** 2, s[1] ** 2, s[2] ** 2])
-    lin = R.T @ np.diag([s[3] ** 2, s[4] ** 2]) @ R
-    twist3[:2, :2] = lin
-    twist3[2, 2] = s[5] ** 2
+    else:
+        s = np.asarray(e.std, dtype=float)
+        pose3 = np.diag([s[0] ** 2, s[1] ** 2, s[2] ** 2])
+        twist3[:2, :2] = R.T @ np.diag([s[3] ** 2, s[4] ** 2]) @ R
+        twist3[2, 2] = s[5] ** 2
+    if e.drift_std is not None:
+        pose3 = pose3 + np.diag(np.asarray(e.drift_std, dtype=float) ** 2)
     return embed_cov(pose3, unknown_variance), embed_cov(twist3, unknown_variance)
 
 

@@ -16,6 +16,7 @@ from mfrpinp.bus.qos import SENSOR
 from mfrpinp.bus.service import ServiceRuntime
 from mfrpinp.config import Config
 from mfrpinp.core.groundtruth import GroundTruthFuser
+from mfrpinp.core.hf_drift import Odometer
 from mfrpinp.core.reorder import ReorderBuffer
 from mfrpinp.core.ukf import InertialEstimate
 from mfrpinp.schemas import FusedState, Imu, Odometry, Wheels
@@ -36,6 +37,7 @@ def run(cfg: Config, install_signals: bool = True) -> int:
     with ServiceRuntime(cfg, "groundtruth", install_signals=install_signals) as rt:
         pub = rt.bus.publisher(rt.keys.groundtruth, SENSOR)
         seq = 0
+        odometer = Odometer()  # distance travelled: consumers grow the HF drift with it
 
         def publish(outs: list[InertialEstimate]) -> None:
             nonlocal seq
@@ -49,6 +51,7 @@ def run(cfg: Config, install_signals: bool = True) -> int:
                         # A full-sensor filter with no LiDAR/VO pose for hf_fresh_s is an
                         # encoders+IMU filter for now: say so (consumers skip it as truth).
                         source=label if fuser.is_high_fidelity(o.stamp_ns) else "ukf-lf",
+                        distance_m=odometer.add(o.stamp_ns, o.mean),
                     )
                 except ValidationError:
                     # The UKF guarantees finite SPD state; if that ever breaks we refuse to

@@ -78,7 +78,7 @@ def run(cfg: Config, install_signals: bool = True) -> int:
                 rt.bus.counters.inc("hf_lf_only_ignored")
                 return
             with lock:
-                est.on_hf(m.stamp_ns, np.asarray(m.mean), np.asarray(m.cov))
+                est.on_hf(m.stamp_ns, np.asarray(m.mean), np.asarray(m.cov), m.distance_m)
 
         def on_imu(m: Imu, _k: str) -> None:
             with lock:
@@ -105,6 +105,7 @@ def run(cfg: Config, install_signals: bool = True) -> int:
                 q_hat=q_hat,
                 cov_raw=out.cov,
                 hf_age_s=out.hf_age_s,
+                drift_std=out.drift_std,
                 model_version=out.model_version if out.mode == "learned" else 0,
                 quantile_version=q["version"] if out.mode == "learned" else 0,
                 mode=out.mode,
