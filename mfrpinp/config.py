@@ -481,7 +481,11 @@ class CalibratorConfig(_Section):
 
     alpha: float = Field(0.1, gt=0, lt=1, description="target miscoverage (1 - alpha coverage)")
     window: int = Field(500, ge=10, le=100_000, description="scores in the sliding window")
-    mode: Literal["split", "aci"] = "split"
+    mode: Literal["split", "aci", "dtaci"] = Field(
+        "split",
+        description="split conformal; ACI with one step size (aci_gamma); or DtACI, a mixture "
+        "of ACI experts over a grid of step sizes (tracks a shift at the rate it needs)",
+    )
     aci_gamma: float = Field(0.005, gt=0, le=0.5, description="ACI step size")
     publish_every: int = Field(25, ge=1, description="pairs between quantile publications")
     truth_buffer: int = Field(1000, ge=10, description="recent ground-truth states kept")

@@ -131,3 +131,46 @@ def test_coverage_of_a_trained_model_on_a_simulated_stream():
     print(f"joint coverage {covered.mean():.3f} over {len(covered)} held-out estimates")
     assert len(covered) >= 2000
     assert abs(covered.mean() - 0.9) <= 0.03, covered.mean()
+
+
+def _shifted_stream(cal: ConformalCalibrator, seed: int) -> np.ndarray:
+    """Joint coverage hits of ``cal`` over a stream whose errors triple at t = 2000 and halve
+    back at t = 4000; hits from t = 500 on."""
+    rng = np.random.default_rng(seed)
+    hits = []
+    for t in range(6000):
+        scale = 3.0 if 2000 <= t < 4000 else 1.0
+        y = rng.normal(size=6) * 0.1 * scale
+        q = cal.q_hat()
+        if q is not None and t >= 500:
+            hits.append(np.all(np.abs(y) <= q * 0.1))
+        cal.add(y, np.zeros(6), np.full(6, 0.1))
+    return np.array(hits, dtype=float)
+
+
+def test_dtaci_holds_the_200_step_rolling_target_where_the_default_aci_step_cannot():
+    """Through both shifts DtACI keeps the 200-step rolling coverage within 0.05 of 1 − α
+    almost everywhere (measured 0.97 of windows); ACI with the default step (0.005, its
+    Gibbs-Candès bound vacuous at T = 200) over-covers for long stretches after the errors
+    halve back (rolling 1.0) and is within the band for ~0.84 of windows."""
+    share, top = {}, {}
+    for mode in ("aci", "dtaci"):
+        hits = _shifted_stream(ConformalCalibrator(0.1, 500, mode, gamma=0.005), seed=4)
+        rolling = np.convolve(hits, np.ones(200) / 200, mode="valid")
+        share[mode] = float(np.mean(np.abs(rolling - 0.9) <= 0.05))
+        top[mode] = float(rolling.max())
+        assert abs(hits.mean() - 0.9) < 0.02  # both are right in the long run
+    assert share["dtaci"] >= 0.95
+    assert share["dtaci"] > share["aci"] + 0.08
+    assert top["aci"] > 0.99 and top["dtaci"] < 0.96
+
+
+def test_seeding_fills_the_window_without_counting_coverage():
+    cal = ConformalCalibrator(0.1, 100, "dtaci")
+    cal.seed(np.linspace(0.0, 1.0, 101)[1:])
+    assert cal.q_hat() == pytest.approx(split_conformal_quantile(np.linspace(0, 1, 101)[1:], 0.1))
+    assert cal.state().coverage_joint is None and cal.alpha_t == 0.1
+    with pytest.raises(ValueError):
+        cal.seed(np.array([np.nan]))
+    with pytest.raises(ValueError):
+        ConformalCalibrator(0.1, 100, "dtaci", gammas=())

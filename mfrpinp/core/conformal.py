@@ -15,6 +15,17 @@ ACI (Gibbs & Candès 2021) tracks coverage through non-stationarity: after each 
 ``α_{t+1} = α_t + γ (α − err_t)`` where ``err_t = 1`` when the truth fell outside the interval
 made with ``α_t``; q̂ is then the rank for ``α_t``. When ``α_t ≤ 0`` the rank exceeds n and the
 largest score in the window is used (an "infinite" interval would be useless to a robot).
+One fixed γ cannot both track a change and hold a 200-step rolling coverage: Gibbs & Candès
+bound the long-run miscoverage error by ``(max(α₁, 1−α₁) + γ)/(γT)``, which for T = 200 and
+a 0.05 tolerance needs γ ≥ 0.1 — so large a step that q̂ jumps at every miss (the default
+0.005 gives a vacuous bound of ~1 over 200 steps).
+
+DtACI (Gibbs & Candès 2022, "Conformal inference for online prediction with arbitrary
+distribution shifts", Alg. 1) runs one ACI expert per γ in a grid and mixes their levels with
+exponential weights on the pinball loss of each expert's level against ``β_t``, the level at
+which the new score sits in the window: the mixture follows the best step size for the shift
+at hand. We use the deterministic mixture ``α_t = Σ p_i α_t^i``, η and σ from the paper's
+choice for an interval of ``window`` steps. That is mode ``"dtaci"``, the eval's ACI comparator.
 
 Pure numpy, no I/O.
 """
@@ -30,6 +41,8 @@ import numpy as np
 from mfrpinp.core.physics import wrap_angle
 
 THETA = 2  # index of θ in the 6-state
+# DtACI's grid of ACI step sizes: from the slow default to one that can hold a 200-step target.
+DTACI_GAMMAS = (0.001, 0.002, 0.004, 0.008, 0.016, 0.032, 0.064, 0.128)
 
 
 def sidak_z(alpha: float, dims: int = 6) -> float:
@@ -99,13 +112,26 @@ class ConformalCalibrator:
         mode: str = "split",
         gamma: float = 0.005,
         coverage_window: int = 500,
+        gammas: tuple[float, ...] = DTACI_GAMMAS,
     ) -> None:
         if not 0.0 < alpha < 1.0:
             raise ValueError("alpha must be in (0, 1)")
-        if mode not in ("split", "aci"):
-            raise ValueError("mode must be 'split' or 'aci'")
+        if mode not in ("split", "aci", "dtaci"):
+            raise ValueError("mode must be 'split', 'aci' or 'dtaci'")
+        if mode == "dtaci" and (not gammas or min(gammas) <= 0):
+            raise ValueError("dtaci needs at least one step size, all > 0")
         self.alpha, self.mode, self.gamma = alpha, mode, gamma
         self.alpha_t = alpha
+        # DtACI experts: one level per step size, with weights (Gibbs & Candès 2022).
+        self._gammas = np.asarray(gammas, dtype=float)
+        self._alphas = np.full(self._gammas.size, alpha)
+        self._w = np.ones(self._gammas.size)
+        k, interval = self._gammas.size, float(window)
+        self._sigma = 1.0 / (2.0 * interval)
+        self._eta = math.sqrt(3.0 / interval) * math.sqrt(
+            (math.log(k * interval) + 2.0)
+            / ((1 - alpha) ** 2 * alpha**3 + alpha**2 * (1 - alpha) ** 3)
+        )
         self._scores: deque[float] = deque(maxlen=window)
         self._covered: deque[bool] = deque(maxlen=coverage_window)
         self._covered_dims: deque[np.ndarray] = deque(maxlen=coverage_window)
@@ -118,6 +144,15 @@ class ConformalCalibrator:
 
     def q_hat(self) -> float | None:
         return self._q
+
+    def seed(self, scores: np.ndarray) -> None:
+        """Fill the window with earlier out-of-sample scores (e.g. a calibration split's),
+        without counting them as coverage or moving the adaptive level."""
+        for s in np.asarray(scores, dtype=float).ravel():
+            if not math.isfinite(s) or s < 0:
+                raise ValueError("scores must be finite and >= 0")
+            self._scores.append(float(s))
+        self._q = self._quantile()
 
     def add(self, y: np.ndarray, mu: np.ndarray, sigma: np.ndarray) -> None:
         """One out-of-sample pair: ``y, μ, σ`` are ``[6]`` (σ the raw std, > 0)."""
@@ -132,17 +167,38 @@ class ConformalCalibrator:
             self._covered_dims.append(r <= self._q * sigma)
             if self.mode == "aci":
                 self.alpha_t += self.gamma * (self.alpha - (0.0 if covered else 1.0))
+            elif self.mode == "dtaci":
+                self._dtaci(score)
         self._scores.append(score)
         self._q = self._quantile()
+
+    def _dtaci(self, score: float) -> None:
+        """One DtACI round for the new ``score`` (before it joins the window)."""
+        s = np.sort(np.fromiter(self._scores, dtype=float, count=len(self._scores)))
+        n = s.size
+        # β_t: the largest level whose interval still covers the score.
+        beta = float(np.count_nonzero(s >= score)) / (n + 1)
+        d = beta - self._alphas
+        loss = self.alpha * d - np.minimum(0.0, d)  # pinball loss of each expert's level
+        w = self._w * np.exp(-self._eta * (loss - loss.min()))  # shifted: no underflow
+        w = w / w.sum()
+        self._w = (1.0 - self._sigma) * w + self._sigma / w.size
+        missed = np.array([score > self._rank_score(s, a) for a in self._alphas], dtype=float)
+        self._alphas = self._alphas + self._gammas * (self.alpha - missed)
+        self.alpha_t = float(np.dot(self._w / self._w.sum(), self._alphas))
+
+    @staticmethod
+    def _rank_score(s: np.ndarray, a: float) -> float:
+        """The window's conformal quantile at level ``a`` (sorted scores ``s``)."""
+        a = min(max(a, 1e-6), 1.0 - 1e-6)
+        return float(s[min(conformal_rank(s.size, a), s.size) - 1])
 
     def _quantile(self) -> float | None:
         n = len(self._scores)
         if n < self.min_scores:
             return None
-        a = min(max(self.alpha_t, 1e-6), 1.0 - 1e-6)
-        k = conformal_rank(n, a)
         s = np.sort(np.fromiter(self._scores, dtype=float, count=n))
-        return float(s[min(k, n) - 1])
+        return self._rank_score(s, self.alpha_t)
 
     def state(self) -> CalibrationState | None:
         if self._q is None:

@@ -143,7 +143,8 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
         "",
         "Intervals: MFR-PINP and DKF Gaussian boxes (Šidák z per state for a joint 1−α); "
         "SC: μ ± q̂σ with q̂ from the calibration part; ACI: μ ± q̂_t σ, q̂_t adapted online over "
-        "the test stream. Rolling coverage over 200 steps.",
+        "the test stream (DtACI: ACI experts over step sizes 0.001-0.128). Rolling coverage "
+        "over 200 steps.",
         "",
         "| model | joint | min rolling | "
         + " | ".join(f"cov {s}" for s in STATES)

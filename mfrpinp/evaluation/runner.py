@@ -7,8 +7,10 @@ Comparators (``models.<name>`` in report.json):
 * ``mfrpinp_sc`` — the same predictions, σ scaled by the split-conformal ``q̂`` of the
   calibration part (:func:`mfrpinp.core.conformal.split_conformal_quantile`, joint-box scores);
 * ``mfrpinp_aci`` — the same predictions, ``q̂_t`` from adaptive conformal inference run over
-  the test stream in time order (:class:`~mfrpinp.core.conformal.ConformalCalibrator`, ``aci``,
-  seeded with the calibration scores; each step uses the ``q̂`` in force before its truth);
+  the test stream in time order (:class:`~mfrpinp.core.conformal.ConformalCalibrator`,
+  ``dtaci``: ACI experts over a grid of step sizes, since no one step both tracks a shift and
+  holds the 200-step rolling target; seeded with the calibration scores; each step uses the
+  ``q̂`` in force before its truth);
 * ``dkf`` — the transformer deep Kalman filter (:mod:`mfrpinp.core.baselines.dkf`), trained on
   the same samples with the same optimiser, batch, iterations and seed;
 * ``ukf_lf`` — the project's UKF fusing encoders + IMU only during the test segments (the full
@@ -484,13 +486,10 @@ def run_eval(
     q_sc = split_conformal_quantile(calib_scores, alpha)
     z = sidak_z(alpha)
     e_m = state_error(pm["mu"], y)
-    # ACI over the test stream in time order, warmed with the calibration scores.
-    aci = ConformalCalibrator(
-        alpha, cfg.calibrator.window, "aci", cfg.calibrator.aci_gamma, ROLLING_WINDOW
-    )
-    for sc_ in calib_scores[-cfg.calibrator.window :]:
-        aci._scores.append(float(sc_))  # noqa: SLF001 (seeding the window with calibration scores)
-    aci._q = aci._quantile()  # noqa: SLF001
+    # DtACI over the test stream in time order, warmed with the calibration scores: a fixed
+    # ACI step cannot hold the 200-step rolling target (see mfrpinp.core.conformal).
+    aci = ConformalCalibrator(alpha, cfg.calibrator.window, "dtaci", coverage_window=ROLLING_WINDOW)
+    aci.seed(calib_scores[-cfg.calibrator.window :])
     q_aci = np.empty(len(sp.test))
     for i in range(len(sp.test)):
         q_aci[i] = aci.q_hat()
