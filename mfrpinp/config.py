@@ -383,6 +383,13 @@ class TrainerServiceConfig(_Section):
         5.0, gt=0, description="wheel/HF history kept for building samples [s]"
     )
     threads: int = Field(1, ge=1, le=64, description="torch threads (leave cores to the robot)")
+    recursion_every_s: float = Field(
+        30.0,
+        ge=0,
+        description="trained as served: every this much stream time, samples anchored on the "
+        "model's own recursion over the newest train.recursion_deny_s of the stream (after "
+        "recursion_warm_s of HF run-in) join the HF buffer; 0: never",
+    )
     batch_size: int | None = Field(
         None, ge=1, description="online batch (default: train.batch_size, capped at the buffer)"
     )

@@ -20,6 +20,8 @@ Pure: no I/O.
 
 from __future__ import annotations
 
+import collections
+
 import numpy as np
 
 from mfrpinp.config import Config
@@ -112,3 +114,97 @@ def recursion_samples(
             mc.context_len,
         )  # fmt: skip
     return Samples.concat(parts)
+
+
+class RecentStreams:
+    """The last ``keep_s`` of wheels, IMU and HF states, as arrays for
+    :func:`recursion_samples` — the online trainer's view of what the robot just did.
+
+    Fed one message at a time (stamps must increase per stream; others are dropped and counted
+    in ``dropped``); :meth:`window` returns ``(deny_from, deny_to)`` for the newest denial that
+    fits: ``warm_s`` of HF-fed run-in, then ``deny_s`` whose HF states are withheld — but whose
+    HF states exist, so every step can be labelled.
+    """
+
+    def __init__(self, keep_s: float) -> None:
+        self.keep_ns = int(keep_s * NS)
+        self.wheels: collections.deque[tuple[int, np.ndarray]] = collections.deque()
+        self.imu: collections.deque[tuple[int, np.ndarray, np.ndarray]] = collections.deque()
+        self.hf: collections.deque[tuple[int, np.ndarray, np.ndarray]] = collections.deque()
+        self.dropped = 0
+
+    def snapshot(self) -> RecentStreams:
+        """A copy to read while the original keeps being fed (its arrays are not mutated)."""
+        out = RecentStreams(self.keep_ns / NS)
+        out.wheels, out.imu, out.hf = (
+            collections.deque(self.wheels),
+            collections.deque(self.imu),
+            collections.deque(self.hf),
+        )
+        return out
+
+    def _push(self, q: collections.deque, item: tuple) -> None:
+        if q and item[0] <= q[-1][0]:
+            self.dropped += 1
+            return
+        q.append(item)
+        while q and q[0][0] < item[0] - self.keep_ns:
+            q.popleft()
+
+    def add_wheels(self, t_ns: int, omega: np.ndarray) -> None:
+        self._push(self.wheels, (int(t_ns), np.asarray(omega, dtype=float).reshape(2)))
+
+    def add_imu(self, t_ns: int, gyro: np.ndarray, accel: np.ndarray) -> None:
+        g = np.asarray(gyro, dtype=float).reshape(3)
+        a = np.asarray(accel, dtype=float).reshape(3)
+        self._push(self.imu, (int(t_ns), g, a))
+
+    def add_hf(self, t_ns: int, state: np.ndarray, cov: np.ndarray) -> None:
+        s = np.asarray(state, dtype=float).reshape(6)
+        c = np.asarray(cov, dtype=float).reshape(6, 6)
+        self._push(self.hf, (int(t_ns), s, c))
+
+    def window(self, deny_s: float, warm_s: float) -> tuple[int, int] | None:
+        """The newest ``(deny_from, deny_to)`` with HF states and wheels over all of
+        ``[deny_from − warm_s, deny_to]``, or None."""
+        if not self.wheels or not self.hf:
+            return None
+        t_to = min(self.wheels[-1][0], self.hf[-1][0])
+        t_from = max(self.wheels[0][0], self.hf[0][0])
+        deny_to = t_to
+        deny_from = deny_to - int(deny_s * NS)
+        if deny_from - int(warm_s * NS) < t_from:
+            return None
+        return deny_from, deny_to
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, ImuStream | None, np.ndarray, np.ndarray,
+                              np.ndarray]:  # fmt: skip
+        """``wheel_ns [K], omega [K, 2], imu, hf_ns [M], hf_state [M, 6], hf_cov [M, 6, 6]``."""
+        wn = np.array([t for t, _ in self.wheels], dtype=np.int64)
+        om = np.array([u for _, u in self.wheels]).reshape(-1, 2)
+        imu = None
+        if self.imu:
+            imu = ImuStream(
+                np.array([t for t, _, _ in self.imu], dtype=np.int64),
+                np.stack([g for _, g, _ in self.imu]),
+                np.stack([a for _, _, a in self.imu]),
+            )
+        hn = np.array([t for t, _, _ in self.hf], dtype=np.int64)
+        hs = np.stack([s for _, s, _ in self.hf]).reshape(-1, 6)
+        hc = np.stack([c for _, _, c in self.hf]).reshape(-1, 6, 6)
+        return wn, om, imu, hn, hs, hc
+
+
+def online_recursion_samples(
+    cfg: Config, recent: RecentStreams, model=None, predict: Predict | None = None
+) -> Samples | None:
+    """Samples anchored on the model's own recursion over the newest denial that fits in
+    ``recent`` (``train.recursion_deny_s`` after ``recursion_warm_s``); None when none fits."""
+    tc = cfg.train
+    win = recent.window(tc.recursion_deny_s, tc.recursion_warm_s)
+    if win is None:
+        return None
+    wn, om, imu, hn, hs, hc = recent.arrays()
+    return recursion_samples(
+        cfg, wn, om, imu, hn, hs, hc, [win], tc.recursion_warm_s, model, predict
+    )

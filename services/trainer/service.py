@@ -8,6 +8,11 @@
 * Once ``warmup_samples`` HF samples are buffered (or at once from ``--seed-log``), feature
   statistics are fitted on them and a training thread runs :class:`Trainer` steps
   continuously (non-finite batches skipped inside it).
+* Trained as served: every ``trainer.recursion_every_s`` of stream time the training thread runs
+  the shipped estimator with the current model over the newest ``train.recursion_deny_s`` of
+  the stream, HF withheld (:func:`~mfrpinp.core.recursion_samples.online_recursion_samples`),
+  and those samples — anchored on the model's own recursion, labelled with the HF motion —
+  join the HF buffer, as the offline eval's do.
 * Weights are published (BULK QoS) every K iterations or T seconds, and served to late joiners
   by a queryable. A weights message is built from finite arrays only; anything else is refused
   and counted, never published.
@@ -35,6 +40,7 @@ from mfrpinp.config import Config
 from mfrpinp.core.features import FeatureStats, Samples
 from mfrpinp.core.model.trainer import Trainer
 from mfrpinp.core.online_samples import OnlineSampleBuilder
+from mfrpinp.core.recursion_samples import RecentStreams, online_recursion_samples
 from mfrpinp.core.streams import SensorLog
 from mfrpinp.io.checkpoint import (
     CheckpointError,
@@ -177,6 +183,30 @@ class TrainerState:
             self.counters["seed_samples"] = self.counters.get("seed_samples", 0) + len(s)
             log.info("seeded from %s: training on %d samples", name, len(allsamp))
 
+    def add_recursion_samples(self, recent: RecentStreams, lock: threading.Lock) -> int:
+        """Samples anchored on the current model's recursion over the newest denial window
+        of ``recent`` (read under ``lock``) into the HF buffer; returns how many."""
+        if self.trainer is None:
+            return 0
+        with lock:
+            snap = recent.snapshot()
+        with self.lock:
+            model = self.trainer.model
+            model.eval()
+            try:
+                s = online_recursion_samples(self.cfg, snap, model)
+            except ValueError as exc:  # bad stream content: counted, training goes on
+                log.warning("recursion samples refused: %s", exc)
+                self.counters["samples_refused"] += 1
+                s = None
+            finally:
+                model.train()
+        if s is None or len(s) == 0:
+            return 0
+        self.add(s, "high")
+        self.counters["recursion_samples"] = self.counters.get("recursion_samples", 0) + len(s)
+        return len(s)
+
     def step(self) -> bool:
         with self.lock:
             self._drain()
@@ -244,6 +274,10 @@ def run(
     torch.set_num_threads(cfg.trainer.threads)
     st = TrainerState(cfg, state_dir)
     builder = OnlineSampleBuilder(cfg)
+    tc = cfg.trainer
+    # What the robot just did, for samples anchored on the model's own recursion.
+    recent = RecentStreams(cfg.train.recursion_warm_s + cfg.train.recursion_deny_s + 2.0)
+    recent_lock = threading.Lock()  # the dispatcher writes, the training thread reads
 
     with ServiceRuntime(cfg, "trainer", install_signals=install_signals) as rt:
         pub = rt.bus.publisher(rt.keys.weights, BULK)
@@ -251,6 +285,8 @@ def run(
         lf_ok = cfg.model.lf_target == "g1"  # LF samples carry no HF label
 
         def on_wheels(m: Wheels, _k: str) -> None:
+            with recent_lock:
+                recent.add_wheels(m.stamp_ns, m.omega)
             hf, lf = builder.add_wheels(m.stamp_ns, np.asarray(m.omega))
             if hf is not None:
                 st.add(hf, "high")
@@ -262,12 +298,17 @@ def run(
                 rt.bus.counters.inc("hf_lf_only_ignored")
                 return
             builder.add_hf(m.stamp_ns, np.asarray(m.mean))
+            with recent_lock:
+                recent.add_hf(m.stamp_ns, m.mean, m.cov)
 
         def on_estimate(m: Estimate, _k: str) -> None:
             builder.add_estimate(m.target_stamp_ns, np.asarray(m.mean))
 
         def on_imu(m: Imu, _k: str) -> None:
-            builder.add_imu(m.stamp_ns, float(m.gyro[2]), np.asarray(m.accel)[:2])
+            if cfg.model.imu_features:
+                builder.add_imu(m.stamp_ns, float(m.gyro[2]), np.asarray(m.accel)[:2])
+            with recent_lock:
+                recent.add_imu(m.stamp_ns, m.gyro, m.accel)
 
         def counters() -> dict[str, int]:
             c, g = st.health()
@@ -277,7 +318,7 @@ def run(
         rt.bus.subscribe(rt.keys.wheels, Wheels, on_wheels, SENSOR)
         rt.bus.subscribe(rt.keys.groundtruth, FusedState, on_hf, SENSOR)
         rt.bus.subscribe(rt.keys.estimate, Estimate, on_estimate, SENSOR)
-        if cfg.model.imu_features:
+        if cfg.model.imu_features or cfg.inference.fuse_gyro:
             rt.bus.subscribe(rt.keys.imu, Imu, on_imu, SENSOR)
         rt.bus.serve_latest(rt.keys.weights, lambda: st.latest)
         rt.extra_counters.append(counters)
@@ -297,8 +338,8 @@ def run(
                 continue
             log.info("seed log %s: %d samples (HF from %s)", name, len(samples), source)
             st.seed(samples, name)
-        tc = cfg.trainer
         last_pub = last_ck = time.monotonic()
+        last_rec_ns: int | None = None  # stream time of the last recursion-sample round
         iters_since = 0
         t_start = time.monotonic()
         first_logged = False
@@ -307,6 +348,16 @@ def run(
                 rt.stop.wait(0.1)  # warming up: wait for samples (or a stop)
                 continue
             iters_since += 1
+            with recent_lock:
+                newest = recent.wheels[-1][0] if recent.wheels else None
+            if tc.recursion_every_s > 0 and newest is not None:
+                if last_rec_ns is None or last_rec_ns > newest:  # first, or the clock restarted
+                    last_rec_ns = newest
+                elif newest - last_rec_ns >= tc.recursion_every_s * NS:
+                    last_rec_ns = newest
+                    n = st.add_recursion_samples(recent, recent_lock)
+                    if n:
+                        log.info("added %d samples anchored on the model's own recursion", n)
             now = time.monotonic()
             if iters_since >= tc.publish_every_iterations or now - last_pub >= tc.publish_every_s:
                 msg = st.publishable()

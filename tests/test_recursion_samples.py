@@ -1,0 +1,121 @@
+"""Samples anchored on the estimator's own recursion: offline (eval) and online (trainer)."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from mfrpinp.config import load_config
+from mfrpinp.core.features import align_states, to_increment
+from mfrpinp.core.recursion_samples import (
+    RecentStreams,
+    denial_windows,
+    online_recursion_samples,
+    recursion_samples,
+)
+from mfrpinp.core.sim import simulate
+
+CFG = load_config(
+    overrides=[
+        "model.context_len=4",
+        "model.hidden=16",
+        "model.heads=2",
+        "model.latent_dim=4",
+        "train.recursion_deny_s=4",
+        "train.recursion_warm_s=2",
+        "train.batch_size=64",
+        "trainer.warmup_samples=50",
+    ],
+    env={},
+)
+NS = 1_000_000_000
+
+
+@pytest.fixture(scope="module")
+def log():
+    return simulate(CFG, 14.0, seed=5)
+
+
+def _hf(log):
+    """The simulator's truth as the HF stream, with a small covariance."""
+    tr = log.truth
+    return tr.stamp_ns, tr.state, np.tile(np.eye(6) * 1e-4, (len(tr.stamp_ns), 1, 1))
+
+
+def test_samples_are_anchored_on_the_recursion_and_labelled_with_the_hf_motion(log):
+    w = log.wheels
+    hn, hs, hc = _hf(log)
+    wins = denial_windows(int(w.stamp_ns[0]), int(w.stamp_ns[-1]), 4.0, 2.0)
+    assert len(wins) == 2 and wins[0][0] == int(w.stamp_ns[0]) + 2 * NS
+    s = recursion_samples(CFG, w.stamp_ns, w.omega, log.imu, hn, hs, hc, wins, 2.0)
+    assert len(s) > 200
+    assert not s.residual_observed.any() and s.has_label.all()
+    hf, _ = align_states(w.stamp_ns, hn, hs, CFG.model.hf_max_age_s)
+    np.testing.assert_allclose(s.label, to_increment(hf[s.index + 1], hf[s.index]), atol=1e-12)
+    # Every target lies inside a denial, and its anchor is the recursion's, not the HF state.
+    t = w.stamp_ns[s.index]
+    assert all(any(a < x <= b for a, b in wins) for x in t)
+    gap = np.hypot(*(s.anchor[:, :2] - hf[s.index, :2]).T)
+    assert np.median(gap) > 1e-3  # the physics filter drifts from the truth in a denial
+
+
+def test_the_online_streams_give_the_offline_samples_of_the_same_window(log):
+    w, imu = log.wheels, log.imu
+    hn, hs, hc = _hf(log)
+    recent = RecentStreams(CFG.train.recursion_deny_s + CFG.train.recursion_warm_s + 2.0)
+    assert recent.window(4.0, 2.0) is None
+    # Fed one message at a time (as the trainer's dispatcher does), up to 12 s in.
+    t_end = int(w.stamp_ns[0]) + 12 * NS
+    for t, u in zip(w.stamp_ns, w.omega, strict=True):
+        if t <= t_end:
+            recent.add_wheels(int(t), u)
+    for i, t in enumerate(imu.stamp_ns):
+        if t <= t_end:
+            recent.add_imu(int(t), imu.gyro[i], imu.accel[i])
+    for i, t in enumerate(hn):
+        if t <= t_end:
+            recent.add_hf(int(t), hs[i], hc[i])
+    recent.add_wheels(int(w.stamp_ns[0]), w.omega[0])  # stale: dropped, counted
+    assert recent.dropped == 1
+    win = recent.window(4.0, 2.0)
+    assert win is not None and win[1] - win[0] == 4 * NS
+    # Only the last keep_s is kept.
+    wn, *_ = recent.arrays()
+    assert wn[-1] - wn[0] <= recent.keep_ns and wn[0] > w.stamp_ns[0]
+    on = online_recursion_samples(CFG, recent)
+    off = recursion_samples(CFG, *recent.arrays(), [win], 2.0)
+    assert on is not None and len(on) == len(off) > 100
+    np.testing.assert_array_equal(on.anchor, off.anchor)
+    np.testing.assert_array_equal(on.label, off.label)
+
+
+def test_the_trainer_adds_samples_from_its_models_own_recursion(log):
+    from mfrpinp.core.features import log_imu_features, samples_from_hf
+    from mfrpinp.services.trainer.service import TrainerState
+
+    w = log.wheels
+    hn, hs, hc = _hf(log)
+    mc = CFG.model
+    base = samples_from_hf(
+        w.stamp_ns, w.omega, hn, hs, CFG.robot, mc.context_len, mc.hf_max_age_s, mc.max_step_s,
+        imu=log_imu_features(w.stamp_ns, log.imu, mc.imu_age),
+    )  # fmt: skip
+    st = TrainerState(CFG, None)
+    recent = RecentStreams(8.0)
+    lock = threading.Lock()
+    assert st.add_recursion_samples(recent, lock) == 0  # no model yet
+    st.seed(base.select(base.has_label), "sim")
+    assert st.step()
+    for t, u in zip(w.stamp_ns, w.omega, strict=True):
+        recent.add_wheels(int(t), u)
+    for i, t in enumerate(log.imu.stamp_ns):
+        recent.add_imu(int(t), log.imu.gyro[i], log.imu.accel[i])
+    for i, t in enumerate(hn):
+        recent.add_hf(int(t), hs[i], hc[i])
+    before = len(st.trainer.buffer)
+    n = st.add_recursion_samples(recent, lock)
+    assert n > 100 and st.counters["recursion_samples"] == n
+    assert st.trainer.model.training  # back in training mode
+    assert st.step() and len(st.trainer.buffer) == before + n  # drained into the HF buffer
