@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 
 import jsonschema
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -198,3 +199,47 @@ def test_trajectories_run_the_shipped_estimator_with_hf_withheld_in_the_denial()
     late = inside & (r.denied_s > 2 * cfg.groundtruth.reorder_s)
     pos = np.hypot(r.std[late, 0], r.std[late, 1])
     assert np.all(np.diff(pos) > 0)
+
+
+def test_splits_are_cut_by_usable_samples_not_by_time():
+    from mfrpinp.evaluation.runner import split_times
+
+    sc = build_scenario("sim-stationary", seed=0, quick=True, overrides=TINY, duration=40)
+    w = sc.log.wheels.stamp_ns
+    # Usable samples only in the second half of the log (the robot stood still before).
+    idx = np.arange(len(w) // 2, len(w))
+    a, b = split_times(_FakeSamples(idx), w, sc)
+    n = idx.size
+    assert a == w[idx[int(n * sc.train_end)]] and b == w[idx[int(n * sc.calib_end)]]
+    by_time = w[0] + (w[-1] - w[0]) * sc.train_end
+    assert a > by_time  # by time, training would have held far fewer usable samples
+    # Too few samples: the time fractions.
+    a2, _ = split_times(_FakeSamples(idx[:3]), w, sc)
+    assert a2 == w[0] + int((w[-1] - w[0]) * sc.train_end)
+
+
+class _FakeSamples:
+    """Only what split_times reads: the wheel rows of the usable samples."""
+
+    def __init__(self, index: np.ndarray) -> None:
+        self.index = index
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+
+def test_the_icp_reference_puts_raw_icp_poses_at_the_nearest_wheel_rows():
+    from mfrpinp.core.groundtruth import fuse_log
+    from mfrpinp.evaluation.runner import icp_reference
+
+    sc = build_scenario("sim-stationary", seed=0, quick=True, overrides=TINY, duration=30)
+    sl = sc.log
+    fused = fuse_log(sl, sc.cfg)
+    ref, ok = icp_reference(sl.wheels.stamp_ns, sl.icp, fused)
+    rows = np.nonzero(ok)[0]
+    # Jittered wheel stamps: ~3 in 4 ICP poses have a wheel row within half a period.
+    assert 0.6 * len(sl.icp.stamp_ns) <= rows.size <= len(sl.icp.stamp_ns)
+    for j in rows[::20]:
+        k = int(np.argmin(np.abs(sl.icp.stamp_ns - sl.wheels.stamp_ns[j])))
+        np.testing.assert_array_equal(ref[j, :3], sl.icp.pose[k])
+    assert np.all(np.isnan(ref[~ok]))

@@ -754,9 +754,11 @@ def icp_reference(wheel_ns: np.ndarray, icp, fused) -> tuple[np.ndarray, np.ndar
     )
     near = (np.abs(wheel_ns[j] - icp.stamp_ns) <= half) & np.all(np.isfinite(icp.pose), axis=1)
     j, pose = j[near], np.asarray(icp.pose, dtype=float)[near]
+    keep = vel_ok[j]
+    j, pose = j[keep], pose[keep]
     ref[j, :3] = pose
     ref[j, 3:] = vel[j, 3:]
-    ok[j] = vel_ok[j]
+    ok[j] = True
     return ref, ok
 
 
