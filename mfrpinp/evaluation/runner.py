@@ -94,6 +94,7 @@ log = logging.getLogger(__name__)
 LEARNED = ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci", "dkf")
 ALL_MODELS = ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci", "dkf", "ukf_lf", "g1", "g2")
 ESTIMATORS = ("mfrpinp", "dkf", "filter_g2")  # run through the shipped OnlineEstimator
+CALIB_STARTS = 3  # staggered calibration denials for the trajectory band (_calib_segments)
 PROCESS_NOISE_SCALES = (1.0, 2.0, 4.0, 8.0)  # × inference.process_noise_scale, tried on calib
 STATE_NAMES = ("x", "y", "theta", "xdot", "ydot", "thetadot")
 ROLLING_WINDOW = 200
@@ -368,19 +369,23 @@ def run_eval(
     # Denials in the calibration part (same estimator, same denial length where the part
     # allows): checkpoint selection and the published band's calibration use them.
     cal_segs = _calib_segments(w.stamp_ns, sc, cuts)
+    band_segs = _calib_segments(w.stamp_ns, sc, cuts, CALIB_STARTS)  # the band's calibration
 
     def denial_rmse(name: str, trainer: Any) -> float:
-        """Position RMSE of the estimator around this model over the calibration denials,
-        against the fused states: the served figure, on data it never trained on."""
+        """Position RMSE of the estimator around this model (``trainer`` None: the physics
+        filter) over the calibration denials, against the fused states: the served figure,
+        on data it never trained on."""
         if not cal_segs:
             return math.nan
-        trainer.model.eval()
+        if trainer is not None:
+            trainer.model.eval()
         errs = []
         for i0, i1 in cal_segs:
             r = run_denial(name, i0, i1)
             m = (r.index >= i0) & cref_ok[r.index]
             errs.append(r.mean[m, :2] - cref[r.index[m], :2])
-        trainer.model.train()
+        if trainer is not None:
+            trainer.model.train()
         e = np.concatenate(errs)
         return float(np.sqrt(np.mean(np.sum(e**2, axis=1)))) if e.size else math.nan
 
@@ -471,6 +476,20 @@ def run_eval(
         if best[name][2] is not None:
             model.load_state_dict(best[name][2])
     selected_iteration, dkf_selected_iteration = best["mfrpinp"][1], best["dkf"][1]
+    # The deployment gate: a model that loses to the physics filter (the same filter around
+    # g2) on the calibration denials would not be served; the report says which would be.
+    physics_cal = denial_rmse("filter_g2", None)
+    deployed = (
+        "learned"
+        if not (math.isfinite(physics_cal) and best["mfrpinp"][0] >= physics_cal)
+        else "physics"
+    )
+    if deployed == "physics":
+        notes.append(
+            f"deployment gate: MFR-PINP's best calibration-denial position RMSE "
+            f"{best['mfrpinp'][0]:.3g} m does not beat the physics filter's {physics_cal:.3g} m, "
+            "so the physics filter would be served (its figures: filter_g2)"
+        )
     if selected_iteration < iterations:
         notes.append(
             f"checkpoint selection on the calibration split kept MFR-PINP's iteration "
@@ -569,7 +588,7 @@ def run_eval(
                 }
             )
             scores = []
-            for i0, i1 in cal_segs:
+            for i0, i1 in band_segs:
                 r = run_denial(name, i0, i1, cfg_s)
                 m = (r.index >= i0) & cref_ok[r.index]
                 scores.append(joint_scores(cref[r.index[m]], r.mean[m], r.std[m]))
@@ -687,6 +706,11 @@ def run_eval(
     for name in ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci"):
         models[name]["selected_iteration"] = selected_iteration
     models["dkf"]["selected_iteration"] = dkf_selected_iteration
+    models["mfrpinp_sc"]["deployment"] = {
+        "served": deployed,
+        "calib_denial_rmse_position_learned": best["mfrpinp"][0],
+        "calib_denial_rmse_position_physics_filter": physics_cal,
+    }
     models["mfrpinp"]["recursion_samples"] = rec_added["mfrpinp"]
     models["dkf"]["recursion_samples"] = rec_added["dkf"]
     models["mfrpinp"]["train_seconds"] = train_s["mfrpinp"]
@@ -763,13 +787,27 @@ def icp_reference(wheel_ns: np.ndarray, icp, fused) -> tuple[np.ndarray, np.ndar
 
 
 def _calib_segments(
-    wheel_ns: np.ndarray, sc: Scenario, cuts: tuple[int, int]
+    wheel_ns: np.ndarray, sc: Scenario, cuts: tuple[int, int], starts: int = 1
 ) -> list[tuple[int, int]]:
     """Denial windows in the calibration part: ``segment_s`` long, or the whole part when it is
-    shorter (then longer horizons are calibrated by the shape of the propagated P alone)."""
+    shorter (then longer horizons are calibrated by the shape of the propagated P alone).
+
+    ``starts > 1``: also denials starting at ``k/starts`` of the part (k = 1 … starts−1), each
+    to its end or ``segment_s``. One long denial is a single draw of the anchor's error and
+    of the drift that follows it (seen: the trajectory q̂ 1.0 at one seed, 2.9 at the next);
+    staggered starts give the band's calibration several, from the same held-out data."""
     a, b = cuts
     seg = min(sc.segment_s, (b - a) / NS)
-    return _segments(wheel_ns, sc, a, b, seg)
+    out = _segments(wheel_ns, sc, a, b, seg)
+    if not out:
+        return out
+    for k in range(1, starts):
+        t0 = a + (b - a) * k // starts
+        i0 = int(np.searchsorted(wheel_ns, t0))
+        i1 = int(np.searchsorted(wheel_ns, min(t0 + int(seg * NS), b), side="right")) - 1
+        if i1 > i0 + 1:
+            out.append((i0, i1))
+    return out
 
 
 def _segments(
@@ -849,6 +887,7 @@ def goals(r: dict[str, Any]) -> list[dict[str, Any]]:
 
     tp = {k: m[k].get("trajectory_rmse_position") for k in m}
     sc = m["mfrpinp_sc"]
+    best = None
     if r["scenario"] == "warthog":
         best = min((tp[k] for k in ("g2", "ukf_lf") if tp.get(k) is not None), default=None)
         q = ratio(tp["mfrpinp_sc"], best)
@@ -860,6 +899,17 @@ def goals(r: dict[str, Any]) -> list[dict[str, Any]]:
     else:
         q = ratio(tp["mfrpinp_sc"], tp["ukf_lf"])
         add("trajectory position RMSE <= 0.8x LF-only UKF", q, None if q is None else q <= 0.8)
+    # As deployed: the physics filter where the gate (calibration denials) refuses the model.
+    dep = sc.get("deployment", {}).get("served", "learned")
+    tp_dep = tp["mfrpinp_sc"] if dep == "learned" else tp.get("filter_g2")
+    base = best if r["scenario"] == "warthog" else tp["ukf_lf"]
+    q = ratio(tp_dep, base)
+    add(
+        f"as deployed ({dep}): trajectory position RMSE <= 0.8x "
+        + ("min(LF-only UKF, g2)" if r["scenario"] == "warthog" else "LF-only UKF"),
+        q,
+        None if q is None else q <= 0.8,
+    )
     q = ratio(tp["mfrpinp_sc"], tp["dkf"])
     add("trajectory position RMSE <= 0.6x DKF", q, None if q is None else q <= 0.6)
     q = ratio(m["mfrpinp"]["rmse_one_step"], m["g2"]["rmse_one_step"])
