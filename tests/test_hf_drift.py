@@ -43,6 +43,12 @@ def test_the_odometer_integrates_speed_not_position_jumps():
     bad[3] = np.nan
     odo.add(6 * NS, bad)
     assert odo.distance_m == pytest.approx(0.1)
+    # A clock reset (stamps far back) is a restarted source: its odometry starts from 0.
+    odo.add(NS, x[10])
+    odo.add(NS + NS // 10, x[10])
+    assert odo.distance_m == pytest.approx(0.1)
+    odo.add(NS + NS // 5, x[10])
+    assert odo.distance_m == pytest.approx(0.2)
     # The stream function is the odometer (one mechanism).
     odo = Odometer()
     np.testing.assert_array_equal(

@@ -52,8 +52,12 @@ class Odometer:
 
     def add(self, t_ns: int, state: np.ndarray) -> float:
         """Account for the state ``[6]`` at ``t_ns`` (speed held from the last state); returns
-        the distance so far. Non-increasing stamps and non-finite speeds add nothing."""
+        the distance so far. Non-increasing stamps and non-finite speeds add nothing; a stamp
+        more than ``MAX_GAP_S`` behind the last is a restarted source (a log replayed again, a
+        clock reset): its odometry starts again from 0."""
         t_ns = int(t_ns)
+        if self._t is not None and t_ns < self._t - int(MAX_GAP_S * NS):
+            self.reset()
         speed = math.hypot(float(state[3]), float(state[4]))
         if self._t is not None and t_ns > self._t and math.isfinite(speed):
             dt = (t_ns - self._t) / NS
