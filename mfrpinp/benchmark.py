@@ -198,7 +198,7 @@ def bench_system(seconds: float = 30.0, warmup_timeout_s: float = 240.0) -> dict
     """The services over Zenoh at 50 Hz while the trainer trains (module docstring)."""
     from mfrpinp.bus.bus import Bus
     from mfrpinp.config import load_config
-    from mfrpinp.launcher import process_specs, stop_all, wait_port
+    from mfrpinp.launcher import ephemeral_key_sets, process_specs, stop_all, wait_port
     from mfrpinp.schemas import Estimate, Health
 
     with socket.socket() as so:
@@ -208,6 +208,7 @@ def bench_system(seconds: float = 30.0, warmup_timeout_s: float = 240.0) -> dict
     sets = [f'zenoh.connect=["{ep}"]', "trainer.warmup_samples=500"]
     cfg = load_config(overrides=sets, env={})
     tmp = Path(tempfile.mkdtemp(prefix="mfrpinp-bench-"))
+    sets += ephemeral_key_sets(cfg.security, tmp / "keys")  # signed, as `up` runs it
     duration = warmup_timeout_s + seconds + 30
     specs = process_specs(1.0, duration, True, ep, str(tmp / "trainer"))
     common = ["--log-level", "warning"] + [a for s in sets for a in ("--set", s)]

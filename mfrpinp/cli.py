@@ -492,6 +492,30 @@ def health(
         raise typer.Exit(1)
 
 
+@app.command()
+def keys(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the key pair.")],
+    name: Annotated[str, typer.Option(help="File name stem: NAME.key and NAME.pub.")] = "model",
+    force: Annotated[bool, typer.Option(help="Replace an existing pair.")] = False,
+) -> None:
+    """Make an Ed25519 key pair that signs weights and quantiles (security section).
+
+    NAME.key (mode 0600) goes to the trainer and calibrator as security.signing_key; NAME.pub
+    goes to every inference as one of security.trusted_keys. `mfrpinp up` makes its own pair
+    per run; this is for compose and the split deployment (docs/deployment.md).
+    """
+    from mfrpinp.io.keys import KeyFileError, generate_keypair, key_id_of_file
+
+    try:
+        priv, pub = generate_keypair(out, name, force)
+    except (KeyFileError, OSError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"wrote {priv} (private, mode 600) and {pub} (key id {key_id_of_file(pub)})")
+    typer.echo(f"trainer, calibrator: --set security.signing_key={priv}")
+    typer.echo(f"inference:           --set 'security.trusted_keys=[\"{pub}\"]'")
+
+
 @app.command("config")
 def show_config(config: ConfigOpt = None, set_: SetOpt = None) -> None:
     """Print the effective configuration (defaults + file + env + --set) as YAML."""

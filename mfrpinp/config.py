@@ -535,6 +535,32 @@ class ZenohConfig(_Section):
         return self
 
 
+class SecurityConfig(_Section):
+    """Signed model messages (docs/deployment.md, "Threat model").
+
+    The trainer signs every Weights and the calibrator every Quantile with ``signing_key``
+    (Ed25519, PEM, mode 0600; ``mfrpinp keys`` makes a pair); inference accepts only what one
+    of ``trusted_keys`` (public keys, PEM; several for a key rotation) signed. Files are read
+    when a service starts, not here (a config may name paths that exist only in a container).
+    ``require_signatures``: refuse unsigned model messages (inference) and refuse to start
+    without a signing key (trainer, calibrator); off only for a bus you fully trust.
+    """
+
+    require_signatures: bool = True
+    signing_key: str | None = Field(
+        None, min_length=1, description="private key (PEM) the trainer/calibrator sign with"
+    )
+    trusted_keys: tuple[Annotated[str, Field(min_length=1)], ...] = Field(
+        (), description="public keys (PEM) whose signatures inference accepts"
+    )
+
+    @model_validator(mode="after")
+    def _no_duplicate_keys(self) -> SecurityConfig:
+        if len(set(self.trusted_keys)) != len(self.trusted_keys):
+            raise ValueError("security.trusted_keys lists a file twice")
+        return self
+
+
 _ROS_NAME = r"^(/?[A-Za-z_][A-Za-z0-9_]*)(/[A-Za-z_][A-Za-z0-9_]*)*$"
 """A ROS 2 topic or namespace name: ``/``-separated tokens of ``[A-Za-z0-9_]`` not starting
 with a digit, an optional leading ``/``, no empty token and no trailing ``/``."""
@@ -622,6 +648,7 @@ class Config(_Section):
     ukf: UkfConfig = UkfConfig()
     groundtruth: GroundTruthConfig = GroundTruthConfig()
     zenoh: ZenohConfig = ZenohConfig()
+    security: SecurityConfig = SecurityConfig()
     model: ModelConfig = ModelConfig()
     train: TrainConfig = TrainConfig()
     calibrator: CalibratorConfig = CalibratorConfig()
@@ -631,13 +658,17 @@ class Config(_Section):
     dkf: DkfConfig = DkfConfig()
 
     def fingerprint(self, *sections: str) -> str:
-        """Short stable hash of the named sections (all of them by default).
+        """Short stable hash of the named sections (by default all but ``security``).
 
         Used to tie weights to the robot and model configuration that produced them.
         """
         data = self.model_dump(mode="json")
         if sections:
             data = {s: data[s] for s in sections}
+        else:
+            # Key file paths say where a deployment keeps its keys, not what a result was
+            # computed with (`up` makes new ones every run).
+            data.pop("security")
         blob = json.dumps(data, sort_keys=True, separators=(",", ":")).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 

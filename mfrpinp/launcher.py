@@ -17,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from mfrpinp.config import Config
+from mfrpinp.config import Config, SecurityConfig
 
 
 @dataclass(frozen=True)
@@ -59,6 +59,32 @@ def process_specs(
         ),
     ]
     return specs
+
+
+def ephemeral_key_sets(sec: SecurityConfig, key_dir: Path) -> list[str]:
+    """``--set`` overrides that sign a local run with a fresh key pair in ``key_dir``.
+
+    The laptop path is signed with no setup: every ``up`` makes its own Ed25519 pair, the
+    trainer and calibrator sign with it and inference trusts it, on top of any configured
+    trusted keys. A configured ``security.signing_key`` is kept as it is (then nothing is made:
+    the configured trusted keys must hold its public key). Remove the pair with
+    :func:`remove_ephemeral_key` when the run ends.
+    """
+    if sec.signing_key is not None:
+        return []
+    from mfrpinp.io.keys import generate_keypair
+
+    priv, pub = generate_keypair(key_dir, "model", force=True)
+    trusted = [*sec.trusted_keys, str(pub.resolve())]
+    return [
+        f"security.signing_key={priv.resolve()}",
+        f"security.trusted_keys={json.dumps(trusted)}",
+    ]
+
+
+def remove_ephemeral_key(key_dir: Path) -> None:
+    """Delete a run's private key (the public key stays: it says who signed the run's models)."""
+    (key_dir / "model.key").unlink(missing_ok=True)
 
 
 def tcp_host_port(endpoint: str) -> tuple[str, int]:
@@ -219,9 +245,9 @@ def run_up(
     common = ["--log-level", log_level]
     if config_path is not None:
         common += ["--config", str(config_path)]
-    for s in sets:
-        common += ["--set", s]
     run_dir.mkdir(parents=True, exist_ok=True)
+    for s in [*sets, *ephemeral_key_sets(cfg.security, run_dir / "keys")]:
+        common += ["--set", s]
     procs: dict[str, subprocess.Popen] = {}
     mon = None
     rec = None  # --record: every message of the run to MCAP
@@ -258,6 +284,7 @@ def run_up(
         if mon is not None:
             mon.close()
         codes = stop_all(procs)
+        remove_ephemeral_key(run_dir / "keys")
         if rec is not None:
             rec.close()  # after the services stopped: their last messages are in
     if rec is not None:

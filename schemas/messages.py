@@ -355,6 +355,28 @@ def weights_sha256(arrays: Mapping[str, NamedArray]) -> str:
     return h.hexdigest()
 
 
+class Signature(BaseModel):
+    """An Ed25519 signature over a model message (:class:`Weights`, :class:`Quantile`).
+
+    ``key_id``: :func:`key_id` of the signer's public key (16 lowercase hex chars), so a
+    verifier with several trusted keys (rotation) knows which one to try. ``run_id``: random
+    per start of the signing process (16 to 64 lowercase hex chars); a verifier orders versions
+    within one ``(key_id, run_id)`` and tells a restarted trainer from a replay by it.
+    ``value``: the 64-byte signature of :func:`signed_bytes` of the message.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    key_id: Annotated[str, StringConstraints(pattern=r"^[0-9a-f]{16}$")]
+    run_id: Annotated[str, StringConstraints(pattern=r"^[0-9a-f]{16,64}$")]
+    value: Annotated[bytes, Field(min_length=64, max_length=64)]
+
+
+def key_id(public_key_raw: bytes) -> str:
+    """Short id of an Ed25519 public key: the first 16 hex chars of SHA-256 of its 32 raw bytes."""
+    return hashlib.sha256(b"mfrpinp-key-v1\0" + public_key_raw).hexdigest()[:16]
+
+
 class Weights(Message):
     """A model checkpoint published by the trainer.
 
@@ -369,6 +391,7 @@ class Weights(Message):
     sha256: Annotated[str, StringConstraints(pattern=r"^[0-9a-f]{64}$")]
     arrays: dict[Name, NamedArray]
     meta: dict[Name, str | int | float] = Field(default_factory=dict)
+    sig: Signature | None = Field(None, description="the trainer's signature (see Signature)")
 
     @classmethod
     def from_arrays(
@@ -424,6 +447,31 @@ class Quantile(Message):
     coverage_joint: UnitFloat | None = None
     coverage_per_state: Annotated[tuple[UnitFloat, ...], _shaped(6)] | None = None
     mode: Literal["split", "aci"]
+    sig: Signature | None = Field(None, description="the calibrator's signature (see Signature)")
+
+
+SIGNED_KINDS: dict[type[Message], str] = {Weights: "weights", Quantile: "quantile"}
+"""Messages that carry a :class:`Signature`, and the kind (domain) tag each is signed under."""
+
+
+def signed_bytes(msg: Weights | Quantile, key_id: str, run_id: str) -> bytes:
+    """The exact bytes a model message's signature covers.
+
+    ``b"mfrpinp-sig-v1\\0" + kind + b"\\0"`` (kind: ``weights`` or ``quantile``, so a quantile's
+    signature can never pass as a weights' one), then the UTF-8 JSON of every field of the
+    message except ``sig`` — for :class:`Weights` also except ``arrays``, which its ``sha256``
+    covers (the verifier checks that hash against the arrays) — plus ``key_id`` and ``run_id``,
+    with sorted keys, no spaces, ASCII only. So the signature covers the content hash, version,
+    stamp, fingerprint, q̂, meta and the signer's identity; changing any of them breaks it.
+    """
+    kind = SIGNED_KINDS.get(type(msg))
+    if kind is None:
+        raise TypeError(f"{type(msg).__name__} messages are not signed")
+    exclude = {"sig", "arrays"} if isinstance(msg, Weights) else {"sig"}
+    fields = msg.model_dump(mode="json", exclude=exclude)
+    fields["key_id"], fields["run_id"] = key_id, run_id
+    body = json.dumps(fields, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return b"mfrpinp-sig-v1\0" + kind.encode() + b"\0" + body.encode()
 
 
 # -- health ----------------------------------------------------------------------------------
@@ -465,8 +513,12 @@ __all__ = [
     "OdomSource",
     "Quantile",
     "SCHEMA_VERSION",
+    "SIGNED_KINDS",
     "SUPPORTED_VERSIONS",
+    "Signature",
     "Weights",
     "Wheels",
+    "key_id",
+    "signed_bytes",
     "weights_sha256",
 ]

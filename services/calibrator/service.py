@@ -2,8 +2,8 @@
 
 Subscribes state/estimate and state/groundtruth, pairs them (:mod:`mfrpinp.core.pairing`),
 feeds the conformal calibrator (:mod:`mfrpinp.core.conformal`), publishes model/quantile every
-``calibrator.publish_every`` pairs, and answers queries for the latest quantile so a late
-inference gets it at once.
+``calibrator.publish_every`` pairs, signed with ``security.signing_key``, and answers queries
+for the latest quantile so a late inference gets it at once.
 """
 
 from __future__ import annotations
@@ -19,12 +19,18 @@ from mfrpinp.bus.service import ServiceRuntime
 from mfrpinp.config import Config
 from mfrpinp.core.conformal import ConformalCalibrator
 from mfrpinp.core.pairing import EstimateTruthPairer, Pair
+from mfrpinp.io.keys import KeyFileError, signer_from_config
 from mfrpinp.schemas import Estimate, FusedState, Quantile
 
 log = logging.getLogger(__name__)
 
 
 def run(cfg: Config, install_signals: bool = True) -> int:
+    try:
+        signer = signer_from_config(cfg.security, "calibrator")
+    except KeyFileError as exc:
+        log.error("cannot start: %s", exc)
+        return 2
     cc = cfg.calibrator
     cal = ConformalCalibrator(cc.alpha, cc.window, cc.mode, cc.aci_gamma, cc.window)
     pairer = EstimateTruthPairer(cc.truth_buffer, cc.max_pending, cfg.model.hf_max_age_s)
@@ -61,6 +67,8 @@ def run(cfg: Config, install_signals: bool = True) -> int:
                 coverage_per_state=st.coverage_per_state,
                 mode=cc.mode,
             )
+            if signer is not None:
+                msg = signer.sign(msg)
             latest[0] = msg
             rt.gauges.update(
                 {"q_hat": msg.q_hat, "coverage": st.coverage_joint or 0.0, "alpha_t": st.alpha_t}
@@ -97,6 +105,8 @@ def run(cfg: Config, install_signals: bool = True) -> int:
         rt.bus.serve_latest(rt.keys.quantile, lambda: latest[0])
         rt.extra_counters.append(counters)
         rt.info.update({"mode": cc.mode, "alpha": str(cc.alpha), "window": str(cc.window)})
+        if signer is not None:
+            rt.info.update({"signing_key_id": signer.key_id, "run_id": signer.run_id})
         rt.status = "ok"
         t0 = time.monotonic()
         rt.stop.wait()

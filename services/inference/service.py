@@ -6,6 +6,13 @@ swap — hash (by the codec), config fingerprint and architecture (by ``model_fr
 finite values — and a bad set is counted, logged and ignored (the old weights stay). The
 service never waits for the trainer or the calibrator: at start it asks for their latest
 weights and quantile once (late joiner), then only reacts to what arrives.
+
+Weights and quantiles must carry an Ed25519 signature by one of ``security.trusted_keys``
+(:mod:`mfrpinp.core.signing`): an unsigned, badly signed or untrusted message is refused,
+counted (``weights_unsigned``, ``weights_bad_signature``, ``weights_untrusted_key``,
+``weights_bad_hash`` and the same with ``quantile_``) and logged rate-limited, and the model in
+use stays. Only a verified message can move the version, by :class:`ModelGate`'s rule (within a
+signer run a higher version; a new run — restarted trainer, new key — a later stamp).
 """
 
 from __future__ import annotations
@@ -17,11 +24,14 @@ import time
 import numpy as np
 import torch
 
+from mfrpinp.bus.bus import RateLimitedLog
 from mfrpinp.bus.qos import BULK, SENSOR
 from mfrpinp.bus.service import ServiceRuntime
 from mfrpinp.config import Config
 from mfrpinp.core.estimator import OnlineEstimator
+from mfrpinp.core.signing import ModelGate, Verdict
 from mfrpinp.io.checkpoint import CheckpointError, model_from_weights
+from mfrpinp.io.keys import KeyFileError, load_trusted_keys
 from mfrpinp.schemas import Estimate, FusedState, Imu, Quantile, Weights, Wheels
 
 log = logging.getLogger(__name__)
@@ -29,9 +39,27 @@ log = logging.getLogger(__name__)
 
 def run(cfg: Config, install_signals: bool = True) -> int:
     torch.set_num_threads(cfg.inference.threads)
+    sec = cfg.security
+    try:
+        trusted = load_trusted_keys(sec.trusted_keys)
+    except KeyFileError as exc:
+        log.error("cannot start: %s", exc)
+        return 2
+    if sec.require_signatures and not len(trusted):
+        # Fail closed but keep estimating (physics): a robot must not stop over a key.
+        log.warning(
+            "security.trusted_keys is empty and security.require_signatures is true: every "
+            "weights and quantile message will be refused (physics estimates only)"
+        )
+    elif not sec.require_signatures:
+        log.warning(
+            "security.require_signatures is false: unsigned weights and quantiles are accepted; "
+            "anyone who can publish on the bus can replace the model"
+        )
     est = OnlineEstimator(cfg)
-    q = {"q_hat": 1.0, "version": 0, "stamp_ns": 0}
-    w_stamp = [0]  # stamp of the weights in use
+    q = {"q_hat": 1.0, "version": 0}
+    w_gate, q_gate = ModelGate(), ModelGate()  # what is in use; only verified messages move them
+    rlog = RateLimitedLog(log)
     seq = 0
     lat_us: list[float] = []
     lock = threading.Lock()  # health thread reads counters
@@ -49,10 +77,26 @@ def run(cfg: Config, install_signals: bool = True) -> int:
             ros_out = bridge.publisher(cfg.ros.topics.estimate, cdr.ODOMETRY)
             rt.info["ros_estimate_key"] = ros_out.key
 
+        def trusted_msg(m: Weights | Quantile, kind: str) -> bool:
+            """Signature check; a refusal is counted and logged (rate-limited)."""
+            verdict = trusted.verify(m)
+            if verdict is Verdict.OK:
+                return True
+            if verdict is Verdict.UNSIGNED and not sec.require_signatures:
+                return True
+            rt.bus.counters.inc(f"{kind}_{verdict.value}")
+            who = f"key {m.sig.key_id} run {m.sig.run_id}" if m.sig is not None else "no signature"
+            rlog.warning(
+                f"{kind}:{verdict.value}",
+                "refused %s v%d (%s): %s; keeping the model in use",
+                kind, m.version, who, verdict.value,
+            )  # fmt: skip
+            return False
+
         def on_weights(m: Weights, _k: str) -> None:
-            # Newer means a higher version or made later: a trainer killed between checkpoints
-            # resumes at an older version and would otherwise be ignored until it caught up.
-            if m.version <= est.model_version and m.stamp_ns <= w_stamp[0]:
+            if not trusted_msg(m, "weights"):
+                return
+            if not w_gate.is_newer(m):
                 rt.bus.counters.inc("weights_stale")
                 return
             try:
@@ -63,15 +107,25 @@ def run(cfg: Config, install_signals: bool = True) -> int:
                 return
             with lock:
                 est.set_model(model, m.version)
-            w_stamp[0] = m.stamp_ns
+            w_gate.accept(m)
             rt.info["model_version"] = str(m.version)
+            if m.sig is not None:
+                rt.info["weights_key_id"] = m.sig.key_id
+                rt.info["weights_run_id"] = m.sig.run_id
             rt.bus.counters.inc("weights_accepted")
 
         def on_quantile(m: Quantile, _k: str) -> None:
-            # As for weights: a restarted calibrator counts from version 1 again.
-            if m.version > q["version"] or m.stamp_ns > q["stamp_ns"]:
-                q.update(q_hat=m.q_hat, version=m.version, stamp_ns=m.stamp_ns)
-                rt.gauges["q_hat"] = m.q_hat
+            # As for weights: a restarted calibrator (new run id) counts from version 1 again.
+            if not trusted_msg(m, "quantile"):
+                return
+            if not q_gate.is_newer(m):
+                rt.bus.counters.inc("quantile_stale")
+                return
+            q_gate.accept(m)
+            q.update(q_hat=m.q_hat, version=m.version)
+            rt.gauges["q_hat"] = m.q_hat
+            rt.info["quantile_version"] = str(m.version)
+            rt.bus.counters.inc("quantile_accepted")
 
         def on_hf(m: FusedState, _k: str) -> None:
             if not m.high_fidelity:  # encoders+IMU only (HF denied): we fuse those ourselves
@@ -153,6 +207,8 @@ def run(cfg: Config, install_signals: bool = True) -> int:
         rt.bus.subscribe(rt.keys.weights, Weights, on_weights, BULK)
         rt.bus.subscribe(rt.keys.quantile, Quantile, on_quantile, BULK)
         rt.extra_counters.append(counters)
+        rt.info["signatures"] = "required" if sec.require_signatures else "optional"
+        rt.info["trusted_key_ids"] = ",".join(trusted.ids) or "none"
         rt.status = "ok"
         rt.stop.wait()
         if bridge is not None:

@@ -35,6 +35,7 @@ from mfrpinp.config import Config
 from mfrpinp.core.features import FeatureStats, Samples
 from mfrpinp.core.model.trainer import Trainer
 from mfrpinp.core.online_samples import OnlineSampleBuilder
+from mfrpinp.core.signing import Signer
 from mfrpinp.core.streams import SensorLog
 from mfrpinp.io.checkpoint import (
     CheckpointError,
@@ -42,6 +43,7 @@ from mfrpinp.io.checkpoint import (
     model_to_weights,
     save_checkpoint,
 )
+from mfrpinp.io.keys import KeyFileError, signer_from_config
 from mfrpinp.io.replay import load_replay, save_replay
 from mfrpinp.schemas import Estimate, FusedState, Imu, Weights, Wheels
 from mfrpinp.training_run import TrainingInputError, log_samples
@@ -53,8 +55,9 @@ NS = 1_000_000_000
 class TrainerState:
     """Trainer + versioning + persistence; shared by the dispatcher and the training thread."""
 
-    def __init__(self, cfg: Config, state_dir: Path | None) -> None:
+    def __init__(self, cfg: Config, state_dir: Path | None, signer: Signer | None = None) -> None:
         self.cfg = cfg
+        self.signer = signer  # signs every weights message (None: security off)
         # The online batch may differ from the offline one (trainer.batch_size).
         batch = cfg.trainer.batch_size or cfg.train.batch_size
         self.train_cfg = cfg.train.model_copy(update={"batch_size": batch})
@@ -200,6 +203,8 @@ class TrainerState:
                     stamp_ns=time.time_ns(),
                     meta={"iteration": int(self.trainer.counters["iteration"])},
                 )
+                if self.signer is not None:
+                    msg = self.signer.sign(msg)
             except (ValidationError, CheckpointError, ValueError) as exc:
                 self.counters["publish_refused"] += 1
                 log.error("refusing to publish weights: %s", exc)
@@ -242,7 +247,12 @@ def run(
     whose samples start the training at once (their HF states: the log's fused states, or the
     ground-truth UKF run over it)."""
     torch.set_num_threads(cfg.trainer.threads)
-    st = TrainerState(cfg, state_dir)
+    try:
+        signer = signer_from_config(cfg.security, "trainer")
+    except KeyFileError as exc:
+        log.error("cannot start: %s", exc)
+        return 2
+    st = TrainerState(cfg, state_dir, signer)
     builder = OnlineSampleBuilder(cfg)
 
     with ServiceRuntime(cfg, "trainer", install_signals=install_signals) as rt:
@@ -282,6 +292,8 @@ def run(
         rt.bus.serve_latest(rt.keys.weights, lambda: st.latest)
         rt.extra_counters.append(counters)
         rt.info["state_dir"] = str(state_dir) if state_dir else "none"
+        if signer is not None:
+            rt.info.update({"signing_key_id": signer.key_id, "run_id": signer.run_id})
         rt.status = "ok"
         if st.latest is not None:
             pub.put(st.latest)
