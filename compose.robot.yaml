@@ -48,3 +48,4 @@ services:
     volumes:
       - ./config:/app/config:ro
       - ./certs:/app/certs:ro
+      - ./keys/model.pub:/app/keys/model.pub:ro

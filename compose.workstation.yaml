@@ -47,6 +47,7 @@ services:
     volumes:
       - ./config:/app/config:ro
       - ./certs:/app/certs:ro
+      - ./keys:/app/keys:ro
       - trainer-state:/data  # checkpoints and the replay buffer survive restarts
 
   calibrator:
@@ -58,6 +59,7 @@ services:
     volumes:
       - ./config:/app/config:ro
       - ./certs:/app/certs:ro
+      - ./keys:/app/keys:ro
 
 volumes:
   trainer-state:

@@ -3,9 +3,15 @@
 # `mfrpinp service NAME` command that `mfrpinp up` runs locally (tests/test_compose.py checks it,
 # and checks the file against the Compose Specification).
 #
+#   mfrpinp keys --out keys [--owner 1000]   # once: the pair that signs weights and quantiles
 #   docker compose up --build
 #
-# The router's 7447/tcp is published so tools on the host (`mfrpinp topics`) see everything.
+# The router's 7447/tcp is published on the host's loopback only, so tools on this host
+# (`mfrpinp topics`) see everything and nothing else on the network does. Opening it to the
+# network is a deliberate override (docs/deployment.md, "Laptop"): anyone who reaches it can
+# then read every key and publish sensor data; weights and quantiles stay signed.
+# The private key (keys/model.key) is mounted into the trainer and calibrator only; inference
+# gets the public key.
 
 services:
   router:
@@ -14,7 +20,7 @@ services:
     restart: unless-stopped
     command: ["-l", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
     ports:
-      - "7447:7447/tcp"
+      - "127.0.0.1:7447:7447/tcp"
 
   groundtruth:
     build: .
@@ -47,8 +53,10 @@ services:
       MFRPINP_CONFIG: /app/config/default.yaml
       MFRPINP__ZENOH__MODE: client
       MFRPINP__ZENOH__CONNECT: '["tcp/router:7447"]'
+      MFRPINP__SECURITY__SIGNING_KEY: /app/keys/model.key
     volumes:
       - ./config:/app/config:ro
+      - ./keys:/app/keys:ro
       - trainer-state:/data
     stop_grace_period: 30s  # the trainer writes its checkpoint on SIGTERM
     healthcheck:
@@ -69,8 +77,10 @@ services:
       MFRPINP_CONFIG: /app/config/default.yaml
       MFRPINP__ZENOH__MODE: client
       MFRPINP__ZENOH__CONNECT: '["tcp/router:7447"]'
+      MFRPINP__SECURITY__SIGNING_KEY: /app/keys/model.key
     volumes:
       - ./config:/app/config:ro
+      - ./keys:/app/keys:ro
     healthcheck:
       test: ["CMD", "mfrpinp", "health", "calibrator", "--timeout", "3"]
       interval: 15s
@@ -89,8 +99,10 @@ services:
       MFRPINP_CONFIG: /app/config/default.yaml
       MFRPINP__ZENOH__MODE: client
       MFRPINP__ZENOH__CONNECT: '["tcp/router:7447"]'
+      MFRPINP__SECURITY__TRUSTED_KEYS: '["/app/keys/model.pub"]'
     volumes:
       - ./config:/app/config:ro
+      - ./keys/model.pub:/app/keys/model.pub:ro
     healthcheck:
       test: ["CMD", "mfrpinp", "health", "inference", "--timeout", "3"]
       interval: 15s

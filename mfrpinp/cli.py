@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import sys
 import time
 from collections.abc import Iterator
@@ -497,6 +498,10 @@ def keys(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the key pair.")],
     name: Annotated[str, typer.Option(help="File name stem: NAME.key and NAME.pub.")] = "model",
     force: Annotated[bool, typer.Option(help="Replace an existing pair.")] = False,
+    owner: Annotated[
+        int | None,
+        typer.Option(help="chown both files to this uid (1000: the containers' user)."),
+    ] = None,
 ) -> None:
     """Make an Ed25519 key pair that signs weights and quantiles (security section).
 
@@ -508,6 +513,9 @@ def keys(
 
     try:
         priv, pub = generate_keypair(out, name, force)
+        if owner is not None:
+            for p in (priv, pub):
+                os.chown(p, owner, -1)  # the key stays mode 600, readable by that uid only
     except (KeyFileError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None

@@ -103,6 +103,16 @@ def spawn() -> Iterator[Callable[..., subprocess.Popen]]:
         p.wait()
 
 
+@pytest.fixture
+def model_keys(tmp_path_factory) -> list[str]:
+    """``--set`` options that sign (trainer, calibrator) and verify (inference) with a fresh
+    Ed25519 pair, as `mfrpinp up` does by itself."""
+    from mfrpinp.io.keys import generate_keypair
+
+    priv, pub = generate_keypair(tmp_path_factory.mktemp("keys"))
+    return ["--set", f"security.signing_key={priv}", "--set", f'security.trusted_keys=["{pub}"]']
+
+
 @dataclass
 class Collected:
     """Messages received per key, with their wall-clock arrival times."""

@@ -3,8 +3,9 @@
 Each side has its own router; the robot's router dials the workstation's over mutual TLS with
 user/password, both routers enforce their access control (config/zenoh/*.json5), and each
 service authenticates as itself. The processes run in a scratch folder laid out like the
-repository root (``certs/`` made by scripts/gen-certs, ``config/`` linked), so the committed
-router configs are used exactly as docs/deployment.md tells a user to.
+repository root (``certs/`` made by scripts/gen-certs, ``keys/`` by ``mfrpinp keys``,
+``config/`` linked), so the committed router configs are used exactly as docs/deployment.md
+tells a user to.
 
 Sides may live in Linux network namespaces (``ns``); the test process then reaches each router
 over a Unix socket, which crosses network namespaces (it is a file).
@@ -26,6 +27,7 @@ from pathlib import Path
 
 from mfrpinp.bus.bus import Bus
 from mfrpinp.config import ZenohConfig
+from mfrpinp.io.keys import generate_keypair
 from mfrpinp.schemas import Keys
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -96,6 +98,10 @@ class Deployment:
         work.mkdir(parents=True, exist_ok=True)
         (work / "logs").mkdir(exist_ok=True)
         gen_certs(work / "certs", workstation_san)
+        if not (work / "keys" / "model.key").exists():
+            # As docs/deployment.md says: `mfrpinp keys --out keys`; the private key stays on
+            # the workstation (trainer, calibrator), the robot gets the public key only.
+            generate_keypair(work / "keys")
         if not (work / "config").exists():
             (work / "config").symlink_to(ROOT / "config")
         return cls(work, robot, workstation, link, link_listen)
@@ -151,6 +157,10 @@ class Deployment:
             f'zenoh.connect=["{side.local}"]', f"zenoh.user={name}",
             f"zenoh.password_file=certs/{name}.password", *SMALL,
         ]  # fmt: skip
+        if name in ("trainer", "calibrator"):
+            sets.append("security.signing_key=keys/model.key")
+        if name == "inference":
+            sets.append('security.trusted_keys=["keys/model.pub"]')
         args = ["service", name]
         if name == "trainer":
             args += ["--state-dir", str(state_dir or self.work / "trainer")]

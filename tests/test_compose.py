@@ -46,7 +46,26 @@ def test_every_service_is_a_client_of_the_router(compose, tmp_path):
         cfg = load_config(env={**env, "MFRPINP_CONFIG": str(cfg_path)})
         assert cfg.zenoh.connect == ("tcp/router:7447",) and cfg.zenoh.mode == "client"
     assert "trainer-state:/data" in compose["services"]["trainer"]["volumes"]
-    assert compose["services"]["router"]["ports"] == ["7447:7447/tcp"]
+    # Closed by default: the router is reachable from this host's loopback only.
+    assert compose["services"]["router"]["ports"] == ["127.0.0.1:7447:7447/tcp"]
+
+
+def test_model_keys_are_mounted_where_they_are_used(compose):
+    """The private key goes to the signers only; inference gets the public key."""
+    for name in SERVICES:
+        svc = compose["services"][name]
+        env, volumes = svc["environment"], set(svc["volumes"])
+        cfg_path = ROOT / env["MFRPINP_CONFIG"].removeprefix("/app/")
+        sec = load_config(env={**env, "MFRPINP_CONFIG": str(cfg_path)}).security
+        assert sec.require_signatures is True
+        if name in ("trainer", "calibrator"):
+            assert sec.signing_key == "/app/keys/model.key" and "./keys:/app/keys:ro" in volumes
+        else:
+            assert sec.signing_key is None
+            assert not any(v.startswith("./keys:") for v in volumes), name
+        if name == "inference":
+            assert sec.trusted_keys == ("/app/keys/model.pub",)
+            assert "./keys/model.pub:/app/keys/model.pub:ro" in volumes
 
 
 # -- the split deployment: compose.robot.yaml and compose.workstation.yaml ---------------------
@@ -92,6 +111,14 @@ def test_split_compose_files_validate_and_extend_the_laptop_services(side, compo
         cfg = load_config(env={**env, "MFRPINP_CONFIG": str(cfg_path)})
         assert cfg.zenoh.user == name and cfg.zenoh.connect == ("tcp/router:7447",)
         assert name in _acl_usernames(ROOT / "config" / "zenoh" / f"{side}-acl.json5")
+        keys = {"./keys:/app/keys:ro", "./keys/model.pub:/app/keys/model.pub:ro"} & set(
+            svc["volumes"]
+        )
+        want = {"trainer": "./keys:/app/keys:ro", "calibrator": "./keys:/app/keys:ro",
+                "inference": "./keys/model.pub:/app/keys/model.pub:ro"}  # fmt: skip
+        assert keys == ({want[name]} if name in want else set()), (name, keys)
+    if side == "robot":  # the robot never holds the private key
+        assert not any("./keys:" in v for s in split["services"].values() for v in s["volumes"])
     if side == "workstation":
         assert "trainer-state:/data" in split["services"]["trainer"]["volumes"]
         assert "trainer-state" in split["volumes"]

@@ -26,7 +26,9 @@ from mfrpinp.bus.session import zenoh_config
 from mfrpinp.config import Config, ConfigError, ZenohConfig, load_config
 from mfrpinp.core.features import F_DIM, RES_DIM, STATE_DIM, X_DIM, FeatureStats
 from mfrpinp.core.model.networks import MFRPINP
+from mfrpinp.core.signing import Signer
 from mfrpinp.io.checkpoint import model_to_weights
+from mfrpinp.io.keys import load_private_key
 from mfrpinp.schemas import Health, Quantile, Weights, encode
 from mfrpinp.schemas.messages import NamedArray, weights_sha256
 
@@ -36,6 +38,13 @@ CFG = load_config(overrides=SMALL, env={})
 # Every put blocks rather than drops under congestion (as weights do in the system): a refusal
 # must be the access control's doing, not a full queue's.
 BLOCK = zenoh.CongestionControl.BLOCK
+
+
+# The deployment's signing key (set by the `deploy` fixture). The messages of these tests are
+# signed with it: what is tested here is that the access control stops even a validly signed
+# message from the wrong identity, and that the model checks refuse a signed bad model
+# (signatures themselves: tests/test_attacks.py).
+_SIGNER: list[Signer] = []
 
 
 def _weights(cfg: Config, version: int, seed: int = 0) -> Weights:
@@ -48,14 +57,14 @@ def _weights(cfg: Config, version: int, seed: int = 0) -> Weights:
         stats[f"{prefix}_std"] = [1.0] * n
     stats["out_scale"] = [0.1] * STATE_DIM
     model = MFRPINP(cfg.model, FeatureStats.from_dict(stats))
-    return model_to_weights(model, cfg, version, stamp_ns=time.time_ns())
+    return _SIGNER[0].sign(model_to_weights(model, cfg, version, stamp_ns=time.time_ns()))
 
 
 def _quantile(version: int, q_hat: float) -> Quantile:
-    return Quantile(
+    return _SIGNER[0].sign(Quantile(
         stamp_ns=time.time_ns(), seq=version, version=version, alpha=0.1, q_hat=q_hat, n=100,
         coverage_joint=0.9, coverage_per_state=[0.9] * 6, mode="split",
-    )  # fmt: skip
+    ))  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -70,6 +79,7 @@ def deploy(tmp_path_factory) -> Iterator[Deployment]:
         link_listen=link,
         workstation_san="DNS:workstation,IP:127.0.0.1",
     )
+    _SIGNER[:] = [Signer(load_private_key(work / "keys" / "model.key"))]
     try:
         d.start_routers()
         d.start("inference")
@@ -211,15 +221,17 @@ def test_only_trainer_and_calibrator_identities_are_accepted(deploy, seen, tmp_p
 
 
 def _raw_with_arrays(msg: Weights, change) -> bytes:
-    """``msg`` re-encoded with its arrays changed by ``change(arrays)`` and the hash recomputed
-    (bypassing validation: this is what a buggy or hostile trainer could send)."""
+    """``msg`` re-encoded with its arrays changed by ``change(arrays)``, the hash recomputed and
+    signed again (bypassing validation: this is what a buggy trainer with the key could send)."""
     env = msgpack.unpackb(encode(msg), raw=False)
     arrays = env["d"]["arrays"]
     change(arrays)
     named = {k: NamedArray.model_construct(**{**a, "shape": tuple(a["shape"])})
              for k, a in arrays.items()}  # fmt: skip
-    env["d"]["sha256"] = weights_sha256(named)
-    return msgpack.packb(env, use_bin_type=True)
+    unchecked = Weights.model_construct(
+        **{**dict(msg), "arrays": named, "sha256": weights_sha256(named), "sig": None}
+    )
+    return encode(_SIGNER[0].sign(unchecked))
 
 
 def test_bad_weights_are_rejected_and_counted(deploy, seen):

@@ -55,8 +55,8 @@ def _state_errors(got, estimates) -> tuple[np.ndarray, np.ndarray]:
     return np.array(learned).reshape(-1, 6), np.array(physics).reshape(-1, 6)
 
 
-def test_online_system(router, spawn, collector, tmp_path):
-    ov = [*router.overrides(), *SMALL]
+def test_online_system(router, spawn, collector, tmp_path, model_keys):
+    ov = [*router.overrides(), *SMALL, *model_keys]
     keys = [
         KEYS.estimate, KEYS.sim_truth, KEYS.quantile, KEYS.groundtruth,
         *(KEYS.health(s) for s in ("groundtruth", "trainer", "calibrator", "inference")),
