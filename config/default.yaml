@@ -8,3 +8,8 @@ zenoh:
   mode: client
   connect: ["tcp/127.0.0.1:7447"]
   multicast_scouting: false
+# Signed weights and quantiles (docs/deployment.md). `mfrpinp up` makes and passes a key pair
+# per run; elsewhere `mfrpinp keys --out keys` and set signing_key (trainer, calibrator) and
+# trusted_keys (inference).
+security:
+  require_signatures: true

@@ -2,7 +2,8 @@
 control (config/zenoh/), the certificates of scripts/gen-certs, a real inference service.
 
 Only the trainer's identity gets weights accepted by inference and only the calibrator's a
-quantile: a client without credentials, with a wrong password, with a certificate from another
+quantile, only the groundtruth service's ground truth and only the sensors service's wheels
+reach it: a client without credentials, with a wrong password, with a certificate from another
 CA, or with another service's identity cannot — even with a perfectly valid weights message of
 a higher version. Weights with a bad hash, another fingerprint, another architecture or
 non-finite values are rejected and counted, and the old weights stay.
@@ -29,7 +30,7 @@ from mfrpinp.core.model.networks import MFRPINP
 from mfrpinp.core.signing import Signer
 from mfrpinp.io.checkpoint import model_to_weights
 from mfrpinp.io.keys import load_private_key
-from mfrpinp.schemas import Health, Quantile, Weights, encode
+from mfrpinp.schemas import FusedState, Health, Quantile, Weights, Wheels, encode
 from mfrpinp.schemas.messages import NamedArray, weights_sha256
 
 pytestmark = pytest.mark.slow
@@ -272,6 +273,62 @@ def test_bad_weights_are_rejected_and_counted(deploy, seen):
         assert h.counters.get("weights_rejected", 0) == len(model_rejects), h.counters
         assert h.counters.get(f"rx:{KEYS.weights}", 0) - rx0 == len(model_rejects) + 1
         assert h.info.get("model_version") == str(v + 5)
+
+
+def test_each_data_key_has_one_author(deploy, seen):
+    """Forged ground truth (+10 m in x, the issue's try) and sensor data from every identity
+    that is not their author never reach inference; the authors' own messages do."""
+    d = deploy
+    gt_key, wh_key = KEYS.groundtruth, KEYS.wheels
+    rx0 = {k: _counter(seen, f"rx:{k}") for k in (gt_key, wh_key)}
+    now = time.time_ns()
+    forged_gt = encode(FusedState(stamp_ns=now, seq=1, mean=[10.0, 0, 0, 0, 0, 0],
+                                  cov=np.eye(6) * 1e-4))  # fmt: skip
+    forged_wh = encode(Wheels(stamp_ns=now, seq=1, omega=[50.0, -50.0]))
+    attackers = {
+        gt_key: [(d.robot, "sensors"), (d.robot, "inference"), (d.robot, "monitor"),
+                 (d.workstation, "trainer"), (d.workstation, "calibrator"),
+                 (d.workstation, "monitor")],
+        wh_key: [(d.robot, "inference"), (d.robot, "monitor"), (d.workstation, "groundtruth"),
+                 (d.workstation, "trainer"), (d.workstation, "calibrator"),
+                 (d.workstation, "monitor")],
+    }  # fmt: skip
+    sessions: list[zenoh.Session] = []
+    try:
+        for key, who in attackers.items():
+            payload = forged_gt if key == gt_key else forged_wh
+            for side, user in who:
+                s = _try_open(_as(d, side, user))
+                assert s is not None, f"{user} could not connect"
+                sessions.append(s)
+                s.put(key, payload, congestion_control=BLOCK)
+        # Markers from the authors, after the attacks: once they are in, the attacks landed.
+        gt = _try_open(_as(d, d.workstation, "groundtruth"))
+        sensors = _try_open(_as(d, d.robot, "sensors"))
+        sessions += [gt, sensors]
+        gt.put(
+            gt_key,
+            encode(FusedState(stamp_ns=now + 1, seq=2, mean=[0.0] * 6, cov=np.eye(6) * 1e-4)),
+            congestion_control=BLOCK,
+        )
+        sensors.put(wh_key, encode(Wheels(stamp_ns=now + 1, seq=2, omega=[0.0, 0.0])),
+                    congestion_control=BLOCK)  # fmt: skip
+        wait_for(
+            lambda: all(_counter(seen, f"rx:{k}") >= rx0[k] + 1 for k in rx0),
+            20,
+            "the authors' ground truth and wheels at inference",
+        )
+        t = time.monotonic()
+        wait_for(lambda: time.monotonic() - t > 1.5, 2, "in-flight messages to land")
+        got = {k: _counter(seen, f"rx:{k}") - rx0[k] for k in rx0}
+        print(f"\nforged state/groundtruth from {[u for _, u in attackers[gt_key]]}, "
+              f"sensors/wheels from {[u for _, u in attackers[wh_key]]}; "
+              f"received by inference: {got} (1 each: the authors' markers)")  # fmt: skip
+        assert got == {gt_key: 1, wh_key: 1}, got
+    finally:
+        for s in sessions:
+            if s is not None:
+                s.close()
 
 
 def test_security_config_errors_name_the_field(tmp_path):
