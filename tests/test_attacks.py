@@ -11,13 +11,17 @@ must still be accepted:
 2. forged quantile (q̂ 500, version +1e6): the same three ways;
 3. replays of genuine signed messages: an old weights and quantile of the running trainer and
    calibrator, and — after the trainer is killed and the supervisor restarts it (new run id) —
-   the old run's last weights: all stale, while the restarted trainer is accepted.
+   the old run's last weights: all stale, while the restarted trainer is accepted;
+4. a connection to `up`'s router from another network namespace (refused: loopback only).
 """
 
 from __future__ import annotations
 
+import errno
 import os
 import signal
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -28,7 +32,7 @@ import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from test_faults import KEYS, Run
 
-from conftest import wait_for
+from conftest import mfrpinp_cmd, wait_for
 from mfrpinp.core.signing import Signer, TrustedKeys, Verdict
 from mfrpinp.io.keys import load_trusted_keys
 from mfrpinp.schemas import Estimate, Health, Quantile, Weights, encode
@@ -258,3 +262,58 @@ def test_the_run_key_pair_is_ephemeral(run):
     code = run.close()
     assert code == 0
     assert not (run.run_dir / "keys" / "model.key").exists() and pub.is_file()
+
+
+_PROBE = (
+    "import socket, sys\n"
+    "s = socket.socket(); s.settimeout(2)\n"
+    "sys.exit(s.connect_ex((sys.argv[1], int(sys.argv[2]))))\n"
+)
+
+
+def _tcp_from(ns: str, host: str, port: int) -> int:
+    """connect_ex from inside network namespace ``ns``: 0 when something accepts."""
+    p = subprocess.run(["ip", "netns", "exec", ns, sys.executable, "-c", _PROBE, host, str(port)],
+                       capture_output=True, timeout=20)  # fmt: skip
+    return p.returncode
+
+
+def test_up_router_is_closed_to_another_network_namespace(tmp_path):
+    """`mfrpinp up` with its defaults in one namespace; an attacker in another one, joined by a
+    veth link (a laptop and its network), cannot reach the router; on the laptop it is there."""
+    from deployment import netns_unavailable, veth_namespaces
+
+    reason = netns_unavailable()
+    if reason is not None:
+        pytest.skip(reason)
+    with veth_namespaces() as pair:
+        laptop, attacker = pair.ws_ns, pair.robot_ns
+        env = {k: v for k, v in os.environ.items() if not k.startswith("MFRPINP")}
+        log = (tmp_path / "up.log").open("wb")
+        up = subprocess.Popen(
+            ["ip", "netns", "exec", laptop, *mfrpinp_cmd("up", "--speed", "2", "--duration",
+             "120", "--run-dir", str(tmp_path / "run"), "--set", "model.hidden=32")],
+            stdout=log, stderr=subprocess.STDOUT, env=env,
+        )  # fmt: skip
+        try:
+            wait_for(lambda: _tcp_from(laptop, "127.0.0.1", 7447) == 0, 60, "up's router")
+            # The veth address is up (ping-free check: a TCP port that nothing listens on says
+            # "refused", not "unreachable"), but the router is not on it.
+            on_laptop = _tcp_from(laptop, "127.0.0.1", 7447)
+            from_net = _tcp_from(attacker, pair.ws_ip, 7447)
+            from_laptop_ip = _tcp_from(laptop, pair.ws_ip, 7447)
+            print(
+                f"\nup's router: from the laptop 127.0.0.1:7447 -> {os.strerror(on_laptop) or 0};"
+                f" from another namespace {pair.ws_ip}:7447 -> {os.strerror(from_net)}"
+            )
+            assert on_laptop == 0
+            assert from_net == errno.ECONNREFUSED, os.strerror(from_net)
+            assert from_laptop_ip == errno.ECONNREFUSED
+        finally:
+            up.send_signal(signal.SIGINT)
+            try:
+                up.wait(60)
+            except subprocess.TimeoutExpired:
+                up.kill()
+                up.wait()
+            log.close()
