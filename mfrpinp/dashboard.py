@@ -19,6 +19,7 @@ import numpy as np
 from mfrpinp.bus.bus import Bus
 from mfrpinp.config import Config
 from mfrpinp.core.conformal import residuals
+from mfrpinp.core.signing import TrustedKeys, Verdict
 from mfrpinp.monitor import TopicMonitor, render_table
 from mfrpinp.schemas import Estimate, FusedState, Health, Keys, Quantile
 
@@ -26,8 +27,14 @@ WINDOW = 500  # estimates in the rolling figures
 
 
 class SystemMonitor:
-    def __init__(self, cfg: Config, run_dir: Path | None = None) -> None:
+    def __init__(
+        self, cfg: Config, run_dir: Path | None = None, trusted: TrustedKeys | None = None
+    ) -> None:
         self.cfg = cfg
+        # The run's trusted keys: a forged quantile (refused by inference) must not show up
+        # on the dashboard or in metrics.json either. None: show every quantile.
+        self._trusted = trusted
+        self.quantiles_refused = 0
         self.keys = Keys(cfg.key_prefix, cfg.robot_id)
         self.topics = TopicMonitor(cfg.zenoh, cfg.key_prefix)
         self._lock = threading.Lock()
@@ -101,6 +108,9 @@ class SystemMonitor:
             )
 
     def _on_quantile(self, m: Quantile, _k: str) -> None:
+        if self._trusted is not None and self._trusted.verify(m) is not Verdict.OK:
+            self.quantiles_refused += 1
+            return
         self.quantile = m
 
     def _on_health(self, m: Health, _k: str) -> None:
@@ -123,6 +133,7 @@ class SystemMonitor:
             "q_hat": self.quantile.q_hat if self.quantile else None,
             "quantile_version": self.quantile.version if self.quantile else 0,
             "calibrator_coverage": self.quantile.coverage_joint if self.quantile else None,
+            "quantiles_refused": self.quantiles_refused,  # not signed by a trusted key
         }
 
         def pos_rmse(rs, idx) -> float | None:

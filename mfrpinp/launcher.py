@@ -17,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from mfrpinp.config import Config, SecurityConfig
+from mfrpinp.config import Config, SecurityConfig, load_config
 
 
 @dataclass(frozen=True)
@@ -231,6 +231,7 @@ def run_up(
     from rich.live import Live
 
     from mfrpinp.dashboard import SystemMonitor
+    from mfrpinp.io.keys import KeyFileError, load_trusted_keys
 
     console = Console()
     endpoint = cfg.zenoh.connect[0]
@@ -246,8 +247,16 @@ def run_up(
     if config_path is not None:
         common += ["--config", str(config_path)]
     run_dir.mkdir(parents=True, exist_ok=True)
-    for s in [*sets, *ephemeral_key_sets(cfg.security, run_dir / "keys")]:
+    key_sets = ephemeral_key_sets(cfg.security, run_dir / "keys")
+    for s in [*sets, *key_sets]:
         common += ["--set", s]
+    # The dashboard trusts what inference trusts (the services' config, keys included).
+    sec = load_config(config_path, [*sets, *key_sets]).security if key_sets else cfg.security
+    try:
+        trusted = load_trusted_keys(sec.trusted_keys) if sec.require_signatures else None
+    except KeyFileError as exc:
+        console.print(f"[red]error:[/] {exc}")
+        return 2
     procs: dict[str, subprocess.Popen] = {}
     mon = None
     rec = None  # --record: every message of the run to MCAP
@@ -255,7 +264,7 @@ def run_up(
         specs = process_specs(speed, duration, with_router, endpoint, str(run_dir / "trainer"))
         for spec in specs:
             if spec.name == "sensors":
-                mon = SystemMonitor(cfg, run_dir)  # listen before the robot starts talking
+                mon = SystemMonitor(cfg, run_dir, trusted)  # listen before the robot talks
                 if record is not None and rec is None:
                     from mfrpinp.io.mcap_record import Recorder
 

@@ -18,6 +18,7 @@ must still be accepted:
 from __future__ import annotations
 
 import errno
+import json
 import os
 import signal
 import subprocess
@@ -262,6 +263,12 @@ def test_the_run_key_pair_is_ephemeral(run):
     code = run.close()
     assert code == 0
     assert not (run.run_dir / "keys" / "model.key").exists() and pub.is_file()
+    # The dashboard trusts the same key: it never showed the three forged quantiles.
+    metrics = json.loads((run.run_dir / "metrics.json").read_text())
+    print(f"\nmetrics.json: q_hat {metrics.get('q_hat')}, quantiles_refused "
+          f"{metrics.get('quantiles_refused')}")  # fmt: skip
+    assert metrics["quantiles_refused"] == 3
+    assert metrics["q_hat"] is not None and metrics["q_hat"] != pytest.approx(500.0)
 
 
 _PROBE = (
