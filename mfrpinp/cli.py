@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import sys
 import time
 from collections.abc import Iterator
@@ -490,6 +491,37 @@ def health(
     if missing or not alive:
         typer.echo(f"not alive: {', '.join(missing) or 'any service'}", err=True)
         raise typer.Exit(1)
+
+
+@app.command()
+def keys(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the key pair.")],
+    name: Annotated[str, typer.Option(help="File name stem: NAME.key and NAME.pub.")] = "model",
+    force: Annotated[bool, typer.Option(help="Replace an existing pair.")] = False,
+    owner: Annotated[
+        int | None,
+        typer.Option(help="chown both files to this uid (1000: the containers' user)."),
+    ] = None,
+) -> None:
+    """Make an Ed25519 key pair that signs weights and quantiles (security section).
+
+    NAME.key (mode 0600) goes to the trainer and calibrator as security.signing_key; NAME.pub
+    goes to every inference as one of security.trusted_keys. `mfrpinp up` makes its own pair
+    per run; this is for compose and the split deployment (docs/deployment.md).
+    """
+    from mfrpinp.io.keys import KeyFileError, generate_keypair, key_id_of_file
+
+    try:
+        priv, pub = generate_keypair(out, name, force)
+        if owner is not None:
+            for p in (priv, pub):
+                os.chown(p, owner, -1)  # the key stays mode 600, readable by that uid only
+    except (KeyFileError, OSError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"wrote {priv} (private, mode 600) and {pub} (key id {key_id_of_file(pub)})")
+    typer.echo(f"trainer, calibrator: --set security.signing_key={priv}")
+    typer.echo(f"inference:           --set 'security.trusted_keys=[\"{pub}\"]'")
 
 
 @app.command("config")

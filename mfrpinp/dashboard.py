@@ -20,6 +20,7 @@ from mfrpinp.bus.bus import Bus
 from mfrpinp.config import Config
 from mfrpinp.core.conformal import residuals, sidak_z
 from mfrpinp.core.hf_drift import world_std
+from mfrpinp.core.signing import TrustedKeys, Verdict
 from mfrpinp.monitor import TopicMonitor, render_table
 from mfrpinp.schemas import Estimate, FusedState, Health, Keys, Quantile
 
@@ -27,9 +28,15 @@ WINDOW = 500  # estimates in the rolling figures
 
 
 class SystemMonitor:
-    def __init__(self, cfg: Config, run_dir: Path | None = None) -> None:
+    def __init__(
+        self, cfg: Config, run_dir: Path | None = None, trusted: TrustedKeys | None = None
+    ) -> None:
         self.cfg = cfg
         self._z = sidak_z(cfg.calibrator.alpha)
+        # The run's trusted keys: a forged quantile (refused by inference) must not show up
+        # on the dashboard or in metrics.json either. None: show every quantile.
+        self._trusted = trusted
+        self.quantiles_refused = 0
         self.keys = Keys(cfg.key_prefix, cfg.robot_id)
         self.topics = TopicMonitor(cfg.zenoh, cfg.key_prefix)
         self._lock = threading.Lock()
@@ -106,6 +113,9 @@ class SystemMonitor:
             )
 
     def _on_quantile(self, m: Quantile, _k: str) -> None:
+        if self._trusted is not None and self._trusted.verify(m) is not Verdict.OK:
+            self.quantiles_refused += 1
+            return
         self.quantile = m
 
     def _on_health(self, m: Health, _k: str) -> None:
@@ -128,6 +138,7 @@ class SystemMonitor:
             "q_hat": self.quantile.q_hat if self.quantile else None,
             "quantile_version": self.quantile.version if self.quantile else 0,
             "calibrator_coverage": self.quantile.coverage_joint if self.quantile else None,
+            "quantiles_refused": self.quantiles_refused,  # not signed by a trusted key
         }
 
         def pos_rmse(rs, idx) -> float | None:
