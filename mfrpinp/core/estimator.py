@@ -1,5 +1,6 @@
 """The online estimator (DESIGN §3 "Estimator semantics"): a Kalman filter around the learned
-step. Pure: no bus, no clock, no torch of its own (the model is called through ``predict``).
+step. Pure: no bus, no clock, no torch (the model is called through ``predict``; MFR-PINP's
+default is the numpy serving forward, :mod:`mfrpinp.core.serving`).
 
 State: the planar mean ``[x, y, θ, ẋ, ẏ, θ̇]`` plus the gyro's yaw-rate bias ``b`` (7 states),
 with a 7×7 covariance P. What is published is the first six and their 6×6 block.
@@ -72,6 +73,7 @@ from mfrpinp.core.features import FeatureStream, from_increment, to_increment
 from mfrpinp.core.hf_drift import Odometer, drift_std
 from mfrpinp.core.kalman import increment_covariance, kalman_update, numeric_jacobian, sanitize
 from mfrpinp.core.physics import g1, g2
+from mfrpinp.core.serving import NumpyMFRPINP, numpy_predictor
 from mfrpinp.core.ukf.settings import RL_COMPONENTS
 
 NS = 1_000_000_000
@@ -129,7 +131,19 @@ _H_GYRO = np.array([[0.0, 0, 0, 0, 0, 1, 1]])
 
 
 def mfrpinp_predictor(model) -> Predict:
-    """The :data:`Predict` of an MFR-PINP model (its torch forward, one step)."""
+    """The shipped :data:`Predict` of an MFR-PINP model: the numpy serving forward
+    (:mod:`mfrpinp.core.serving`), the same one the inference service builds from a weights
+    message. ``model``: a :class:`~mfrpinp.core.serving.NumpyMFRPINP`, or a torch ``MFRPINP``
+    whose weights are read *now* (a snapshot: call again after training it further)."""
+    if not isinstance(model, NumpyMFRPINP):
+        sd = {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}
+        model = NumpyMFRPINP(model.cfg, sd)
+    return numpy_predictor(model)
+
+
+def eager_predictor(model) -> Predict:
+    """The :data:`Predict` of a torch MFR-PINP model through its eager torch forward (the
+    training path; the benchmark's and the parity tests' reference). Reads the live model."""
     from mfrpinp.core.model.trainer import predict_states
 
     model.eval()
@@ -193,10 +207,14 @@ class OnlineEstimator:
 
     def set_model(self, model, version: int, predict: Predict | None = None) -> None:
         """Swap the model (between two steps: the caller serialises calls). ``predict``: how to
-        run it (default: an MFR-PINP model, :func:`mfrpinp_predictor`)."""
+        run it (default: an MFR-PINP model — torch or numpy — through the numpy serving
+        forward, :func:`mfrpinp_predictor`; building it is the costly part of a swap, so a
+        service builds it before taking the lock and passes it here)."""
         self.model, self.model_version = model, int(version)
         scale = getattr(model, "out_scale", None)
-        self._out_scale = None if scale is None else scale.detach().double().numpy().copy()
+        if scale is not None and hasattr(scale, "detach"):  # a torch buffer
+            scale = scale.detach().cpu().numpy()
+        self._out_scale = None if scale is None else np.array(scale, dtype=np.float64)
         self._predict = predict if predict is not None else mfrpinp_predictor(model)
 
     @property

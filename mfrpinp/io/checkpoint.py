@@ -41,16 +41,32 @@ from mfrpinp.config import Config, ModelConfig, RobotParams
 from mfrpinp.core.features import FeatureStats
 from mfrpinp.core.model.networks import MFRPINP
 
-FORMAT = "mfrpinp-checkpoint"
-CHECKPOINT_VERSION = 1
+# The wire's facts live in the torch-free module (the robot side reads weights without torch).
+from mfrpinp.io.weights import (
+    CHECKPOINT_VERSION,
+    FINGERPRINT_SECTIONS,
+    FORMAT,
+    CheckpointError,
+    fingerprint,
+    verified_arrays,
+)
+
 WEIGHTS_FILE = "weights.safetensors"
 META_FILE = "meta.json"
-FINGERPRINT_SECTIONS = ("robot", "model")
 MAX_META_BYTES = 16 * 1024 * 1024
 
-
-class CheckpointError(ValueError):
-    """A checkpoint (file or message) is missing, corrupt, tampered with or for another config."""
+__all__ = [
+    "CHECKPOINT_VERSION",
+    "FINGERPRINT_SECTIONS",
+    "FORMAT",
+    "CheckpointError",
+    "LoadedCheckpoint",
+    "fingerprint",
+    "load_checkpoint",
+    "model_from_weights",
+    "model_to_weights",
+    "save_checkpoint",
+]
 
 
 @dataclass
@@ -58,11 +74,6 @@ class LoadedCheckpoint:
     model: MFRPINP
     meta: dict[str, Any]
     optimizer: dict[str, torch.Tensor] = field(default_factory=dict)
-
-
-def fingerprint(cfg: Config) -> str:
-    """What weights are tied to: the robot and model config sections."""
-    return cfg.fingerprint(*FINGERPRINT_SECTIONS)
 
 
 def _architecture(model: MFRPINP) -> dict[str, list[int]]:
@@ -272,22 +283,8 @@ def model_from_weights(msg: Any, cfg: Config) -> MFRPINP:
         CheckpointError: hash mismatch, fingerprint for another config, bad metadata or
             tensors that do not fit the architecture.
     """
-    if not msg.verify_hash():
-        raise CheckpointError("weights message: SHA-256 does not match its arrays")
-    if msg.fingerprint != fingerprint(cfg):
-        raise CheckpointError(
-            f"weights message: fingerprint {msg.fingerprint} does not match this "
-            f"configuration's {fingerprint(cfg)}"
-        )
-    if msg.meta.get("format") != FORMAT or msg.meta.get("checkpoint_version") != CHECKPOINT_VERSION:
-        raise CheckpointError("weights message: unknown format or checkpoint version")
-    try:
-        mcfg = ModelConfig.model_validate(json.loads(str(msg.meta.get("model_config"))))
-    except (ValidationError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"weights message: invalid model config: {exc}") from None
-    if mcfg != cfg.model:
-        raise CheckpointError("weights message: model config differs from cfg.model")
-    tensors = {k: torch.from_numpy(np.ascontiguousarray(a)) for k, a in msg.to_arrays().items()}
+    mcfg, arrays = verified_arrays(msg, cfg)
+    tensors = {k: torch.from_numpy(np.ascontiguousarray(a)) for k, a in arrays.items()}
     try:
         stats = FeatureStats.from_dict(
             {n: tensors[n].double().tolist() for n in FeatureStats.__dataclass_fields__}

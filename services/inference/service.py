@@ -2,8 +2,10 @@
 
 Thin adapter over :class:`OnlineEstimator`. Everything runs on the bus dispatcher thread, so a
 weights swap happens between two steps and never races one. Weights are verified before any
-swap — hash (by the codec), config fingerprint and architecture (by ``model_from_weights``),
-finite values — and a bad set is counted, logged and ignored (the old weights stay). The
+swap — hash (by the codec), config fingerprint and architecture (by ``forward_from_weights``),
+finite values — and a bad set is counted, logged and ignored (the old weights stay). The model
+is served through the numpy forward (:mod:`mfrpinp.core.serving`), built from the message's
+named arrays before the swap, outside the estimator's lock: no torch on the robot side. The
 service never waits for the trainer or the calibrator: at start it asks for their latest
 weights and quantile once (late joiner), then only reacts to what arrives.
 """
@@ -15,20 +17,18 @@ import threading
 import time
 
 import numpy as np
-import torch
 
 from mfrpinp.bus.qos import BULK, SENSOR
 from mfrpinp.bus.service import ServiceRuntime
 from mfrpinp.config import Config
-from mfrpinp.core.estimator import OnlineEstimator
-from mfrpinp.io.checkpoint import CheckpointError, model_from_weights
+from mfrpinp.core.estimator import OnlineEstimator, mfrpinp_predictor
+from mfrpinp.io.weights import CheckpointError, forward_from_weights
 from mfrpinp.schemas import Estimate, FusedState, Imu, Quantile, Weights, Wheels
 
 log = logging.getLogger(__name__)
 
 
 def run(cfg: Config, install_signals: bool = True) -> int:
-    torch.set_num_threads(cfg.inference.threads)
     est = OnlineEstimator(cfg)
     q = {"q_hat": 1.0, "version": 0, "stamp_ns": 0}
     w_stamp = [0]  # stamp of the weights in use
@@ -56,13 +56,14 @@ def run(cfg: Config, install_signals: bool = True) -> int:
                 rt.bus.counters.inc("weights_stale")
                 return
             try:
-                model = model_from_weights(m, cfg)
+                model = forward_from_weights(m, cfg)
             except CheckpointError as exc:
                 rt.bus.counters.inc("weights_rejected")
                 log.warning("rejected weights v%d: %s", m.version, exc)
                 return
+            predict = mfrpinp_predictor(model)  # built here, not inside a step
             with lock:
-                est.set_model(model, m.version)
+                est.set_model(model, m.version, predict)
             w_stamp[0] = m.stamp_ns
             rt.info["model_version"] = str(m.version)
             rt.bus.counters.inc("weights_accepted")
