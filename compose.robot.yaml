@@ -9,12 +9,15 @@
 #
 # The router's port is not published: nothing outside this compose network reaches the robot's
 # bus except through the workstation link.
+#
+# The robot's image has no torch (EXTRAS=ros, see the Dockerfile): inference serves the model
+# through the numpy forward built from the weights message.
 name: mfrpinp-robot
 
 services:
   router:
-    build: .
-    image: mfrpinp:0.1.0
+    build: {context: ., args: {EXTRAS: ros}}
+    image: mfrpinp-robot:0.1.0
     init: true
     restart: unless-stopped
     command: ["router", "--config", "config/zenoh/robot-router.yaml",
@@ -31,6 +34,8 @@ services:
 
   sensors:
     extends: {file: compose.yaml, service: sensors}
+    build: {context: ., args: {EXTRAS: ros}}
+    image: mfrpinp-robot:0.1.0
     depends_on: [router]
     environment:
       MFRPINP__ZENOH__USER: sensors
@@ -41,6 +46,8 @@ services:
 
   inference:
     extends: {file: compose.yaml, service: inference}
+    build: {context: ., args: {EXTRAS: ros}}
+    image: mfrpinp-robot:0.1.0
     depends_on: [router]
     environment:
       MFRPINP__ZENOH__USER: inference

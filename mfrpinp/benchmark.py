@@ -4,10 +4,17 @@ Sections (``--only`` picks some):
 
 * ``inference`` — per-step compute on one thread (``torch.set_num_threads(1)``), p50/p99 [ms]:
   MFR-PINP through the online estimator (:class:`~mfrpinp.core.estimator.OnlineEstimator`:
-  feature window + forward + guard rails + the filter's covariance and gyro updates), the DKF
-  through the same estimator, and the
-  encoders+IMU UKF per fused measurement (:class:`~mfrpinp.core.groundtruth.GroundTruthFuser`).
-  Untrained weights: the cost does not depend on their values.
+  ``on_wheels`` end to end — feature window + forward + guard rails + the filter's covariance
+  and gyro updates — with the IMU fed as the service feeds it, untimed) on the shipped numpy
+  serving forward (``mfrpinp``) and on the eager torch forward (``mfrpinp_eager``), two
+  estimators on the same stream, interleaved step by step (alternating which goes first) so
+  the machine's load falls on both alike, and their ratio; the network forward alone on the
+  same one-row samples, interleaved: eager torch, ``torch.jit.trace`` + ``freeze``, numpy
+  (``forward``, with the largest difference to eager); the DKF through the same estimator,
+  and the encoders+IMU UKF per fused measurement
+  (:class:`~mfrpinp.core.groundtruth.GroundTruthFuser`). MFR-PINP is trained briefly (60
+  iterations at batch 256) so that the guard rails accept learned steps (their counters are
+  reported); the DKF's weights are untrained (the cost does not depend on their values).
 * ``max_rate`` — the highest wheel rate the estimator sustains without falling behind, in
   process: the estimator is fed a stream at rate R (stamps 1/R apart) for a few seconds and
   keeps up when its p99 step compute (best of three runs) is below 1/R; R is doubled from
@@ -91,16 +98,141 @@ def _estimator_steps(
     return ms[cfg.model.context_len + 2 :]
 
 
-def bench_inference(seconds: float = 20.0) -> dict[str, Any]:
-    from mfrpinp.core.baselines import dkf_predictor
-    from mfrpinp.core.groundtruth import GroundTruthFuser
+def _interleaved_on_wheels(cfg, log, model, predictors: dict[str, Any], t_end: int) -> dict:
+    """``on_wheels`` [ms] of one estimator per predictor over the same stream (wheels + IMU
+    in stamp order), stepped alternately so load bursts fall on all of them alike."""
+    from mfrpinp.core.estimator import OnlineEstimator
     from mfrpinp.core.streams import merged_events
 
-    cfg, log, _, mf, dk = _setup(seconds)
+    w, im = log.wheels, log.imu
+    ests = {}
+    for name, pred in predictors.items():
+        e = OnlineEstimator(cfg)
+        e.set_model(model, 1, pred)
+        e.on_hf(int(w.stamp_ns[0]), log.truth.state[0])
+        ests[name] = e
+    ms: dict[str, list[float]] = {name: [] for name in ests}
+    k = 0
+    for ev in merged_events(log, ("wheels", "imu")):
+        if ev.stamp_ns > t_end:
+            break
+        if ev.stream == "imu":
+            for e in ests.values():
+                e.on_imu(ev.stamp_ns, im.gyro[ev.index], im.accel[ev.index])
+            continue
+        order = list(ests) if k % 2 == 0 else list(reversed(ests))
+        k += 1
+        for name in order:
+            t0 = time.perf_counter()
+            ests[name].on_wheels(ev.stamp_ns, w.omega[ev.index])
+            ms[name].append((time.perf_counter() - t0) * 1e3)
+    skip = cfg.model.context_len + 2  # before the window is full no model runs
+    out: dict[str, Any] = {name: _pct(v[skip:]) for name, v in ms.items()}
+    out["counters"] = {name: dict(e.counters) for name, e in ests.items()}
+    return out
+
+
+def _jit_predictor(model, sample):
+    """``torch.jit.trace`` + ``freeze`` of the model's inference forward (fixed context size),
+    as a :data:`~mfrpinp.core.estimator.Predict`; compared in the bench, not shipped."""
+    import torch
+
+    from mfrpinp.core.features import Samples, from_increment
+    from mfrpinp.core.model import to_tensors
+
+    class Forward(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.m = model
+
+        def forward(self, *xs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            b = dict(zip(Samples.INPUTS, xs[:-1], strict=True))
+            b["residual_observed"] = xs[-1]
+            p = self.m.predict(b)
+            return p.mu, p.sigma
+
+    def args(s, observed: bool) -> list:
+        b = to_tensors(s)
+        return [b[k] for k in Samples.INPUTS] + [torch.tensor([float(observed)])]
+
+    model.eval()
+    with torch.no_grad():
+        traced = torch.jit.freeze(torch.jit.trace(Forward().eval(), args(sample, True)))
+
+    def predict(s, observed: bool):
+        with torch.no_grad():
+            mu, sig = traced(*args(s, observed))
+        return from_increment(mu.double().numpy(), s.anchor)[0], sig.double().numpy()[0]
+
+    return predict
+
+
+def bench_forward(cfg, model, samples, n: int = 2000) -> dict[str, Any]:
+    """The network forward alone on one-row samples [ms], interleaved: eager torch, jit
+    trace+freeze, numpy (the shipped one). ``max_abs_diff_vs_eager``: over (μ, σ_inc)."""
+    from mfrpinp.core.estimator import eager_predictor, mfrpinp_predictor
+
+    rows = [samples.select(slice(i, i + 1)) for i in range(min(n, len(samples)))]
+    preds: dict[str, Any] = {"eager": eager_predictor(model), "numpy": mfrpinp_predictor(model)}
+    out: dict[str, Any] = {}
+    try:
+        preds["jit_freeze"] = _jit_predictor(model, rows[0])
+    except Exception as exc:  # an engine that cannot run the model is reported
+        out["jit_freeze"] = {"error": f"{type(exc).__name__}: {exc}"}
+    ms: dict[str, list[float]] = {k: [] for k in preds}
+    diff = {k: 0.0 for k in preds}
+    for i, s in enumerate(rows):
+        got = {}
+        for name in list(preds) if i % 2 == 0 else list(reversed(preds)):
+            t0 = time.perf_counter()
+            got[name] = preds[name](s, True)
+            ms[name].append((time.perf_counter() - t0) * 1e3)
+        mu0, sig0 = got["eager"]
+        for name, (mu, sig) in got.items():
+            d = float(np.max(np.abs(np.r_[mu - mu0, sig - sig0])))
+            diff[name] = max(diff[name], d)
+    for name in preds:
+        out[name] = _pct(ms[name][20:])  # the first calls warm caches (and jit's profiler)
+        if name != "eager":
+            out[name]["max_abs_diff_vs_eager"] = diff[name]
+    out["speedup_p50_vs_eager"] = {
+        k: out["eager"]["p50"] / out[k]["p50"] for k in preds if k != "eager"
+    }
+    return out
+
+
+def bench_inference(seconds: float = 20.0) -> dict[str, Any]:
+    from mfrpinp.core.baselines import dkf_predictor
+    from mfrpinp.core.estimator import eager_predictor, mfrpinp_predictor
+    from mfrpinp.core.groundtruth import GroundTruthFuser
+    from mfrpinp.core.model import Trainer
+    from mfrpinp.core.streams import merged_events
+
+    cfg, log, s, mf, dk = _setup(seconds)
     w, tr = log.wheels, log.truth
     n = min(len(w.stamp_ns), int(seconds * cfg.rates.wheels_hz))
     out: dict[str, Any] = {}
-    out["mfrpinp"] = _pct(_estimator_steps(cfg, mf.model, w.stamp_ns[:n], w.omega[:n], tr.state[0]))
+    # A briefly trained MFR-PINP (small batches, a few seconds): untrained weights would have
+    # the guard rails refuse every learned step, and the timed path would not be the learned
+    # one (the compute does not depend on the weights' values otherwise).
+    brief = Trainer(cfg.model, cfg.train.model_copy(update={"batch_size": 256}), mf.model.stats())
+    brief.add(s)
+    for _ in range(60):
+        brief.step()
+    model = brief.model.eval()
+    both = _interleaved_on_wheels(
+        cfg,
+        log,
+        model,
+        {"mfrpinp": mfrpinp_predictor(model), "mfrpinp_eager": eager_predictor(model)},
+        int(w.stamp_ns[n - 1]),
+    )
+    out["mfrpinp"], out["mfrpinp_eager"] = both["mfrpinp"], both["mfrpinp_eager"]
+    out["on_wheels_eager_over_numpy"] = {
+        q: both["mfrpinp_eager"][q] / both["mfrpinp"][q] for q in ("p50", "p99", "mean")
+    }
+    out["estimator_counters"] = both["counters"]["mfrpinp"]
+    out["forward"] = bench_forward(cfg, model, s)
     # DKF: the same estimator (one recursion) around its forward.
     out["dkf"] = _pct(
         _estimator_steps(

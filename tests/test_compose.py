@@ -128,3 +128,23 @@ def PyCompose_from(path: Path):  # noqa: N802 - mirrors the validator's class na
     from compose_spec import PyCompose
 
     return PyCompose.from_yaml(path.read_text())
+
+
+def test_the_robot_image_has_no_torch():
+    """compose.robot.yaml builds its three services with extras that leave torch out (they
+    serve the model in numpy, tests/test_serving.py); the workstation keeps the default."""
+    import tomllib
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert not any(d.replace(" ", "").startswith("torch") for d in project["dependencies"])
+    extras = project["optional-dependencies"]
+    robot = yaml.safe_load((ROOT / "compose.robot.yaml").read_text())["services"]
+    for name in ("router", "sensors", "inference"):
+        wanted = robot[name]["build"]["args"]["EXTRAS"].split(",")
+        assert set(wanted) <= extras.keys(), name
+        assert not any(d.startswith("torch") for e in wanted for d in extras[e]), name
+        assert robot[name]["image"] != "mfrpinp:0.1.0"  # not the image with torch
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    assert "ARG EXTRAS=model" in dockerfile and '".${EXTRAS:+[$EXTRAS]}"' in dockerfile
+    work = yaml.safe_load((ROOT / "compose.workstation.yaml").read_text())["services"]
+    assert all("args" not in str(s.get("build", "")) for s in work.values())
