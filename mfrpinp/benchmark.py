@@ -64,7 +64,7 @@ def _setup(seconds: float):
 
     from mfrpinp.config import Config
     from mfrpinp.core.baselines import DkfTrainer
-    from mfrpinp.core.features import FeatureStats, samples_from_hf
+    from mfrpinp.core.features import FeatureStats, log_imu_features, samples_from_hf
     from mfrpinp.core.model import Trainer
     from mfrpinp.core.sim import simulate
 
@@ -73,9 +73,13 @@ def _setup(seconds: float):
     log = simulate(cfg, max(30.0, seconds), seed=0)
     w, tr = log.wheels, log.truth
     mc = cfg.model
+    # With the IMU features, as the trainer builds them (a model fitted on zeros there would
+    # see the estimator's real IMU samples as outliers of ~1e6 standard deviations).
+    imu = log_imu_features(w.stamp_ns, log.imu, mc.imu_age)
     s = samples_from_hf(
-        w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, mc.context_len, mc.hf_max_age_s
-    )
+        w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, mc.context_len, mc.hf_max_age_s,
+        imu=imu,
+    )  # fmt: skip
     stats = FeatureStats.fit(s)
     mf = Trainer(mc, cfg.train, stats)
     dk = DkfTrainer(cfg.dkf, mc, cfg.train, stats)
