@@ -15,10 +15,11 @@ Sections (``--only`` picks some):
   (:class:`~mfrpinp.core.groundtruth.GroundTruthFuser`). MFR-PINP is trained briefly (60
   iterations at batch 256) so that the guard rails accept learned steps (their counters are
   reported); the DKF's weights are untrained (the cost does not depend on their values).
-* ``max_rate`` — the highest wheel rate the estimator sustains without falling behind, in
-  process: the estimator is fed a stream at rate R (stamps 1/R apart) for a few seconds and
-  keeps up when its p99 step compute (best of three runs) is below 1/R; R is doubled from
-  50 Hz until it does not, then bisected.
+* ``max_rate`` — the highest wheel rate the estimator (shipped numpy forward, the same
+  briefly trained model) sustains without falling behind, in process: the estimator is fed a
+  stream at rate R (stamps 1/R apart) for a few seconds and keeps up when its p99 step
+  compute (best of three runs) is below 1/R; R is doubled from 50 Hz until it does not, then
+  bisected.
 * ``train`` — MFR-PINP (and DKF) training iterations/s at batch 2000, one thread.
 * ``system`` — the five services as separate processes through a router on a free loopback
   port, the simulated robot at 50 Hz in real time: sensor-publish → estimate-received latency
@@ -205,25 +206,30 @@ def bench_forward(cfg, model, samples, n: int = 2000) -> dict[str, Any]:
     return out
 
 
+def _briefly_trained(cfg, samples, stats):
+    """MFR-PINP after 60 iterations at batch 256 (a few seconds): untrained weights would
+    have the guard rails refuse every learned step, so the timed path would not be the
+    learned one (the compute does not depend on the weights' values otherwise)."""
+    from mfrpinp.core.model import Trainer
+
+    t = Trainer(cfg.model, cfg.train.model_copy(update={"batch_size": 256}), stats)
+    t.add(samples)
+    for _ in range(60):
+        t.step()
+    return t.model.eval()
+
+
 def bench_inference(seconds: float = 20.0) -> dict[str, Any]:
     from mfrpinp.core.baselines import dkf_predictor
     from mfrpinp.core.estimator import eager_predictor, mfrpinp_predictor
     from mfrpinp.core.groundtruth import GroundTruthFuser
-    from mfrpinp.core.model import Trainer
     from mfrpinp.core.streams import merged_events
 
     cfg, log, s, mf, dk = _setup(seconds)
     w, tr = log.wheels, log.truth
     n = min(len(w.stamp_ns), int(seconds * cfg.rates.wheels_hz))
     out: dict[str, Any] = {}
-    # A briefly trained MFR-PINP (small batches, a few seconds): untrained weights would have
-    # the guard rails refuse every learned step, and the timed path would not be the learned
-    # one (the compute does not depend on the weights' values otherwise).
-    brief = Trainer(cfg.model, cfg.train.model_copy(update={"batch_size": 256}), mf.model.stats())
-    brief.add(s)
-    for _ in range(60):
-        brief.step()
-    model = brief.model.eval()
+    model = _briefly_trained(cfg, s, mf.model.stats())
     both = _interleaved_on_wheels(
         cfg,
         log,
@@ -266,7 +272,8 @@ def bench_inference(seconds: float = 20.0) -> dict[str, Any]:
 
 def bench_max_rate(seconds: float = 3.0) -> dict[str, Any]:
     """Highest wheel rate [Hz] the online estimator keeps up with (p99 compute < period)."""
-    cfg, log, _, mf, _ = _setup(10.0)
+    cfg, log, s, mf, _ = _setup(10.0)
+    model = _briefly_trained(cfg, s, mf.model.stats())
     w, tr = log.wheels, log.truth
     tried: dict[str, float] = {}
 
@@ -281,7 +288,7 @@ def bench_max_rate(seconds: float = 3.0) -> dict[str, Any]:
         # Best of three runs: on a shared machine another process's burst would otherwise
         # decide the figure; the estimator's own capacity is what is asked for.
         p99 = min(
-            float(np.percentile(_estimator_steps(c, mf.model, stamps, omega, tr.state[0]), 99))
+            float(np.percentile(_estimator_steps(c, model, stamps, omega, tr.state[0]), 99))
             for _ in range(3)
         )
         tried[f"{rate:.0f}"] = p99
