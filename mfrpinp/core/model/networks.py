@@ -440,6 +440,9 @@ class MFRPINP(nn.Module):
 
         Uses only the inputs in ``b`` (never ``label``). Latents are the means of
         ``q(z | context)`` unless a ``generator`` is given, then they are sampled.
+
+        The robot serves this forward in numpy (:mod:`mfrpinp.core.serving`, latent means): a
+        change here must be made there too — ``tests/test_serving.py`` holds them together.
         """
         n = self._inputs(b)
         rep_c = self.low.represent(torch.cat([n["xc"], n["lc"]], dim=-1))
