@@ -103,7 +103,9 @@ def _estimator_steps(
     return ms[cfg.model.context_len + 2 :]
 
 
-def _interleaved_on_wheels(cfg, log, model, predictors: dict[str, Any], t_end: int) -> dict:
+def _interleaved_on_wheels(
+    cfg: Any, log: Any, model: Any, predictors: dict[str, Any], t_end: int
+) -> dict[str, Any]:
     """``on_wheels`` [ms] of one estimator per predictor over the same stream (wheels + IMU
     in stamp order), stepped alternately so load bursts fall on all of them alike."""
     from mfrpinp.core.estimator import OnlineEstimator
@@ -137,7 +139,7 @@ def _interleaved_on_wheels(cfg, log, model, predictors: dict[str, Any], t_end: i
     return out
 
 
-def _jit_predictor(model, sample):
+def _jit_predictor(model: Any, sample: Any) -> Callable:
     """``torch.jit.trace`` + ``freeze`` of the model's inference forward (fixed context size),
     as a :data:`~mfrpinp.core.estimator.Predict`; compared in the bench, not shipped."""
     import torch
@@ -172,7 +174,7 @@ def _jit_predictor(model, sample):
     return predict
 
 
-def bench_forward(cfg, model, samples, n: int = 2000) -> dict[str, Any]:
+def bench_forward(cfg: Any, model: Any, samples: Any, n: int = 2000) -> dict[str, Any]:
     """The network forward alone on one-row samples [ms], interleaved: eager torch, jit
     trace+freeze, numpy (the shipped one). ``max_abs_diff_vs_eager``: over (μ, σ_inc)."""
     from mfrpinp.core.estimator import eager_predictor, mfrpinp_predictor
@@ -206,7 +208,7 @@ def bench_forward(cfg, model, samples, n: int = 2000) -> dict[str, Any]:
     return out
 
 
-def _briefly_trained(cfg, samples, stats):
+def _briefly_trained(cfg: Any, samples: Any, stats: Any) -> Any:
     """MFR-PINP after 60 iterations at batch 256 (a few seconds): untrained weights would
     have the guard rails refuse every learned step, so the timed path would not be the
     learned one (the compute does not depend on the weights' values otherwise)."""
