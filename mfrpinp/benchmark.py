@@ -10,8 +10,9 @@ Sections (``--only`` picks some):
   estimators on the same stream, interleaved step by step (alternating which goes first) so
   the machine's load falls on both alike, and their ratio; the network forward alone on the
   same one-row samples, interleaved: eager torch, ``torch.jit.trace`` + ``freeze``, numpy
-  (``forward``, with the largest difference to eager); the DKF through the same estimator,
-  and the encoders+IMU UKF per fused measurement
+  (``forward``, with the largest difference to eager); what a weights swap costs
+  (``weights_swap_build``: decode, verify, build the forward; vs the torch model); the DKF
+  through the same estimator, and the encoders+IMU UKF per fused measurement
   (:class:`~mfrpinp.core.groundtruth.GroundTruthFuser`). MFR-PINP is trained briefly (60
   iterations at batch 256) so that the guard rails accept learned steps (their counters are
   reported); the DKF's weights are untrained (the cost does not depend on their values).
@@ -208,6 +209,30 @@ def bench_forward(cfg: Any, model: Any, samples: Any, n: int = 2000) -> dict[str
     return out
 
 
+def bench_swap_build(cfg: Any, model: Any, n: int = 20) -> dict[str, Any]:
+    """What a weights swap costs the inference service [ms]: decode the message, verify it and
+    build the serving forward and its predictor (``numpy``), vs rebuilding the torch model
+    (``torch``, what it did before)."""
+    from mfrpinp.core.estimator import mfrpinp_predictor
+    from mfrpinp.io.checkpoint import model_from_weights, model_to_weights
+    from mfrpinp.io.weights import forward_from_weights
+    from mfrpinp.schemas.codec import decode, encode
+    from mfrpinp.schemas.messages import Weights
+
+    blob = encode(model_to_weights(model, cfg, version=1))
+    builds = {
+        "numpy": lambda: mfrpinp_predictor(forward_from_weights(decode(blob, Weights), cfg)),
+        "torch": lambda: model_from_weights(decode(blob, Weights), cfg),
+    }
+    ms: dict[str, list[float]] = {k: [] for k in builds}
+    for i in range(n):
+        for name in list(builds) if i % 2 == 0 else list(reversed(builds)):
+            t0 = time.perf_counter()
+            builds[name]()
+            ms[name].append((time.perf_counter() - t0) * 1e3)
+    return {**{k: _pct(v) for k, v in ms.items()}, "message_bytes": len(blob)}
+
+
 def _briefly_trained(cfg: Any, samples: Any, stats: Any) -> Any:
     """MFR-PINP after 60 iterations at batch 256 (a few seconds): untrained weights would
     have the guard rails refuse every learned step, so the timed path would not be the
@@ -245,6 +270,7 @@ def bench_inference(seconds: float = 20.0) -> dict[str, Any]:
     }
     out["estimator_counters"] = both["counters"]["mfrpinp"]
     out["forward"] = bench_forward(cfg, model, s)
+    out["weights_swap_build"] = bench_swap_build(cfg, model)
     # DKF: the same estimator (one recursion) around its forward.
     out["dkf"] = _pct(
         _estimator_steps(
