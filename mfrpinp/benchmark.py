@@ -4,14 +4,23 @@ Sections (``--only`` picks some):
 
 * ``inference`` — per-step compute on one thread (``torch.set_num_threads(1)``), p50/p99 [ms]:
   MFR-PINP through the online estimator (:class:`~mfrpinp.core.estimator.OnlineEstimator`:
-  feature window + forward + guard rails + the filter's covariance and gyro updates), the DKF
-  through the same estimator, and the
-  encoders+IMU UKF per fused measurement (:class:`~mfrpinp.core.groundtruth.GroundTruthFuser`).
-  Untrained weights: the cost does not depend on their values.
-* ``max_rate`` — the highest wheel rate the estimator sustains without falling behind, in
-  process: the estimator is fed a stream at rate R (stamps 1/R apart) for a few seconds and
-  keeps up when its p99 step compute (best of three runs) is below 1/R; R is doubled from
-  50 Hz until it does not, then bisected.
+  ``on_wheels`` end to end — feature window + forward + guard rails + the filter's covariance
+  and gyro updates — with the IMU fed as the service feeds it, untimed) on the shipped numpy
+  serving forward (``mfrpinp``) and on the eager torch forward (``mfrpinp_eager``), two
+  estimators on the same stream, interleaved step by step (alternating which goes first) so
+  the machine's load falls on both alike, and their ratio; the network forward alone on the
+  same one-row samples, interleaved: eager torch, ``torch.jit.trace`` + ``freeze``, numpy
+  (``forward``, with the largest difference to eager); what a weights swap costs
+  (``weights_swap_build``: decode, verify, build the forward; vs the torch model); the DKF
+  through the same estimator, and the encoders+IMU UKF per fused measurement
+  (:class:`~mfrpinp.core.groundtruth.GroundTruthFuser`). MFR-PINP is trained briefly (60
+  iterations at batch 256) so that the guard rails accept learned steps (their counters are
+  reported); the DKF's weights are untrained (the cost does not depend on their values).
+* ``max_rate`` — the highest wheel rate the estimator (shipped numpy forward, the same
+  briefly trained model) sustains without falling behind, in process: the estimator is fed a
+  stream at rate R (stamps 1/R apart) for a few seconds and keeps up when its p99 step
+  compute (best of three runs) is below 1/R; R is doubled from 50 Hz until it does not, then
+  bisected.
 * ``train`` — MFR-PINP (and DKF) training iterations/s at batch 2000, one thread.
 * ``system`` — the five services as separate processes through a router on a free loopback
   port, the simulated robot at 50 Hz in real time: sensor-publish → estimate-received latency
@@ -57,7 +66,7 @@ def _setup(seconds: float):
 
     from mfrpinp.config import Config
     from mfrpinp.core.baselines import DkfTrainer
-    from mfrpinp.core.features import FeatureStats, samples_from_hf
+    from mfrpinp.core.features import FeatureStats, log_imu_features, samples_from_hf
     from mfrpinp.core.model import Trainer
     from mfrpinp.core.sim import simulate
 
@@ -66,9 +75,13 @@ def _setup(seconds: float):
     log = simulate(cfg, max(30.0, seconds), seed=0)
     w, tr = log.wheels, log.truth
     mc = cfg.model
+    # With the IMU features, as the trainer builds them (a model fitted on zeros there would
+    # see the estimator's real IMU samples as outliers of ~1e6 standard deviations).
+    imu = log_imu_features(w.stamp_ns, log.imu, mc.imu_age)
     s = samples_from_hf(
-        w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, mc.context_len, mc.hf_max_age_s
-    )
+        w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, mc.context_len, mc.hf_max_age_s,
+        imu=imu,
+    )  # fmt: skip
     stats = FeatureStats.fit(s)
     mf = Trainer(mc, cfg.train, stats)
     dk = DkfTrainer(cfg.dkf, mc, cfg.train, stats)
@@ -91,16 +104,173 @@ def _estimator_steps(
     return ms[cfg.model.context_len + 2 :]
 
 
+def _interleaved_on_wheels(
+    cfg: Any, log: Any, model: Any, predictors: dict[str, Any], t_end: int
+) -> dict[str, Any]:
+    """``on_wheels`` [ms] of one estimator per predictor over the same stream (wheels + IMU
+    in stamp order), stepped alternately so load bursts fall on all of them alike."""
+    from mfrpinp.core.estimator import OnlineEstimator
+    from mfrpinp.core.streams import merged_events
+
+    w, im = log.wheels, log.imu
+    ests = {}
+    for name, pred in predictors.items():
+        e = OnlineEstimator(cfg)
+        e.set_model(model, 1, pred)
+        e.on_hf(int(w.stamp_ns[0]), log.truth.state[0])
+        ests[name] = e
+    ms: dict[str, list[float]] = {name: [] for name in ests}
+    k = 0
+    for ev in merged_events(log, ("wheels", "imu")):
+        if ev.stamp_ns > t_end:
+            break
+        if ev.stream == "imu":
+            for e in ests.values():
+                e.on_imu(ev.stamp_ns, im.gyro[ev.index], im.accel[ev.index])
+            continue
+        order = list(ests) if k % 2 == 0 else list(reversed(ests))
+        k += 1
+        for name in order:
+            t0 = time.perf_counter()
+            ests[name].on_wheels(ev.stamp_ns, w.omega[ev.index])
+            ms[name].append((time.perf_counter() - t0) * 1e3)
+    skip = cfg.model.context_len + 2  # before the window is full no model runs
+    out: dict[str, Any] = {name: _pct(v[skip:]) for name, v in ms.items()}
+    out["counters"] = {name: dict(e.counters) for name, e in ests.items()}
+    return out
+
+
+def _jit_predictor(model: Any, sample: Any) -> Callable:
+    """``torch.jit.trace`` + ``freeze`` of the model's inference forward (fixed context size),
+    as a :data:`~mfrpinp.core.estimator.Predict`; compared in the bench, not shipped."""
+    import torch
+
+    from mfrpinp.core.features import Samples, from_increment
+    from mfrpinp.core.model import to_tensors
+
+    class Forward(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.m = model
+
+        def forward(self, *xs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            b = dict(zip(Samples.INPUTS, xs[:-1], strict=True))
+            b["residual_observed"] = xs[-1]
+            p = self.m.predict(b)
+            return p.mu, p.sigma
+
+    def args(s, observed: bool) -> list:
+        b = to_tensors(s)
+        return [b[k] for k in Samples.INPUTS] + [torch.tensor([float(observed)])]
+
+    model.eval()
+    with torch.no_grad():
+        traced = torch.jit.freeze(torch.jit.trace(Forward().eval(), args(sample, True)))
+
+    def predict(s, observed: bool):
+        with torch.no_grad():
+            mu, sig = traced(*args(s, observed))
+        return from_increment(mu.double().numpy(), s.anchor)[0], sig.double().numpy()[0]
+
+    return predict
+
+
+def bench_forward(cfg: Any, model: Any, samples: Any, n: int = 2000) -> dict[str, Any]:
+    """The network forward alone on one-row samples [ms], interleaved: eager torch, jit
+    trace+freeze, numpy (the shipped one). ``max_abs_diff_vs_eager``: over (μ, σ_inc)."""
+    from mfrpinp.core.estimator import eager_predictor, mfrpinp_predictor
+
+    rows = [samples.select(slice(i, i + 1)) for i in range(min(n, len(samples)))]
+    preds: dict[str, Any] = {"eager": eager_predictor(model), "numpy": mfrpinp_predictor(model)}
+    out: dict[str, Any] = {}
+    try:
+        preds["jit_freeze"] = _jit_predictor(model, rows[0])
+    except Exception as exc:  # an engine that cannot run the model is reported
+        out["jit_freeze"] = {"error": f"{type(exc).__name__}: {exc}"}
+    ms: dict[str, list[float]] = {k: [] for k in preds}
+    diff = {k: 0.0 for k in preds}
+    for i, s in enumerate(rows):
+        got = {}
+        for name in list(preds) if i % 2 == 0 else list(reversed(preds)):
+            t0 = time.perf_counter()
+            got[name] = preds[name](s, True)
+            ms[name].append((time.perf_counter() - t0) * 1e3)
+        mu0, sig0 = got["eager"]
+        for name, (mu, sig) in got.items():
+            d = float(np.max(np.abs(np.r_[mu - mu0, sig - sig0])))
+            diff[name] = max(diff[name], d)
+    for name in preds:
+        out[name] = _pct(ms[name][20:])  # the first calls warm caches (and jit's profiler)
+        if name != "eager":
+            out[name]["max_abs_diff_vs_eager"] = diff[name]
+    out["speedup_p50_vs_eager"] = {
+        k: out["eager"]["p50"] / out[k]["p50"] for k in preds if k != "eager"
+    }
+    return out
+
+
+def bench_swap_build(cfg: Any, model: Any, n: int = 20) -> dict[str, Any]:
+    """What a weights swap costs the inference service [ms]: decode the message, verify it and
+    build the serving forward and its predictor (``numpy``), vs rebuilding the torch model
+    (``torch``, what it did before)."""
+    from mfrpinp.core.estimator import mfrpinp_predictor
+    from mfrpinp.io.checkpoint import model_from_weights, model_to_weights
+    from mfrpinp.io.weights import forward_from_weights
+    from mfrpinp.schemas.codec import decode, encode
+    from mfrpinp.schemas.messages import Weights
+
+    blob = encode(model_to_weights(model, cfg, version=1))
+    builds = {
+        "numpy": lambda: mfrpinp_predictor(forward_from_weights(decode(blob, Weights), cfg)),
+        "torch": lambda: model_from_weights(decode(blob, Weights), cfg),
+    }
+    ms: dict[str, list[float]] = {k: [] for k in builds}
+    for i in range(n):
+        for name in list(builds) if i % 2 == 0 else list(reversed(builds)):
+            t0 = time.perf_counter()
+            builds[name]()
+            ms[name].append((time.perf_counter() - t0) * 1e3)
+    return {**{k: _pct(v) for k, v in ms.items()}, "message_bytes": len(blob)}
+
+
+def _briefly_trained(cfg: Any, samples: Any, stats: Any) -> Any:
+    """MFR-PINP after 60 iterations at batch 256 (a few seconds): untrained weights would
+    have the guard rails refuse every learned step, so the timed path would not be the
+    learned one (the compute does not depend on the weights' values otherwise)."""
+    from mfrpinp.core.model import Trainer
+
+    t = Trainer(cfg.model, cfg.train.model_copy(update={"batch_size": 256}), stats)
+    t.add(samples)
+    for _ in range(60):
+        t.step()
+    return t.model.eval()
+
+
 def bench_inference(seconds: float = 20.0) -> dict[str, Any]:
     from mfrpinp.core.baselines import dkf_predictor
+    from mfrpinp.core.estimator import eager_predictor, mfrpinp_predictor
     from mfrpinp.core.groundtruth import GroundTruthFuser
     from mfrpinp.core.streams import merged_events
 
-    cfg, log, _, mf, dk = _setup(seconds)
+    cfg, log, s, mf, dk = _setup(seconds)
     w, tr = log.wheels, log.truth
     n = min(len(w.stamp_ns), int(seconds * cfg.rates.wheels_hz))
     out: dict[str, Any] = {}
-    out["mfrpinp"] = _pct(_estimator_steps(cfg, mf.model, w.stamp_ns[:n], w.omega[:n], tr.state[0]))
+    model = _briefly_trained(cfg, s, mf.model.stats())
+    both = _interleaved_on_wheels(
+        cfg,
+        log,
+        model,
+        {"mfrpinp": mfrpinp_predictor(model), "mfrpinp_eager": eager_predictor(model)},
+        int(w.stamp_ns[n - 1]),
+    )
+    out["mfrpinp"], out["mfrpinp_eager"] = both["mfrpinp"], both["mfrpinp_eager"]
+    out["on_wheels_eager_over_numpy"] = {
+        q: both["mfrpinp_eager"][q] / both["mfrpinp"][q] for q in ("p50", "p99", "mean")
+    }
+    out["estimator_counters"] = both["counters"]["mfrpinp"]
+    out["forward"] = bench_forward(cfg, model, s)
+    out["weights_swap_build"] = bench_swap_build(cfg, model)
     # DKF: the same estimator (one recursion) around its forward.
     out["dkf"] = _pct(
         _estimator_steps(
@@ -130,7 +300,8 @@ def bench_inference(seconds: float = 20.0) -> dict[str, Any]:
 
 def bench_max_rate(seconds: float = 3.0) -> dict[str, Any]:
     """Highest wheel rate [Hz] the online estimator keeps up with (p99 compute < period)."""
-    cfg, log, _, mf, _ = _setup(10.0)
+    cfg, log, s, mf, _ = _setup(10.0)
+    model = _briefly_trained(cfg, s, mf.model.stats())
     w, tr = log.wheels, log.truth
     tried: dict[str, float] = {}
 
@@ -145,7 +316,7 @@ def bench_max_rate(seconds: float = 3.0) -> dict[str, Any]:
         # Best of three runs: on a shared machine another process's burst would otherwise
         # decide the figure; the estimator's own capacity is what is asked for.
         p99 = min(
-            float(np.percentile(_estimator_steps(c, mf.model, stamps, omega, tr.state[0]), 99))
+            float(np.percentile(_estimator_steps(c, model, stamps, omega, tr.state[0]), 99))
             for _ in range(3)
         )
         tried[f"{rate:.0f}"] = p99
