@@ -35,13 +35,13 @@ from test_faults import KEYS, Run
 
 from conftest import mfrpinp_cmd, wait_for
 from mfrpinp.core.signing import Signer, TrustedKeys, Verdict
+from mfrpinp.core.units import NS
 from mfrpinp.io.keys import load_trusted_keys
 from mfrpinp.schemas import Estimate, Health, Quantile, Weights, encode
 
 pytestmark = pytest.mark.slow
 
 BLOCK = zenoh.CongestionControl.BLOCK
-NS = 1_000_000_000
 
 
 @pytest.fixture(scope="module")

@@ -10,9 +10,8 @@ from mfrpinp.config import ConfigError, load_config
 from mfrpinp.core.groundtruth import GroundTruthFuser
 from mfrpinp.core.sim import simulate
 from mfrpinp.core.streams import merged_events
+from mfrpinp.core.units import NS
 from mfrpinp.dashboard import denial_figures
-
-NS = 1_000_000_000
 
 
 def test_the_denial_schedule_withholds_the_end_of_every_period():

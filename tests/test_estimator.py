@@ -11,9 +11,9 @@ from mfrpinp.core.groundtruth import GroundTruthFuser
 from mfrpinp.core.physics import g2
 from mfrpinp.core.sim import simulate
 from mfrpinp.core.streams import merged_events
+from mfrpinp.core.units import NS
 
 CFG = load_config(overrides=["model.context_len=4"], env={})
-NS = 1_000_000_000
 
 
 @pytest.fixture(scope="module")

@@ -10,11 +10,11 @@ from mfrpinp.config import ConfigError, load_config
 from mfrpinp.core.estimator import OnlineEstimator
 from mfrpinp.core.hf_drift import Odometer, drift_std, travelled_m, world_std
 from mfrpinp.core.sim import simulate
+from mfrpinp.core.units import NS
 from mfrpinp.ros.cdr import estimate_covariances
 from mfrpinp.schemas import Estimate, FusedState
 
 CFG = load_config(overrides=["model.context_len=4"], env={})
-NS = 1_000_000_000
 
 
 def _states(speed: float, n: int, dt_s: float = 0.02) -> tuple[np.ndarray, np.ndarray]:

@@ -16,6 +16,7 @@ from mfrpinp.core.recursion_samples import (
     recursion_samples,
 )
 from mfrpinp.core.sim import simulate
+from mfrpinp.core.units import NS
 
 CFG = load_config(
     overrides=[
@@ -30,7 +31,6 @@ CFG = load_config(
     ],
     env={},
 )
-NS = 1_000_000_000
 
 
 @pytest.fixture(scope="module")

@@ -75,8 +75,7 @@ from mfrpinp.core.kalman import increment_covariance, kalman_update, numeric_jac
 from mfrpinp.core.physics import g1, g2
 from mfrpinp.core.serving import NumpyMFRPINP, numpy_predictor
 from mfrpinp.core.ukf.settings import RL_COMPONENTS
-
-NS = 1_000_000_000
+from mfrpinp.core.units import NS
 
 
 def plausible_step(

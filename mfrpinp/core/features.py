@@ -64,8 +64,8 @@ import numpy as np
 from mfrpinp.config import RobotParams
 from mfrpinp.core.physics import g1, g2, g2_forces, wrap_angle
 from mfrpinp.core.streams import ImuStream
+from mfrpinp.core.units import NS
 
-NS = 1_000_000_000
 STATE_DIM = 6
 IMU_DIM = 4  # [gyro_z, accel_x, accel_y, valid]
 X_DIM = 4 + IMU_DIM  # [ω_L, ω_R, Δ, τ, gyro_z, accel_x, accel_y, imu_valid]

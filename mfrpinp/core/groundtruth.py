@@ -24,8 +24,7 @@ from mfrpinp.config import Config
 from mfrpinp.core.physics import wheel_twist
 from mfrpinp.core.streams import FusedStream, SensorLog, merged_events
 from mfrpinp.core.ukf import FusionOutcome, InertialEstimate, PlanarUkf
-
-_NS = 1_000_000_000
+from mfrpinp.core.units import NS as _NS
 
 
 def mag_heading(mag: Sequence[float]) -> float:

@@ -27,8 +27,8 @@ import math
 import numpy as np
 
 from mfrpinp.config import Config
+from mfrpinp.core.units import NS
 
-NS = 1_000_000_000
 # A gap longer than this between two states adds nothing to the odometer: the robot's motion
 # over it is unknown (a restart, a dropped stream), and inventing it would inflate the band.
 MAX_GAP_S = 1.0

@@ -24,8 +24,6 @@ import numpy as np
 
 from mfrpinp.core.features import align_states
 
-NS = 1_000_000_000
-
 
 @dataclass(frozen=True)
 class Pair:

@@ -35,8 +35,7 @@ from mfrpinp.core.features import (
     to_increment,
 )
 from mfrpinp.core.streams import ImuStream
-
-NS = 1_000_000_000
+from mfrpinp.core.units import NS
 
 
 def denial_windows(t_from: int, t_to: int, deny_s: float, warm_s: float) -> list[tuple[int, int]]:

@@ -86,7 +86,8 @@ from mfrpinp.core.hf_drift import travelled_m, world_std
 from mfrpinp.core.model import Trainer, physics_baselines, predict_states
 from mfrpinp.core.physics import g1, g2
 from mfrpinp.core.recursion_samples import denial_windows, recursion_samples
-from mfrpinp.evaluation.scenarios import NS, Scenario
+from mfrpinp.core.units import NS
+from mfrpinp.evaluation.scenarios import Scenario
 from mfrpinp.io.tum import position_ape, write_tum
 
 log = logging.getLogger(__name__)

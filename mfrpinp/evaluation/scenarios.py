@@ -27,7 +27,6 @@ from pathlib import Path
 from mfrpinp.config import Config, load_config
 from mfrpinp.core.streams import SensorLog
 
-NS = 1_000_000_000
 SCENARIOS = ("sim-stationary", "sim-terrain-change", "sim-hf-denied", "warthog")
 REPO = Path(__file__).resolve().parents[2]
 

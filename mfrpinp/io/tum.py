@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-NS = 1_000_000_000
+from mfrpinp.core.units import NS
 
 
 def yaw_to_quaternion(theta: np.ndarray) -> np.ndarray:

@@ -43,6 +43,7 @@ from mfrpinp.core.online_samples import OnlineSampleBuilder
 from mfrpinp.core.recursion_samples import RecentStreams, online_recursion_samples
 from mfrpinp.core.signing import Signer
 from mfrpinp.core.streams import SensorLog
+from mfrpinp.core.units import NS
 from mfrpinp.io.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -55,7 +56,6 @@ from mfrpinp.schemas import Estimate, FusedState, Imu, Weights, Wheels
 from mfrpinp.training_run import TrainingInputError, log_samples
 
 log = logging.getLogger(__name__)
-NS = 1_000_000_000
 
 
 class TrainerState:

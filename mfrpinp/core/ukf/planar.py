@@ -46,6 +46,7 @@ from mfrpinp.core.ukf.settings import (
     SensorFusionConfig,
     UkfConfig,
 )
+from mfrpinp.core.units import NS as _NS
 
 #: Internal state component names, in order (velocities and accelerations in the body frame).
 STATE_NAMES: tuple[str, ...] = PLANAR_COMPONENTS  # ("x","y","yaw","vx","vy","vyaw","ax","ay")
@@ -67,7 +68,6 @@ REJECT_REASONS: tuple[str, ...] = (
 _POSE = ("x", "y", "yaw")
 _DIFF_MAP = {"x": "vx", "y": "vy", "yaw": "vyaw"}
 _MAX_SUBSTEPS = 1000
-_NS = 1_000_000_000
 
 Status = Literal["fused", "initialised", "reset", "seeded", "gated", "rejected", "ignored"]
 
