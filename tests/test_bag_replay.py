@@ -272,7 +272,10 @@ def test_bag_replays_to_nav_msgs_odometry_over_rmw_zenoh(router, spawn, collecto
             q = r.pose.pose.orientation
             d = 2 * math.atan2(q.z, q.w) - e.mean[2]
             assert abs(math.atan2(math.sin(d), math.cos(d))) < 1e-9
-            np.testing.assert_allclose([pc[0, 0], pc[1, 1], pc[5, 5]], np.square(e.std[:3]))
+            # The pose covariance: the calibrated σ² plus the HF odometry's drift².
+            drift = np.zeros(3) if e.drift_std is None else np.square(e.drift_std)
+            want = np.square(e.std[:3]) + drift
+            np.testing.assert_allclose([pc[0, 0], pc[1, 1], pc[5, 5]], want)
             assert math.isclose(tc[5, 5], e.std[5] ** 2)
             assert math.isclose(r.twist.twist.angular.z, e.mean[5])
         assert checked >= 0.6 * n_est
