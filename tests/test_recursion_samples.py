@@ -77,14 +77,20 @@ def test_the_online_streams_give_the_offline_samples_of_the_same_window(log):
     for i, t in enumerate(hn):
         if t <= t_end:
             recent.add_hf(int(t), hs[i], hc[i])
-    recent.add_wheels(int(w.stamp_ns[0]), w.omega[0])  # stale: dropped, counted
-    assert recent.dropped == 1
+    late = int(recent.wheels[-1][0]) - NS // 10
+    recent.add_wheels(late, w.omega[0])  # late (0.1 s): dropped, counted
+    assert recent.dropped == 1 and recent.restarts == 0
     win = recent.window(4.0, 2.0)
     assert win is not None and win[1] - win[0] == 4 * NS
     # Only the last keep_s is kept.
     wn, *_ = recent.arrays()
     assert wn[-1] - wn[0] <= recent.keep_ns and wn[0] > w.stamp_ns[0]
     on = online_recursion_samples(CFG, recent)
+    # A replayed log (the clock far back) clears what is kept instead of refusing it forever.
+    again = recent.snapshot()
+    again.add_wheels(int(w.stamp_ns[0]), w.omega[0])
+    assert again.restarts == 1 and len(again.wheels) == 1 and not again.hf
+    assert len(recent.wheels) > 1  # the snapshot is a copy
     off = recursion_samples(CFG, *recent.arrays(), [win], 2.0)
     assert on is not None and len(on) == len(off) > 100
     np.testing.assert_array_equal(on.anchor, off.anchor)

@@ -115,14 +115,19 @@ def recursion_samples(
     return Samples.concat(parts)
 
 
+RESTART_BACK_NS = NS  # a stamp this far behind the newest is a restarted clock, not a late one
+
+
 class RecentStreams:
     """The last ``keep_s`` of wheels, IMU and HF states, as arrays for
     :func:`recursion_samples` — the online trainer's view of what the robot just did.
 
     Fed one message at a time (stamps must increase per stream; others are dropped and counted
-    in ``dropped``); :meth:`window` returns ``(deny_from, deny_to)`` for the newest denial that
-    fits: ``warm_s`` of HF-fed run-in, then ``deny_s`` whose HF states are withheld — but whose
-    HF states exist, so every step can be labelled.
+    in ``dropped``; one more than a second behind means the source restarted its clock, and
+    everything kept is cleared, counted in ``restarts``); :meth:`window` returns
+    ``(deny_from, deny_to)`` for the newest denial that fits: ``warm_s`` of HF-fed run-in,
+    then ``deny_s`` whose HF states are withheld — but whose HF states exist, so every step
+    can be labelled.
     """
 
     def __init__(self, keep_s: float) -> None:
@@ -131,6 +136,7 @@ class RecentStreams:
         self.imu: collections.deque[tuple[int, np.ndarray, np.ndarray]] = collections.deque()
         self.hf: collections.deque[tuple[int, np.ndarray, np.ndarray]] = collections.deque()
         self.dropped = 0
+        self.restarts = 0
 
     def snapshot(self) -> RecentStreams:
         """A copy to read while the original keeps being fed (its arrays are not mutated)."""
@@ -143,6 +149,13 @@ class RecentStreams:
         return out
 
     def _push(self, q: collections.deque, item: tuple) -> None:
+        if q and item[0] < q[-1][0] - RESTART_BACK_NS:
+            # A source restarted its clock (a log replayed again): what is kept belongs to
+            # another time line, and keeping it would refuse every new sample.
+            self.wheels.clear()
+            self.imu.clear()
+            self.hf.clear()
+            self.restarts += 1
         if q and item[0] <= q[-1][0]:
             self.dropped += 1
             return
