@@ -76,12 +76,17 @@ def router() -> Iterator[Endpoint]:
         assert wait_port("127.0.0.1", port, 15.0, proc), "router did not start"
         yield Endpoint(ep)
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_process(proc, signal.SIGTERM, 5)
+
+
+def stop_process(proc: subprocess.Popen, sig: int, timeout_s: float) -> None:
+    """Send ``sig``; kill the process if it has not exited after ``timeout_s``."""
+    proc.send_signal(sig)
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 @pytest.fixture

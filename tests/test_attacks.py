@@ -33,7 +33,7 @@ import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from test_faults import KEYS, Run
 
-from conftest import mfrpinp_cmd, wait_for
+from conftest import mfrpinp_cmd, stop_process, wait_for
 from mfrpinp.core.signing import Signer, TrustedKeys, Verdict
 from mfrpinp.core.units import NS
 from mfrpinp.io.keys import load_trusted_keys
@@ -98,6 +98,26 @@ def _after(r: Run, key: str, t0: float) -> list:
     return [m for m, t in zip(msgs, arr, strict=True) if t > t0]
 
 
+def _three_forgeries(
+    r: Run, key: str, kind: str, forged: Weights | Quantile, genuine_sig
+) -> tuple[dict[str, Weights | Quantile], dict[str, int], dict[str, int], float]:
+    """Publish ``forged`` unsigned, with a genuine signature left on, and signed by another
+    key; wait until inference has counted each once. Returns the attacks, the counters before,
+    the counts wanted and the monotonic time the attack began."""
+    before = _counters(r)
+    attacks = {
+        "unsigned": forged,
+        "bad_signature": forged.model_copy(update={"sig": genuine_sig}),
+        "untrusted_key": Signer(Ed25519PrivateKey.generate()).sign(forged),
+    }
+    t0 = time.monotonic()
+    for msg in attacks.values():
+        _put(r, key, msg)
+    want = {f"{kind}_{k}": before.get(f"{kind}_{k}", 0) + 1 for k in attacks}
+    _wait_counters(r, want, f"inference to count the three forged {kind}")
+    return attacks, before, want, t0
+
+
 def _report(title: str, tried: list[str], before: dict[str, int], after: dict[str, int]) -> None:
     names = sorted(k for k in after if k.startswith(("weights_", "quantile_")))
     print(f"\n{title}")
@@ -123,19 +143,10 @@ def test_forged_weights_are_refused_and_the_trainer_still_accepted(run):
     assert genuine, "no genuine weights seen"
     w = genuine[-1]
     v_before, _, _ = _in_use(r)
-    before = _counters(r)
     forged = _forge_weights(w)
     assert forged.verify_hash()  # a perfectly valid checksum: it proves nothing
-    attacks = {
-        "unsigned": forged,
-        "bad_signature": forged.model_copy(update={"sig": w.sig}),  # the trainer's own signature
-        "untrusted_key": Signer(Ed25519PrivateKey.generate()).sign(forged),
-    }
-    t0 = time.monotonic()
-    for msg in attacks.values():
-        _put(r, KEYS.weights, msg)
-    want = {f"weights_{k}": before.get(f"weights_{k}", 0) + 1 for k in attacks}
-    _wait_counters(r, want, "inference to count the three forged weights")
+    # bad_signature: the trainer's own signature left on the forged content.
+    attacks, before, want, t0 = _three_forgeries(r, KEYS.weights, "weights", forged, w.sig)
     # The legitimate trainer's next weights are still taken.
     acc0 = _counters(r).get("weights_accepted", 0)
     _wait_counters(r, {"weights_accepted": acc0 + 1}, "the trainer's next weights", 30)
@@ -163,18 +174,8 @@ def test_forged_quantiles_are_refused_and_the_calibrator_still_accepted(run):
     genuine = _genuine(r, KEYS.quantile, Quantile)
     assert genuine, "no genuine quantile seen"
     q = genuine[-1]
-    before = _counters(r)
     forged = q.model_copy(update={"q_hat": 500.0, "version": q.version + 10**6, "sig": None})
-    attacks = {
-        "unsigned": forged,
-        "bad_signature": forged.model_copy(update={"sig": q.sig}),
-        "untrusted_key": Signer(Ed25519PrivateKey.generate()).sign(forged),
-    }
-    t0 = time.monotonic()
-    for msg in attacks.values():
-        _put(r, KEYS.quantile, msg)
-    want = {f"quantile_{k}": before.get(f"quantile_{k}", 0) + 1 for k in attacks}
-    _wait_counters(r, want, "inference to count the three forged quantiles")
+    attacks, before, want, t0 = _three_forgeries(r, KEYS.quantile, "quantile", forged, q.sig)
     acc0 = _counters(r).get("quantile_accepted", 0)
     _wait_counters(r, {"quantile_accepted": acc0 + 1}, "the calibrator's next quantile", 60)
     after = _counters(r)
@@ -317,10 +318,5 @@ def test_up_router_is_closed_to_another_network_namespace(tmp_path):
             assert from_net == errno.ECONNREFUSED, os.strerror(from_net)
             assert from_laptop_ip == errno.ECONNREFUSED
         finally:
-            up.send_signal(signal.SIGINT)
-            try:
-                up.wait(60)
-            except subprocess.TimeoutExpired:
-                up.kill()
-                up.wait()
+            stop_process(up, signal.SIGINT, 60)
             log.close()
