@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from mfrpinp.core.ukf.settings import UkfConfig
 
@@ -497,6 +498,32 @@ class CalibratorConfig(_Section):
     publish_every: int = Field(25, ge=1, description="pairs between quantile publications")
     truth_buffer: int = Field(1000, ge=10, description="recent ground-truth states kept")
     max_pending: int = Field(5000, ge=10, description="estimates awaiting their truth")
+    # The band inside an HF denial (mfrpinp.core.denial_calibration): denials the calibrator
+    # runs itself on recent data, HF withheld, scored at each horizon into the recursion.
+    denial_every_s: float = Field(
+        30.0,
+        ge=0,
+        description="stream time between the calibrator's own denials (the estimator with the "
+        "current model over the newest denial_s, HF withheld, scored by horizon); 0: never "
+        "(one q̂ from live pairs, HF present)",
+    )
+    denial_s: float = Field(30.0, gt=0, le=600, description="length of those denials [s]")
+    denial_warm_s: float = Field(10.0, ge=0, le=600, description="HF-fed run-in before each [s]")
+    horizon_edges_s: tuple[float, ...] = Field(
+        (0.0, 1.0, 5.0, 10.0, 30.0),
+        min_length=1,
+        max_length=32,
+        description="horizon bins [s] (time since the last HF state), one q̂ each: bin b holds "
+        "edges[b] <= h < edges[b+1], the last is open; starts at 0, increasing",
+    )
+
+    @field_validator("horizon_edges_s")
+    @classmethod
+    def _edges(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        steps = zip(v, v[1:], strict=False)
+        if v[0] != 0.0 or any(not math.isfinite(b) or b <= a for a, b in steps):
+            raise ValueError("must start at 0 and increase, finite")
+        return v
 
 
 class ZenohConfig(_Section):

@@ -446,7 +446,12 @@ class Quantile(Message):
     ``q_hat``: multiplier on ``std_raw`` (> 0). ``n``: calibration samples used (``>= 0``).
     ``coverage_joint``: empirical joint coverage in [0, 1], or ``None``.
     ``coverage_per_state``: shape (6,) per-state coverage, each in [0, 1], or ``None``.
-    ``mode``: ``"split"`` (split conformal) or ``"aci"`` (adaptive conformal inference).
+    ``mode``: ``"split"`` (split conformal), ``"aci"`` (adaptive conformal inference) or
+    ``"dtaci"`` (a mixture of ACI step sizes).
+    ``horizon_edges_s`` / ``q_hat_by_horizon``: the q̂ for an estimate whose last HF state is
+    ``h`` s old (``hf_age_s``), from the bin ``edges[b] <= h < edges[b+1]`` (the last open),
+    calibrated on the calibrator's own HF-withheld denials. Both absent (until one has run):
+    ``q_hat`` serves every horizon.
     """
 
     version: NonNegInt
@@ -455,8 +460,35 @@ class Quantile(Message):
     n: NonNegInt
     coverage_joint: UnitFloat | None = None
     coverage_per_state: Annotated[tuple[UnitFloat, ...], _shaped(6)] | None = None
-    mode: Literal["split", "aci"]
+    mode: Literal["split", "aci", "dtaci"]
+    horizon_edges_s: tuple[NonNegFloat, ...] | None = Field(None, max_length=32)
+    q_hat_by_horizon: tuple[PosFloat, ...] | None = Field(None, max_length=32)
     sig: Signature | None = Field(None, description="the calibrator's signature (see Signature)")
+
+    @model_validator(mode="after")
+    def _horizons(self) -> Quantile:
+        e, q = self.horizon_edges_s, self.q_hat_by_horizon
+        if (e is None) != (q is None):
+            raise ValueError("horizon_edges_s and q_hat_by_horizon come together")
+        if e is not None and q is not None:
+            if len(e) != len(q) or not e:
+                raise ValueError("one q_hat_by_horizon per horizon edge")
+            steps = zip(e, e[1:], strict=False)
+            if e[0] != 0.0 or any(not math.isfinite(b) or b <= a for a, b in steps):
+                raise ValueError("horizon_edges_s must start at 0 and increase")
+            if not all(math.isfinite(v) for v in q):
+                raise ValueError("q_hat_by_horizon must be finite")
+        return self
+
+    def q_hat_at(self, horizon_s: float | None) -> float:
+        """The q̂ for an estimate whose last HF state is ``horizon_s`` old (None: ``q_hat``)."""
+        e, q = self.horizon_edges_s, self.q_hat_by_horizon
+        if e is None or q is None or horizon_s is None or not math.isfinite(horizon_s):
+            return self.q_hat
+        b = 0
+        while b + 1 < len(e) and horizon_s >= e[b + 1]:
+            b += 1
+        return q[b]
 
 
 SIGNED_KINDS: dict[type[Message], str] = {Weights: "weights", Quantile: "quantile"}

@@ -97,6 +97,9 @@ def test_cli_sim_stationary_end_to_end(tmp_path):
         assert (out / f"{png}.png").stat().st_size > 5000
     # SC: the calibrated boxes cover more than the uncalibrated Gaussian ones would need to.
     assert report["models"]["mfrpinp_sc"]["q_hat"] > 0
+    # The band inside a denial has one q̂ per horizon bin of the calibrator's config.
+    qh = report["models"]["mfrpinp_sc"]["q_hat_by_horizon"]
+    assert list(qh) == ["0", "1", "5", "10", "30"] and all(v > 0 for v in qh.values())
 
 
 @pytest.mark.parametrize("name", ["sim-terrain-change", "sim-hf-denied"])

@@ -32,6 +32,8 @@ SMALL = [
     "--set", "trainer.warmup_samples=400", "--set", "trainer.batch_size=256",
     "--set", "trainer.publish_every_iterations=10", "--set", "trainer.checkpoint_every_s=5",
     "--set", "calibrator.publish_every=10", "--set", "calibrator.window=200",
+    "--set", "calibrator.denial_every_s=10", "--set", "calibrator.denial_s=8",
+    "--set", "calibrator.denial_warm_s=4",
 ]  # fmt: skip
 
 
@@ -95,6 +97,16 @@ def test_online_system(router, spawn, collector, tmp_path, model_keys):
     assert abs(rate - 50.0) <= 2.5, rate
     assert all(np.all(np.isfinite(m.mean)) and np.all(np.isfinite(m.std)) for m in est)
 
+    # 1b. The calibrator runs denials of its own (HF withheld, the model in use): a quantile
+    #     with a q̂ per horizon into a denial.
+    def by_horizon() -> list[Quantile]:
+        return [m for m in got.msgs.get(KEYS.quantile, []) if m.q_hat_by_horizon is not None]
+
+    wait_for(lambda: len(by_horizon()) > 0, 60, "a quantile with q̂ by horizon")
+    qh = by_horizon()[-1]
+    print("q̂ by horizon", dict(zip(qh.horizon_edges_s, qh.q_hat_by_horizon, strict=True)))
+    assert _health(got, "calibrator").counters.get("denials_run", 0) >= 1
+
     # 2. HF denied (groundtruth stopped) for 16 s of robot time: the learned recursion and the
     #    physics fallback run on the same data (its shadow, published as prior_mean); both are
     #    scored against the simulator's truth (the paper's 6-state RMSE) and printed.
@@ -114,6 +126,16 @@ def test_online_system(router, spawn, collector, tmp_path, model_keys):
     )
     assert len(got.msgs[KEYS.groundtruth]) - n_gt < 5
     assert len(e_l) > 300
+    # Inside the denial each learned estimate's q̂ is its quantile's at its horizon (hf_age_s).
+    qv = {m.version: m for m in got.msgs[KEYS.quantile]}
+    deep = 0
+    for m in denied:
+        qm = qv.get(m.quantile_version)
+        if m.mode != "learned" or qm is None or m.hf_age_s is None:
+            continue
+        assert m.q_hat == pytest.approx(qm.q_hat_at(m.hf_age_s), rel=1e-9)
+        deep += qm.q_hat_by_horizon is not None and m.hf_age_s >= 1.0
+    assert deep > 100, deep
     rmse_l = float(np.sqrt(np.mean(np.sum(e_l[:, :2] ** 2, axis=1))))
     rmse_p = float(np.sqrt(np.mean(np.sum(e_p[:, :2] ** 2, axis=1))))
     six_l, six_p = paper_rmse(e_l), paper_rmse(e_p)

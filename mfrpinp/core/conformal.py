@@ -210,3 +210,88 @@ class ConformalCalibrator:
             else None
         )
         return CalibrationState(self._q, self.alpha, self.alpha_t, len(self._scores), cov, dims)
+
+
+# -- by horizon into a recursion ----------------------------------------------------------------
+#
+# Inside an HF denial the band is the filter's propagated σ times q̂. One q̂ for every horizon
+# assumes the propagated P has the right *growth*; where it has not (a velocity error that
+# grows faster than the random walk in Q, a slip that the filter takes for noise), a q̂ fitted
+# on all steps at once over-covers one horizon and under-covers another. So q̂ is fitted per
+# horizon bin — the time since the last HF state (``hf_age_s``, what the robot knows when it
+# publishes) — on the scores of denials the calibrator ran itself, with HF withheld.
+
+
+def horizon_bins(horizon_s: np.ndarray, edges: tuple[float, ...]) -> np.ndarray:
+    """``[K]`` bin index of each horizon [s]: bin ``b`` holds ``edges[b] ≤ h < edges[b+1]``
+    (the last bin is open). ``edges`` start at 0 and increase; a negative horizon is bin 0."""
+    b = np.searchsorted(np.asarray(edges, dtype=float), np.asarray(horizon_s, float), "right") - 1
+    return np.clip(b, 0, len(edges) - 1)
+
+
+def fill_bins(q: list[float | None]) -> tuple[float, ...] | None:
+    """Per-bin q̂s with the empty bins filled: from the nearest calibrated shorter horizon (the
+    propagated P carries the growth beyond it), before the first calibrated bin from that one.
+    None when no bin is calibrated."""
+    known = [v for v in q if v is not None]
+    if not known:
+        return None
+    out, last = [], known[0]
+    for v in q:
+        last = v if v is not None else last
+        out.append(float(last))
+    return tuple(out)
+
+
+def horizon_quantiles(
+    scores: np.ndarray, horizon_s: np.ndarray, edges: tuple[float, ...], alpha: float
+) -> tuple[float, ...] | None:
+    """Split-conformal q̂ per horizon bin (:func:`fill_bins` for bins with too few scores).
+
+    ``scores`` / ``horizon_s``: ``[K]`` joint-box scores on the propagated σ and their
+    horizons [s]. None when no bin has enough scores for level α."""
+    scores, b = np.asarray(scores, float), horizon_bins(horizon_s, edges)
+    q: list[float | None] = []
+    for k in range(len(edges)):
+        s = scores[b == k]
+        q.append(split_conformal_quantile(s, alpha) if conformal_rank(s.size, alpha) <= s.size
+                 else None)  # fmt: skip
+    return fill_bins(q)
+
+
+class HorizonCalibrator:
+    """Sliding-window split conformal per horizon bin, fed with whole denials' scores.
+
+    Each bin keeps its newest ``window`` scores, so a long denial does not push the short
+    horizons' scores out. :meth:`q_hats` returns the per-bin q̂s (:func:`fill_bins`)."""
+
+    def __init__(self, alpha: float, edges: tuple[float, ...], window: int = 500) -> None:
+        if not 0.0 < alpha < 1.0:
+            raise ValueError("alpha must be in (0, 1)")
+        e = tuple(float(v) for v in edges)
+        if not e or e[0] != 0.0 or any(b <= a for a, b in zip(e, e[1:], strict=False)):
+            raise ValueError("horizon edges must start at 0 and increase")
+        self.alpha, self.edges = alpha, e
+        self._w: list[deque[float]] = [deque(maxlen=window) for _ in e]
+
+    def add(self, horizon_s: np.ndarray, scores: np.ndarray) -> int:
+        """Add ``[K]`` scores at their horizons [s]; non-finite or negative ones are skipped.
+        Returns how many were added."""
+        h, s = np.asarray(horizon_s, float).ravel(), np.asarray(scores, float).ravel()
+        if h.shape != s.shape:
+            raise ValueError("horizons and scores must have the same length")
+        ok = np.isfinite(h) & np.isfinite(s) & (s >= 0)
+        for b, v in zip(horizon_bins(h[ok], self.edges), s[ok], strict=True):
+            self._w[int(b)].append(float(v))
+        return int(ok.sum())
+
+    def counts(self) -> tuple[int, ...]:
+        return tuple(len(w) for w in self._w)
+
+    def q_hats(self) -> tuple[float, ...] | None:
+        q: list[float | None] = []
+        for w in self._w:
+            n = len(w)
+            q.append(split_conformal_quantile(np.fromiter(w, float, n), self.alpha)
+                     if n and conformal_rank(n, self.alpha) <= n else None)  # fmt: skip
+        return fill_bins(q)

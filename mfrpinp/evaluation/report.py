@@ -204,8 +204,9 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
         "## The published band through an HF denial (trajectory segments)",
         "",
         f"Each segment is an HF denial run by the shipped estimator; reference: {ref}. The band "
-        "is μ ± mult·σ of the filter's propagated covariance: q̂ (MFR-PINP+SC, split conformal "
-        "over denials in the calibration part against the fused states) or the Gaussian Šidák "
+        "is μ ± mult·σ of the filter's propagated covariance: q̂ per horizon bin (MFR-PINP+SC, "
+        "split conformal over denials in the calibration part against the fused states, one "
+        "q̂ per bin of time since the last HF state, listed bin by bin) or the Gaussian Šidák "
         "z (the others). Coverage: share of steps whose reference lies inside the box on all "
         "six states (joint) or on x and y; by horizon: steps whose time into the denial lies "
         "in (previous, h] seconds.",
@@ -220,9 +221,10 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
         if "trajectory_coverage_joint" not in v:
             continue
         by = v.get("coverage_by_horizon_s", {})
-        mult = v.get("q_hat") if k == "mfrpinp_sc" else None
+        qh = v.get("q_hat_by_horizon") if k == "mfrpinp_sc" else None
+        mult = "/".join(_f(q, ".2g") for q in qh.values()) if qh else "z"
         L.append(
-            f"| {LABELS.get(k, k)} | {_f(mult, '.3g') if mult else 'z'} | "
+            f"| {LABELS.get(k, k)} | {mult} | "
             f"{_f(v['trajectory_coverage_joint'], '.3f')} | "
             f"{_f(v['trajectory_coverage_position'], '.3f')} | "
             + " | ".join(_f(by.get(h), ".3f") for h in ("1", "5", "10", "30", "60"))

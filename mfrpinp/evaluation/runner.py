@@ -30,11 +30,13 @@ state at the segment start; ``ukf_lf`` the UKF with the HF streams withheld ther
 ``trajectory_rmse_position``/``_state``/``_per_state`` against the reference (simulator truth,
 or the full-sensor UKF on real logs), and for the filters the coverage of the band each would
 publish (``trajectory_coverage_joint``, ``_position``, ``coverage_by_horizon_s`` by time into
-the denial): MFR-PINP+SC's band is ``q̂ · σ`` of the propagated P, q̂ being the split-conformal
-quantile of joint-box scores of the same estimator over denials in the calibration part against
-the full-sensor fused states (what a robot has; never the truth); the others are Gaussian
-boxes (Šidák z). Before q̂, the learned step's process-noise scale (``process_noise_scale``)
-is chosen on the same calibration denials so that q̂ is closest to the Šidák z (σ fixed first).
+the denial): MFR-PINP+SC's band is ``q̂(h) · σ`` of the propagated P, q̂(h) being the
+split-conformal quantile, per horizon bin ``h`` (``hf_age_s``, ``calibrator.horizon_edges_s``),
+of joint-box scores of the same estimator over denials in the calibration part against the
+full-sensor fused states (what a robot has; never the truth) — the calibrator service's
+mechanism (:mod:`mfrpinp.core.denial_calibration`); the others are Gaussian boxes (Šidák z).
+Before q̂, the learned step's process-noise scale (``process_noise_scale``) is chosen on the
+same calibration denials so that the pooled q̂ is closest to the Šidák z (σ fixed first).
 
 Training and selection. Both learned models train on the HF-anchored samples and, at
 ``train.recursion_rounds`` points, on samples anchored on their own recursion over denials of
@@ -64,11 +66,14 @@ from mfrpinp.config import Config
 from mfrpinp.core.baselines import DkfTrainer, dkf_predict_states, dkf_predictor
 from mfrpinp.core.conformal import (
     ConformalCalibrator,
+    horizon_bins,
+    horizon_quantiles,
     joint_scores,
     residuals,
     sidak_z,
     split_conformal_quantile,
 )
+from mfrpinp.core.denial_calibration import denial_scores
 from mfrpinp.core.estimator_replay import replay_estimator
 from mfrpinp.core.features import (
     FeatureStats,
@@ -570,16 +575,22 @@ def run_eval(
     mf.model.eval()
     dk.model.eval()
 
-    # 4a. Fix σ, then calibrate the band, on the calibration denials. The learned step's
-    # process noise is (scale · its one-step σ)²: a one-step σ from HF anchors understates a
-    # recursion's, so the scale is chosen from PROCESS_NOISE_SCALES as the one whose
-    # split-conformal q̂ (joint-box scores on the propagated σ) is closest to the Gaussian
-    # Šidák z — σ right, not a q̂ that papers over it — and q̂ then calibrates what is left.
+    # 4a. Fix σ, then calibrate the band, on the calibration denials — by the mechanism the
+    # calibrator service runs (mfrpinp.core.denial_calibration: the shipped estimator with HF
+    # withheld, joint-box scores on its propagated σ against the fused states, at each step's
+    # horizon hf_age_s). The learned step's process noise is (scale · its one-step σ)²: a
+    # one-step σ from HF anchors understates a recursion's, so the scale is chosen from
+    # PROCESS_NOISE_SCALES as the one whose pooled split-conformal q̂ is closest to the
+    # Gaussian Šidák z — σ right, not a q̂ that papers over it — and a q̂ per horizon bin
+    # (calibrator.horizon_edges_s) then calibrates the growth P does not get right.
     z = sidak_z(alpha)
+    edges = cfg.calibrator.horizon_edges_s
     q_traj: dict[str, float] = {}
+    q_hor: dict[str, tuple[float, ...]] = {}
     q_scale: dict[str, float] = {}
     for name in ("mfrpinp", "dkf"):
-        best_q: tuple[float, float, float] | None = None  # (|log q/z|, scale, q)
+        best_q: tuple[float, float, float, tuple[float, ...]] | None = None
+        model, pred = estimators[name]
         for scale in PROCESS_NOISE_SCALES:
             cfg_s = cfg.model_copy(
                 update={
@@ -588,26 +599,42 @@ def run_eval(
                     )
                 }
             )
-            scores = []
-            for i0, i1 in band_segs:
-                r = run_denial(name, i0, i1, cfg_s)
-                m = (r.index >= i0) & cref_ok[r.index]
-                scores.append(joint_scores(cref[r.index[m]], r.mean[m], r.std[m]))
-            allsc = np.concatenate(scores) if scores else np.zeros(0)
+            parts = [
+                denial_scores(
+                    cfg_s, w.stamp_ns, w.omega, sl.imu, fused.stamp_ns, fused.state,
+                    fused.cov, int(w.stamp_ns[i0]), int(w.stamp_ns[i1]), sc.warmup_s, model,
+                    pred, fused_dist,
+                )  # fmt: skip
+                for i0, i1 in band_segs
+            ]
+            allsc = np.concatenate([p.scores for p in parts]) if parts else np.zeros(0)
+            hor = np.concatenate([p.horizon_s for p in parts]) if parts else np.zeros(0)
             if allsc.size < ConformalCalibrator(alpha).min_scores:
                 raise EvalInputError(
                     f"{sc.name}: too few calibration steps for the trajectory band"
                 )
             q = split_conformal_quantile(allsc, alpha)
+            qh = horizon_quantiles(allsc, hor, edges, alpha)
+            assert qh is not None  # the pooled q̂ exists, so at least one bin has enough
             gap = abs(math.log(q / z))
             if best_q is None or gap < best_q[0]:
-                best_q = (gap, scale, q)
+                best_q = (gap, scale, q, qh)
                 served_cfg[name] = cfg_s
         assert best_q is not None
-        q_scale[name], q_traj[name] = best_q[1], best_q[2]
+        q_scale[name], q_traj[name], q_hor[name] = best_q[1], best_q[2], best_q[3]
+
+    def sc_mult(age: np.ndarray, learned: np.ndarray) -> np.ndarray:
+        """``[K, 1]`` MFR-PINP+SC's σ multiplier as inference applies it: the q̂ of each
+        step's horizon (``hf_age_s [K]``) on a learned step, 1 on a physics fallback step
+        (its σ is its own)."""
+        qb = np.asarray(q_hor["mfrpinp"])[horizon_bins(np.nan_to_num(age), edges)]
+        return np.where(learned, qb, 1.0)[:, None]
+
     traj: dict[str, list[np.ndarray]] = {k: [] for k in (*ESTIMATORS, "g1", "g2", "ukf_lf")}
     std_traj: dict[str, list[np.ndarray]] = {k: [] for k in ESTIMATORS}
     drift_traj: dict[str, list[np.ndarray]] = {k: [] for k in ESTIMATORS}
+    age_traj: dict[str, list[np.ndarray]] = {k: [] for k in ESTIMATORS}
+    learned_traj: dict[str, list[np.ndarray]] = {k: [] for k in ESTIMATORS}
     den_traj: list[np.ndarray] = []
     ref_traj: list[np.ndarray] = []
     lat: dict[str, list[float]] = {k: [] for k in ("mfrpinp", "dkf", "filter_g2", "g1", "g2")}
@@ -623,6 +650,8 @@ def run_eval(
         seg_states: dict[str, np.ndarray] = {}
         seg_std: dict[str, np.ndarray] = {}
         seg_drift: dict[str, np.ndarray] = {}
+        seg_age: dict[str, np.ndarray] = {}
+        seg_learned: dict[str, np.ndarray] = {}
         for name in ESTIMATORS:
             r = run_denial(name, i0, i1)
             st = np.full((idx.size, 6), np.nan)
@@ -631,7 +660,12 @@ def run_eval(
             m = r.index >= i0
             st[r.index[m] - i0], sd[r.index[m] - i0] = r.mean[m], r.std[m]
             dr[r.index[m] - i0] = r.drift_std[m]
+            ag = np.full(idx.size, np.nan)
+            ag[r.index[m] - i0] = r.hf_age_s[m]
+            ln = np.zeros(idx.size, dtype=bool)
+            ln[r.index[m] - i0] = r.learned[m]
             seg_states[name], seg_std[name], seg_drift[name] = st, sd, dr
+            seg_age[name], seg_learned[name] = ag, ln
             lat[name].extend(r.ms[m].tolist())
             if name in fallbacks:
                 fallbacks[name] += int(np.sum(~r.learned[m]))
@@ -647,6 +681,8 @@ def run_eval(
         for name in ESTIMATORS:
             std_traj[name].append(seg_std[name][ok])
             drift_traj[name].append(seg_drift[name][ok])
+            age_traj[name].append(seg_age[name][ok])
+            learned_traj[name].append(seg_learned[name][ok])
         den_traj.append((w.stamp_ns[idx][ok] - int(w.stamp_ns[i0])) / NS)
         ref_traj.append(ref[idx][ok])
         write_tum(tum_dir / f"seg{si:02d}_reference.tum", w.stamp_ns[idx][ok], ref[idx][ok])
@@ -681,7 +717,11 @@ def run_eval(
             # The band each would publish: SC scales the filter's σ by the trajectory q̂
             # calibrated above; the others are Gaussian boxes (Šidák z) on their own σ.
             S = np.concatenate(std_traj[src])[good]
-            mult = q_traj[src] if name == "mfrpinp_sc" else z
+            if name == "mfrpinp_sc":
+                age = np.concatenate(age_traj[src])[good]
+                mult = sc_mult(age, np.concatenate(learned_traj[src])[good])
+            else:
+                mult = z
             # Against the simulator's truth the band is the world band: the calibrated σ
             # with the HF odometry's drift (z·drift_std) in quadrature, because the truth
             # does not share that drift. A reference made from the HF odometry (fused
@@ -698,6 +738,9 @@ def run_eval(
             ]
     models["mfrpinp_sc"]["q_hat_one_step"] = q_sc
     models["mfrpinp_sc"]["q_hat"] = q_traj["mfrpinp"]
+    models["mfrpinp_sc"]["q_hat_by_horizon"] = dict(
+        zip((f"{e:g}" for e in edges), q_hor["mfrpinp"], strict=True)
+    )
     models["dkf"]["q_hat_trajectory"] = q_traj["dkf"]
     for name in ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci"):
         models[name]["process_noise_scale"] = q_scale["mfrpinp"]
@@ -716,7 +759,10 @@ def run_eval(
     models["dkf"]["recursion_samples"] = rec_added["dkf"]
     models["mfrpinp"]["train_seconds"] = train_s["mfrpinp"]
     models["dkf"]["train_seconds"] = train_s["dkf"]
-    sig_first = q_traj["mfrpinp"] * std_traj["mfrpinp"][0] if std_traj["mfrpinp"] else None
+    sig_first = None
+    if std_traj["mfrpinp"]:
+        sig_first = sc_mult(age_traj["mfrpinp"][0], learned_traj["mfrpinp"][0])
+        sig_first = sig_first * std_traj["mfrpinp"][0]
 
     report: dict[str, Any] = {
         "scenario": sc.name,

@@ -25,46 +25,31 @@ import time
 
 import numpy as np
 
-from mfrpinp.bus.bus import RateLimitedLog
 from mfrpinp.bus.qos import BULK, SENSOR
 from mfrpinp.bus.service import ServiceRuntime
 from mfrpinp.config import Config
-from mfrpinp.core.estimator import OnlineEstimator, mfrpinp_predictor
-from mfrpinp.core.signing import ModelGate, Verdict
-from mfrpinp.io.keys import KeyFileError, load_trusted_keys
-from mfrpinp.io.weights import CheckpointError, forward_from_weights
+from mfrpinp.core.estimator import OnlineEstimator
+from mfrpinp.io.keys import KeyFileError
 from mfrpinp.schemas import Estimate, FusedState, Imu, Quantile, Weights, Wheels
+from mfrpinp.services.trusted_models import TrustedModels, trusted_keys
 
 log = logging.getLogger(__name__)
 
 
 def run(cfg: Config, install_signals: bool = True) -> int:
-    sec = cfg.security
     try:
-        trusted = load_trusted_keys(sec.trusted_keys)
+        keys = trusted_keys(cfg)
     except KeyFileError as exc:
         log.error("cannot start: %s", exc)
         return 2
-    if sec.require_signatures and not len(trusted):
-        # Fail closed but keep estimating (physics): a robot must not stop over a key.
-        log.warning(
-            "security.trusted_keys is empty and security.require_signatures is true: every "
-            "weights and quantile message will be refused (physics estimates only)"
-        )
-    elif not sec.require_signatures:
-        log.warning(
-            "security.require_signatures is false: unsigned weights and quantiles are accepted; "
-            "anyone who can publish on the bus can replace the model"
-        )
     est = OnlineEstimator(cfg)
-    q = {"q_hat": 1.0, "version": 0}
-    w_gate, q_gate = ModelGate(), ModelGate()  # what is in use; only verified messages move them
-    rlog = RateLimitedLog(log)
+    q: dict[str, Quantile | None] = {"msg": None}  # the quantile in use (verified)
     seq = 0
     lat_us: list[float] = []
     lock = threading.Lock()  # health thread reads counters
 
     with ServiceRuntime(cfg, "inference", install_signals=install_signals) as rt:
+        models = TrustedModels(cfg, keys, rt.bus.counters.inc, "inference")
         pub = rt.bus.publisher(rt.keys.estimate, SENSOR)
         # Optional ROS 2 output (ros.enabled): the estimate as nav_msgs/Odometry, CDR over the
         # same session. rosbags is imported only then.
@@ -77,56 +62,24 @@ def run(cfg: Config, install_signals: bool = True) -> int:
             ros_out = bridge.publisher(cfg.ros.topics.estimate, cdr.ODOMETRY)
             rt.info["ros_estimate_key"] = ros_out.key
 
-        def trusted_msg(m: Weights | Quantile, kind: str) -> bool:
-            """Signature check; a refusal is counted and logged (rate-limited)."""
-            verdict = trusted.verify(m)
-            if verdict is Verdict.OK:
-                return True
-            if verdict is Verdict.UNSIGNED and not sec.require_signatures:
-                return True
-            rt.bus.counters.inc(f"{kind}_{verdict.value}")
-            who = f"key {m.sig.key_id} run {m.sig.run_id}" if m.sig is not None else "no signature"
-            rlog.warning(
-                f"{kind}:{verdict.value}",
-                "refused %s v%d (%s): %s; keeping the model in use",
-                kind, m.version, who, verdict.value,
-            )  # fmt: skip
-            return False
-
         def on_weights(m: Weights, _k: str) -> None:
-            if not trusted_msg(m, "weights"):
+            got = models.weights(m)  # verified and built here, outside the estimator's lock
+            if got is None:
                 return
-            if not w_gate.is_newer(m):
-                rt.bus.counters.inc("weights_stale")
-                return
-            try:
-                model = forward_from_weights(m, cfg)
-            except CheckpointError as exc:
-                rt.bus.counters.inc("weights_rejected")
-                log.warning("rejected weights v%d: %s", m.version, exc)
-                return
-            predict = mfrpinp_predictor(model)  # built here, not inside a step
             with lock:
-                est.set_model(model, m.version, predict)
-            w_gate.accept(m)
+                est.set_model(got[0], m.version, got[1])
             rt.info["model_version"] = str(m.version)
             if m.sig is not None:
                 rt.info["weights_key_id"] = m.sig.key_id
                 rt.info["weights_run_id"] = m.sig.run_id
-            rt.bus.counters.inc("weights_accepted")
 
         def on_quantile(m: Quantile, _k: str) -> None:
             # As for weights: a restarted calibrator (new run id) counts from version 1 again.
-            if not trusted_msg(m, "quantile"):
+            if not models.quantile(m):
                 return
-            if not q_gate.is_newer(m):
-                rt.bus.counters.inc("quantile_stale")
-                return
-            q_gate.accept(m)
-            q.update(q_hat=m.q_hat, version=m.version)
+            q["msg"] = m
             rt.gauges["q_hat"] = m.q_hat
             rt.info["quantile_version"] = str(m.version)
-            rt.bus.counters.inc("quantile_accepted")
 
         def on_hf(m: FusedState, _k: str) -> None:
             if not m.high_fidelity:  # encoders+IMU only (HF denied): we fuse those ourselves
@@ -147,9 +100,11 @@ def run(cfg: Config, install_signals: bool = True) -> int:
             if out is None:
                 return
             std_raw = out.std_raw
-            # The calibrator scores learned estimates only: its q̂ is theirs, the physics
-            # fallback's σ (its own propagated covariance) is published as it is.
-            q_hat = q["q_hat"] if out.mode == "learned" else 1.0
+            # The calibrator scores learned estimates only: its q̂ is theirs (at this estimate's
+            # horizon into an HF denial), the physics fallback's σ (its own propagated
+            # covariance) is published as it is.
+            qm = q["msg"]
+            q_hat = qm.q_hat_at(out.hf_age_s) if qm is not None and out.mode == "learned" else 1.0
             msg = Estimate(
                 stamp_ns=out.from_stamp_ns,
                 seq=seq,
@@ -162,7 +117,7 @@ def run(cfg: Config, install_signals: bool = True) -> int:
                 hf_age_s=out.hf_age_s,
                 drift_std=out.drift_std,
                 model_version=out.model_version if out.mode == "learned" else 0,
-                quantile_version=q["version"] if out.mode == "learned" else 0,
+                quantile_version=qm.version if qm is not None and out.mode == "learned" else 0,
                 mode=out.mode,
                 latency_us=(time.perf_counter() - t0) * 1e6,
                 prior_mean=out.prior,
@@ -209,8 +164,8 @@ def run(cfg: Config, install_signals: bool = True) -> int:
         rt.bus.subscribe(rt.keys.weights, Weights, on_weights, BULK)
         rt.bus.subscribe(rt.keys.quantile, Quantile, on_quantile, BULK)
         rt.extra_counters.append(counters)
-        rt.info["signatures"] = "required" if sec.require_signatures else "optional"
-        rt.info["trusted_key_ids"] = ",".join(trusted.ids) or "none"
+        rt.info["signatures"] = "required" if models.required else "optional"
+        rt.info["trusted_key_ids"] = ",".join(models.keys.ids) or "none"
         rt.status = "ok"
         rt.stop.wait()
         if bridge is not None:

@@ -1,0 +1,99 @@
+"""Scores of the published band over denials the calibrator runs itself.
+
+What a robot publishes inside an HF denial is the filter's propagated σ times q̂. Pairs of
+live estimates and HF states exist only while HF is present (a hf_age of a tenth of a
+second), so a q̂ fitted on them says nothing about the tenth second of a denial (measured
+under ``up --deny-hf 60:15``: coverage of the truth 0.62 over the denials with a q̂ fitted
+with HF present). So, on recent data that has HF states, the shipped estimator
+(:func:`~mfrpinp.core.estimator_replay.replay_estimator`) runs again with the HF states
+withheld after ``deny_from``; each of its steps inside the window is scored against the HF
+state (by the training label operator, :func:`~mfrpinp.core.features.align_states`) with
+the joint-box score on its raw propagated σ, at its horizon ``hf_age_s``. The eval's band
+and the calibrator service both use this, so they calibrate one thing.
+
+Pure: no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mfrpinp.config import Config
+from mfrpinp.core.conformal import residuals
+from mfrpinp.core.estimator import Predict
+from mfrpinp.core.estimator_replay import EstimatorRun, replay_estimator
+from mfrpinp.core.features import align_states
+from mfrpinp.core.recursion_samples import RecentStreams
+from mfrpinp.core.streams import ImuStream
+from mfrpinp.core.units import NS
+
+
+@dataclass(frozen=True)
+class DenialScores:
+    """One counterfactual denial, scored step by step (``K`` steps inside it).
+
+    ``horizon_s [K]``: the estimate's ``hf_age_s`` (time since the last HF state it fused);
+    ``scores [K]``: ``max_j |y_j − μ_j| / σ_j`` on the raw propagated σ; ``ratio [K, 6]``:
+    ``|y − μ| / σ`` per state; ``index [K]`` wheel rows; ``run``: the whole replay."""
+
+    horizon_s: np.ndarray
+    scores: np.ndarray
+    ratio: np.ndarray
+    index: np.ndarray
+    run: EstimatorRun
+
+
+def denial_scores(
+    cfg: Config,
+    wheel_ns: np.ndarray,
+    omega: np.ndarray,
+    imu: ImuStream | None,
+    hf_ns: np.ndarray,
+    hf_state: np.ndarray,
+    hf_cov: np.ndarray | None,
+    deny_from: int,
+    deny_to: int,
+    warm_s: float,
+    model=None,
+    predict: Predict | None = None,
+    hf_distance: np.ndarray | None = None,
+) -> DenialScores:
+    """Run the estimator over ``[deny_from − warm_s, deny_to]`` [ns] with the HF states after
+    ``deny_from`` withheld, and score its steps inside the denial against those HF states.
+
+    With a model, only its learned steps are scored (a physics step's σ is not the model's and
+    is published without q̂). Arrays as :func:`replay_estimator`'s."""
+    r = replay_estimator(
+        cfg, wheel_ns, omega, imu, hf_ns, hf_state, hf_cov,
+        deny_from - int(warm_s * NS), deny_to, deny_from=deny_from, model=model,
+        predict=predict, hf_distance=hf_distance,
+    )  # fmt: skip
+    ref, ok = align_states(wheel_ns, hf_ns, hf_state, cfg.model.hf_max_age_s)
+    m = np.isfinite(r.denied_s) & ok[r.index] & np.isfinite(r.hf_age_s)
+    if model is not None:
+        m &= r.learned
+    idx = r.index[m]
+    std = r.std[m]
+    good = np.all(std > 0, axis=1) & np.all(np.isfinite(r.mean[m]), axis=1)
+    ratio = np.abs(residuals(ref[idx[good]], r.mean[m][good])) / std[good]
+    return DenialScores(
+        r.hf_age_s[m][good], np.max(ratio, axis=1) if len(ratio) else np.zeros(0), ratio,
+        idx[good], r,
+    )  # fmt: skip
+
+
+def online_denial_scores(
+    cfg: Config, recent: RecentStreams, model=None, predict: Predict | None = None
+) -> DenialScores | None:
+    """:func:`denial_scores` over the newest ``calibrator.denial_s`` of ``recent`` after
+    ``calibrator.denial_warm_s`` of HF run-in; None when no such window fits."""
+    cc = cfg.calibrator
+    win = recent.window(cc.denial_s, cc.denial_warm_s)
+    if win is None:
+        return None
+    wn, om, imu, hn, hs, hc = recent.arrays()
+    return denial_scores(
+        cfg, wn, om, imu, hn, hs, hc, win[0], win[1], cc.denial_warm_s, model, predict
+    )
