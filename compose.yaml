@@ -78,6 +78,8 @@ services:
       MFRPINP__ZENOH__MODE: client
       MFRPINP__ZENOH__CONNECT: '["tcp/router:7447"]'
       MFRPINP__SECURITY__SIGNING_KEY: /app/keys/model.key
+      # It runs the trainer's model over denials of its own: it verifies weights as inference does.
+      MFRPINP__SECURITY__TRUSTED_KEYS: '["/app/keys/model.pub"]'
     volumes:
       - ./config:/app/config:ro
       - ./keys:/app/keys:ro
