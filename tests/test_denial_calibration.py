@@ -130,10 +130,18 @@ def test_the_online_denial_is_the_offline_one_over_the_same_window(log):
         recent.add_imu(int(t), g, a)
     for t, s in zip(tr.stamp_ns, tr.state, strict=True):
         recent.add_hf(int(t), s, np.eye(6) * 1e-4)
-    on = online_denial_scores(CFG, recent)
-    assert on is not None and on.scores.size > 200
+    got = online_denial_scores(CFG, recent)
+    assert got is not None
+    on, end = got
+    assert on.scores.size > 200
     lo, hi = recent.window(CFG.calibrator.denial_s, CFG.calibrator.denial_warm_s)
+    assert end == hi
     wn, om, im, hn, hs, hc = recent.arrays()
     off = denial_scores(CFG, wn, om, im, hn, hs, hc, lo, hi, CFG.calibrator.denial_warm_s)
     np.testing.assert_array_equal(on.scores, off.scores)
     np.testing.assert_array_equal(on.horizon_s, off.horizon_s)
+    # No HF state since (a real denial): the same window is not scored twice.
+    t_last = int(w.stamp_ns[-1])
+    for k in range(1, 200):
+        recent.add_wheels(t_last + k * NS // 50, w.omega[-1])
+    assert online_denial_scores(CFG, recent, after_ns=end) is None

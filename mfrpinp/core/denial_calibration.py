@@ -85,15 +85,22 @@ def denial_scores(
 
 
 def online_denial_scores(
-    cfg: Config, recent: RecentStreams, model=None, predict: Predict | None = None
-) -> DenialScores | None:
+    cfg: Config,
+    recent: RecentStreams,
+    model=None,
+    predict: Predict | None = None,
+    after_ns: int | None = None,
+) -> tuple[DenialScores, int] | None:
     """:func:`denial_scores` over the newest ``calibrator.denial_s`` of ``recent`` after
-    ``calibrator.denial_warm_s`` of HF run-in; None when no such window fits."""
+    ``calibrator.denial_warm_s`` of HF run-in, and the window's end [ns]; None when no such
+    window fits, or when it ends at or before ``after_ns`` (no HF state since the last one
+    scored — a real denial: scoring the same window again would count its steps twice)."""
     cc = cfg.calibrator
     win = recent.window(cc.denial_s, cc.denial_warm_s)
-    if win is None:
+    if win is None or (after_ns is not None and win[1] <= after_ns):
         return None
     wn, om, imu, hn, hs, hc = recent.arrays()
-    return denial_scores(
+    ds = denial_scores(
         cfg, wn, om, imu, hn, hs, hc, win[0], win[1], cc.denial_warm_s, model, predict
     )
+    return ds, win[1]

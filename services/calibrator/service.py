@@ -59,6 +59,7 @@ def run(cfg: Config, install_signals: bool = True) -> int:
     recent = RecentStreams(cc.denial_warm_s + cc.denial_s + 2.0)
     recent_lock = threading.Lock()  # the dispatcher writes, the denial thread reads
     model: list = [None]  # (forward, predict) of the verified weights in use
+    scored_to: list[int | None] = [None]  # end of the last window scored [ns]
 
     with ServiceRuntime(cfg, "calibrator", install_signals=install_signals) as rt:
         pub = rt.bus.publisher(rt.keys.quantile, BULK)
@@ -156,13 +157,14 @@ def run(cfg: Config, install_signals: bool = True) -> int:
                 snap = recent.snapshot()
             t0 = time.monotonic()
             try:
-                ds = online_denial_scores(cfg, snap, model[0][0], model[0][1])
+                got = online_denial_scores(cfg, snap, model[0][0], model[0][1], scored_to[0])
             except (ValueError, FloatingPointError) as exc:
                 rt.bus.counters.inc("denials_failed")
                 log.warning("own denial failed: %s", exc)
                 return
-            if ds is None:
+            if got is None:
                 return
+            ds, scored_to[0] = got
             with lock:
                 n = horizon.add(ds.horizon_s, ds.scores)
                 st = cal.state()
