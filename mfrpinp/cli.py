@@ -403,6 +403,31 @@ def topics(
         )
 
 
+@app.command("foxglove")
+def foxglove_(
+    url: Annotated[
+        str | None,
+        typer.Option(
+            help="ws://HOST:PORT to listen on (default: foxglove.url).", show_default=False
+        ),
+    ] = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_level: LogLevelOpt = "info",
+) -> None:
+    """Serve the robot live to Foxglove: estimate pose and covariance, ground truth, (sim) true
+    pose, trajectories with the calibrated position ellipse, q-hat, coverage, weights version.
+
+    In Foxglove: Open connection -> Foxglove WebSocket -> the URL (default ws://127.0.0.1:8765);
+    docs/foxglove-layout.json is a ready layout. Needs the `viz` extra (foxglove-sdk).
+    """
+    sets = [*(set_ or []), *([f"foxglove.url={url}"] if url is not None else [])]
+    cfg = _setup(config, sets, log_level, "foxglove")
+    from mfrpinp.liveview import run_foxglove
+
+    raise typer.Exit(run_foxglove(cfg, typer.echo))
+
+
 def _wait(duration: float) -> None:
     import threading
 
@@ -434,6 +459,13 @@ def up(
             "(learned, LF-only UKF, physics) and the band's coverage of the truth.",
         ),
     ] = None,
+    foxglove: Annotated[
+        bool,
+        typer.Option(
+            "--foxglove",
+            help="Also serve the live view to Foxglove on foxglove.url (`mfrpinp foxglove`).",
+        ),
+    ] = False,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -458,7 +490,9 @@ def up(
     if run_dir is None:
         run_dir = Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     raise typer.Exit(
-        run_up(cfg, config, set_ or [], speed, duration, router_, log_level, run_dir, record)
+        run_up(
+            cfg, config, set_ or [], speed, duration, router_, log_level, run_dir, record, foxglove
+        )
     )
 
 

@@ -658,6 +658,44 @@ class RosConfig(_Section):
         return self.bag_topics
 
 
+class FoxgloveConfig(_Section):
+    """The live view (``mfrpinp foxglove``, ``up --foxglove``): the robot's keys over the
+    Foxglove WebSocket protocol. Frames are ``ros.frame_id`` / ``ros.child_frame_id``.
+
+    ``url``: where the server listens, ``ws://HOST:PORT`` (loopback by default: anyone who
+    reaches it sees every estimate; compose binds 0.0.0.0 inside the container and publishes
+    the port on the host's loopback). ``scene_hz``: rate of the scene (trajectories, ellipse)
+    and of the counters [Hz]. ``trajectory_points``: points kept per trajectory (oldest
+    dropped); a point is kept only once the robot moved ``trajectory_step_m`` from the last
+    one [m], so a parked robot does not push its history out. ``ellipse_points``: vertices of
+    the position ellipse.
+    """
+
+    url: str = Field(
+        "ws://127.0.0.1:8765",
+        pattern=r"^ws://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.\-]+):[0-9]{1,5}$",
+        description="ws://HOST:PORT the Foxglove server listens on",
+    )
+    scene_hz: float = Field(5.0, gt=0, le=60, description="scene and counters rate [Hz]")
+    trajectory_points: int = Field(2000, ge=2, le=200_000, description="points per trajectory")
+    trajectory_step_m: float = Field(
+        0.05, ge=0, le=10, description="keep a trajectory point once moved this far [m]"
+    )
+    ellipse_points: int = Field(64, ge=8, le=1024, description="vertices of the ellipse")
+
+    @model_validator(mode="after")
+    def _port_in_range(self) -> FoxgloveConfig:
+        self.host_port()
+        return self
+
+    def host_port(self) -> tuple[str, int]:
+        """``ws://127.0.0.1:8765`` -> ``("127.0.0.1", 8765)``; refuses port 0 and > 65535."""
+        host, _, port = self.url.removeprefix("ws://").rpartition(":")
+        if not 0 < int(port) < 65536:
+            raise ValueError(f"foxglove.url {self.url!r}: port must be 1..65535")
+        return host.strip("[]"), int(port)
+
+
 class Config(_Section):
     """Root of the configuration tree."""
 
@@ -678,6 +716,7 @@ class Config(_Section):
     inference: InferenceConfig = InferenceConfig()
     ros: RosConfig = RosConfig()
     dkf: DkfConfig = DkfConfig()
+    foxglove: FoxgloveConfig = FoxgloveConfig()
 
     def fingerprint(self, *sections: str) -> str:
         """Short stable hash of the named sections (by default all but ``security``).

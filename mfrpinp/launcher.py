@@ -30,11 +30,17 @@ SERVICES = ("sensors", "groundtruth", "trainer", "calibrator", "inference")
 
 
 def process_specs(
-    speed: float, duration: float, with_router: bool, listen: str, state_dir: str
+    speed: float,
+    duration: float,
+    with_router: bool,
+    listen: str,
+    state_dir: str,
+    foxglove: bool = False,
 ) -> list[ProcessSpec]:
     """The processes of a local run, in start order (the robot starts last, once all listen).
 
-    Each is exactly the ``mfrpinp service NAME`` command a compose service runs.
+    Each is exactly the command its compose service runs (``mfrpinp service NAME``; the live
+    view ``mfrpinp foxglove`` with ``foxglove``).
     """
     specs = []
     if with_router:
@@ -44,6 +50,7 @@ def process_specs(
         ProcessSpec("trainer", ("service", "trainer", "--state-dir", state_dir)),
         ProcessSpec("calibrator", ("service", "calibrator")),
         ProcessSpec("inference", ("service", "inference")),
+        *([ProcessSpec("foxglove", ("foxglove",))] if foxglove else []),
         ProcessSpec(
             "sensors",
             (
@@ -226,6 +233,7 @@ def run_up(
     log_level: str,
     run_dir: Path,
     record: Path | None = None,
+    foxglove: bool = False,
 ) -> int:
     from rich.console import Console
     from rich.live import Live
@@ -261,7 +269,9 @@ def run_up(
     mon = None
     rec = None  # --record: every message of the run to MCAP
     try:
-        specs = process_specs(speed, duration, with_router, endpoint, str(run_dir / "trainer"))
+        specs = process_specs(
+            speed, duration, with_router, endpoint, str(run_dir / "trainer"), foxglove
+        )
         for spec in specs:
             if spec.name == "sensors":
                 mon = SystemMonitor(cfg, run_dir, trusted)  # listen before the robot talks
@@ -276,6 +286,11 @@ def run_up(
         console.print(
             f"mfrpinp up: {', '.join(procs)} on {endpoint}; run folder {run_dir} — Ctrl-C to stop"
         )
+        if foxglove:
+            console.print(
+                f"Foxglove: Open connection -> Foxglove WebSocket -> {cfg.foxglove.url} "
+                "(layout: docs/foxglove-layout.json)"
+            )
         sup = Supervisor(
             specs, common, run_dir / "logs", procs, run_dir / "processes.json", console.log
         )

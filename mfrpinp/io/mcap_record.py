@@ -134,7 +134,7 @@ class Recorder:
             from mfrpinp.ros import cdr
         except ImportError:  # rosbags missing: record our channels only
             return None
-        msgdef, _ = cdr.typestore().generate_msgdef(cdr.ODOMETRY, ros_version=2)
+        msgdef = cdr.ros2msg_definition(cdr.ODOMETRY)
         sid = self._writer.register_schema(cdr.ODOMETRY, "ros2msg", msgdef.encode())
         return self._writer.register_channel(
             self._ros.topics.estimate, "cdr", sid, {"derived_from": self.keys.estimate}

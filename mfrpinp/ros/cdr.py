@@ -50,6 +50,7 @@ from mfrpinp.schemas import Estimate, Imu, Odometry, Wheels
 IMU = "sensor_msgs/msg/Imu"
 ODOMETRY = "nav_msgs/msg/Odometry"
 JOINT_STATE = "sensor_msgs/msg/JointState"
+POSE_WITH_COVARIANCE_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
 ROS_TYPES = (IMU, ODOMETRY, JOINT_STATE)
 
 UNKNOWN_VARIANCE = 1e6
@@ -198,6 +199,37 @@ def imu_from_ros(msg: Any, seq: int) -> Imu:
 # -- Odometry --------------------------------------------------------------------------------
 
 
+def _pose_with_covariance(pose: Sequence[float], pose_cov36: np.ndarray) -> Any:
+    """``geometry_msgs/PoseWithCovariance`` of a planar pose ``[x, y, θ]`` (z = 0)."""
+    ts = typestore().types
+    qx, qy, qz, qw = yaw_quaternion(float(pose[2]))
+    return ts["geometry_msgs/msg/PoseWithCovariance"](
+        pose=ts["geometry_msgs/msg/Pose"](
+            position=ts["geometry_msgs/msg/Point"](x=float(pose[0]), y=float(pose[1]), z=0.0),
+            orientation=ts["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
+        ),
+        covariance=np.asarray(pose_cov36, dtype=np.float64),
+    )
+
+
+def pose_with_covariance_to_cdr(
+    stamp_ns: int, pose: Sequence[float], pose_cov36: np.ndarray, frame_id: str = "odom"
+) -> bytes:
+    """A planar pose ``[x, y, θ]`` [m, m, rad] with a flat (36,) ROS covariance as
+    ``geometry_msgs/PoseWithCovarianceStamped`` CDR (what Foxglove draws with its ellipse)."""
+    _finite("pose", *pose, *np.asarray(pose_cov36, dtype=float).ravel())
+    msg = typestore().types[POSE_WITH_COVARIANCE_STAMPED](
+        header=_header(stamp_ns, frame_id), pose=_pose_with_covariance(pose, pose_cov36)
+    )
+    return _serialize(msg, POSE_WITH_COVARIANCE_STAMPED)
+
+
+def ros2msg_definition(msgtype: str) -> str:
+    """The concatenated ``.msg`` text of a type and its dependencies (``ros2msg`` schemas, as
+    MCAP and the Foxglove WebSocket protocol carry them)."""
+    return typestore().generate_msgdef(msgtype, ros_version=2)[0]
+
+
 def _odometry_msg(
     stamp_ns: int,
     pose: Sequence[float],
@@ -208,17 +240,10 @@ def _odometry_msg(
     child_frame_id: str,
 ) -> Any:
     ts = typestore().types
-    qx, qy, qz, qw = yaw_quaternion(float(pose[2]))
     return ts[ODOMETRY](
         header=_header(stamp_ns, frame_id),
         child_frame_id=child_frame_id,
-        pose=ts["geometry_msgs/msg/PoseWithCovariance"](
-            pose=ts["geometry_msgs/msg/Pose"](
-                position=ts["geometry_msgs/msg/Point"](x=float(pose[0]), y=float(pose[1]), z=0.0),
-                orientation=ts["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
-            ),
-            covariance=np.asarray(pose_cov36, dtype=np.float64),
-        ),
+        pose=_pose_with_covariance(pose, pose_cov36),
         twist=ts["geometry_msgs/msg/TwistWithCovariance"](
             twist=ts["geometry_msgs/msg/Twist"](
                 linear=_vec3(twist[0], twist[1], 0.0), angular=_vec3(0.0, 0.0, twist[2])
@@ -456,6 +481,7 @@ __all__ = [
     "IMU",
     "JOINT_STATE",
     "ODOMETRY",
+    "POSE_WITH_COVARIANCE_STAMPED",
     "ROS_TYPES",
     "UNKNOWN_VARIANCE",
     "CdrError",
@@ -468,6 +494,8 @@ __all__ = [
     "odometry_from_cdr",
     "odometry_to_cdr",
     "planar_cov",
+    "pose_with_covariance_to_cdr",
+    "ros2msg_definition",
     "quaternion_yaw",
     "typestore",
     "wheels_from_joint_state_cdr",

@@ -1,0 +1,502 @@
+"""The live view: real router, real `mfrpinp foxglove` process, real schema messages published
+over Zenoh, and a plain WebSocket client (the `websockets` package) speaking the Foxglove
+WebSocket protocol: it reads serverInfo and advertise, subscribes, and decodes the binary
+messageData frames with the schemas the server advertised (protobuf descriptors, ros2msg
+text through rosbags, JSON)."""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import signal
+import struct
+import subprocess
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from conftest import free_port, mfrpinp_cmd, stop_process, wait_for
+from mfrpinp.bus.bus import Bus
+from mfrpinp.core.conformal import sidak_z
+from mfrpinp.core.signing import Signer
+from mfrpinp.io.keys import load_private_key
+from mfrpinp.launcher import wait_port
+from mfrpinp.schemas import Estimate, FusedState, Keys, Quantile, Wheels, encode
+
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]  # what current clients offer
+ROBOT = "sim0"
+TOPICS = {
+    "estimate_pose": f"/{ROBOT}/estimate/pose",
+    "groundtruth_pose": f"/{ROBOT}/groundtruth/pose",
+    "truth_pose": f"/{ROBOT}/truth/pose",
+    "scene": f"/{ROBOT}/scene",
+    "estimate_stats": f"/{ROBOT}/estimate/stats",
+    "calibration": f"/{ROBOT}/calibration",
+    "view_stats": f"/{ROBOT}/foxglove/stats",
+}
+ALPHA = 0.1  # calibrator.alpha's default: the band's drift term uses its Šidák z
+
+
+def _no_constants(name: str) -> float:
+    raise AssertionError(f"non-finite number {name} in a JSON message")
+
+
+class FoxgloveClient:
+    """A minimal client of the Foxglove WebSocket protocol (spec: foxglove/ws-protocol)."""
+
+    def __init__(self, url: str) -> None:
+        from websockets.sync.client import connect
+
+        self._connect = connect(url, subprotocols=SUBPROTOCOLS, open_timeout=10, max_size=64 << 20)
+        self.ws: Any = None
+        self.channels: dict[str, dict] = {}  # topic -> advertised channel
+        self.server_info: dict | None = None
+        self._sub_topic: dict[int, str] = {}
+        self._decoders: dict[str, Callable[[bytes], Any]] = {}
+        self.received: dict[str, list[Any]] = {}
+
+    def __enter__(self) -> FoxgloveClient:
+        self.ws = self._connect.__enter__()
+        assert self.ws.subprotocol == "foxglove.sdk.v1"
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._connect.__exit__(*exc)
+
+    def _handle_text(self, text: str) -> None:
+        msg = json.loads(text)
+        if msg["op"] == "serverInfo":
+            self.server_info = msg
+        elif msg["op"] == "advertise":
+            for ch in msg["channels"]:
+                self.channels[ch["topic"]] = ch
+
+    def pump(self, timeout_s: float = 0.2) -> None:
+        """Read frames for up to ``timeout_s``; store decoded messageData per topic."""
+        from websockets.exceptions import ConnectionClosed
+
+        deadline = time.monotonic() + timeout_s
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                frame = self.ws.recv(timeout=left)
+            except TimeoutError:
+                return
+            except ConnectionClosed as exc:
+                raise AssertionError(f"the server closed the connection: {exc}") from None
+            if isinstance(frame, str):
+                self._handle_text(frame)
+                continue
+            assert frame[0] == 0x01, f"unexpected binary opcode {frame[0]}"
+            sub_id, log_time = struct.unpack_from("<IQ", frame, 1)
+            assert log_time > 0
+            topic = self._sub_topic[sub_id]
+            self.received.setdefault(topic, []).append(self._decoders[topic](frame[13:]))
+
+    def wait_advertised(self, topics: list[str], timeout_s: float = 20.0) -> None:
+        def have() -> bool:
+            self.pump(0.1)
+            return self.server_info is not None and all(t in self.channels for t in topics)
+
+        wait_for(have, timeout_s, f"serverInfo and the advertisement of {topics}")
+
+    def subscribe(self, topics: list[str]) -> None:
+        subs = []
+        for topic in topics:
+            ch = self.channels[topic]
+            sub_id = len(self._sub_topic) + 1
+            self._sub_topic[sub_id] = topic
+            self._decoders[topic] = _decoder(ch)
+            subs.append({"id": sub_id, "channelId": ch["id"]})
+        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+
+    def messages(self, topic: str) -> list[Any]:
+        return self.received.get(topic, [])
+
+
+def _decoder(ch: dict) -> Callable[[bytes], Any]:
+    """Decode a channel's payloads with the schema the server advertised for it."""
+    enc, schema_enc, name = ch["encoding"], ch["schemaEncoding"], ch["schemaName"]
+    if enc == "json":
+        assert schema_enc == "jsonschema"
+        json.loads(ch["schema"])  # a JSON schema
+        return lambda b: json.loads(b, parse_constant=_no_constants)
+    if enc == "protobuf":
+        from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+        assert schema_enc == "protobuf"
+        fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(ch["schema"]))
+        pool = descriptor_pool.DescriptorPool()
+        for f in fds.file:
+            pool.Add(f)
+        cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
+        return cls.FromString
+    if enc == "cdr":
+        from rosbags.typesys import Stores, get_typestore
+        from rosbags.typesys.msg import get_types_from_msg
+
+        assert schema_enc == "ros2msg"
+        # Register the advertised definition in a fresh store: decoding then depends on
+        # what the server said, not on a definition this test already had.
+        store = get_typestore(Stores.EMPTY)
+        text = ch["schema"]
+        parts = text.split("=" * 80 + "\n")
+        types = get_types_from_msg(parts[0], name)
+        for part in parts[1:]:
+            head, _, body = part.partition("\n")
+            assert head.startswith("MSG: ")
+            dep = head.removeprefix("MSG: ").strip()
+            pkg, _, msg = dep.partition("/")
+            types.update(get_types_from_msg(body, f"{pkg}/msg/{msg}"))
+        store.register(types)
+        return lambda b: store.deserialize_cdr(b, name)
+    raise AssertionError(f"unexpected encoding {enc}")
+
+
+def _yaw(qx: float, qy: float, qz: float, qw: float) -> float:
+    return math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+
+
+# -- fixtures --------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def view(router, spawn, model_keys):
+    """A running `mfrpinp foxglove` on a free port, joined to the router; (proc, url)."""
+    port = free_port()
+    url = f"ws://127.0.0.1:{port}"
+    proc = spawn("foxglove", "--url", url, *router.overrides(), *model_keys)
+    assert wait_port("127.0.0.1", port, 20.0, proc), proc.stderr.read().decode()[-2000:]
+    yield proc, url
+    if proc.poll() is None:
+        stop_process(proc, signal.SIGTERM, 10)
+
+
+@pytest.fixture
+def client(view):
+    with FoxgloveClient(view[1]) as c:
+        c.wait_advertised(list(TOPICS.values()))
+        c.subscribe(list(TOPICS.values()))
+        yield c
+
+
+def _signer(model_keys: list[str]) -> Signer:
+    priv = next(s for s in model_keys if s.startswith("security.signing_key="))
+    return Signer(load_private_key(priv.partition("=")[2]))
+
+
+def _estimate(k: int, **over: Any) -> Estimate:
+    """A learned estimate with a correlated x–y covariance and HF drift; step k moves 0.1 m."""
+    t = 1_000_000_000 + k * 20_000_000
+    q = 1.7
+    cov = np.diag([0.04, 0.09, 0.01, 0.02, 0.02, 0.005])
+    cov[0, 1] = cov[1, 0] = 0.03  # ρ = 0.5
+    std_raw = np.sqrt(np.diag(cov))
+    fields: dict[str, Any] = dict(
+        stamp_ns=t - 20_000_000,
+        seq=k,
+        target_stamp_ns=t,
+        mean=(0.1 * k, -0.05 * k, 0.3, 0.5, -0.2, 0.1),
+        std_raw=tuple(std_raw),
+        std=tuple(q * std_raw),
+        q_hat=q,
+        model_version=7,
+        quantile_version=3,
+        mode="learned",
+        latency_us=850.0,
+        cov_raw=cov,
+        hf_age_s=0.04,
+        drift_std=(0.05, 0.02, 0.01),
+    )
+    fields.update(over)
+    return Estimate(**fields)
+
+
+def _fused(k: int, source: str = "ukf") -> FusedState:
+    t = 1_000_000_000 + k * 20_000_000
+    cov = np.diag([0.01, 0.02, 0.003, 0.1, 0.1, 0.05])
+    cov[0, 1] = cov[1, 0] = -0.005
+    return FusedState(
+        stamp_ns=t,
+        seq=k,
+        mean=(0.1 * k + 0.01, -0.05 * k, 0.31, 0.5, -0.2, 0.1),
+        cov=cov,
+        source=source,
+    )
+
+
+def _publish_until(
+    client: FoxgloveClient, publish: Callable[[int], None], done: Callable[[], bool], what: str
+) -> int:
+    """Publish step k = 0, 1, ... every 50 ms until ``done()`` (the server's Zenoh subscriber
+    may need a moment after start); returns the number of steps published."""
+    k = 0
+
+    def step() -> bool:
+        nonlocal k
+        publish(k)
+        k += 1
+        client.pump(0.05)
+        return done()
+
+    wait_for(step, 20.0, what)
+    return k
+
+
+# -- tests -----------------------------------------------------------------------------------
+
+
+def test_serves_estimate_truth_scene_and_calibration_as_published(router, client, model_keys):
+    keys = Keys("mfrpinp", ROBOT)
+    signer = _signer(model_keys)
+    est: dict[int, Estimate] = {}
+    gt: dict[int, FusedState] = {}
+    quantile = signer.sign(
+        Quantile(
+            stamp_ns=time.time_ns(),
+            seq=1,
+            version=3,
+            alpha=ALPHA,
+            q_hat=1.7,
+            n=500,
+            coverage_joint=0.912,
+            mode="split",
+        )
+    )
+    with Bus(router.zenoh(), "test-publisher") as bus:
+        pubs = {k: bus.publisher(k) for k in (keys.estimate, keys.groundtruth, keys.sim_truth)}
+        qpub = bus.publisher(keys.quantile)
+
+        def publish(k: int) -> None:
+            est[k], gt[k] = _estimate(k), _fused(k)
+            pubs[keys.estimate].put(est[k])
+            pubs[keys.groundtruth].put(gt[k])
+            pubs[keys.sim_truth].put(_fused(k, "sim"))
+            if k % 5 == 0:
+                qpub.put(quantile)
+
+        def all_kinds_and_a_scene() -> bool:
+            scenes = client.messages(TOPICS["scene"])
+            return all(client.messages(t) for t in TOPICS.values()) and any(
+                len(s.entities) == 4 and all(len(e.lines[0].points) > 5 for e in s.entities)
+                for s in scenes
+            )
+
+        _publish_until(client, publish, all_kinds_and_a_scene, "every topic and a full scene")
+
+    # What was advertised: the schemas a Foxglove panel needs.
+    assert client.server_info["name"] == f"mfrpinp {ROBOT}"
+    ch = client.channels
+    assert (
+        ch[TOPICS["estimate_pose"]]["schemaName"] == "geometry_msgs/msg/PoseWithCovarianceStamped"
+    )
+    assert "float64[36] covariance" in ch[TOPICS["estimate_pose"]]["schema"]
+    assert ch[TOPICS["truth_pose"]]["schemaName"] == "foxglove.PoseInFrame"
+    assert ch[TOPICS["scene"]]["schemaName"] == "foxglove.SceneUpdate"
+    assert ch[TOPICS["estimate_stats"]]["schemaName"] == "mfrpinp.EstimateStats"
+
+    # The estimate pose: position, heading and the calibrated covariance (q̂² cov_raw, drift).
+    poses = client.messages(TOPICS["estimate_pose"])
+    for p in poses:
+        k = round((p.header.stamp.sec * 10**9 + p.header.stamp.nanosec - 10**9) / 20_000_000)
+        e = est[k]
+        assert p.header.frame_id == "odom"
+        assert (p.pose.pose.position.x, p.pose.pose.position.y) == pytest.approx(e.mean[:2])
+        o = p.pose.pose.orientation
+        assert _yaw(o.x, o.y, o.z, o.w) == pytest.approx(e.mean[2])
+        c = np.asarray(p.pose.covariance).reshape(6, 6)
+        cov = np.asarray(e.cov_raw) * e.q_hat**2
+        assert c[0, 0] == pytest.approx(cov[0, 0] + 0.05**2)
+        assert c[1, 1] == pytest.approx(cov[1, 1] + 0.02**2)
+        assert c[0, 1] == pytest.approx(cov[0, 1]) and c[1, 0] == pytest.approx(cov[0, 1])
+        assert c[5, 5] == pytest.approx(cov[2, 2] + 0.01**2)
+        assert c[2, 2] == 0.0 and np.all(np.isfinite(c))
+
+    # Ground truth with its own covariance; the simulator's truth as a foxglove.PoseInFrame.
+    g = client.messages(TOPICS["groundtruth_pose"])[-1]
+    kg = round((g.header.stamp.sec * 10**9 + g.header.stamp.nanosec - 10**9) / 20_000_000)
+    assert g.pose.pose.position.x == pytest.approx(gt[kg].mean[0])
+    gc = np.asarray(g.pose.covariance).reshape(6, 6)
+    assert gc[0, 1] == pytest.approx(-0.005) and gc[5, 5] == pytest.approx(0.003)
+    tr = client.messages(TOPICS["truth_pose"])[-1]
+    assert tr.frame_id == "odom"
+    kt = round((tr.timestamp.seconds * 10**9 + tr.timestamp.nanos - 10**9) / 20_000_000)
+    assert tr.pose.position.x == pytest.approx(0.1 * kt + 0.01)
+    o = tr.pose.orientation
+    assert _yaw(o.x, o.y, o.z, o.w) == pytest.approx(0.31)
+
+    # Plot-able values: weights version, q̂, the band, the calibrator's coverage.
+    z = sidak_z(ALPHA)
+    s = client.messages(TOPICS["estimate_stats"])[-1]
+    e = est[round((s["target_stamp_ns"] - 10**9) / 20_000_000)]
+    assert s["weights_version"] == 7 and s["quantile_version"] == 3 and s["learned"] == 1
+    assert s["q_hat"] == pytest.approx(1.7) and s["latency_ms"] == pytest.approx(0.85)
+    assert s["band_x_m"] == pytest.approx(math.hypot(e.std[0], z * 0.05))
+    assert s["band_y_m"] == pytest.approx(math.hypot(e.std[1], z * 0.02))
+    cal = client.messages(TOPICS["calibration"])[-1]
+    assert cal == {
+        "version": 3,
+        "q_hat": 1.7,
+        "coverage": 0.912,
+        "target_coverage": pytest.approx(0.9),
+        "n": 500,
+        "mode": "split",
+    }
+
+    # The scene: the three trajectories as published, and the ellipse whose box is the band.
+    scene = next(
+        s
+        for s in reversed(client.messages(TOPICS["scene"]))
+        if len(s.entities) == 4 and all(len(e.lines[0].points) > 5 for e in s.entities)
+    )
+    ents = {e.id: e for e in scene.entities}
+    assert set(ents) == {
+        "trajectory/estimate",
+        "trajectory/groundtruth",
+        "trajectory/truth",
+        "ellipse",
+    }
+    line = ents["trajectory/estimate"].lines[0]
+    assert ents["trajectory/estimate"].frame_id == "odom"
+    xy = np.array([(p.x, p.y) for p in line.points])
+    # Published positions step 0.11 m (> trajectory_step_m): every one is kept, in order (from
+    # the first the server's subscriber saw).
+    k0 = round(xy[0, 0] / 0.1)
+    np.testing.assert_allclose(xy, [est[k0 + i].mean[:2] for i in range(len(xy))], atol=1e-9)
+    ring = ents["ellipse"].lines[0]
+    kinds = ring.DESCRIPTOR.fields_by_name["type"].enum_type.values_by_number
+    assert kinds[ring.type].name == "LINE_LOOP" and kinds[line.type].name == "LINE_STRIP"
+    pts = np.array([(p.x, p.y) for p in ring.points])
+    assert len(pts) == 64
+    # The ellipse is around the estimate the scene was built from (the latest at that time).
+    center = pts.mean(axis=0)
+    k_last = round(center[0] / 0.1)
+    e = est[k_last]
+    np.testing.assert_allclose(center, e.mean[:2], atol=1e-9)
+    half = np.abs(pts - center).max(axis=0)
+    band = [math.hypot(e.std[0], z * 0.05), math.hypot(e.std[1], z * 0.02)]
+    np.testing.assert_allclose(half, band, rtol=2e-3)  # 64 vertices: within cos(π/64)
+    # Tilted like the model's x–y correlation (ρ = 0.5 > 0): x and y grow together.
+    assert np.corrcoef(pts[:, 0], pts[:, 1])[0, 1] > 0.3
+
+
+def test_bad_input_is_counted_and_nothing_non_finite_is_sent(router, view, client, model_keys):
+    from mfrpinp.bus.session import open_session
+
+    proc, _ = view
+    keys = Keys("mfrpinp", ROBOT)
+    unsigned = Quantile(stamp_ns=1, seq=1, version=9, alpha=0.1, q_hat=3.0, n=10, mode="split")
+    # Finite on the wire (std = q̂·std_raw ≈ 1e160), but q̂² · cov_raw overflows to inf.
+    huge = np.diag([1e300, 1e300, 1.0, 1.0, 1.0, 1.0])
+    overflow = _estimate(
+        900,
+        cov_raw=huge,
+        std_raw=tuple(np.sqrt(np.diag(huge))),
+        std=tuple(1e10 * np.sqrt(np.diag(huge))),
+        q_hat=1e10,
+    )
+    session = open_session(router.zenoh())
+    try:
+        with Bus(router.zenoh(), "test-publisher") as bus:
+            est_pub = bus.publisher(keys.estimate)
+
+            def stats() -> dict:
+                s = client.messages(TOPICS["view_stats"])
+                return s[-1] if s else {}
+
+            def publish_bad(k: int) -> None:
+                session.put(keys.estimate, b"\xc1 not msgpack")
+                session.put(keys.estimate, encode(Wheels(stamp_ns=5, seq=k, omega=(1.0, 2.0))))
+                session.put(keys.quantile, encode(unsigned))
+                est_pub.put(overflow)
+
+            _publish_until(
+                client,
+                publish_bad,
+                lambda: (
+                    stats().get("rejected", 0) >= 2
+                    and stats().get("quantiles_refused", 0) >= 1
+                    and stats().get("nonfinite_dropped", 0) >= 1
+                ),
+                "the bad payloads counted on the view's stats",
+            )
+            # Still serving: a good estimate after the bad ones comes through.
+            _publish_until(
+                client,
+                lambda k: est_pub.put(_estimate(k)),
+                lambda: bool(client.messages(TOPICS["estimate_pose"])),
+                "a valid estimate after the bad input",
+            )
+    finally:
+        session.close()
+    assert proc.poll() is None, "the server died on bad input"
+    assert not client.messages(TOPICS["calibration"]), "an unsigned quantile was shown"
+    for p in client.messages(TOPICS["estimate_pose"]):
+        assert p.header.stamp.sec * 10**9 + p.header.stamp.nanosec != overflow.target_stamp_ns
+        assert np.all(np.isfinite(p.pose.covariance))
+    for s in client.messages(TOPICS["estimate_stats"]):
+        assert s["target_stamp_ns"] != overflow.target_stamp_ns  # JSON: no NaN/Infinity parsed
+
+
+def test_stops_cleanly_and_refuses_a_bad_url_or_a_taken_port(router, view, spawn):
+    proc, url = view
+    port = int(url.rsplit(":", 1)[1])
+    # A second server on the same port says why and exits 2 (nothing half-started).
+    second = spawn("foxglove", "--url", url, *router.overrides(), "--set",
+                   "security.require_signatures=false")  # fmt: skip
+    assert second.wait(30) == 2
+    assert "cannot serve Foxglove on" in second.stdout.read().decode()
+    bad = subprocess.run(
+        mfrpinp_cmd("foxglove", "--url", "http://127.0.0.1:80"),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert bad.returncode == 2 and "foxglove.url" in bad.stderr
+    assert wait_port("127.0.0.1", port, 1.0)  # the first one still serves
+    stop_process(proc, signal.SIGTERM, 10)
+    assert proc.returncode == 0, proc.stderr.read().decode()[-2000:]
+
+
+@pytest.mark.slow
+def test_up_with_foxglove_serves_the_running_system(tmp_path: Path):
+    """`mfrpinp up --foxglove`: the simulated robot's estimates, truth and scene in Foxglove."""
+    port, ws_port = free_port(), free_port()
+    sets = ["--set", f'zenoh.connect=["tcp/127.0.0.1:{port}"]',
+            "--set", f"foxglove.url=ws://127.0.0.1:{ws_port}"]  # fmt: skip
+    up = subprocess.Popen(
+        mfrpinp_cmd("up", "--foxglove", *sets, "--duration", "40", "--run-dir", str(tmp_path)),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        assert wait_port("127.0.0.1", ws_port, 60.0, up), "the live view did not start"
+        with FoxgloveClient(f"ws://127.0.0.1:{ws_port}") as c:
+            topics = [TOPICS["estimate_pose"], TOPICS["truth_pose"], TOPICS["scene"]]
+            c.wait_advertised(topics)
+            c.subscribe([*topics, TOPICS["estimate_stats"]])
+            wait_for(
+                lambda: (c.pump(0.2), len(c.messages(TOPICS["estimate_pose"])) > 50)[1],
+                60,
+                "estimates from the running system",
+            )
+            n0, t0 = len(c.messages(TOPICS["estimate_pose"])), time.monotonic()
+            c.pump(5.0)
+            hz = (len(c.messages(TOPICS["estimate_pose"])) - n0) / (time.monotonic() - t0)
+            print(f"foxglove: estimate poses at {hz:.1f} Hz over the WebSocket")
+            assert hz > 40
+            assert c.messages(TOPICS["truth_pose"]) and c.messages(TOPICS["scene"])
+            ids = {e.id for s in c.messages(TOPICS["scene"]) for e in s.entities}
+            assert {"trajectory/estimate", "trajectory/truth", "ellipse"} <= ids
+            for p in c.messages(TOPICS["estimate_pose"]):
+                assert np.all(np.isfinite(p.pose.covariance))
+    finally:
+        up.send_signal(signal.SIGINT)
+        code = up.wait(60)
+    out = up.stdout.read().decode()
+    assert code == 0, out[-2000:]
+    assert "foxglove" in json.loads((tmp_path / "processes.json").read_text())
