@@ -130,5 +130,35 @@ services:
       retries: 3
       start_period: 30s
 
+  # The live view in Foxglove (`mfrpinp foxglove`), in its own small image (no torch). Opt in:
+  #   docker compose --profile viz up --build
+  # then in Foxglove: Open connection -> Foxglove WebSocket -> ws://127.0.0.1:8765. Published on
+  # the host's loopback only, like the router: whoever reaches it sees every estimate.
+  foxglove:
+    build: {context: ., args: {EXTRAS: viz}}
+    image: mfrpinp-viz:0.1.0
+    profiles: [viz]
+    init: true
+    restart: unless-stopped
+    depends_on: [router]
+    command: ["foxglove"]
+    environment:
+      MFRPINP_CONFIG: /app/config/default.yaml
+      MFRPINP__ZENOH__MODE: client
+      MFRPINP__ZENOH__CONNECT: '["tcp/router:7447"]'
+      MFRPINP__SECURITY__TRUSTED_KEYS: '["/app/keys/model.pub"]'
+      MFRPINP__FOXGLOVE__URL: ws://0.0.0.0:8765
+    volumes:
+      - ./config:/app/config:ro
+      - ./keys/model.pub:/app/keys/model.pub:ro
+    ports:
+      - "127.0.0.1:8765:8765/tcp"
+    healthcheck:
+      test: ["CMD", "mfrpinp", "health", "foxglove", "--timeout", "3"]
+      interval: 15s
+      timeout: 10s
+      retries: 3
+      start_period: 30s
+
 volumes:
   trainer-state:

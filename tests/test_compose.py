@@ -21,7 +21,7 @@ def test_validates_against_the_compose_specification():
     from compose_spec import PyCompose  # a maintained, spec-complete validator (Rust)
 
     parsed = PyCompose.from_yaml(COMPOSE.read_text())
-    assert set(parsed.service_names()) == {"router", *SERVICES}
+    assert set(parsed.service_names()) == {"router", *SERVICES, "foxglove"}
     with pytest.raises(ValueError):
         PyCompose.from_yaml("services:\n  a:\n    image: x\n    restart: sometimes\n")
 
@@ -66,6 +66,31 @@ def test_model_keys_are_mounted_where_they_are_used(compose):
         if name == "inference":
             assert sec.trusted_keys == ("/app/keys/model.pub",)
             assert "./keys/model.pub:/app/keys/model.pub:ro" in volumes
+
+
+def test_foxglove_service_runs_the_live_view_of_up(compose):
+    """The opt-in live view: `up --foxglove`'s command, on the host's loopback, trusting the
+    public key like inference, in the image without torch."""
+    import tomllib
+
+    specs = {s.name: list(s.args) for s in process_specs(1.0, 600.0, False, "", "", True)}
+    svc = compose["services"]["foxglove"]
+    assert svc["command"] == specs["foxglove"]
+    assert svc["profiles"] == ["viz"] and svc["depends_on"] == ["router"]
+    assert svc["healthcheck"]["test"][:4] == ["CMD", "mfrpinp", "health", "foxglove"]
+    env = svc["environment"]
+    cfg = load_config(env={**env, "MFRPINP_CONFIG": str(ROOT / "config" / "default.yaml")})
+    assert cfg.zenoh.connect == ("tcp/router:7447",) and cfg.zenoh.mode == "client"
+    assert cfg.security.trusted_keys == ("/app/keys/model.pub",)
+    assert cfg.security.signing_key is None
+    assert "./keys/model.pub:/app/keys/model.pub:ro" in svc["volumes"]
+    host, port = cfg.foxglove.host_port()
+    assert host == "0.0.0.0" and svc["ports"] == [f"127.0.0.1:{port}:{port}/tcp"]
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    extras = extras["optional-dependencies"]
+    assert svc["build"]["args"]["EXTRAS"] == "viz"
+    assert any(d.startswith("foxglove-sdk") for d in extras["viz"])
+    assert not any(d.startswith("torch") for d in extras["viz"])
 
 
 # -- the split deployment: compose.robot.yaml and compose.workstation.yaml ---------------------

@@ -469,7 +469,7 @@ def test_up_with_foxglove_serves_the_running_system(tmp_path: Path):
     sets = ["--set", f'zenoh.connect=["tcp/127.0.0.1:{port}"]',
             "--set", f"foxglove.url=ws://127.0.0.1:{ws_port}"]  # fmt: skip
     up = subprocess.Popen(
-        mfrpinp_cmd("up", "--foxglove", *sets, "--duration", "40", "--run-dir", str(tmp_path)),
+        mfrpinp_cmd("up", "--foxglove", *sets, "--duration", "60", "--run-dir", str(tmp_path)),
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
     )
@@ -489,9 +489,14 @@ def test_up_with_foxglove_serves_the_running_system(tmp_path: Path):
             hz = (len(c.messages(TOPICS["estimate_pose"])) - n0) / (time.monotonic() - t0)
             print(f"foxglove: estimate poses at {hz:.1f} Hz over the WebSocket")
             assert hz > 40
-            assert c.messages(TOPICS["truth_pose"]) and c.messages(TOPICS["scene"])
-            ids = {e.id for s in c.messages(TOPICS["scene"]) for e in s.entities}
-            assert {"trajectory/estimate", "trajectory/truth", "ellipse"} <= ids
+            assert c.messages(TOPICS["truth_pose"])
+            want = {"trajectory/estimate", "trajectory/truth", "trajectory/groundtruth", "ellipse"}
+
+            def moved() -> bool:  # a trajectory shows once the robot moved its first step
+                c.pump(0.2)
+                return any(want <= {e.id for e in s.entities} for s in c.messages(TOPICS["scene"]))
+
+            wait_for(moved, 30, "the three trajectories and the ellipse in the scene")
             for p in c.messages(TOPICS["estimate_pose"]):
                 assert np.all(np.isfinite(p.pose.covariance))
     finally:
