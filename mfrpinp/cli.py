@@ -411,6 +411,15 @@ def foxglove_(
             help="ws://HOST:PORT to listen on (default: foxglove.url).", show_default=False
         ),
     ] = None,
+    layout: Annotated[
+        Path | None,
+        typer.Option(
+            "--layout",
+            help="Write a Foxglove layout for this config's topics to this file and exit "
+            "(docs/foxglove-layout.json is the default config's).",
+            show_default=False,
+        ),
+    ] = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -423,8 +432,19 @@ def foxglove_(
     """
     sets = [*(set_ or []), *([f"foxglove.url={url}"] if url is not None else [])]
     cfg = _setup(config, sets, log_level, "foxglove")
-    from mfrpinp.liveview import run_foxglove
+    from mfrpinp.liveview import layout_json, run_foxglove
 
+    if layout is not None:
+        try:
+            layout.write_text(layout_json(cfg))
+        except ImportError:
+            typer.echo("error: the layout needs foxglove-sdk: pip install 'mfrpinp[viz]'", err=True)
+            raise typer.Exit(2) from None
+        except OSError as exc:
+            typer.echo(f"error: cannot write {layout}: {exc.strerror}", err=True)
+            raise typer.Exit(2) from None
+        typer.echo(f"wrote {layout} (Foxglove: Layouts -> Import from file)")
+        raise typer.Exit(0)
     raise typer.Exit(run_foxglove(cfg, typer.echo))
 
 

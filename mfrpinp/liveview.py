@@ -179,16 +179,7 @@ class LiveView:
         self._z = sidak_z(cfg.calibrator.alpha)
         self._frame = cfg.ros.frame_id
         fc = cfg.foxglove
-        root = f"/{cfg.robot_id}"
-        self.topics = {
-            "estimate_pose": f"{root}/estimate/pose",
-            "groundtruth_pose": f"{root}/groundtruth/pose",
-            "truth_pose": f"{root}/truth/pose",
-            "scene": f"{root}/scene",
-            "estimate_stats": f"{root}/estimate/stats",
-            "calibration": f"{root}/calibration",
-            "view_stats": f"{root}/foxglove/stats",
-        }
+        self.topics = topic_names(cfg.robot_id)
         pose_schema = foxglove.Schema(
             name=cdr.POSE_WITH_COVARIANCE_STAMPED,
             encoding="ros2msg",
@@ -387,6 +378,112 @@ class LiveView:
             else:
                 self._drop("ellipse")
         return SceneUpdate(entities=entities)
+
+
+def topic_names(robot_id: str) -> dict[str, str]:
+    """The view's Foxglove topics by role (one place: the server and the layout use it)."""
+    root = f"/{robot_id}"
+    return {
+        "estimate_pose": f"{root}/estimate/pose",
+        "groundtruth_pose": f"{root}/groundtruth/pose",
+        "truth_pose": f"{root}/truth/pose",
+        "scene": f"{root}/scene",
+        "estimate_stats": f"{root}/estimate/stats",
+        "calibration": f"{root}/calibration",
+        "view_stats": f"{root}/foxglove/stats",
+    }
+
+
+def layout_json(cfg: Config) -> str:
+    """A Foxglove layout (JSON, ``foxglove.layouts``) for this config's topics: the 3-D panel
+    (poses with their covariance, the scene, following ``ros.frame_id``), plots of q-hat and
+    coverage, of the weights and quantile versions and of the band, and the view's counters.
+    docs/foxglove-layout.json is this for the default config (``mfrpinp foxglove --layout``)."""
+    import foxglove.layouts as fl
+
+    t = topic_names(cfg.robot_id)
+    est, cal = t["estimate_stats"], t["calibration"]
+
+    def pose(color: str) -> Any:
+        return fl.BaseRendererPoseTopicSettings(
+            visible=True, type="arrow", color=color, show_covariance=True, covariance_color=color
+        )
+
+    def plot(title: str, series: list[tuple[str, str]]) -> Any:
+        return fl.PlotPanel(
+            title=title,
+            config=fl.PlotConfig(
+                paths=[
+                    fl.PlotSeries(value=v, label=label, timestamp_method="receiveTime")
+                    for v, label in series
+                ],
+                show_legend=True,
+            ),
+        )
+
+    three_d = fl.ThreeDeePanel(
+        title=f"{cfg.robot_id}: estimate, ground truth, truth",
+        config=fl.ThreeDeeConfig(
+            follow_tf=cfg.ros.frame_id,
+            follow_mode="follow-none",
+            topics={
+                t["estimate_pose"]: pose("#1f77b4"),
+                t["groundtruth_pose"]: pose("#2ca02c"),
+                t["truth_pose"]: fl.BaseRendererPoseTopicSettings(
+                    visible=True, type="arrow", color="#e6e6e6"
+                ),
+                t["scene"]: fl.BaseRendererSceneUpdateTopicSettings(visible=True),
+            },
+        ),
+    )
+    side = fl.SplitContainer(
+        direction="column",
+        items=[
+            fl.SplitItem(
+                content=plot(
+                    "calibration",
+                    [
+                        (f"{est}.q_hat", "q-hat (in use)"),
+                        (f"{cal}.coverage", "coverage (calibrator)"),
+                        (f"{cal}.target_coverage", "target coverage"),
+                    ],
+                )
+            ),
+            fl.SplitItem(
+                content=plot(
+                    "versions",
+                    [
+                        (f"{est}.weights_version", "weights version"),
+                        (f"{est}.quantile_version", "quantile version"),
+                        (f"{est}.learned", "learned (1) / physics (0)"),
+                    ],
+                )
+            ),
+            fl.SplitItem(
+                content=plot(
+                    "band [m]",
+                    [(f"{est}.band_x_m", "band x"), (f"{est}.band_y_m", "band y")],
+                )
+            ),
+            fl.SplitItem(
+                proportion=0.6,
+                content=fl.RawMessagesPanel(
+                    title="live view counters",
+                    config=fl.RawMessagesConfig(topic_path=t["view_stats"], expansion="all"),
+                ),
+            ),
+        ],
+    )
+    layout = fl.Layout(
+        content=fl.SplitContainer(
+            direction="row",
+            items=[
+                fl.SplitItem(proportion=3, content=three_d),
+                fl.SplitItem(proportion=2, content=side),
+            ],
+        )
+    )
+    return json.dumps(json.loads(layout.to_json()), indent=2) + "\n"
 
 
 def _timestamp(stamp_ns: int) -> Any:

@@ -505,3 +505,42 @@ def test_up_with_foxglove_serves_the_running_system(tmp_path: Path):
     out = up.stdout.read().decode()
     assert code == 0, out[-2000:]
     assert "foxglove" in json.loads((tmp_path / "processes.json").read_text())
+
+
+def test_the_shipped_layout_is_the_default_configs_and_names_real_fields():
+    from mfrpinp.config import load_config
+    from mfrpinp.liveview import (
+        CALIBRATION_SCHEMA,
+        ESTIMATE_STATS_SCHEMA,
+        layout_json,
+        topic_names,
+    )
+
+    cfg = load_config(env={})
+    shipped = Path(__file__).resolve().parent.parent / "docs" / "foxglove-layout.json"
+    assert shipped.read_text() == layout_json(cfg), "regenerate: mfrpinp foxglove --layout FILE"
+    layout = json.loads(shipped.read_text())
+    topics = topic_names(cfg.robot_id)
+    assert set(topics.values()) == set(TOPICS.values())  # what the server advertises (above)
+    fields = {
+        topics["estimate_stats"]: ESTIMATE_STATS_SCHEMA["properties"],
+        topics["calibration"]: CALIBRATION_SCHEMA["properties"],
+    }
+
+    def panels(node: dict):
+        if node.get("type") == "panel":
+            yield node
+        for item in node.get("items", []):
+            yield from panels(item["content"])
+
+    found = {p["panelType"]: p for p in panels(layout["content"])}
+    assert set(found) == {"ThreeDee", "Plot", "RawMessages"}
+    three_d = found["ThreeDee"]["config"]
+    assert set(three_d["topics"]) <= set(topics.values()) and three_d["followTf"] == "odom"
+    assert three_d["topics"][topics["estimate_pose"]]["showCovariance"] is True
+    plotted = [s["value"] for p in panels(layout["content"]) if p["panelType"] == "Plot"
+               for s in p["config"]["paths"]]  # fmt: skip
+    assert len(plotted) >= 6
+    for path in plotted:
+        topic, _, field = path.rpartition(".")
+        assert field in fields[topic], path
