@@ -13,3 +13,6 @@ zenoh:
 # trusted_keys (inference).
 security:
   require_signatures: true
+# The live view (`mfrpinp foxglove`, `up --foxglove`): in Foxglove, Open connection -> Foxglove
+# WebSocket -> this URL. Loopback: whoever reaches it sees every estimate.
+foxglove: {url: "ws://127.0.0.1:8765"}
