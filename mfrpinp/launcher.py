@@ -251,6 +251,12 @@ def run_up(
             f"--set 'zenoh.connect=[\"tcp/127.0.0.1:{port + 1}\"]'."
         )
         return 2
+    if foxglove and port_open(*cfg.foxglove.host_port()):
+        console.print(
+            f"[red]error:[/] something already listens on {cfg.foxglove.url} (another live "
+            "view?). Stop it or pick another with --set foxglove.url=ws://127.0.0.1:PORT."
+        )
+        return 2
     common = ["--log-level", log_level]
     if config_path is not None:
         common += ["--config", str(config_path)]

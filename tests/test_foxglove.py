@@ -442,7 +442,7 @@ def test_bad_input_is_counted_and_nothing_non_finite_is_sent(router, view, clien
         assert s["target_stamp_ns"] != overflow.target_stamp_ns  # JSON: no NaN/Infinity parsed
 
 
-def test_stops_cleanly_and_refuses_a_bad_url_or_a_taken_port(router, view, spawn):
+def test_stops_cleanly_and_refuses_a_bad_url_or_a_taken_port(router, view, spawn, tmp_path):
     proc, url = view
     port = int(url.rsplit(":", 1)[1])
     # A second server on the same port says why and exits 2 (nothing half-started).
@@ -457,6 +457,14 @@ def test_stops_cleanly_and_refuses_a_bad_url_or_a_taken_port(router, view, spawn
         timeout=60,
     )
     assert bad.returncode == 2 and "foxglove.url" in bad.stderr
+    # `up --foxglove` refuses a taken view port up front (its supervisor would restart a view
+    # that cannot bind for ever).
+    up = subprocess.run(
+        mfrpinp_cmd("up", "--foxglove", "--set", f"foxglove.url={url}", "--set",
+                    f'zenoh.connect=["tcp/127.0.0.1:{free_port()}"]', "--run-dir", str(tmp_path)),
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert up.returncode == 2 and f"already listens on {url}" in up.stdout, up.stdout
     assert wait_port("127.0.0.1", port, 1.0)  # the first one still serves
     stop_process(proc, signal.SIGTERM, 10)
     assert proc.returncode == 0, proc.stderr.read().decode()[-2000:]
