@@ -457,6 +457,13 @@ def test_stops_cleanly_and_refuses_a_bad_url_or_a_taken_port(router, view, spawn
         timeout=60,
     )
     assert bad.returncode == 2 and "foxglove.url" in bad.stderr
+    # The SDK speaks the protocol's current name only: a client offering just the old one is
+    # refused at the handshake (what the README says about older viewers).
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    with pytest.raises(InvalidStatus, match="400"):
+        connect(url, subprotocols=["foxglove.websocket.v1"], open_timeout=10).__enter__()
     # `up --foxglove` refuses a taken view port up front (its supervisor would restart a view
     # that cannot bind for ever).
     up = subprocess.run(
