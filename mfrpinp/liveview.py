@@ -4,21 +4,17 @@ Subscribes (through the project's :class:`~mfrpinp.bus.bus.Bus`, so every payloa
 and validated by the schemas, and a bad one is refused and counted) to the estimate, the
 ground truth, the simulator's truth and the quantile, and serves them with ``foxglove-sdk``
 (its WebSocket server; subprotocol ``foxglove.sdk.v1``, the current name of
-``foxglove.websocket.v1``). Topics, ``R`` = ``/<robot_id>``:
+``foxglove.websocket.v1``). Topics (:func:`topic_names`), ``R`` = ``/<robot_id>``:
 
-=============================  ===========================================  ====================
-topic                          schema (encoding)                            from
-=============================  ===========================================  ====================
-``R/estimate/pose``            ``geometry_msgs/msg/PoseWithCovarianceStamped``  ``state/estimate``
-                               (cdr; ros2msg)
-``R/groundtruth/pose``         same (the fused state and its covariance)    ``state/groundtruth``
-``R/truth/pose``               ``foxglove.PoseInFrame`` (protobuf)          ``sim/truth`` (sim)
-``R/scene``                    ``foxglove.SceneUpdate`` (protobuf)          all three, at
-                                                                            ``foxglove.scene_hz``
-``R/estimate/stats``           ``mfrpinp.EstimateStats`` (json)             ``state/estimate``
-``R/calibration``              ``mfrpinp.Calibration`` (json)               ``model/quantile``
-``R/foxglove/stats``           ``mfrpinp.ViewStats`` (json)                 this process
-=============================  ===========================================  ====================
+- ``R/estimate/pose``: ``geometry_msgs/msg/PoseWithCovarianceStamped`` (cdr, ros2msg schema),
+  from ``state/estimate``;
+- ``R/groundtruth/pose``: the same type, from ``state/groundtruth`` (state and covariance);
+- ``R/truth/pose``: ``foxglove.PoseInFrame`` (protobuf), from ``sim/truth`` (sim only);
+- ``R/scene``: ``foxglove.SceneUpdate`` (protobuf), the three trajectories and the ellipse, at
+  ``foxglove.scene_hz`` while a client subscribes;
+- ``R/estimate/stats``: ``mfrpinp.EstimateStats`` (json), from ``state/estimate``;
+- ``R/calibration``: ``mfrpinp.Calibration`` (json), from ``model/quantile``;
+- ``R/foxglove/stats``: ``mfrpinp.ViewStats`` (json), this process's counters.
 
 The estimate's covariance is the ROS bridge's (:func:`mfrpinp.ros.cdr.estimate_covariances`:
 ``q̂² · cov_raw`` plus the HF odometry's drift); the planar model fixes z, roll and pitch, so

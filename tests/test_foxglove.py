@@ -559,3 +559,23 @@ def test_the_shipped_layout_is_the_default_configs_and_names_real_fields():
     for path in plotted:
         topic, _, field = path.rpartition(".")
         assert field in fields[topic], path
+
+
+@pytest.mark.parametrize(
+    "url",
+    ["http://127.0.0.1:8765", "ws://127.0.0.1", "ws://127.0.0.1:0", "ws://127.0.0.1:70000",
+     "ws://127.0.0.1:8765/path", "ws:// 127.0.0.1:8765"],
+)  # fmt: skip
+def test_the_url_is_validated(url):
+    from mfrpinp.config import ConfigError, load_config
+
+    with pytest.raises(ConfigError, match="foxglove.url"):
+        load_config(overrides=[f"foxglove.url={url}"], env={})
+
+
+def test_the_url_gives_host_and_port():
+    from mfrpinp.config import load_config
+
+    assert load_config(env={}).foxglove.host_port() == ("127.0.0.1", 8765)
+    cfg = load_config(overrides=["foxglove.url=ws://[::1]:9000"], env={})
+    assert cfg.foxglove.host_port() == ("::1", 9000)
