@@ -403,6 +403,51 @@ def topics(
         )
 
 
+@app.command("foxglove")
+def foxglove_(
+    url: Annotated[
+        str | None,
+        typer.Option(
+            help="ws://HOST:PORT to listen on (default: foxglove.url).", show_default=False
+        ),
+    ] = None,
+    layout: Annotated[
+        Path | None,
+        typer.Option(
+            "--layout",
+            help="Write a Foxglove layout for this config's topics to this file and exit "
+            "(docs/foxglove-layout.json is the default config's).",
+            show_default=False,
+        ),
+    ] = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    log_level: LogLevelOpt = "info",
+) -> None:
+    """Serve the robot live to Foxglove: estimate pose and covariance, ground truth, (sim) true
+    pose, trajectories with the calibrated position ellipse, q-hat, coverage, weights version.
+
+    In Foxglove: Open connection -> Foxglove WebSocket -> the URL (default ws://127.0.0.1:8765);
+    docs/foxglove-layout.json is a ready layout. Needs the `viz` extra (foxglove-sdk).
+    """
+    sets = [*(set_ or []), *([f"foxglove.url={url}"] if url is not None else [])]
+    cfg = _setup(config, sets, log_level, "foxglove")
+    from mfrpinp.liveview import layout_json, run_foxglove
+
+    if layout is not None:
+        try:
+            layout.write_text(layout_json(cfg))
+        except ImportError:
+            typer.echo("error: the layout needs foxglove-sdk: pip install 'mfrpinp[viz]'", err=True)
+            raise typer.Exit(2) from None
+        except OSError as exc:
+            typer.echo(f"error: cannot write {layout}: {exc.strerror}", err=True)
+            raise typer.Exit(2) from None
+        typer.echo(f"wrote {layout} (Foxglove: Layouts -> Import from file)")
+        raise typer.Exit(0)
+    raise typer.Exit(run_foxglove(cfg, typer.echo))
+
+
 def _wait(duration: float) -> None:
     import threading
 
@@ -434,6 +479,13 @@ def up(
             "(learned, LF-only UKF, physics) and the band's coverage of the truth.",
         ),
     ] = None,
+    foxglove: Annotated[
+        bool,
+        typer.Option(
+            "--foxglove",
+            help="Also serve the live view to Foxglove on foxglove.url (`mfrpinp foxglove`).",
+        ),
+    ] = False,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -458,7 +510,9 @@ def up(
     if run_dir is None:
         run_dir = Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     raise typer.Exit(
-        run_up(cfg, config, set_ or [], speed, duration, router_, log_level, run_dir, record)
+        run_up(
+            cfg, config, set_ or [], speed, duration, router_, log_level, run_dir, record, foxglove
+        )
     )
 
 
