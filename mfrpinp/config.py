@@ -509,6 +509,13 @@ class CalibratorConfig(_Section):
     )
     denial_s: float = Field(30.0, gt=0, le=600, description="length of those denials [s]")
     denial_warm_s: float = Field(10.0, ge=0, le=600, description="HF-fed run-in before each [s]")
+    horizon_window: int = Field(
+        20_000,
+        ge=10,
+        le=1_000_000,
+        description="scores kept per horizon bin: many denials, not the newest one (a 30 s "
+        "denial puts 1000 steps into one bin; its steps are one draw of the driving)",
+    )
     horizon_edges_s: tuple[float, ...] = Field(
         (0.0, 1.0, 5.0, 10.0, 30.0),
         min_length=1,

@@ -100,6 +100,12 @@ def build_scenario(
     return sc
 
 
+# The simulated scenarios calibrate on a fifth of the log: the band's calibration needs
+# denials over varied driving (measured, sim-hf-denied at 0.6/0.7: the test denial's velocity
+# errors were twice the 40 s calibration part's, relative to σ, and the band under-covered).
+SIM_TRAIN_END, SIM_CALIB_END = 0.6, 0.8
+
+
 def _cfg(config: str | Path | None, sets: list[str]) -> Config:
     return load_config(config, sets)
 
@@ -110,7 +116,7 @@ def _check_duration(d: float, minimum: float, name: str) -> None:
 
 
 def _stationary(seed, quick, log, overrides, config, duration) -> Scenario:
-    d = duration or (60.0 if quick else 300.0)
+    d = duration or (60.0 if quick else 400.0)
     _check_duration(d, 30.0, "sim-stationary")
     cfg = _cfg(config, ["sim.plant.terrain=[{duration_s: 100000, friction: 1.0}]", *overrides])
     seg = 10.0 if quick else 30.0
@@ -119,8 +125,8 @@ def _stationary(seed, quick, log, overrides, config, duration) -> Scenario:
         "simulated robot, one terrain (friction 1.0); ICP/VO withheld on the trajectory segments",
         cfg,
         _sim(cfg, d, seed),
-        0.6,
-        0.7,
+        SIM_TRAIN_END,
+        SIM_CALIB_END,
         seg,
         ("icp", "vo"),
         "truth",
@@ -128,9 +134,9 @@ def _stationary(seed, quick, log, overrides, config, duration) -> Scenario:
 
 
 def _terrain_change(seed, quick, log, overrides, config, duration) -> Scenario:
-    d = duration or (60.0 if quick else 300.0)
+    d = duration or (60.0 if quick else 400.0)
     _check_duration(d, 30.0, "sim-terrain-change")
-    change = 0.85 * d  # the middle of the test part [0.7, 1.0)
+    change = 0.9 * d  # the middle of the test part [SIM_CALIB_END, 1.0)
     terrain = f"[{{duration_s: {change}, friction: 1.0}}, {{duration_s: 100000, friction: 0.5}}]"
     cfg = _cfg(config, [f"sim.plant.terrain={terrain}", *overrides])
     seg = 10.0 if quick else 30.0
@@ -139,8 +145,8 @@ def _terrain_change(seed, quick, log, overrides, config, duration) -> Scenario:
         f"simulated robot; friction 1.0 -> 0.5 at t = {change:g} s, mid test part",
         cfg,
         _sim(cfg, d, seed),
-        0.6,
-        0.7,
+        SIM_TRAIN_END,
+        SIM_CALIB_END,
         seg,
         ("icp", "vo"),
         "truth",
@@ -150,7 +156,7 @@ def _terrain_change(seed, quick, log, overrides, config, duration) -> Scenario:
 
 def _hf_denied(seed, quick, log, overrides, config, duration) -> Scenario:
     seg = 10.0 if quick else 60.0
-    d = duration or (60.0 if quick else 400.0)
+    d = duration or (60.0 if quick else 500.0)
     _check_duration(d, 30.0, "sim-hf-denied")
     cfg = _cfg(config, ["sim.plant.terrain=[{duration_s: 100000, friction: 1.0}]", *overrides])
     return Scenario(
@@ -158,8 +164,8 @@ def _hf_denied(seed, quick, log, overrides, config, duration) -> Scenario:
         f"simulated robot; LiDAR ICP and VO withheld for {seg:g} s test segments",
         cfg,
         _sim(cfg, d, seed),
-        0.6,
-        0.7,
+        SIM_TRAIN_END,
+        SIM_CALIB_END,
         seg,
         ("icp", "vo"),
         "truth",
