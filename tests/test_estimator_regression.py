@@ -33,6 +33,7 @@ TINY = ModelConfig(
 )
 VARIANTS = {"imu": {}, "no_imu": {"imu_features": False}}
 FLOATS = ("mean", "std_raw", "prior", "cov", "hf_age_s", "gyro_bias", "drift_std")
+SIZES = {"mean": 6, "std_raw": 6, "prior": 6, "cov": 36, "drift_std": 3}
 S = 1_000_000_000
 
 
@@ -88,8 +89,7 @@ def run(cfg: Config, log, model: NumpyMFRPINP | None) -> dict[str, np.ndarray]:
             rows["none"].append(out is None)
             if out is None:
                 for k in FLOATS:
-                    rows[k].append(np.full(36 if k == "cov" else 3 if k == "drift_std" else 6
-                                           if k in ("mean", "std_raw", "prior") else 1, np.nan))  # fmt: skip
+                    rows[k].append(np.full(SIZES.get(k, 1), np.nan))
                 rows["stamp_ns"].append(-1)
                 rows["from_stamp_ns"].append(-1)
                 rows["mode"].append("")

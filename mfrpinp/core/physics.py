@@ -26,11 +26,21 @@ so at constant wheel speeds g2 settles to the g1 kinematics (u = r_w(ω_R+ω_L)/
 frame rotating at θ̇: ``u̇ = F_x/m + v θ̇`` and ``v̇ = F_y/m − u θ̇`` (the paper prints ``−v θ̇`` in
 the first; that sign is inconsistent with its own second equation).
 Integration is semi-implicit Euler with ``RobotParams.g2_substeps`` equal sub-steps.
+
+**One state at a time.** The online estimator steps one state per wheel sample, where numpy's
+per-call overhead on arrays of six numbers is most of the cost. :func:`g1_one`, :func:`g2_one`,
+:func:`g2_forces_one` and :func:`g2_jacobian` run the *same* code as :func:`g1`, :func:`g2` and
+:func:`g2_forces` (the component functions ``_g1_parts`` / ``_g2_parts`` / ``_forces``, written
+once for every backend) on Python floats: the same IEEE operations in the same order, so the
+results are bit for bit those of the batch functions (``tests/test_physics.py`` checks it on
+simulated states; ``sin``/``cos`` are ``math``'s, which equal numpy's float64 ones, ``atan2``
+numpy's, which ``math.atan2`` does not always equal in the last bit).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -42,28 +52,57 @@ Array = Any  # numpy.ndarray or torch.Tensor
 
 
 class _Ops:
-    """The handful of array operations the priors need, for one backend."""
+    """The handful of array operations the priors need, for one backend: numpy arrays, torch
+    tensors, or Python floats (one state; ``stack`` gives a tuple)."""
 
-    def __init__(self, is_torch: bool) -> None:
-        self.is_torch = is_torch
-        if is_torch:
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
+        self.is_torch = kind == "torch"
+        if kind == "torch":
             import torch  # imported lazily: the core must not need torch for numpy users
 
             self.sin, self.cos, self.atan2 = torch.sin, torch.cos, torch.atan2
             self.stack = lambda xs: torch.stack(xs, dim=-1)
             self.as_array = lambda v, like: torch.as_tensor(v, dtype=like.dtype, device=like.device)
-        else:
+        elif kind == "numpy":
             self.sin, self.cos, self.atan2 = np.sin, np.cos, np.arctan2
             self.stack = lambda xs: np.stack(xs, axis=-1)
             self.as_array = lambda v, like: np.asarray(v, dtype=np.result_type(like, np.float64))
+        else:
+            self.sin, self.cos, self.atan2 = math.sin, math.cos, _atan2
+            self.stack = tuple
+            self.as_array = lambda v, like: float(v)
+
+
+def _atan2(y: float, x: float) -> float:
+    # numpy's atan2 on floats: bit-equal to its array loop (math.atan2 differs in ~1 of 13).
+    return float(np.arctan2(y, x))
+
+
+_NUMPY, _FLOAT = _Ops("numpy"), _Ops("float")
+_TORCH: list[_Ops] = []  # built on first use (imports torch)
 
 
 def _ops(a: Array) -> _Ops:
-    return _Ops(type(a).__module__.startswith("torch"))
+    if type(a) is float:
+        return _FLOAT
+    if type(a).__module__.startswith("torch"):
+        if not _TORCH:
+            _TORCH.append(_Ops("torch"))
+        return _TORCH[0]
+    return _NUMPY
+
+
+def _wrap_float(a: float) -> float:
+    """:func:`wrap_angle` of one Python float (the same operations, no arrays)."""
+    w = _atan2(math.sin(a), math.cos(a))
+    return w + 2 * math.pi if w <= -math.pi else w
 
 
 def wrap_angle(a: Array) -> Array:
-    """Wrap angles to (−π, π] (numpy or torch, any shape)."""
+    """Wrap angles to (−π, π] (numpy or torch, any shape; a Python float gives a float)."""
+    if type(a) is float:
+        return _wrap_float(a)
     ops = _ops(a)
     w = ops.atan2(ops.sin(a), ops.cos(a))
     # atan2 returns −π for the exact branch point; map it to +π so the interval is (−π, π].
@@ -74,10 +113,30 @@ def wrap_angle(a: Array) -> Array:
     return np.where(w <= -math.pi, w + 2 * math.pi, w)
 
 
+def _wheel_twist(w_l: Array, w_r: Array, p: RobotParams) -> tuple[Array, Array]:
+    return p.r_w * (w_r + w_l) / 2.0, p.r_w * (w_r - w_l) / p.L
+
+
 def wheel_twist(u: Array, p: RobotParams) -> tuple[Array, Array]:
     """Body forward speed v [m/s] and yaw rate θ̇ [rad/s] from wheel speeds ``u`` [..., 2]."""
-    w_l, w_r = u[..., 0], u[..., 1]
-    return p.r_w * (w_r + w_l) / 2.0, p.r_w * (w_r - w_l) / p.L
+    return _wheel_twist(u[..., 0], u[..., 1], p)
+
+
+def _g1_parts(
+    px: Array, py: Array, th: Array, w_l: Array, w_r: Array, dt: Array, p: RobotParams, ops: _Ops
+) -> tuple[Array, ...]:
+    v, w = _wheel_twist(w_l, w_r, p)
+    th_mid = th + 0.5 * w * dt
+    th_new = th + w * dt
+    th_new = _wrap_float(th_new) if ops.kind == "float" else wrap_angle(th_new)
+    return (
+        px + v * ops.cos(th_mid) * dt,
+        py + v * ops.sin(th_mid) * dt,
+        th_new,
+        v * ops.cos(th_new),
+        v * ops.sin(th_new),
+        w,
+    )
 
 
 def g1(x: Array, u: Array, dt: Array, p: RobotParams) -> Array:
@@ -89,27 +148,27 @@ def g1(x: Array, u: Array, dt: Array, p: RobotParams) -> Array:
     """
     ops = _ops(x)
     dt = ops.as_array(dt, x)
-    v, w = wheel_twist(u, p)
-    th = x[..., 2]
-    th_mid = th + 0.5 * w * dt
-    th_new = wrap_angle(th + w * dt)
     return ops.stack(
-        [
-            x[..., 0] + v * ops.cos(th_mid) * dt,
-            x[..., 1] + v * ops.sin(th_mid) * dt,
-            th_new,
-            v * ops.cos(th_new),
-            v * ops.sin(th_new),
-            w,
-        ]
+        list(_g1_parts(x[..., 0], x[..., 1], x[..., 2], u[..., 0], u[..., 1], dt, p, ops))
     )
+
+
+def g1_one(x: Sequence[float], u: Sequence[float], dt: float, p: RobotParams) -> tuple[float, ...]:
+    """:func:`g1` of one state ``x`` (6 floats) under ``u`` (2 floats): the next state as a
+    6-tuple of floats, bit for bit what :func:`g1` gives for that row."""
+    return _g1_parts(
+        float(x[0]), float(x[1]), float(x[2]), float(u[0]), float(u[1]), float(dt), p, _FLOAT
+    )
+
+
+def _body_velocity(th: Array, xd: Array, yd: Array, ops: _Ops) -> tuple[Array, Array]:
+    c, s = ops.cos(th), ops.sin(th)
+    return c * xd + s * yd, -s * xd + c * yd
 
 
 def body_velocity(x: Array) -> tuple[Array, Array]:
     """Body-frame (u forward, v left) velocity [m/s] of inertial states ``x`` [..., 6]."""
-    ops = _ops(x)
-    c, s = ops.cos(x[..., 2]), ops.sin(x[..., 2])
-    return c * x[..., 3] + s * x[..., 4], -s * x[..., 3] + c * x[..., 4]
+    return _body_velocity(x[..., 2], x[..., 3], x[..., 4], _ops(x))
 
 
 def g2_forces(x: Array, u: Array, p: RobotParams) -> Array:
@@ -119,37 +178,126 @@ def g2_forces(x: Array, u: Array, p: RobotParams) -> Array:
     """
     ops = _ops(x)
     ub, vb = body_velocity(x)
-    return ops.stack(list(_forces(ub, vb, x[..., 5], u, p)))
+    return ops.stack(list(_forces(ub, vb, x[..., 5], u[..., 0], u[..., 1], p)))
 
 
-def _forces(ub: Array, vb: Array, r: Array, u: Array, p: RobotParams) -> tuple[Array, Array, Array]:
-    w_l, w_r = u[..., 0], u[..., 1]
+def g2_forces_one(x: Sequence[float], u: Sequence[float], p: RobotParams) -> tuple[float, ...]:
+    """:func:`g2_forces` of one state (6 floats) under ``u`` (2 floats), as a 3-tuple."""
+    ub, vb = _body_velocity(float(x[2]), float(x[3]), float(x[4]), _FLOAT)
+    return _forces(ub, vb, float(x[5]), float(u[0]), float(u[1]), p)
+
+
+def _forces(
+    ub: Array, vb: Array, r: Array, w_l: Array, w_r: Array, p: RobotParams
+) -> tuple[Array, Array, Array]:
     f_x = p.C_t * (p.r_w * (w_r + w_l) / 2.0 - ub)
     f_y = -p.C_alpha * vb
     m_z = p.C_t * p.L / 4.0 * (p.r_w * (w_r - w_l) - p.L * r)
     return f_x, f_y, m_z
 
 
-def g2(x: Array, u: Array, dt: Array, p: RobotParams) -> Array:
-    """Newton–Euler skid-steer prior with linear slip: next state ``[..., 6]`` after ``dt`` s."""
-    ops = _ops(x)
-    dt = ops.as_array(dt, x)
+def _g2_parts(
+    x: Sequence[Array],
+    w_l: Array,
+    w_r: Array,
+    dt: Array,
+    p: RobotParams,
+    ops: _Ops,
+    jac: list[np.ndarray] | None = None,
+) -> tuple[Array, ...]:
+    """g2 on the state's components ``x = (x, y, θ, ẋ, ẏ, θ̇)``. ``jac`` (one float state only):
+    a list that receives the ``[6, 6]`` Jacobian ∂g2/∂x, accumulated through the same sub-steps
+    (forward mode, by hand: the robot side has no autograd)."""
     n = p.g2_substeps
     h = dt / n
-    px, py, th, r = x[..., 0], x[..., 1], x[..., 2], x[..., 5]
-    ub, vb = body_velocity(x)
+    px, py, th, r = x[0], x[1], x[2], x[5]
+    ub, vb = _body_velocity(th, x[3], x[4], ops)
+    if jac is not None:
+        # Internal coordinates z = (x, y, θ, u, v, θ̇); J = ∂z/∂x at the start.
+        c0, s0 = ops.cos(th), ops.sin(th)
+        J = np.array(
+            [
+                [1.0, 0, 0, 0, 0, 0],
+                [0, 1.0, 0, 0, 0, 0],
+                [0, 0, 1.0, 0, 0, 0],
+                [0, 0, vb, c0, s0, 0],
+                [0, 0, -ub, -s0, c0, 0],
+                [0, 0, 0, 0, 0, 1.0],
+            ]
+        )
+        ku, kv = 1.0 - h * p.C_t / p.m, 1.0 - h * p.C_alpha / p.m
+        kr = 1.0 - h * p.C_t * p.L * p.L / (4.0 * p.I_z)
     for _ in range(n):
-        f_x, f_y, m_z = _forces(ub, vb, r, u, p)
+        f_x, f_y, m_z = _forces(ub, vb, r, w_l, w_r, p)
         # Semi-implicit Euler: velocities first, then pose with the new velocities.
-        ub, vb, r = (
+        ub1, vb1, r1 = (
             ub + h * (f_x / p.m + vb * r),
             vb + h * (f_y / p.m - ub * r),
             r + h * (m_z / p.I_z),
         )
-        th_mid = th + 0.5 * h * r
-        px = px + h * (ub * ops.cos(th_mid) - vb * ops.sin(th_mid))
-        py = py + h * (ub * ops.sin(th_mid) + vb * ops.cos(th_mid))
+        th_mid = th + 0.5 * h * r1
+        cm, sm = ops.cos(th_mid), ops.sin(th_mid)
+        if jac is not None:
+            # ∂z1/∂z of this sub-step: rows of (u1, v1, θ̇1) over (u, v, θ̇), then the pose.
+            du, dv = (ku, h * r, h * vb), (-h * r, kv, -h * ub)
+            a_x, a_y = -ub1 * sm - vb1 * cm, ub1 * cm - vb1 * sm  # ∂(ẋ, ẏ)/∂θ_mid
+            hr = 0.5 * h * kr  # ∂θ_mid/∂θ̇
+            A = np.array(
+                [
+                    [1.0, 0, h * a_x, h * (cm * du[0] - sm * dv[0]),
+                     h * (cm * du[1] - sm * dv[1]), h * (cm * du[2] - sm * dv[2] + a_x * hr)],
+                    [0, 1.0, h * a_y, h * (sm * du[0] + cm * dv[0]),
+                     h * (sm * du[1] + cm * dv[1]), h * (sm * du[2] + cm * dv[2] + a_y * hr)],
+                    [0, 0, 1.0, 0, 0, h * kr],
+                    [0, 0, 0, du[0], du[1], du[2]],
+                    [0, 0, 0, dv[0], dv[1], dv[2]],
+                    [0, 0, 0, 0, 0, kr],
+                ]
+            )  # fmt: skip
+            J = A @ J
+        ub, vb, r = ub1, vb1, r1
+        px = px + h * (ub * cm - vb * sm)
+        py = py + h * (ub * sm + vb * cm)
         th = th + h * r
-    th = wrap_angle(th)
+    th = _wrap_float(th) if ops.kind == "float" else wrap_angle(th)
     c, s = ops.cos(th), ops.sin(th)
-    return ops.stack([px, py, th, c * ub - s * vb, s * ub + c * vb, r])
+    out = (px, py, th, c * ub - s * vb, s * ub + c * vb, r)
+    if jac is not None:
+        # z → the inertial state: (ẋ, ẏ) = R(θ)(u, v); wrapping θ has derivative 1.
+        to_x = np.array(
+            [
+                [1.0, 0, 0, 0, 0, 0],
+                [0, 1.0, 0, 0, 0, 0],
+                [0, 0, 1.0, 0, 0, 0],
+                [0, 0, -out[4], c, -s, 0],
+                [0, 0, out[3], s, c, 0],
+                [0, 0, 0, 0, 0, 1.0],
+            ]
+        )
+        jac.append(to_x @ J)
+    return out
+
+
+def g2(x: Array, u: Array, dt: Array, p: RobotParams) -> Array:
+    """Newton–Euler skid-steer prior with linear slip: next state ``[..., 6]`` after ``dt`` s."""
+    ops = _ops(x)
+    dt = ops.as_array(dt, x)
+    parts = _g2_parts([x[..., i] for i in range(6)], u[..., 0], u[..., 1], dt, p, ops)
+    return ops.stack(list(parts))
+
+
+def g2_one(x: Sequence[float], u: Sequence[float], dt: float, p: RobotParams) -> tuple[float, ...]:
+    """:func:`g2` of one state (6 floats) under ``u`` (2 floats) for ``dt`` [s]: the next state
+    as a 6-tuple, bit for bit what :func:`g2` gives for that row."""
+    return _g2_parts([float(v) for v in x[:6]], float(u[0]), float(u[1]), float(dt), p, _FLOAT)
+
+
+def g2_jacobian(
+    x: Sequence[float], u: Sequence[float], dt: float, p: RobotParams
+) -> tuple[tuple[float, ...], np.ndarray]:
+    """:func:`g2_one` and its Jacobian ``[6, 6]`` with respect to the state ``x`` (analytic,
+    through the semi-implicit sub-steps; ``u`` and ``dt`` held). The θ row is the derivative
+    of the unwrapped heading (wrapping is locally the identity)."""
+    jac: list[np.ndarray] = []
+    out = _g2_parts([float(v) for v in x[:6]], float(u[0]), float(u[1]), float(dt), p, _FLOAT, jac)
+    return out, jac[0]
