@@ -327,3 +327,64 @@ def test_streaming_equals_batch_with_imu(log):
             np.testing.assert_array_equal(one.arrays()[name][0], batch.arrays()[name][i], name)
         seen += 1
     assert seen == len(batch)
+
+
+def _stream_rows(fs, wns, omega, anchors, imu, imu_lag_ns, reanchor):
+    """Feed a stream as a bus would deliver it: IMU samples ``imu_lag_ns`` late (so some arrive
+    after the wheel sample they precede), wheel samples at their stamps; with ``reanchor`` each
+    step is pushed with a wrong anchor and then re-anchored on the right one. Returns the
+    sample for every k the stream gives (k → sample)."""
+    out, ii = {}, 0
+    for k in range(len(wns)):
+        if k and fs.ready:
+            # Sampled just before step k is pushed (as the estimator does): everything that has
+            # arrived by t_k, IMU stamped after t_{k-1} included (it must not enter).
+            while ii < len(imu.stamp_ns) and imu.stamp_ns[ii] + imu_lag_ns <= wns[k]:
+                fs.push_imu(int(imu.stamp_ns[ii]), imu.gyro[ii, 2], imu.accel[ii, :2])
+                ii += 1
+            if wns[k] - wns[k - 1] <= fs.max_step_ns:  # else not one step (nor in the batch)
+                out[k - 1] = fs.sample(int(wns[k]))
+        while ii < len(imu.stamp_ns) and imu.stamp_ns[ii] + imu_lag_ns <= wns[k]:
+            fs.push_imu(int(imu.stamp_ns[ii]), imu.gyro[ii, 2], imu.accel[ii, :2])
+            ii += 1
+        if reanchor:
+            fs.push(int(wns[k]), omega[k], anchors[k] + 0.5)
+            fs.replace_anchor(anchors[k])
+        else:
+            fs.push(int(wns[k]), omega[k], anchors[k])
+    return out
+
+
+@pytest.mark.parametrize("imu_on", [True, False], ids=["imu", "no_imu"])
+def test_one_step_stream_is_bit_for_bit_the_batch_across_gaps_resets_and_late_imu(log, imu_on):
+    """The one-step ring (FeatureStream) against the trainer's batch builder on a simulated log
+    with gaps longer than max_step_s, a clock reset (the log fed again from its start: the
+    stamps go back, the ring and the IMU history restart), IMU samples delivered 15 ms late,
+    and re-anchored steps: every sample the batch has, the stream gives, exactly equal."""
+    w, tr, imu = log.wheels, log.truth, log.imu
+    wns = w.stamp_ns.copy()
+    for g in (150, 151, 500):
+        wns[g:] += 700_000_000  # 0.7 s gaps (> max_step_s), two back to back
+    max_step = 0.1
+    anchors, valid = F.align_states(wns, wns, tr.state, MAX_AGE)
+    age = IMU_AGE if imu_on else None
+    imu_ns = imu.stamp_ns.copy()
+    imu_ns[imu_ns >= w.stamp_ns[150]] += 700_000_000  # the IMU shares the wheels' clock
+    imu_ns[imu_ns >= w.stamp_ns[500] + 700_000_000] += 700_000_000
+    imu_s = type(imu)(stamp_ns=imu_ns, gyro=imu.gyro, accel=imu.accel)
+    feats = F.log_imu_features(wns, imu_s, age)
+    batch = F.build_samples(wns, w.omega, anchors, valid, P, N, max_step_s=max_step, imu=feats)
+    fs = F.FeatureStream(P, N, max_step_s=max_step, imu_max_age_s=age)
+    first = _stream_rows(fs, wns, w.omega, anchors, imu_s, 15_000_000, reanchor=False)
+    # The clock reset: the same log again from its start, re-anchored this time.
+    fs.reset(imu=True)
+    second = _stream_rows(fs, wns, w.omega, anchors, imu_s, 15_000_000, reanchor=True)
+    for got in (first, second):
+        assert sorted(got) == batch.index.tolist()
+        for i, k in enumerate(batch.index.tolist()):
+            for name in (*F.Samples.INPUTS, "anchor", "stamp_ns"):
+                np.testing.assert_array_equal(
+                    getattr(got[k], name)[0], getattr(batch, name)[i], f"{name} at k={k}"
+                )
+    if imu_on:  # the late delivery mattered: IMU features present, some filled in late
+        assert batch.tgt_x[:, 7].mean() > 0.9
