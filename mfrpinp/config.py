@@ -480,7 +480,12 @@ class InferenceConfig(_Section):
         description="... or whose velocity differs from the g2 step's by more than this many "
         "of the model's out_scale (RMS one-step g2 error in training; healthy: <= ~1.2)",
     )
-    threads: int = Field(1, ge=1, le=64, description="torch threads")
+    jacobian: Literal["analytic", "central"] = Field(
+        "analytic",
+        description="F of the covariance predict, g2's Jacobian w.r.t. the anchor: analytic "
+        "through g2's sub-steps, or central differences (what it was; ~5x the cost, agrees to "
+        "~1e-9 relative; kept to measure one against the other)",
+    )
 
 
 class CalibratorConfig(_Section):

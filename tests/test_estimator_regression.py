@@ -9,7 +9,11 @@ test needs no torch and no training), driven by the sensors of a second simulate
 HF updates, an HF denial, an IMU dropout, a non-finite wheel sample, a long step (0.3 s, still a
 step), a gap (1 s: the recursion restarts), and a clock reset (stamps 14 s back), with and
 without IMU features, and the physics filter without a model. Stamps, modes, the pattern of
-None outputs and the counters must match exactly; every float within 1e-9 absolute.
+None outputs and the counters must match exactly; every float within 1e-9 absolute with the
+covariance predict's F by central differences (``inference.jacobian: central``, main's method).
+With the analytic F (the default) F itself differs by the central differences' truncation
+error (<= ~4e-10 relative); propagated, that moves the covariance by <= ~3e-9 and, where it
+flips the last bit of a float32 model input, the learned mean by ~3e-8: held to 1e-7 there.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from mfrpinp.core.serving import NumpyMFRPINP
 from mfrpinp.core.sim import simulate
 
 REF = Path(__file__).parent / "fixtures" / "estimator_regression.npz"
-ATOL = 1e-9
+ATOL = {"central": 1e-9, "analytic": 1e-7}
 TINY = ModelConfig(
     context_len=4, hidden=16, heads=2, latent_dim=4, embed_layers=1, decoder_layers=2
 )
@@ -109,9 +113,11 @@ def run(cfg: Config, log, model: NumpyMFRPINP | None) -> dict[str, np.ndarray]:
     return res
 
 
-def _config(variant: str | None) -> Config:
+def _config(variant: str | None, jacobian: str = "central") -> Config:
     mc = TINY if variant is None else TINY.model_copy(update=VARIANTS[variant])
-    return Config().model_copy(update={"model": mc})
+    cfg = Config()
+    inf = cfg.inference.model_copy(update={"jacobian": jacobian})
+    return cfg.model_copy(update={"model": mc, "inference": inf})
 
 
 def _drive_log():
@@ -166,10 +172,11 @@ def _model(ref, variant: str) -> NumpyMFRPINP:
                                                  if k.startswith(p)})  # fmt: skip
 
 
+@pytest.mark.parametrize("jacobian", ["central", "analytic"])
 @pytest.mark.parametrize("variant", [*VARIANTS, "physics"])
-def test_on_wheels_outputs_equal_the_recorded_run(ref, drive, variant):
+def test_on_wheels_outputs_equal_the_recorded_run(ref, drive, variant, jacobian):
     model = None if variant == "physics" else _model(ref, variant)
-    got = run(_config(None if variant == "physics" else variant), drive, model)
+    got = run(_config(None if variant == "physics" else variant, jacobian), drive, model)
     want = {k[len(variant) + 1 :]: v for k, v in ref.items() if k.startswith(variant + "/")
             and "/w/" not in k}  # fmt: skip
     # The run exercises what it claims to (else the comparison proves little).
@@ -184,7 +191,7 @@ def test_on_wheels_outputs_equal_the_recorded_run(ref, drive, variant):
     for k in ("none", "stamp_ns", "from_stamp_ns", "mode"):
         np.testing.assert_array_equal(got[k], want[k], err_msg=k)
     for k in FLOATS:
-        np.testing.assert_allclose(got[k], want[k], rtol=0, atol=ATOL, err_msg=k)
+        np.testing.assert_allclose(got[k], want[k], rtol=0, atol=ATOL[jacobian], err_msg=k)
 
 
 if __name__ == "__main__":

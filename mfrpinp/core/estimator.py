@@ -15,10 +15,12 @@ with a 7×7 covariance P. What is published is the first six and their 6×6 bloc
   gyro measures yaw rate directly, and the model, trained on the raw gyro, cannot know today's
   bias (measured: heading RMSE over a 60 s denial 0.26 rad learned vs 0.19 with the
   filter's). ``P ← F P Fᵀ + Q`` with F the Jacobian of g2 with respect to the anchor
-  (central differences of the numpy g2: no autograd on the robot; the learned step is g2 plus a
-  correction whose anchor sensitivity is small next to g2's kinematics), and Q the learned
-  step's own one-step covariance (``(process_noise_scale · σ_inc)²`` rotated from the body
-  increment into the inertial frame) or, for a physics step, ``diag(physics_process_std²)·Δ`` —
+  (analytic through g2's sub-steps, :func:`~mfrpinp.core.physics.g2_jacobian`: no autograd on
+  the robot; it agrees with central differences to ~1e-9 at a fraction of the cost; the learned
+  step is g2 plus a correction whose anchor sensitivity is small next to g2's kinematics), and
+  Q the learned step's own one-step covariance (``(process_noise_scale · σ_inc)²`` rotated from
+  the body increment into the inertial frame) or, for a physics step,
+  ``diag(physics_process_std²)·Δ`` —
   the fallback's uncertainty is its own, never the learned model's q̂.
 * **Gyro**: before each prediction, the newest IMU sample stamped ≤ t_k updates the state as a
   measurement of ``θ̇ + b`` (noise: the UKF's configured gyro noise; gated). While HF states
@@ -72,7 +74,7 @@ from mfrpinp.config import Config
 from mfrpinp.core.features import FeatureStream, from_increment, to_increment
 from mfrpinp.core.hf_drift import Odometer, drift_std
 from mfrpinp.core.kalman import increment_covariance, kalman_update, numeric_jacobian, sanitize
-from mfrpinp.core.physics import g1, g2
+from mfrpinp.core.physics import g1_one, g2, g2_jacobian, g2_one
 from mfrpinp.core.serving import NumpyMFRPINP, numpy_predictor
 from mfrpinp.core.ukf.settings import RL_COMPONENTS
 from mfrpinp.core.units import NS
@@ -387,20 +389,25 @@ class OnlineEstimator:
             self._steps.popleft()
         return out
 
-    def _jacobian(self, x6: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
-        """``[7, 7]``: g2's Jacobian w.r.t. the anchor, identity on the bias."""
+    def _central_jacobian(self, x6: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """``[6, 6]``: g2's Jacobian w.r.t. the anchor by central differences
+        (``inference.jacobian: central``)."""
         robot = self.cfg.robot
-        F = np.eye(N_STATE)
         eps = np.array([1e-5, 1e-5, 1e-6, 1e-5, 1e-5, 1e-6])
-        F[:6, :6] = numeric_jacobian(lambda X: g2(X, u, dt, robot), x6, eps)
-        return F
+        return numeric_jacobian(lambda X: g2(X, u, dt, robot), x6, eps)
 
     def _step(self, t_ns: int) -> StepEstimate | None:
         self.counters["steps"] += 1
         dt = (t_ns - self._t) / NS
         x6 = self._x[:6]
-        phys = np.asarray(g2(x6, self._u, dt, self.cfg.robot), dtype=float)
-        shadow = np.asarray(g2(self._x_phys, self._u, dt, self.cfg.robot), dtype=float)
+        if self.cfg.inference.jacobian == "analytic":
+            # The g2 step and its Jacobian in one pass (one state: floats, no arrays).
+            phys_t, J6 = g2_jacobian(x6, self._u, dt, self.cfg.robot)
+            phys = np.array(phys_t)
+        else:
+            phys = np.array(g2_one(x6, self._u, dt, self.cfg.robot))
+            J6 = self._central_jacobian(x6, self._u, dt)
+        shadow = np.array(g2_one(self._x_phys, self._u, dt, self.cfg.robot))
         if np.all(np.isfinite(shadow)):
             self._x_phys = shadow
         mean, q6, mode = None, None, "physics"
@@ -410,7 +417,7 @@ class OnlineEstimator:
                 # No IMU sample fresh enough: the model sees zeros and the flag (counted).
                 self.counters["imu_stale"] = self.counters.get("imu_stale", 0) + 1
             mu, std_inc = self._predict(sample, self.stream.newest_residual_observed())
-            kin = np.asarray(g1(x6, self._u, dt, self.cfg.robot), dtype=float)
+            kin = np.array(g1_one(x6, self._u, dt, self.cfg.robot))
             std = np.abs(std_inc) + 0.0
             if plausible_step(mu, std, phys, kin, x6, self.cfg, self._out_scale):
                 mean, mode = mu, "learned"
@@ -434,7 +441,8 @@ class OnlineEstimator:
                 return None
             mean, q6 = phys, np.diag(self._q_phys * dt)
             self.counters["physics"] += 1
-        F = self._jacobian(x6, self._u, dt)
+        F = np.eye(N_STATE)
+        F[:6, :6] = J6
         Q = np.zeros((N_STATE, N_STATE))
         Q[:6, :6] = q6
         Q[6, 6] = self.cfg.inference.gyro_bias_rw**2 * dt
