@@ -71,7 +71,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mfrpinp.config import Config
-from mfrpinp.core.features import FeatureStream, from_increment, to_increment
+from mfrpinp.core.features import FeatureStream, from_increment_one, to_increment_one
 from mfrpinp.core.hf_drift import Odometer, drift_std
 from mfrpinp.core.kalman import increment_covariance, kalman_update, numeric_jacobian, sanitize
 from mfrpinp.core.physics import g1_one, g2, g2_jacobian, g2_one
@@ -94,16 +94,22 @@ def plausible_step(
     ``out_scale`` ``[6]``: the model's correction unit (None: that check is skipped, e.g. for
     a model without one)."""
     ic = cfg.inference
-    if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std)) and np.all(std > 0)):
+    # One step's six numbers: Python floats (numpy's per-call cost dominates on arrays this
+    # small); the same operations as on arrays (np.hypot: math.hypot can differ in the last bit).
+    m, sd = np.asarray(mean, dtype=float).tolist(), np.asarray(std, dtype=float).tolist()
+    if not (all(map(math.isfinite, m)) and all(map(math.isfinite, sd)) and min(sd) > 0):
         return False
+    ph, kn = np.asarray(phys, dtype=float).tolist(), np.asarray(kin, dtype=float).tolist()
     ok = (
-        np.hypot(*(mean[:2] - phys[:2])) <= ic.max_step_deviation_m
-        and np.hypot(*(mean[3:5] - kin[3:5])) <= ic.max_velocity_deviation_m_s
-        and abs(mean[5] - kin[5]) <= ic.max_yaw_rate_deviation_rad_s
+        np.hypot(m[0] - ph[0], m[1] - ph[1]) <= ic.max_step_deviation_m
+        and np.hypot(m[3] - kn[3], m[4] - kn[4]) <= ic.max_velocity_deviation_m_s
+        and abs(m[5] - kn[5]) <= ic.max_yaw_rate_deviation_rad_s
     )
     if ok and out_scale is not None:
-        dv = to_increment(mean, anchor)[3:5] - to_increment(phys, anchor)[3:5]
-        ok = bool(np.all(np.abs(dv) <= ic.max_velocity_correction_scales * out_scale[3:5]))
+        a = np.asarray(anchor, dtype=float).tolist()
+        inc_m, inc_p = to_increment_one(m, a), to_increment_one(ph, a)
+        lim = (ic.max_velocity_correction_scales * out_scale[3:5]).tolist()
+        ok = abs(inc_m[3] - inc_p[3]) <= lim[0] and abs(inc_m[4] - inc_p[4]) <= lim[1]
     return bool(ok)
 
 
@@ -418,6 +424,7 @@ class OnlineEstimator:
                 self.counters["imu_stale"] = self.counters.get("imu_stale", 0) + 1
             mu, std_inc = self._predict(sample, self.stream.newest_residual_observed())
             kin = np.array(g1_one(x6, self._u, dt, self.cfg.robot))
+            phys_i = to_increment_one(phys.tolist(), x6.tolist())
             std = np.abs(std_inc) + 0.0
             if plausible_step(mu, std, phys, kin, x6, self.cfg, self._out_scale):
                 mean, mode = mu, "learned"
@@ -425,10 +432,10 @@ class OnlineEstimator:
                 if not self.cfg.inference.learned_heading:
                     # Heading and yaw rate from the filter's own g2 step (gyro-fused θ̇), the
                     # rest from the model: both as body increments from the same anchor.
-                    inc = to_increment(mu, x6)
-                    inc_p = to_increment(phys, x6)
-                    inc[[2, 5]] = inc_p[[2, 5]]
-                    mean = from_increment(inc, x6)
+                    a6 = x6.tolist()
+                    inc = to_increment_one(np.asarray(mu, dtype=float).tolist(), a6)
+                    inc[2], inc[5] = phys_i[2], phys_i[5]
+                    mean = np.array(from_increment_one(inc, a6))
                     s = s.copy()
                     s[[2, 5]] = np.sqrt(self._q_phys[[2, 5]] * dt)
                 q6 = increment_covariance(s, float(x6[2]))

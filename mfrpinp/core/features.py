@@ -60,6 +60,7 @@ from __future__ import annotations
 import collections
 import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -127,25 +128,34 @@ def to_increment(state: Array, anchor: Array) -> Array:
     return xp.stack(_increment_parts(_Columns(state), _Columns(anchor), xp.cos, xp.sin), -1)
 
 
-def to_increment_one(state: tuple[float, ...], anchor: tuple[float, ...]) -> list[float]:
+def to_increment_one(state: Sequence[float], anchor: Sequence[float]) -> list[float]:
     """:func:`to_increment` of one state from one anchor (6 Python floats each), as floats:
     the same operations, bit for bit that function's row."""
     return _increment_parts(state, anchor, math.cos, math.sin)
 
 
+def _from_increment_parts(inc: Any, anchor: Any, cos: Any, sin: Any) -> list[Any]:
+    c, s = cos(anchor[2]), sin(anchor[2])
+    return [
+        anchor[0] + c * inc[0] - s * inc[1],
+        anchor[1] + s * inc[0] + c * inc[1],
+        wrap_angle(anchor[2] + inc[2]),
+        c * inc[3] - s * inc[4],
+        s * inc[3] + c * inc[4],
+        inc[5],
+    ]
+
+
 def from_increment(inc: Array, anchor: Array) -> Array:
     """Inverse of :func:`to_increment`: inertial state ``[..., 6]``, θ wrapped."""
     xp = _xp(inc)
-    c, s = xp.cos(anchor[..., 2]), xp.sin(anchor[..., 2])
-    parts = [
-        anchor[..., 0] + c * inc[..., 0] - s * inc[..., 1],
-        anchor[..., 1] + s * inc[..., 0] + c * inc[..., 1],
-        wrap_angle(anchor[..., 2] + inc[..., 2]),
-        c * inc[..., 3] - s * inc[..., 4],
-        s * inc[..., 3] + c * inc[..., 4],
-        inc[..., 5],
-    ]
-    return xp.stack(parts, -1)
+    return xp.stack(_from_increment_parts(_Columns(inc), _Columns(anchor), xp.cos, xp.sin), -1)
+
+
+def from_increment_one(inc: Sequence[float], anchor: Sequence[float]) -> list[float]:
+    """:func:`from_increment` of one increment and anchor (6 Python floats each), as floats:
+    the same operations, bit for bit that function's row."""
+    return _from_increment_parts(inc, anchor, math.cos, math.sin)
 
 
 def std_from_increment(std_inc: Array, anchor: Array) -> Array:
