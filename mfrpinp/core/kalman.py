@@ -98,9 +98,18 @@ def sanitize(P: np.ndarray, floor: float = 1e-12, ceil: float = 1e8) -> np.ndarr
     Raises:
         ValueError: ``P`` has a non-finite entry (the caller keeps its last good covariance).
     """
-    if not np.all(np.isfinite(P)):
+    if not np.isfinite(P).all():
         raise ValueError("non-finite covariance")
     S = 0.5 * (P + P.T)
+    # The common case, cheaply: S − floor·I has a Cholesky factor (every eigenvalue above
+    # floor) and the trace bounds the largest eigenvalue. Else the eigenvalues decide.
+    if np.trace(S) <= ceil:
+        try:
+            np.linalg.cholesky(S - floor * np.eye(S.shape[0]))
+        except np.linalg.LinAlgError:
+            pass
+        else:
+            return S
     w, V = np.linalg.eigh(S)
     if w.min() >= floor and w.max() <= ceil:
         return S

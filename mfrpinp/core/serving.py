@@ -33,7 +33,7 @@ from mfrpinp.core.features import (
     X_DIM,
     FeatureStats,
     Samples,
-    from_increment,
+    from_increment_one,
 )
 
 # torch.nn.LayerNorm's default eps (the model's LayerNorm uses it) and torch's softplus
@@ -367,7 +367,8 @@ def numpy_predictor(
 
     def predict(sample: Samples, observed: bool) -> tuple[np.ndarray, np.ndarray]:
         p = fwd.predict(sample, np.array([observed]))
-        mu = from_increment(p.mu.astype(np.float64), sample.anchor)
-        return mu[0], p.sigma[0].astype(np.float64)
+        # One row: the float version of from_increment (the same operations, no arrays).
+        mu = from_increment_one(p.mu[0].astype(np.float64).tolist(), sample.anchor[0].tolist())
+        return np.array(mu), p.sigma[0].astype(np.float64)
 
     return predict
