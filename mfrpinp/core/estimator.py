@@ -264,11 +264,12 @@ class OnlineEstimator:
         if not ic.fuse_gyro or not self._gyro or self._t is None:
             return
         # The newest sample stamped ≤ the newest step (stamps increase along the deque).
-        for ts, gz in reversed(self._gyro):
-            if ts <= self._t:
+        for g in reversed(self._gyro):
+            if g[0] <= self._t:
                 break
         else:
             return
+        ts, gz = g
         too_old = self._t - ts > self.cfg.model.imu_max_age_s * NS
         if ts <= self._gyro_used or ts > self._t or too_old:
             return
