@@ -49,6 +49,11 @@ services:
     restart: unless-stopped
     depends_on: [router]
     command: ["service", "trainer", "--state-dir", "/data/trainer"]
+    # The robot's path first on a shared machine: each container is its own cgroup, so the
+    # trainer's niceness (trainer.nice, applied inside) ranks it only against itself; the CPU
+    # weight ranks it against the other containers (default 1024: a quarter of their share
+    # when the CPUs are contended, all of it when they are idle).
+    cpu_shares: 256
     environment:
       MFRPINP_CONFIG: /app/config/default.yaml
       MFRPINP__ZENOH__MODE: client

@@ -233,6 +233,10 @@ def service_trainer(
 ) -> None:
     """Learn online from wheels + state/groundtruth; publish model/weights."""
     cfg = _setup(config, set_, log_level, "trainer")
+    # Before torch is imported (its thread pools inherit this thread's niceness and affinity).
+    from mfrpinp.priority import lower_priority
+
+    lower_priority(cfg.trainer.nice, cfg.trainer.cpus)
     from mfrpinp.io.warthog import LogFormatError
     from mfrpinp.services.trainer.service import load_seed_logs, run
 

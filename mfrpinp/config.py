@@ -383,6 +383,19 @@ class TrainerServiceConfig(_Section):
         5.0, gt=0, description="wheel/HF history kept for building samples [s]"
     )
     threads: int = Field(1, ge=1, le=64, description="torch threads (leave cores to the robot)")
+    nice: int = Field(
+        10,
+        ge=0,
+        le=19,
+        description="niceness the trainer process takes at start (the robot's services stay at "
+        "0): on a shared machine the estimator's steps go first; 0: no change",
+    )
+    cpus: tuple[int, ...] | None = Field(
+        None,
+        description="CPUs the trainer pins itself to (sched_setaffinity), e.g. [1] on a 2-core "
+        "machine leaves CPU 0 to inference and the sensors; null: not pinned. Ignored (with a "
+        "warning) on a 1-CPU machine or where none of them is available",
+    )
     recursion_every_s: float = Field(
         30.0,
         ge=0,
@@ -393,6 +406,14 @@ class TrainerServiceConfig(_Section):
     batch_size: int | None = Field(
         None, ge=1, description="online batch (default: train.batch_size, capped at the buffer)"
     )
+
+    @model_validator(mode="after")
+    def _cpus_valid(self) -> TrainerServiceConfig:
+        if self.cpus is not None and (
+            not self.cpus or min(self.cpus) < 0 or len(set(self.cpus)) != len(self.cpus)
+        ):
+            raise ValueError(f"trainer.cpus must be distinct CPU numbers >= 0, got {self.cpus}")
+        return self
 
 
 class InferenceConfig(_Section):

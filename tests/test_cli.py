@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -53,12 +55,29 @@ def test_sim_command_is_deterministic(tmp_path):
     np.testing.assert_array_equal(la.truth.state, lb.truth.state)
 
 
+def _thread_nice_and_cpus(pid: int) -> list[tuple[int, set[int]]]:
+    """(niceness, allowed CPUs) of every thread of a running process, from /proc."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        out.append((int(fields[16]), os.sched_getaffinity(int(task.name))))  # stat field 19
+    return out
+
+
 @pytest.mark.slow
-def test_up_runs_the_system_and_stops_cleanly():
+def test_up_runs_the_system_and_stops_cleanly(tmp_path):
     port = free_port()
     ep = f'zenoh.connect=["tcp/127.0.0.1:{port}"]'
+    # The trainer at a configured niceness (7, not the default, so the config is what counts)
+    # and, where this machine lets us use two CPUs, pinned to the last of them.
+    avail = sorted(os.sched_getaffinity(0))
+    pin = [avail[-1]] if len(avail) >= 2 else None
+    sets = ["--set", ep, "--set", "trainer.nice=7"]
+    if pin:
+        sets += ["--set", f"trainer.cpus={json.dumps(pin)}"]
+    run_dir = tmp_path / "run"
     up = subprocess.Popen(
-        mfrpinp_cmd("up", "--set", ep, "--duration", "60"),
+        mfrpinp_cmd("up", *sets, "--duration", "60", "--run-dir", str(run_dir)),
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
     )
@@ -74,6 +93,18 @@ def test_up_runs_the_system_and_stops_cleanly():
 
         wait_for(wheels_flowing, 40, "wheels published through the router started by `up`")
         assert "mfrpinp/sim0/alive/sensors" in seen["alive"]
+        # Priorities on a shared machine: every thread of the trainer (torch's included) at
+        # the configured niceness and on its CPUs; the robot's path (inference) untouched.
+        procs = json.loads((run_dir / "processes.json").read_text())
+        own = os.getpriority(os.PRIO_PROCESS, 0)
+        trainer = _thread_nice_and_cpus(procs["trainer"]["pid"])
+        assert len(trainer) >= 2, "the trainer should be running its threads by now"
+        assert {n for n, _ in trainer} == {max(7, own)}, trainer
+        if pin:
+            assert all(c == set(pin) for _, c in trainer), trainer
+        inference = _thread_nice_and_cpus(procs["inference"]["pid"])
+        assert {n for n, _ in inference} == {own}
+        assert all(c == set(avail) for _, c in inference)
         # A second `up` on the same port refuses clearly instead of fighting over it.
         second = run("up", "--set", ep, timeout=30)
         assert second.returncode == 2 and "already listens" in second.stdout

@@ -2,7 +2,7 @@
 
 import pytest
 
-from mfrpinp.config import ConfigError, load_config
+from mfrpinp.config import Config, ConfigError, load_config
 
 
 def test_defaults_are_paper_table_one():
@@ -69,3 +69,11 @@ def test_fingerprint_tracks_content():
     a, b = load_config(env={}), load_config(overrides=["robot.m=11"], env={})
     assert a.fingerprint() != b.fingerprint()
     assert a.fingerprint("rates") == b.fingerprint("rates")
+
+
+def test_trainer_priority_fields_are_validated():
+    assert Config().trainer.nice == 10 and Config().trainer.cpus is None
+    with pytest.raises(ConfigError, match="trainer.cpus"):
+        load_config(None, ["trainer.cpus=[1, 1]"])
+    with pytest.raises(ConfigError, match="nice"):
+        load_config(None, ["trainer.nice=25"])
