@@ -7,8 +7,10 @@ Sections (``--only`` picks some):
   ``on_wheels`` end to end — feature window + forward + guard rails + the filter's covariance
   and gyro updates — with the IMU fed as the service feeds it, untimed) on the shipped numpy
   serving forward (``mfrpinp``) and on the eager torch forward (``mfrpinp_eager``), two
-  estimators on the same stream, interleaved step by step (alternating which goes first) so
-  the machine's load falls on both alike, and their ratio; the network forward alone on the
+  estimators on the same stream, interleaved step by step (rotating which goes first) so
+  the machine's load falls on both alike, and their ratio; beside them the shipped path with
+  the covariance predict's F by central differences (``mfrpinp_central_jacobian``,
+  ``inference.jacobian: central``) and F alone both ways (``jacobian_ms``); the network forward alone on the
   same one-row samples, interleaved: eager torch, ``torch.jit.trace`` + ``freeze``, numpy
   (``forward``, with the largest difference to eager); what a weights swap costs
   (``weights_swap_build``: decode, verify, build the forward; vs the torch model); the DKF
@@ -26,9 +28,12 @@ Sections (``--only`` picks some):
   port, the simulated robot at 50 Hz in real time: sensor-publish → estimate-received latency
   (the wheel sample's stamp is its publish time; latency = receive time of the estimate for it
   minus that stamp) p50/p99 over the window in which the trainer is training (its iteration
-  counter rising), and each service's resident memory (VmRSS, MiB) at the end.
+  counter rising), each service's resident memory (VmRSS, MiB) at the end, and then the
+  start of a fresh inference process to its first estimate (and first learned one) [s].
 
-The figures depend on the machine and its load; the JSON records the CPU count and load average.
+``goals`` compares the figures with issue 14's goals (measured / goal). The figures depend on
+the machine and its load; the JSON records the CPU count and the load average at the start and
+end of each section.
 """
 
 from __future__ import annotations
@@ -105,17 +110,23 @@ def _estimator_steps(
 
 
 def _interleaved_on_wheels(
-    cfg: Any, log: Any, model: Any, predictors: dict[str, Any], t_end: int
+    cfg: Any,
+    log: Any,
+    model: Any,
+    predictors: dict[str, Any],
+    t_end: int,
+    cfgs: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """``on_wheels`` [ms] of one estimator per predictor over the same stream (wheels + IMU
-    in stamp order), stepped alternately so load bursts fall on all of them alike."""
+    in stamp order), stepped alternately so load bursts fall on all of them alike. ``cfgs``:
+    a config of its own for some of them (default ``cfg``)."""
     from mfrpinp.core.estimator import OnlineEstimator
     from mfrpinp.core.streams import merged_events
 
     w, im = log.wheels, log.imu
     ests = {}
     for name, pred in predictors.items():
-        e = OnlineEstimator(cfg)
+        e = OnlineEstimator((cfgs or {}).get(name, cfg))
         e.set_model(model, 1, pred)
         e.on_hf(int(w.stamp_ns[0]), log.truth.state[0])
         ests[name] = e
@@ -128,7 +139,7 @@ def _interleaved_on_wheels(
             for e in ests.values():
                 e.on_imu(ev.stamp_ns, im.gyro[ev.index], im.accel[ev.index])
             continue
-        order = list(ests) if k % 2 == 0 else list(reversed(ests))
+        order = list(ests)[k % len(ests) :] + list(ests)[: k % len(ests)]  # rotate who leads
         k += 1
         for name in order:
             t0 = time.perf_counter()
@@ -233,6 +244,32 @@ def bench_swap_build(cfg: Any, model: Any, n: int = 20) -> dict[str, Any]:
     return {**{k: _pct(v) for k, v in ms.items()}, "message_bytes": len(blob)}
 
 
+def bench_jacobian(cfg: Any, log: Any, n: int = 2000) -> dict[str, Any]:
+    """F of the covariance predict alone [ms] on the log's states, interleaved: g2's analytic
+    Jacobian (with its g2 step, as the estimator gets both) vs g2 plus central differences
+    (what it was), and their largest difference relative to the largest entry."""
+    from mfrpinp.core.kalman import numeric_jacobian
+    from mfrpinp.core.physics import g2, g2_jacobian, g2_one
+
+    robot, dt = cfg.robot, 1.0 / cfg.rates.wheels_hz
+    eps = np.array([1e-5, 1e-5, 1e-6, 1e-5, 1e-5, 1e-6])
+    ms: dict[str, list[float]] = {"analytic": [], "central": []}
+    worst = 0.0
+    rows = range(min(n, len(log.wheels.stamp_ns)))
+    for i in rows:
+        x, u = log.truth.state[i], log.wheels.omega[i]
+        t0 = time.perf_counter()
+        _, J = g2_jacobian(x, u, dt, robot)
+        t1 = time.perf_counter()
+        g2_one(x, u, dt, robot)
+        Jn = numeric_jacobian(lambda X, u=u: g2(X, u, dt, robot), x, eps)
+        t2 = time.perf_counter()
+        ms["analytic"].append((t1 - t0) * 1e3)
+        ms["central"].append((t2 - t1) * 1e3)
+        worst = max(worst, float(np.abs(J - Jn).max() / max(np.abs(J).max(), 1e-12)))
+    return {**{k: _pct(v) for k, v in ms.items()}, "max_rel_diff": worst}
+
+
 def _briefly_trained(cfg: Any, samples: Any, stats: Any) -> Any:
     """MFR-PINP after 60 iterations at batch 256 (a few seconds): untrained weights would
     have the guard rails refuse every learned step, so the timed path would not be the
@@ -257,18 +294,30 @@ def bench_inference(seconds: float = 20.0) -> dict[str, Any]:
     n = min(len(w.stamp_ns), int(seconds * cfg.rates.wheels_hz))
     out: dict[str, Any] = {}
     model = _briefly_trained(cfg, s, mf.model.stats())
+    # The shipped path, the eager torch path (the ratio), and the shipped path with F by
+    # central differences (inference.jacobian: central) to weigh the analytic Jacobian.
+    central = cfg.model_copy(
+        update={"inference": cfg.inference.model_copy(update={"jacobian": "central"})}
+    )
     both = _interleaved_on_wheels(
         cfg,
         log,
         model,
-        {"mfrpinp": mfrpinp_predictor(model), "mfrpinp_eager": eager_predictor(model)},
+        {
+            "mfrpinp": mfrpinp_predictor(model),
+            "mfrpinp_eager": eager_predictor(model),
+            "mfrpinp_central_jacobian": mfrpinp_predictor(model),
+        },
         int(w.stamp_ns[n - 1]),
+        {"mfrpinp_central_jacobian": central},
     )
-    out["mfrpinp"], out["mfrpinp_eager"] = both["mfrpinp"], both["mfrpinp_eager"]
+    for name in ("mfrpinp", "mfrpinp_eager", "mfrpinp_central_jacobian"):
+        out[name] = both[name]
     out["on_wheels_eager_over_numpy"] = {
         q: both["mfrpinp_eager"][q] / both["mfrpinp"][q] for q in ("p50", "p99", "mean")
     }
     out["estimator_counters"] = both["counters"]["mfrpinp"]
+    out["jacobian_ms"] = bench_jacobian(cfg, log)
     out["forward"] = bench_forward(cfg, model, s)
     out["weights_swap_build"] = bench_swap_build(cfg, model)
     # DKF: the same estimator (one recursion) around its forward.
@@ -365,6 +414,40 @@ def _rss_mib(pid: int) -> float | None:
     return None
 
 
+def _fresh_inference(
+    procs: dict[str, subprocess.Popen],
+    specs: list,
+    common: list[str],
+    tmp: Path,
+    lat: list[tuple[float, float, str]],
+    lock: threading.Lock,
+    timeout_s: float = 60.0,
+) -> dict[str, float | None]:
+    """Stop the inference service, start a fresh one (same command) and time its first
+    estimate, and its first learned one, from the start of the process [s] (the restart gap).
+    Estimates received in the first 50 ms are the old process's, still in flight."""
+    old = procs["inference"]
+    old.terminate()
+    old.wait(15)
+    spec = next(sp for sp in specs if sp.name == "inference")
+    t_spawn = time.monotonic()
+    with (tmp / "inference-fresh.log").open("ab") as fh:
+        procs["inference"] = subprocess.Popen(
+            [sys.executable, "-m", "mfrpinp", *spec.args, *common], stdout=fh, stderr=fh
+        )
+    first = first_learned = None
+    while time.monotonic() - t_spawn < timeout_s and first_learned is None:
+        with lock:
+            new = [(t, mode) for t, _, mode in lat if t > t_spawn + 0.05]
+        if new and first is None:
+            first = new[0][0] - t_spawn
+        learned = [t for t, mode in new if mode == "learned"]
+        if learned:
+            first_learned = learned[0] - t_spawn
+        time.sleep(0.02)  # polling the callback's list: the figure is 20 ms fine
+    return {"first_estimate": first, "first_learned_estimate": first_learned}
+
+
 def bench_system(seconds: float = 30.0, warmup_timeout_s: float = 240.0) -> dict[str, Any]:
     """The services over Zenoh at 50 Hz while the trainer trains (module docstring)."""
     from mfrpinp.bus.bus import Bus
@@ -430,6 +513,7 @@ def bench_system(seconds: float = 30.0, warmup_timeout_s: float = 240.0) -> dict
         with lock:
             window = [(ms, mode) for t, ms, mode in lat if t0 <= t <= t1]
             it = [(t, i) for t, i in iters if t0 - 2 <= t <= t1 + 2]
+        restart = _fresh_inference(procs, specs, common, tmp, lat, lock)
         bus.close()
     finally:
         codes = stop_all(procs)
@@ -445,6 +529,7 @@ def bench_system(seconds: float = 30.0, warmup_timeout_s: float = 240.0) -> dict
         "trainer_was_training": it_gain > 0,
         "window_s": seconds,
         "rss_mib": rss,
+        "inference_start_to_first_estimate_s": restart,
         "exit_codes": codes,
         "logs": str(tmp),
     }
@@ -471,15 +556,59 @@ def run_bench(
     }
     out = Path(out)
     for name in names:
-        t0 = time.perf_counter()
+        t0, load0 = time.perf_counter(), os.getloadavg()[0]
         try:
             res[name] = sections[name]()
         except Exception as exc:  # a benchmark that cannot run is reported, not fatal
             res[name] = {"error": f"{type(exc).__name__}: {exc}"}
         res[name]["seconds"] = time.perf_counter() - t0
+        res[name]["load_average_1min"] = [load0, os.getloadavg()[0]]  # at start, at end
         echo(f"{name}: {json.dumps(res[name])}")
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(res, indent=2) + "\n")
     res["machine"]["load_average_at_end"] = list(os.getloadavg())
+    res["goals"] = goals(res)
+    echo(f"goals: {json.dumps(res['goals'])}")
     out.write_text(json.dumps(res, indent=2) + "\n")
     return res
+
+
+def _get(res: dict[str, Any], *path: str) -> float | None:
+    v: Any = res
+    for p in path:
+        if not isinstance(v, dict) or v.get(p) is None:
+            return None
+        v = v[p]
+    return float(v)
+
+
+# Issue 14's goals: (name, path into the results, goal, "max" | "min").
+GOALS: tuple[tuple[str, tuple[str, ...], float, str], ...] = (
+    ("on_wheels p50 [ms]", ("inference", "mfrpinp", "p50"), 0.3, "max"),
+    ("on_wheels p99 [ms]", ("inference", "mfrpinp", "p99"), 0.6, "max"),
+    ("eager / shipped on_wheels, p50", ("inference", "on_wheels_eager_over_numpy", "p50"), 4.0,
+     "min"),
+    ("highest sustained wheel rate [Hz]", ("max_rate", "sustained_hz"), 1500.0, "min"),
+    ("sensor -> estimate while training, p50 [ms]", ("system", "sensor_to_estimate_ms", "p50"),
+     2.0, "max"),
+    ("sensor -> estimate while training, p99 [ms]", ("system", "sensor_to_estimate_ms", "p99"),
+     5.0, "max"),
+    ("inference RSS [MiB]", ("system", "rss_mib", "inference"), 100.0, "max"),
+    ("inference start to first estimate [s]",
+     ("system", "inference_start_to_first_estimate_s", "first_estimate"), 1.0, "max"),
+    ("trainer it/s at batch 2000, one thread", ("train", "mfrpinp_iterations_per_s"), 2.0,
+     "min"),
+)  # fmt: skip
+
+
+def goals(res: dict[str, Any]) -> list[dict[str, Any]]:
+    """Each goal of issue 14 with the figure measured in ``res`` (None: section not run) and
+    whether it is met; ``by``: measured / goal (above 1 for a "max" goal means missed)."""
+    out = []
+    for name, path, goal, kind in GOALS:
+        v = _get(res, *path)
+        met = None if v is None else (v <= goal if kind == "max" else v >= goal)
+        by = None if v is None else v / goal
+        out.append({"measure": name, "goal": f"{'<=' if kind == 'max' else '>='} {goal:g}",
+                    "measured": v, "met": met, "measured_over_goal": by})  # fmt: skip
+    return out
