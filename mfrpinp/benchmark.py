@@ -10,9 +10,9 @@ Sections (``--only`` picks some):
   estimators on the same stream, interleaved step by step (rotating which goes first) so
   the machine's load falls on both alike, and their ratio; beside them the shipped path with
   the covariance predict's F by central differences (``mfrpinp_central_jacobian``,
-  ``inference.jacobian: central``) and F alone both ways (``jacobian_ms``); the network forward alone on the
-  same one-row samples, interleaved: eager torch, ``torch.jit.trace`` + ``freeze``, numpy
-  (``forward``, with the largest difference to eager); what a weights swap costs
+  ``inference.jacobian: central``) and F alone both ways (``jacobian_ms``); the network
+  forward alone on the same one-row samples, interleaved: eager torch, ``torch.jit.trace`` +
+  ``freeze``, numpy (``forward``, with the largest difference to eager); what a weights swap costs
   (``weights_swap_build``: decode, verify, build the forward; vs the torch model); the DKF
   through the same estimator, and the encoders+IMU UKF per fused measurement
   (:class:`~mfrpinp.core.groundtruth.GroundTruthFuser`). MFR-PINP is trained briefly (60
