@@ -213,18 +213,13 @@ def _g2_parts(
     px, py, th, r = x[0], x[1], x[2], x[5]
     ub, vb = _body_velocity(th, x[3], x[4], ops)
     if jac is not None:
-        # Internal coordinates z = (x, y, θ, u, v, θ̇); J = ∂z/∂x at the start.
+        # Forward-mode derivatives w.r.t. the state x = (x, y, θ, ẋ, ẏ, θ̇), kept sparse: the
+        # body velocities (u, v) and the pose's x, y depend on (θ, ẋ, ẏ, θ̇) only (4-vectors
+        # below, in that order); θ̇ on θ̇ only (dr); θ on θ (1) and θ̇ (dth).
         c0, s0 = ops.cos(th), ops.sin(th)
-        J = np.array(
-            [
-                [1.0, 0, 0, 0, 0, 0],
-                [0, 1.0, 0, 0, 0, 0],
-                [0, 0, 1.0, 0, 0, 0],
-                [0, 0, vb, c0, s0, 0],
-                [0, 0, -ub, -s0, c0, 0],
-                [0, 0, 0, 0, 0, 1.0],
-            ]
-        )
+        du, dv = [vb, c0, s0, 0.0], [-ub, -s0, c0, 0.0]
+        dpx, dpy = [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]
+        dr, dth = 1.0, 0.0
         ku, kv = 1.0 - h * p.C_t / p.m, 1.0 - h * p.C_alpha / p.m
         kr = 1.0 - h * p.C_t * p.L * p.L / (4.0 * p.I_z)
     for _ in range(n):
@@ -238,23 +233,24 @@ def _g2_parts(
         th_mid = th + 0.5 * h * r1
         cm, sm = ops.cos(th_mid), ops.sin(th_mid)
         if jac is not None:
-            # ∂z1/∂z of this sub-step: rows of (u1, v1, θ̇1) over (u, v, θ̇), then the pose.
-            du, dv = (ku, h * r, h * vb), (-h * r, kv, -h * ub)
+            # This sub-step's chain rule: u1 = u + h(F_x/m + v r), v1 = v + h(F_y/m − u r),
+            # r1 = r + h M_z/I_z, θ_mid = θ + h r1/2, then the pose along (u1, v1) at θ_mid.
+            hr, hv, hu = h * r, h * vb, h * ub
+            du1 = [ku * a + hr * b for a, b in zip(du, dv, strict=True)]
+            dv1 = [kv * b - hr * a for a, b in zip(du, dv, strict=True)]
+            du1[3] += hv * dr
+            dv1[3] -= hu * dr
+            dr1 = kr * dr
+            dthm = dth + 0.5 * h * dr1  # ∂θ_mid/∂θ̇ (∂θ_mid/∂θ = 1)
             a_x, a_y = -ub1 * sm - vb1 * cm, ub1 * cm - vb1 * sm  # ∂(ẋ, ẏ)/∂θ_mid
-            hr = 0.5 * h * kr  # ∂θ_mid/∂θ̇
-            A = np.array(
-                [
-                    [1.0, 0, h * a_x, h * (cm * du[0] - sm * dv[0]),
-                     h * (cm * du[1] - sm * dv[1]), h * (cm * du[2] - sm * dv[2] + a_x * hr)],
-                    [0, 1.0, h * a_y, h * (sm * du[0] + cm * dv[0]),
-                     h * (sm * du[1] + cm * dv[1]), h * (sm * du[2] + cm * dv[2] + a_y * hr)],
-                    [0, 0, 1.0, 0, 0, h * kr],
-                    [0, 0, 0, du[0], du[1], du[2]],
-                    [0, 0, 0, dv[0], dv[1], dv[2]],
-                    [0, 0, 0, 0, 0, kr],
-                ]
-            )  # fmt: skip
-            J = A @ J
+            for i in range(4):
+                dpx[i] += h * (cm * du1[i] - sm * dv1[i])
+                dpy[i] += h * (sm * du1[i] + cm * dv1[i])
+            dpx[0] += h * a_x
+            dpy[0] += h * a_y
+            dpx[3] += h * a_x * dthm
+            dpy[3] += h * a_y * dthm
+            du, dv, dr, dth = du1, dv1, dr1, dth + h * dr1
         ub, vb, r = ub1, vb1, r1
         px = px + h * (ub * cm - vb * sm)
         py = py + h * (ub * sm + vb * cm)
@@ -263,18 +259,25 @@ def _g2_parts(
     c, s = ops.cos(th), ops.sin(th)
     out = (px, py, th, c * ub - s * vb, s * ub + c * vb, r)
     if jac is not None:
-        # z → the inertial state: (ẋ, ẏ) = R(θ)(u, v); wrapping θ has derivative 1.
-        to_x = np.array(
-            [
-                [1.0, 0, 0, 0, 0, 0],
-                [0, 1.0, 0, 0, 0, 0],
-                [0, 0, 1.0, 0, 0, 0],
-                [0, 0, -out[4], c, -s, 0],
-                [0, 0, out[3], s, c, 0],
-                [0, 0, 0, 0, 0, 1.0],
-            ]
+        # (ẋ, ẏ) = R(θ)(u, v): rows from (u, v) and θ; wrapping θ has derivative 1.
+        dxd = [c * a - s * b for a, b in zip(du, dv, strict=True)]
+        dyd = [s * a + c * b for a, b in zip(du, dv, strict=True)]
+        dxd[0] -= out[4]
+        dyd[0] += out[3]
+        dxd[3] -= out[4] * dth
+        dyd[3] += out[3] * dth
+        jac.append(
+            np.array(
+                [
+                    [1.0, 0.0, *dpx],
+                    [0.0, 1.0, *dpy],
+                    [0.0, 0.0, 1.0, 0.0, 0.0, dth],
+                    [0.0, 0.0, *dxd],
+                    [0.0, 0.0, *dyd],
+                    [0.0, 0.0, 0.0, 0.0, 0.0, dr],
+                ]
+            )
         )
-        jac.append(to_x @ J)
     return out
 
 
