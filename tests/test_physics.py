@@ -104,3 +104,54 @@ def test_wrap_angle_interval():
     w = wrap_angle(a)
     assert np.all(w > -math.pi) and np.all(w <= math.pi)
     assert w[0] == pytest.approx(math.pi) and w[4] == pytest.approx(0.1)
+
+
+# -- one state at a time: the estimator's path ---------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sim_states():
+    """States and inputs from a simulated drive, plus headings at the ±π seam."""
+    from mfrpinp.config import Config
+    from mfrpinp.core.sim import simulate
+
+    log = simulate(Config(), 10.0, seed=3)
+    x, u = log.truth.state[::5].copy(), log.wheels.omega[::5].copy()
+    x[:20, 2] = np.linspace(math.pi - 1e-3, math.pi, 20)
+    x[20:40, 2] = np.linspace(-math.pi, -math.pi + 1e-3, 20)
+    dt = np.random.default_rng(0).uniform(0.005, 0.5, len(x))
+    dt[40:60] = 0.02
+    return x, u, dt
+
+
+def test_one_state_functions_are_bit_for_bit_the_batch_ones(sim_states):
+    from mfrpinp.core.physics import g1_one, g2_forces_one, g2_jacobian, g2_one
+
+    x, u, dt = sim_states
+    b1, b2, bf = g1(x, u, dt, P), g2(x, u, dt, P), g2_forces(x, u, P)
+    for i in range(len(x)):
+        np.testing.assert_array_equal(g1_one(x[i], u[i], dt[i], P), b1[i])
+        np.testing.assert_array_equal(g2_one(x[i], u[i], dt[i], P), b2[i])
+        np.testing.assert_array_equal(g2_jacobian(x[i], u[i], dt[i], P)[0], b2[i])
+        np.testing.assert_array_equal(g2_forces_one(x[i], u[i], P), bf[i])
+    assert wrap_angle(-math.pi) == math.pi and type(wrap_angle(0.5)) is float
+
+
+def test_g2_analytic_jacobian_matches_central_differences(sim_states):
+    """The covariance predict's F (analytic, through the sub-steps) against central differences
+    of the batch g2 (what the estimator used before; ``inference.jacobian: central``)."""
+    from mfrpinp.core.kalman import numeric_jacobian
+    from mfrpinp.core.physics import g2_jacobian
+
+    x, u, dt = sim_states
+    eps = np.array([1e-5, 1e-5, 1e-6, 1e-5, 1e-5, 1e-6])
+    worst = 0.0
+    for i in range(len(x)):
+        J = g2_jacobian(x[i], u[i], dt[i], P)[1]
+        Jn = numeric_jacobian(lambda X, i=i: g2(X, u[i], dt[i], P), x[i], eps)
+        worst = max(worst, float(np.abs(J - Jn).max() / np.abs(J).max()))
+        np.testing.assert_array_equal(J[:, :2], np.eye(6)[:, :2])  # translation invariance
+    assert worst < 1e-8, worst
+    # ... and it is not trivially the identity: the heading moves position and velocity.
+    J = g2_jacobian(x[50], u[50], 0.5, P)[1]
+    assert abs(J[0, 2]) + abs(J[1, 2]) > 1e-3 and abs(J[3, 2]) + abs(J[4, 2]) > 1e-3
