@@ -213,12 +213,14 @@ def _g2_parts(
     px, py, th, r = x[0], x[1], x[2], x[5]
     ub, vb = _body_velocity(th, x[3], x[4], ops)
     if jac is not None:
-        # Forward-mode derivatives w.r.t. the state x = (x, y, θ, ẋ, ẏ, θ̇), kept sparse: the
-        # body velocities (u, v) and the pose's x, y depend on (θ, ẋ, ẏ, θ̇) only (4-vectors
-        # below, in that order); θ̇ on θ̇ only (dr); θ on θ (1) and θ̇ (dth).
+        # Forward-mode derivatives w.r.t. the state x = (x, y, θ, ẋ, ẏ, θ̇), kept sparse and in
+        # scalars (this runs per step): the body velocities u, v and the pose's x, y depend on
+        # (θ, ẋ, ẏ, θ̇) only (suffixes t, x, y, r below); θ̇ on θ̇ only (dr); θ on θ (1) and
+        # θ̇ (dth).
         c0, s0 = ops.cos(th), ops.sin(th)
-        du, dv = [vb, c0, s0, 0.0], [-ub, -s0, c0, 0.0]
-        dpx, dpy = [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]
+        ut, ux, uy, ur = vb, c0, s0, 0.0
+        vt, vx, vy, vr = -ub, -s0, c0, 0.0
+        pxt = pxx = pxy = pxr = pyt = pyx = pyy = pyr = 0.0
         dr, dth = 1.0, 0.0
         ku, kv = 1.0 - h * p.C_t / p.m, 1.0 - h * p.C_alpha / p.m
         kr = 1.0 - h * p.C_t * p.L * p.L / (4.0 * p.I_z)
@@ -235,22 +237,26 @@ def _g2_parts(
         if jac is not None:
             # This sub-step's chain rule: u1 = u + h(F_x/m + v r), v1 = v + h(F_y/m − u r),
             # r1 = r + h M_z/I_z, θ_mid = θ + h r1/2, then the pose along (u1, v1) at θ_mid.
-            hr, hv, hu = h * r, h * vb, h * ub
-            du1 = [ku * a + hr * b for a, b in zip(du, dv, strict=True)]
-            dv1 = [kv * b - hr * a for a, b in zip(du, dv, strict=True)]
-            du1[3] += hv * dr
-            dv1[3] -= hu * dr
-            dr1 = kr * dr
-            dthm = dth + 0.5 * h * dr1  # ∂θ_mid/∂θ̇ (∂θ_mid/∂θ = 1)
-            a_x, a_y = -ub1 * sm - vb1 * cm, ub1 * cm - vb1 * sm  # ∂(ẋ, ẏ)/∂θ_mid
-            for i in range(4):
-                dpx[i] += h * (cm * du1[i] - sm * dv1[i])
-                dpy[i] += h * (sm * du1[i] + cm * dv1[i])
-            dpx[0] += h * a_x
-            dpy[0] += h * a_y
-            dpx[3] += h * a_x * dthm
-            dpy[3] += h * a_y * dthm
-            du, dv, dr, dth = du1, dv1, dr1, dth + h * dr1
+            hr = h * r
+            ut, ux, uy, ur, vt, vx, vy, vr = (
+                ku * ut + hr * vt, ku * ux + hr * vx, ku * uy + hr * vy,
+                ku * ur + hr * vr + h * vb * dr,
+                kv * vt - hr * ut, kv * vx - hr * ux, kv * vy - hr * uy,
+                kv * vr - hr * ur - h * ub * dr,
+            )  # fmt: skip
+            dr = kr * dr
+            dthm = dth + 0.5 * h * dr  # ∂θ_mid/∂θ̇ (∂θ_mid/∂θ = 1)
+            a_x, a_y = h * (-ub1 * sm - vb1 * cm), h * (ub1 * cm - vb1 * sm)  # h ∂(ẋ, ẏ)/∂θ_mid
+            hc, hs = h * cm, h * sm
+            pxt += hc * ut - hs * vt + a_x
+            pxx += hc * ux - hs * vx
+            pxy += hc * uy - hs * vy
+            pxr += hc * ur - hs * vr + a_x * dthm
+            pyt += hs * ut + hc * vt + a_y
+            pyx += hs * ux + hc * vx
+            pyy += hs * uy + hc * vy
+            pyr += hs * ur + hc * vr + a_y * dthm
+            dth += h * dr
         ub, vb, r = ub1, vb1, r1
         px = px + h * (ub * cm - vb * sm)
         py = py + h * (ub * sm + vb * cm)
@@ -260,24 +266,21 @@ def _g2_parts(
     out = (px, py, th, c * ub - s * vb, s * ub + c * vb, r)
     if jac is not None:
         # (ẋ, ẏ) = R(θ)(u, v): rows from (u, v) and θ; wrapping θ has derivative 1.
-        dxd = [c * a - s * b for a, b in zip(du, dv, strict=True)]
-        dyd = [s * a + c * b for a, b in zip(du, dv, strict=True)]
-        dxd[0] -= out[4]
-        dyd[0] += out[3]
-        dxd[3] -= out[4] * dth
-        dyd[3] += out[3] * dth
+        xd, yd = out[3], out[4]
         jac.append(
             np.array(
                 [
-                    [1.0, 0.0, *dpx],
-                    [0.0, 1.0, *dpy],
+                    [1.0, 0.0, pxt, pxx, pxy, pxr],
+                    [0.0, 1.0, pyt, pyx, pyy, pyr],
                     [0.0, 0.0, 1.0, 0.0, 0.0, dth],
-                    [0.0, 0.0, *dxd],
-                    [0.0, 0.0, *dyd],
+                    [0.0, 0.0, c * ut - s * vt - yd, c * ux - s * vx, c * uy - s * vy,
+                     c * ur - s * vr - yd * dth],
+                    [0.0, 0.0, s * ut + c * vt + xd, s * ux + c * vx, s * uy + c * vy,
+                     s * ur + c * vr + xd * dth],
                     [0.0, 0.0, 0.0, 0.0, 0.0, dr],
                 ]
             )
-        )
+        )  # fmt: skip
     return out
 
 
