@@ -194,18 +194,20 @@ def run(cfg: Config, install_signals: bool = True) -> int:
             with lock:
                 return {f"estimator.{k}": int(v) for k, v in est.counters.items()}
 
-        # Late joiner: whatever the trainer and calibrator hold now, at once.
+        # The sensors first: the physics filter estimates from the next wheel sample on, while
+        # the queries below wait (up to their timeouts) for the model's holders.
+        rt.bus.subscribe(rt.keys.wheels, Wheels, on_wheels, SENSOR)
+        rt.bus.subscribe(rt.keys.groundtruth, FusedState, on_hf, SENSOR)
+        if cfg.model.imu_features:
+            rt.bus.subscribe(rt.keys.imu, Imu, on_imu, SENSOR)
+        # Late joiner: whatever the trainer and calibrator hold now, at once (before their
+        # subscriptions, so no other thread runs on_weights / on_quantile meanwhile).
         w = rt.bus.get_latest(rt.keys.weights, Weights, timeout_s=1.0)
         if w is not None:
             on_weights(w, rt.keys.weights)
         qm = rt.bus.get_latest(rt.keys.quantile, Quantile, timeout_s=0.5)
         if qm is not None:
             on_quantile(qm, rt.keys.quantile)
-
-        rt.bus.subscribe(rt.keys.wheels, Wheels, on_wheels, SENSOR)
-        rt.bus.subscribe(rt.keys.groundtruth, FusedState, on_hf, SENSOR)
-        if cfg.model.imu_features:
-            rt.bus.subscribe(rt.keys.imu, Imu, on_imu, SENSOR)
         rt.bus.subscribe(rt.keys.weights, Weights, on_weights, BULK)
         rt.bus.subscribe(rt.keys.quantile, Quantile, on_quantile, BULK)
         rt.extra_counters.append(counters)
