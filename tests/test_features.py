@@ -388,3 +388,20 @@ def test_one_step_stream_is_bit_for_bit_the_batch_across_gaps_resets_and_late_im
                 )
     if imu_on:  # the late delivery mattered: IMU features present, some filled in late
         assert batch.tgt_x[:, 7].mean() > 0.9
+
+
+def test_a_returned_sample_is_not_changed_by_later_pushes(log):
+    """The one-step rings are reused; a sample must own its arrays."""
+    w, tr = log.wheels, log.truth
+    anchors, _ = F.align_states(w.stamp_ns, tr.stamp_ns, tr.state, MAX_AGE)
+    fs = F.FeatureStream(P, N, imu_max_age_s=IMU_AGE)
+    for k in range(N + 1):
+        fs.push(int(w.stamp_ns[k]), w.omega[k], anchors[k])
+    one = fs.sample(int(w.stamp_ns[N + 1]))
+    kept = {k: v.copy() for k, v in one.arrays().items()}
+    for k in range(N + 1, 3 * N):
+        fs.push_imu(int(w.stamp_ns[k]) - 1, 1.0, np.ones(2))
+        fs.push(int(w.stamp_ns[k]), w.omega[k] + 1.0, anchors[k] + 1.0)
+        fs.replace_anchor(anchors[k])
+    for k, v in one.arrays().items():
+        np.testing.assert_array_equal(v, kept[k], k)
