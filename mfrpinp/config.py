@@ -384,6 +384,19 @@ class TrainerServiceConfig(_Section):
         5.0, gt=0, description="wheel/HF history kept for building samples [s]"
     )
     threads: int = Field(1, ge=1, le=64, description="torch threads (leave cores to the robot)")
+    nice: int = Field(
+        10,
+        ge=0,
+        le=19,
+        description="niceness the trainer process takes at start (the robot's services stay at "
+        "0): on a shared machine the estimator's steps go first; 0: no change",
+    )
+    cpus: tuple[int, ...] | None = Field(
+        None,
+        description="CPUs the trainer pins itself to (sched_setaffinity), e.g. [1] on a 2-core "
+        "machine leaves CPU 0 to inference and the sensors; null: not pinned. Ignored (with a "
+        "warning) on a 1-CPU machine or where none of them is available",
+    )
     recursion_every_s: float = Field(
         30.0,
         ge=0,
@@ -394,6 +407,14 @@ class TrainerServiceConfig(_Section):
     batch_size: int | None = Field(
         None, ge=1, description="online batch (default: train.batch_size, capped at the buffer)"
     )
+
+    @model_validator(mode="after")
+    def _cpus_valid(self) -> TrainerServiceConfig:
+        if self.cpus is not None and (
+            not self.cpus or min(self.cpus) < 0 or len(set(self.cpus)) != len(self.cpus)
+        ):
+            raise ValueError(f"trainer.cpus must be distinct CPU numbers >= 0, got {self.cpus}")
+        return self
 
 
 class InferenceConfig(_Section):
@@ -481,7 +502,12 @@ class InferenceConfig(_Section):
         description="... or whose velocity differs from the g2 step's by more than this many "
         "of the model's out_scale (RMS one-step g2 error in training; healthy: <= ~1.2)",
     )
-    threads: int = Field(1, ge=1, le=64, description="torch threads")
+    jacobian: Literal["analytic", "central"] = Field(
+        "analytic",
+        description="F of the covariance predict, g2's Jacobian w.r.t. the anchor: analytic "
+        "through g2's sub-steps, or central differences (what it was; ~5x the cost, agrees to "
+        "~1e-9 relative; kept to measure one against the other)",
+    )
 
 
 class CalibratorConfig(_Section):
