@@ -188,10 +188,11 @@ def run(cfg: Config, install_signals: bool = True) -> int:
             rt.bus.subscribe(rt.keys.wheels, Wheels, on_wheels, SENSOR)
             if cfg.model.imu_features or cfg.inference.fuse_gyro:
                 rt.bus.subscribe(rt.keys.imu, Imu, on_imu, SENSOR)
-            rt.bus.subscribe(rt.keys.weights, Weights, on_weights, BULK)
+            # The trainer's latest first, then the subscription: one thread runs on_weights.
             w = rt.bus.get_latest(rt.keys.weights, Weights, timeout_s=1.0)
             if w is not None:
                 on_weights(w, rt.keys.weights)
+            rt.bus.subscribe(rt.keys.weights, Weights, on_weights, BULK)
         rt.bus.serve_latest(rt.keys.quantile, lambda: latest[0])
         rt.extra_counters.append(counters)
         rt.info.update({"mode": cc.mode, "alpha": str(cc.alpha), "window": str(cc.window)})
@@ -208,7 +209,7 @@ def run(cfg: Config, install_signals: bool = True) -> int:
             if newest is None:
                 continue
             if last_ns is None or last_ns > newest:  # first, or the clock restarted
-                last_ns = newest
+                last_ns, scored_to[0] = newest, None
             elif newest - last_ns >= cc.denial_every_s * NS:
                 last_ns = newest
                 run_denial()
