@@ -196,7 +196,7 @@ def bench_groundtruth(_: argparse.Namespace) -> None:
     if path is None:
         print("groundtruth: Warthog CSV not found (set MFRPINP_WARTHOG=path); skipped")
         return
-    wlog = open_log(path, wcfg.replay)
+    wlog = open_log(path, wcfg)
     icp = wlog.icp
     w_full = fuse_log(wlog, wcfg)
     e = err(w_full, icp.stamp_ns, icp.pose[:, :2])

@@ -17,6 +17,8 @@ replay:
   icp_yaw_std_rad: 0.02
 groundtruth:
   sources: [wheels, imu, icp]
+  # The CSV's encoders are de-duplicated held values (~4 Hz): re-fuse the last one while silent.
+  hold_wheels: true
 ukf:
   sensors:
     # The Warthog's IMU is not level (accel x/y read ~0.1 m/s² at rest): integrating its planar

@@ -304,7 +304,7 @@ def groundtruth(
         typer.echo(f"error: --out {out}: must end in .npz or .csv", err=True)
         raise typer.Exit(2)
     try:
-        data = open_log(log, cfg.replay)
+        data = open_log(log, cfg)
     except LogFormatError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
@@ -606,7 +606,7 @@ def identify(
     from mfrpinp.training_run import TrainingInputError, hf_states
 
     try:
-        data = open_log(log, cfg.replay)
+        data = open_log(log, cfg)
         stamp, state, source = hf_states(data, cfg, hf, str(log))  # type: ignore[arg-type]
         res = fit(
             data.wheels.stamp_ns,

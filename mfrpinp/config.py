@@ -19,13 +19,21 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from mfrpinp.core.ukf.settings import UkfConfig
 
@@ -226,10 +234,19 @@ class GroundTruthConfig(_Section):
         "and calibrator do not take as ground truth)",
     )
     hold_wheels: bool = Field(
-        True,
+        False,
         description="encoders are sample-and-hold: when no wheel sample arrives for 1.5 periods "
         "(rates.wheels_hz), the last reading is fused again (a driver that publishes only on "
-        "change, or a de-duplicated log, is silent while the robot stands still)",
+        "change, or a de-duplicated log like the Warthog CSV, is silent while the robot stands "
+        "still). Off by default: a wheel odometry at its own rate (10 Hz nav_msgs/Odometry) "
+        "would otherwise be fused again at every IMU sample between two readings",
+    )
+    wheel_odometry: Literal["wheel_speeds", "twist"] = Field(
+        "wheel_speeds",
+        description="what the filter fuses from a wheel odometry that carries its own body "
+        "twist and covariance (nav_msgs/Odometry): wheel_speeds = (u, θ̇) through g1 with "
+        "ukf.sensors.wheels.noise_std (vy = 0 pseudo-measurement); twist = its (vx, vy, vyaw) "
+        "with the message's covariance, as robot_localization does",
     )
 
 
@@ -593,18 +610,56 @@ RosTopic = Annotated[str, Field(pattern=_ROS_NAME, max_length=255)]
 class RosTopics(_Section):
     """ROS 2 topic names (absolute, or relative to ``ros.namespace``); ``""`` disables one.
 
-    ``wheels`` is a ``nav_msgs/Odometry`` (wheel odometry: ω_L, ω_R are recovered from its body
-    twist with the robot's r_w and L) or a ``sensor_msgs/JointState`` (wheel joint velocities
-    [rad/s]), see ``ros.wheels_type``. ``icp`` and ``vo`` are ``nav_msgs/Odometry`` poses of the
-    LiDAR ICP and visual odometry. ``estimate`` is where the inference service publishes its
-    estimate as ``nav_msgs/Odometry``.
+    ``wheels`` (required) is a ``nav_msgs/Odometry`` (wheel odometry: ω_L, ω_R are recovered
+    from its body twist with the robot's r_w and L; the twist and its covariance are kept, see
+    ``groundtruth.wheel_odometry``) or a ``sensor_msgs/JointState`` (wheel joint velocities
+    [rad/s]), see ``ros.wheels_type``. ``imu`` (``sensor_msgs/Imu``), ``icp`` and ``vo``
+    (``nav_msgs/Odometry`` poses of the LiDAR ICP and visual odometry) may be absent.
+    ``tf_static`` (``tf2_msgs/TFMessage``) gives the IMU's mounting when a bag has it
+    (``ros.imu_mount``). ``estimate`` is where the inference service publishes its estimate as
+    ``nav_msgs/Odometry``.
     """
 
     imu: RosTopic | Literal[""] = "/imu/data"
     wheels: RosTopic | Literal[""] = "/wheel/odom"
     icp: RosTopic | Literal[""] = "/lidar/odom"
     vo: RosTopic | Literal[""] = "/vo/odom"
+    tf_static: RosTopic | Literal[""] = "/tf_static"
     estimate: RosTopic | Literal[""] = "/mfrpinp/odom"
+
+
+class ImuMountConfig(_Section):
+    """Where the IMU sits on the robot (:mod:`mfrpinp.core.imu_mount`), robot_localization-style.
+
+    The filters and the model want a level IMU at ``base_link``'s origin. ``rotation_rpy`` (roll,
+    pitch, yaw [rad], fixed axes, as ``static_transform_publisher``) and ``lever_arm_m`` (the
+    IMU's origin in ``base_link`` [m]) are the transform ``base_link <- imu``; with ``from_tf``
+    a bag's ``/tf_static`` chain from ``ros.child_frame_id`` to the Imu messages' ``frame_id``
+    is used instead when it has one. ``remove_gravity`` removes gravity's tilt components with
+    the IMU's own orientation (when it publishes one). ``orientation_yaw`` passes that
+    orientation on as a heading measurement (fused when ``ukf.sensors.imu.fuse`` has yaw).
+    """
+
+    rotation_rpy: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="base_link <- imu rotation: roll, pitch, yaw [rad]"
+    )
+    lever_arm_m: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="the IMU's origin in base_link [m]"
+    )
+    from_tf: bool = Field(True, description="use a bag's /tf_static mounting when it has one")
+    remove_gravity: bool = Field(False, description="remove gravity using the IMU orientation")
+    gravity_m_s2: float = Field(9.80665, gt=0, le=20)
+    orientation_yaw: bool = Field(True, description="pass the IMU's orientation on as yaw")
+    alpha_window_s: float = Field(
+        0.05, gt=0, le=1, description="angular acceleration (lever arm) differenced over >= this"
+    )
+
+    @field_validator("rotation_rpy", "lever_arm_m")
+    @classmethod
+    def _finite3(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not all(math.isfinite(x) for x in v):
+            raise ValueError("must be finite")
+        return v
 
 
 class RosConfig(_Section):
@@ -626,6 +681,7 @@ class RosConfig(_Section):
     node_name: str = Field("mfrpinp", pattern=r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")
     topics: RosTopics = RosTopics()
     bag_topics: RosTopics = RosTopics()
+    imu_mount: ImuMountConfig = ImuMountConfig()
     wheels_type: Literal["odometry", "joint_state"] = "odometry"
     left_joints: tuple[str, ...] = Field(
         ("left_wheel_joint",), min_length=1, description="JointState names averaged into ω_L"
@@ -647,10 +703,10 @@ class RosConfig(_Section):
     )
 
     @model_validator(mode="after")
-    def _wheels_and_imu(self) -> RosConfig:
+    def _wheels(self) -> RosConfig:
         for name, topics in (("topics", self.topics), ("bag_topics", self.bag_topics)):
-            if not topics.imu or not topics.wheels:
-                raise ValueError(f"ros.{name}: imu and wheels topics are required")
+            if not topics.wheels:
+                raise ValueError(f"ros.{name}: the wheels topic is required")
         return self
 
     def topics_for_bags(self) -> RosTopics:

@@ -209,7 +209,7 @@ def run_training(
     out.mkdir(parents=True, exist_ok=True)
     iterations = cfg.train.iterations if iterations is None else int(iterations)
     seed = cfg.train.seed if seed is None else int(seed)
-    data = prepare([(str(p), open_log(p, cfg.replay)) for p in log_paths], cfg, hf)
+    data = prepare([(str(p), open_log(p, cfg)) for p in log_paths], cfg, hf)
     train = Samples.concat([d.train for d in data])
     held = _even(Samples.concat([d.heldout for d in data]), cfg.train.max_eval_samples)
     stats = FeatureStats.fit(train)

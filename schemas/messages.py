@@ -156,9 +156,19 @@ class Message(BaseModel):
 
 
 class Wheels(Message):
-    """Wheel encoder speeds. ``omega``: shape (2,) ``[ω_L, ω_R]`` [rad/s]."""
+    """Wheel encoder speeds. ``omega``: shape (2,) ``[ω_L, ω_R]`` [rad/s]. A wheel odometry
+    (nav_msgs/Odometry) also carries its own body ``twist`` ``[u, v, θ̇]`` and ``twist_cov``
+    (3, 3), which the ground-truth filter can fuse instead (``groundtruth.wheel_odometry``)."""
 
     omega: Vec2 = Field(description="[left, right] wheel speed [rad/s], shape (2,)")
+    twist: Vec3 | None = Field(None, description="body [u, v, θ̇] [m/s, m/s, rad/s], or None")
+    twist_cov: Cov3 | None = Field(None, description="twist covariance, shape (3, 3), or None")
+
+    @model_validator(mode="after")
+    def _twist_and_cov(self) -> Wheels:
+        if (self.twist is None) != (self.twist_cov is None):
+            raise ValueError("twist and twist_cov come together")
+        return self
 
 
 class Imu(Message):
@@ -166,12 +176,16 @@ class Imu(Message):
 
     ``gyro``: shape (3,) angular rate [rad/s]. ``accel``: shape (3,) specific force [m/s²]
     (gravity included, z ≈ +9.81 at rest). ``mag``: shape (3,) normalised magnetic field
-    [unitless], or ``None`` when the IMU has no magnetometer.
+    [unitless], or ``None`` when the IMU has no magnetometer. ``yaw``: body heading [rad] from
+    the IMU's own orientation estimate (sensor_msgs/Imu.orientation), or ``None``.
     """
 
     gyro: Vec3 = Field(description="angular rate, body frame [rad/s], shape (3,)")
     accel: Vec3 = Field(description="specific force, body frame [m/s²], shape (3,)")
     mag: Vec3 | None = Field(None, description="normalised magnetic field, shape (3,), or None")
+    yaw: float | None = Field(
+        None, ge=-4.0, le=4.0, description="heading from the IMU's orientation [rad], or None"
+    )
 
 
 class Odometry(Message):

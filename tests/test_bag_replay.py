@@ -117,10 +117,14 @@ def test_joint_state_wheels_bad_messages_and_bad_bags(tmp_path, sim_log):
     assert got.counts()["imu"] == counts["imu"]  # the two bad ones are not in the stream
     assert got.meta["bag_rejected"] == {"imu": 2}
 
-    # Required topic missing: the error names what the bag holds and the setting to change.
+    # The IMU is optional: a bag without one reads as an empty IMU stream.
     write_bag(tmp_path / "noimu", sim_log, topics={"wheels": "/wheel/odom", "icp": "/lidar/odom"})
-    with pytest.raises(LogFormatError, match=r"required imu topic '/imu/data'.*ros.bag_topics"):
-        read_bag(tmp_path / "noimu", CFG)
+    noimu = read_bag(tmp_path / "noimu", CFG)
+    assert not noimu.has_imu and noimu.counts()["wheels"] == len(sim_log.wheels.stamp_ns)
+    # The wheels are required: the error names what the bag holds and the setting to change.
+    write_bag(tmp_path / "nowheels", sim_log, topics={"imu": "/imu/data"})
+    with pytest.raises(LogFormatError, match=r"wheels topic '/wheel/odom'.*holds /imu/data.*ros.bag_topics.wheels"):
+        read_bag(tmp_path / "nowheels", CFG)
     # The configured topics pick other names.
     other = load_config(
         env={}, overrides=["ros.bag_topics.imu=/imu/data", "ros.bag_topics.wheels=/w"]
@@ -134,7 +138,7 @@ def test_joint_state_wheels_bad_messages_and_bad_bags(tmp_path, sim_log):
     # Not a bag at all.
     junk = tmp_path / "junk.db3"
     junk.write_bytes(b"not sqlite")
-    with pytest.raises(LogFormatError, match="not a readable rosbag2"):
+    with pytest.raises(LogFormatError, match="not a readable bag"):
         read_bag(junk, CFG)
 
 

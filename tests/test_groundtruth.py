@@ -129,7 +129,7 @@ def test_mag_heading():
 
 def test_warthog_log_fuses():
     cfg = load_config("config/warthog.yaml", env={})
-    log = open_log(WARTHOG_HEAD, cfg.replay)
+    log = open_log(WARTHOG_HEAD, cfg)
     f = fuse_log(log, cfg)
     assert np.all(np.isfinite(f.state))
     assert len(f.stamp_ns) > 50 * 50

@@ -267,7 +267,7 @@ def test_record_option_on_a_service_captures_its_whole_output(router, spawn, tmp
     """`service sensors --record`: the recorder is ready before the first sample goes out, so
     the MCAP holds exactly the replayed log (lossless replay of a recorded CSV)."""
     cfg = load_config(WARTHOG_CFG, env={})
-    want = open_log(WARTHOG_HEAD, cfg.replay).counts()
+    want = open_log(WARTHOG_HEAD, cfg).counts()
     out = tmp_path / "sensors.mcap"
     p = spawn("service", "sensors", "--source", str(WARTHOG_HEAD), "--config", str(WARTHOG_CFG),
               "--speed", "20", "--record", str(out), *router.overrides())  # fmt: skip
@@ -278,4 +278,4 @@ def test_record_option_on_a_service_captures_its_whole_output(router, spawn, tmp
     assert counts[keys.imu] == want["imu"]
     assert counts[keys.odom("icp")] == want["icp"]
     first = next(m for _t, k, m in read_recording(out) if k == keys.wheels)
-    assert first.stamp_ns == int(open_log(WARTHOG_HEAD, cfg.replay).wheels.stamp_ns[0])
+    assert first.stamp_ns == int(open_log(WARTHOG_HEAD, cfg).wheels.stamp_ns[0])

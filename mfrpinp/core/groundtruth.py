@@ -49,6 +49,7 @@ class GroundTruthFuser:
         self.period_ns = int(round(_NS / cfg.groundtruth.output_hz))
         self.max_gap_ns = int(cfg.groundtruth.max_output_gap_s * _NS)
         self._hold_ns = int(1.5 * _NS / cfg.rates.wheels_hz) if cfg.groundtruth.hold_wheels else 0
+        self._measured_twist = cfg.groundtruth.wheel_odometry == "twist"
         self._last_wheels: tuple[int, np.ndarray] | None = None
         self.held = 0
         self._next_tick: int | None = None
@@ -69,17 +70,32 @@ class GroundTruthFuser:
         self.clock_resets += 1
 
     # -- inputs --------------------------------------------------------------------------
-    def feed_wheels(self, t_ns: int, omega: Sequence[float]) -> list[InertialEstimate]:
-        """``omega`` = [ω_L, ω_R] rad/s, converted to (v, θ̇) with the robot's g1 kinematics."""
+    def feed_wheels(
+        self,
+        t_ns: int,
+        omega: Sequence[float],
+        twist: Sequence[float] | None = None,
+        twist_cov: np.ndarray | Sequence[Sequence[float]] | None = None,
+    ) -> list[InertialEstimate]:
+        """``omega`` = [ω_L, ω_R] rad/s, converted to (v, θ̇) with the robot's g1 kinematics.
+
+        With ``groundtruth.wheel_odometry: twist`` and a wheel odometry's own body ``twist``
+        ``[u, v, θ̇]`` with its ``[3, 3]`` covariance, that twist is fused instead (as
+        robot_localization fuses an odometry's twist): its vy and covariances are kept.
+        """
         if not self._wanted("wheels"):
             return []
         self._check_clock(t_ns)
         omega = np.asarray(omega, dtype=float)
         if np.all(np.isfinite(omega)):
             self._last_wheels = (t_ns, omega)
-        v, w = wheel_twist(omega, self.cfg.robot)
         outs = self.due_before(t_ns)
-        self._used(t_ns, self.ukf.update_wheel_twist("wheels", t_ns, float(v), float(w)))
+        if twist is not None and twist_cov is not None and self._measured_twist:
+            outcome = self.ukf.update_twist("wheels", t_ns, twist, np.asarray(twist_cov))
+        else:
+            v, w = wheel_twist(omega, self.cfg.robot)
+            outcome = self.ukf.update_wheel_twist("wheels", t_ns, float(v), float(w))
+        self._used(t_ns, outcome)
         return outs
 
     def feed_imu(
@@ -88,11 +104,16 @@ class GroundTruthFuser:
         gyro: Sequence[float],
         accel: Sequence[float],
         mag: Sequence[float] | None = None,
+        yaw: float | None = None,
     ) -> list[InertialEstimate]:
+        """Body-frame gyro [rad/s] and specific force [m/s²]; a heading from the IMU's own
+        orientation (``yaw`` [rad]) or else from its magnetometer (``mag``), fused when
+        ``ukf.sensors.imu.fuse`` selects yaw."""
         if not self._wanted("imu"):
             return []
         self._check_clock(t_ns)
-        yaw = None if mag is None else mag_heading(mag)
+        if yaw is None and mag is not None:
+            yaw = mag_heading(mag)
         outs = self._hold(t_ns) + self.due_before(t_ns)
         self._used(t_ns, self.ukf.update_imu("imu", t_ns, gyro=gyro, accel=accel, yaw=yaw))
         return outs
@@ -200,10 +221,15 @@ def fuse_log(log: SensorLog, cfg: Config) -> FusedStream:
     for ev in merged_events(log):
         i, t = ev.index, ev.stamp_ns
         if ev.stream == "wheels":
-            outs = fuser.feed_wheels(t, log.wheels.omega[i])
+            w = log.wheels
+            tw = None if w.twist is None else w.twist[i]
+            tw_cov = None if w.twist_cov is None else w.twist_cov[i]
+            outs = fuser.feed_wheels(t, w.omega[i], tw, tw_cov)
         elif ev.stream == "imu":
-            mag = None if log.imu.mag is None else log.imu.mag[i]
-            outs = fuser.feed_imu(t, log.imu.gyro[i], log.imu.accel[i], mag)
+            imu = log.imu
+            mag = None if imu.mag is None else imu.mag[i]
+            yaw = None if imu.yaw is None else float(imu.yaw[i])
+            outs = fuser.feed_imu(t, imu.gyro[i], imu.accel[i], mag, yaw)
         else:
             odom = getattr(log, ev.stream)
             outs = fuser.feed_odom(ev.stream, t, odom.pose[i], odom.pose_cov[i])

@@ -29,20 +29,37 @@ def _check(name: str, stamp_ns: np.ndarray, **arrays: np.ndarray | None) -> None
 class WheelStream:
     stamp_ns: np.ndarray  # [N] int64
     omega: np.ndarray  # [N, 2] float64, [ω_L, ω_R] rad/s (measured by the encoders)
+    # A wheel odometry's own body twist [u, v, θ̇] (m/s, m/s, rad/s) and its covariance, when
+    # the log has one (nav_msgs/Odometry); ``omega`` is then derived from it (g1 inverted).
+    twist: np.ndarray | None = None  # [N, 3], or None
+    twist_cov: np.ndarray | None = None  # [N, 3, 3], or None
 
     def __post_init__(self) -> None:
-        _check("wheels", self.stamp_ns, omega=self.omega)
+        _check("wheels", self.stamp_ns, omega=self.omega, twist=self.twist, cov=self.twist_cov)
+        if (self.twist is None) != (self.twist_cov is None):
+            raise ValueError("wheels.twist and wheels.twist_cov come together")
 
 
 @dataclass(frozen=True)
 class ImuStream:
+    """IMU samples in the body frame. A log without an IMU holds an empty stream (N = 0): the
+    filters then run without it and the model's IMU features are masked (``imu_valid`` 0)."""
+
     stamp_ns: np.ndarray  # [N] int64
     gyro: np.ndarray  # [N, 3] rad/s, body frame
     accel: np.ndarray  # [N, 3] m/s², specific force (gravity included, z ≈ +9.81 at rest)
     mag: np.ndarray | None = None  # [N, 3] normalised field, body frame; None when absent
+    # Body yaw [rad] from the IMU's own orientation estimate (sensor_msgs/Imu.orientation,
+    # mounting applied), or None; a heading measurement like ``mag``'s.
+    yaw: np.ndarray | None = None  # [N]
 
     def __post_init__(self) -> None:
-        _check("imu", self.stamp_ns, gyro=self.gyro, accel=self.accel, mag=self.mag)
+        _check("imu", self.stamp_ns, gyro=self.gyro, accel=self.accel, mag=self.mag, yaw=self.yaw)
+
+    @staticmethod
+    def empty() -> ImuStream:
+        """The stream of a log that has no IMU."""
+        return ImuStream(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
 
 
 @dataclass(frozen=True)
@@ -134,12 +151,20 @@ class SensorLog:
         }
         return replace(self, **{stream: type(s)(**kw)})
 
+    @property
+    def has_imu(self) -> bool:
+        return len(self.imu.stamp_ns) > 0
+
+    def span_ns(self) -> tuple[int, int]:
+        """First and last stamp of the wheels and IMU (the IMU may be empty)."""
+        ends = [self.wheels.stamp_ns] + ([self.imu.stamp_ns] if self.has_imu else [])
+        return min(int(a[0]) for a in ends), max(int(a[-1]) for a in ends)
+
     def start_ns(self) -> int:
-        return min(int(self.wheels.stamp_ns[0]), int(self.imu.stamp_ns[0]))
+        return self.span_ns()[0]
 
     def duration_s(self) -> float:
-        t0 = min(int(self.wheels.stamp_ns[0]), int(self.imu.stamp_ns[0]))
-        t1 = max(int(self.wheels.stamp_ns[-1]), int(self.imu.stamp_ns[-1]))
+        t0, t1 = self.span_ns()
         return (t1 - t0) * 1e-9
 
 

@@ -174,7 +174,7 @@ def _warthog(seed, quick, log, overrides, config, duration) -> Scenario:
     base = config if config is not None else REPO / "config" / "warthog.yaml"
     cfg = _cfg(base, list(overrides))
     try:
-        sl = open_log(path, cfg.replay)
+        sl = open_log(path, cfg)
     except LogFormatError as exc:
         raise ScenarioError(str(exc)) from None
     if sl.icp is None or len(sl.icp.stamp_ns) < 20:

@@ -87,8 +87,9 @@ def load_log(path: str | Path, max_bytes: int = 2 * 1024**3) -> SensorLog:
             streams[name] = cls(**kw)
         except (TypeError, ValueError) as exc:
             raise LogFormatError(f"{path}: stream {name}: {exc}") from None
-    if "wheels" not in streams or "imu" not in streams:
-        raise LogFormatError(f"{path}: a log needs at least the wheels and imu streams")
+    if "wheels" not in streams:
+        raise LogFormatError(f"{path}: a log needs at least the wheels stream")
+    streams.setdefault("imu", ImuStream.empty())  # a log without an IMU (see ImuStream)
     try:
         meta = json.loads(bytes(data.get("meta.json", np.zeros(0, np.uint8))).decode() or "{}")
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:

@@ -21,7 +21,9 @@ Mapping (units: m, rad, s, m/s, rad/s, m/s²; stamps ``header.stamp`` <-> ``stam
   zeros is replaced by the caller's default.
 - ``nav_msgs/Odometry`` -> :class:`~mfrpinp.schemas.Wheels` (wheel odometry in): the wheel
   speeds that produce its body twist under the robot's kinematics,
-  ``ω_L = (u − θ̇ L/2) / r_w``, ``ω_R = (u + θ̇ L/2) / r_w`` [rad/s].
+  ``ω_L = (u − θ̇ L/2) / r_w``, ``ω_R = (u + θ̇ L/2) / r_w`` [rad/s], and the twist itself with
+  its planar covariance when that is set.
+- ``sensor_msgs/Imu`` orientation: :func:`imu_orientation` (None when the message has none).
 - ``sensor_msgs/JointState`` <-> :class:`~mfrpinp.schemas.Wheels`: ``velocity`` of the named
   left/right wheel joints (averaged when a side has several, e.g. skid-steer) [rad/s].
 - :class:`~mfrpinp.schemas.Estimate` -> ``nav_msgs/Odometry`` (the estimate out): stamp =
@@ -45,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from mfrpinp.config import RobotParams
+from mfrpinp.core.imu_mount import ImuToBase, matrix_yaw, quat_matrix
 from mfrpinp.schemas import Estimate, Imu, Odometry, Wheels
 
 IMU = "sensor_msgs/msg/Imu"
@@ -195,6 +198,41 @@ def imu_from_ros(msg: Any, seq: int) -> Imu:
     return Imu(stamp_ns=_header_ns(msg), seq=seq, gyro=gyro, accel=accel, mag=None)
 
 
+def imu_from_ros_mounted(
+    msg: Any, seq: int, mount: ImuToBase | None, orientation_yaw: bool = True
+) -> Imu:
+    """:func:`imu_from_ros` moved to the base frame by ``mount`` (None: the IMU is level at the
+    base), with the IMU's orientation as ``yaw`` when it has one and ``orientation_yaw``."""
+    m = imu_from_ros(msg, seq)
+    q = imu_orientation(msg)
+    if mount is None:
+        yaw = None if q is None else matrix_yaw(quat_matrix(q))
+        gyro, accel = m.gyro, m.accel
+    else:
+        gyro, accel, yaw = mount.apply(m.stamp_ns, m.gyro, m.accel, q)
+    return Imu(
+        stamp_ns=m.stamp_ns,
+        seq=seq,
+        gyro=tuple(gyro),
+        accel=tuple(accel),
+        yaw=yaw if orientation_yaw else None,
+    )
+
+
+def imu_orientation(msg: Any) -> tuple[float, float, float, float] | None:
+    """A ``sensor_msgs/Imu``'s orientation ``(x, y, z, w)`` (world <- IMU), or None when it has
+    none: ``orientation_covariance[0] == -1`` (the message's convention), a zero or non-finite
+    quaternion."""
+    cov = np.asarray(msg.orientation_covariance, dtype=float)
+    q = msg.orientation
+    quat = (float(q.x), float(q.y), float(q.z), float(q.w))
+    if (cov.size and cov[0] == -1.0) or not np.all(np.isfinite(quat)):
+        return None
+    if not sum(v * v for v in quat) > 1e-9:
+        return None
+    return quat
+
+
 # -- Odometry --------------------------------------------------------------------------------
 
 
@@ -309,14 +347,30 @@ def odometry_from_ros(
         raise CdrError("bad_field", f"nav_msgs/Odometry: {str(exc)[:300]}") from None
 
 
-def wheels_from_odometry_ros(msg: Any, seq: int, robot: RobotParams) -> Wheels:
-    """Wheel speeds [rad/s] that give a wheel-odometry message's body twist (u, θ̇)."""
+def wheels_from_odometry_ros(
+    msg: Any, seq: int, robot: RobotParams, unknown_variance: float = UNKNOWN_VARIANCE
+) -> Wheels:
+    """Wheel speeds [rad/s] that give a wheel-odometry message's body twist (u, θ̇); the twist
+    ``[u, v, θ̇]`` and its planar covariance ride along when that covariance is usable (its
+    (0, 1, 5) diagonal in ``(0, unknown_variance)``; drivers often leave it zero)."""
     tw = msg.twist.twist
-    u, r = float(tw.linear.x), float(tw.angular.z)
-    _finite("nav_msgs/Odometry twist", (u, r))
+    u, v, r = float(tw.linear.x), float(tw.linear.y), float(tw.angular.z)
+    cov36 = np.asarray(msg.twist.covariance, dtype=float)
+    _finite("nav_msgs/Odometry twist", (u, v, r), cov36)
     w_l = (u - r * robot.L / 2.0) / robot.r_w
     w_r = (u + r * robot.L / 2.0) / robot.r_w
-    return Wheels(stamp_ns=_header_ns(msg), seq=seq, omega=(w_l, w_r))
+    twist, twist_cov = None, None
+    if cov36.shape == (36,):
+        c = planar_cov(cov36)
+        d = np.diag(c)
+        if np.all(d > 0) and np.all(d < unknown_variance):
+            twist, twist_cov = (u, v, r), c
+    try:
+        return Wheels(
+            stamp_ns=_header_ns(msg), seq=seq, omega=(w_l, w_r), twist=twist, twist_cov=twist_cov
+        )
+    except ValueError as exc:  # pydantic: an asymmetric or indefinite covariance
+        raise CdrError("bad_field", f"nav_msgs/Odometry twist: {str(exc)[:300]}") from None
 
 
 def wheels_to_odometry_cdr(
@@ -464,6 +518,8 @@ __all__ = [
     "estimate_covariances",
     "estimate_to_cdr",
     "imu_from_cdr",
+    "imu_from_ros_mounted",
+    "imu_orientation",
     "imu_to_cdr",
     "odometry_from_cdr",
     "odometry_to_cdr",

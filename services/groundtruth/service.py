@@ -64,9 +64,9 @@ def run(cfg: Config, install_signals: bool = True) -> int:
 
         def feed(kind: str, m) -> list[InertialEstimate]:
             if kind == "wheels":
-                return fuser.feed_wheels(m.stamp_ns, m.omega)
+                return fuser.feed_wheels(m.stamp_ns, m.omega, m.twist, m.twist_cov)
             if kind == "imu":
-                return fuser.feed_imu(m.stamp_ns, m.gyro, m.accel, m.mag)
+                return fuser.feed_imu(m.stamp_ns, m.gyro, m.accel, m.mag, m.yaw)
             return fuser.feed_odom(kind, m.stamp_ns, m.pose, np.asarray(m.pose_cov))
 
         def handler(kind: str):

@@ -22,11 +22,19 @@ def message(log: SensorLog, ev: Event, seq: int, stamp_offset_ns: int = 0) -> An
     t = ev.stamp_ns + stamp_offset_ns
     i = ev.index
     if ev.stream == "wheels":
-        return Wheels(stamp_ns=t, seq=seq, omega=tuple(log.wheels.omega[i]))
+        w = log.wheels
+        return Wheels(
+            stamp_ns=t,
+            seq=seq,
+            omega=tuple(w.omega[i]),
+            twist=None if w.twist is None else w.twist[i],
+            twist_cov=None if w.twist_cov is None else w.twist_cov[i],
+        )
     if ev.stream == "imu":
         imu = log.imu
         mag = None if imu.mag is None else imu.mag[i]
-        return Imu(stamp_ns=t, seq=seq, gyro=imu.gyro[i], accel=imu.accel[i], mag=mag)
+        yaw = None if imu.yaw is None else float(imu.yaw[i])
+        return Imu(stamp_ns=t, seq=seq, gyro=imu.gyro[i], accel=imu.accel[i], mag=mag, yaw=yaw)
     if ev.stream == "truth":
         # Truth has no covariance; a tiny diagonal keeps the FusedState contract (SPD).
         return FusedState(

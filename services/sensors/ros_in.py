@@ -1,11 +1,12 @@
 """sensors service, ``--source ros``: live ROS 2 topics in, our sensor streams out.
 
 Subscribes (through :class:`~mfrpinp.ros.bridge.RosBridge`, rmw_zenoh or zenoh-bridge-ros2dds
-keys) to ``ros.topics``: ``imu`` (``sensor_msgs/Imu``), ``wheels`` (``nav_msgs/Odometry`` wheel
-odometry or ``sensor_msgs/JointState``, ``ros.wheels_type``), ``icp`` and ``vo``
-(``nav_msgs/Odometry``), converts each message (header stamps become ``stamp_ns``) and publishes
-it on our keys. A message that does not convert is rejected and counted
-(``ros_rejected:<topic>``) by the bridge; the service keeps running.
+keys) to ``ros.topics``: ``wheels`` (``nav_msgs/Odometry`` wheel odometry or
+``sensor_msgs/JointState``, ``ros.wheels_type``), and where set ``imu`` (``sensor_msgs/Imu``,
+moved to the base frame with ``ros.imu_mount``), ``icp`` and ``vo`` (``nav_msgs/Odometry``),
+converts each message (header stamps become ``stamp_ns``) and publishes it on our keys. A
+message that does not convert is rejected and counted (``ros_rejected:<topic>``) by the bridge;
+the service keeps running.
 """
 
 from __future__ import annotations
@@ -44,8 +45,19 @@ def run_ros(cfg: Config, install_signals: bool = True) -> int:
             pubs[stream].put(msg)
             seqs[stream] += 1
 
+        from mfrpinp.core.imu_mount import mount_from_config
+
+        mount = mount_from_config(ros.imu_mount)  # live: the configured mounting (no tf here)
+        mount_or_none = None if mount.identity else mount
+
         def on_imu(data: bytes, _att: object) -> None:
-            emit("imu", cdr.imu_from_cdr(data, seqs["imu"], mb))
+            msg = cdr.deserialize(data, cdr.IMU, mb)
+            emit(
+                "imu",
+                cdr.imu_from_ros_mounted(
+                    msg, seqs["imu"], mount_or_none, ros.imu_mount.orientation_yaw
+                ),
+            )
 
         def on_wheels(data: bytes, _att: object) -> None:
             if ros.wheels_type == "joint_state":
@@ -54,7 +66,9 @@ def run_ros(cfg: Config, install_signals: bool = True) -> int:
                 )
             else:
                 msg = cdr.deserialize(data, cdr.ODOMETRY, mb)
-                m = cdr.wheels_from_odometry_ros(msg, seqs["wheels"], cfg.robot)
+                m = cdr.wheels_from_odometry_ros(
+                    msg, seqs["wheels"], cfg.robot, ros.unknown_variance
+                )
             emit("wheels", m)
 
         def on_odom(stream: str):
@@ -69,10 +83,11 @@ def run_ros(cfg: Config, install_signals: bool = True) -> int:
             return handle
 
         wheels_type = cdr.JOINT_STATE if ros.wheels_type == "joint_state" else cdr.ODOMETRY
-        keys = [
-            bridge.subscribe(topics.imu, cdr.IMU, on_imu),
-            bridge.subscribe(topics.wheels, wheels_type, on_wheels),
-        ]
+        keys = [bridge.subscribe(topics.wheels, wheels_type, on_wheels)]
+        if topics.imu:
+            keys.append(bridge.subscribe(topics.imu, cdr.IMU, on_imu))
+        else:
+            log.warning("sensors: ros.topics.imu is empty: no IMU (the filters run without it)")
         for stream in ("icp", "vo"):
             topic = getattr(topics, stream)
             if topic:

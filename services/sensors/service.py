@@ -20,21 +20,15 @@ log = logging.getLogger(__name__)
 
 
 def load_source(cfg: Config, source: str, duration_s: float, seed: int | None) -> SensorLog:
-    """``source`` is ``"sim"`` (simulate ``duration_s`` seconds) or a path to a log file: a sim
-    ``.npz``, a Warthog CSV, or a rosbag2 bag (``.db3``, ``.mcap`` or a bag folder)."""
+    """``source`` is ``"sim"`` (simulate ``duration_s`` seconds) or a path to any log that
+    :func:`mfrpinp.io.logs.open_log` reads (sim ``.npz``, Warthog CSV, rosbag2, ROS 1 bag)."""
     if source == "sim":
         from mfrpinp.core.sim import simulate
 
         return simulate(cfg, duration_s, seed)
-    from mfrpinp.io.bag import is_bag
-
-    if is_bag(source):  # rosbag2 .db3/.mcap or bag folder (topics: ros.bag_topics)
-        from mfrpinp.io.bag import read_bag
-
-        return read_bag(source, cfg)
     from mfrpinp.io.logs import open_log
 
-    return open_log(Path(source), cfg.replay)
+    return open_log(Path(source), cfg)
 
 
 def run(
@@ -77,8 +71,7 @@ def run(
         lap = 0
         log.info("sensors: publishing %s (%s) at x%g", source, data.counts(), speed)
         while not rt.stop.is_set():
-            first = min(int(data.wheels.stamp_ns[0]), int(data.imu.stamp_ns[0]))
-            last = max(int(data.wheels.stamp_ns[-1]), int(data.imu.stamp_ns[-1]))
+            first, last = data.span_ns()
             offset = (time.time_ns() - first) if restamp else lap * (last - first + 1)
             wall0 = time.monotonic()
             hf_keys = {rt.keys.odom("icp"), rt.keys.odom("vo")}

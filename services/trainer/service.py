@@ -264,7 +264,7 @@ def load_seed_logs(paths: Sequence[Path], cfg: Config) -> list[tuple[str, Sensor
     """Open the seed logs (fails fast, before the service starts, on a bad file)."""
     from mfrpinp.io.logs import open_log
 
-    return [(str(p), open_log(p, cfg.replay)) for p in paths]
+    return [(str(p), open_log(p, cfg)) for p in paths]
 
 
 def run(
