@@ -123,7 +123,8 @@ def test_joint_state_wheels_bad_messages_and_bad_bags(tmp_path, sim_log):
     assert not noimu.has_imu and noimu.counts()["wheels"] == len(sim_log.wheels.stamp_ns)
     # The wheels are required: the error names what the bag holds and the setting to change.
     write_bag(tmp_path / "nowheels", sim_log, topics={"imu": "/imu/data"})
-    with pytest.raises(LogFormatError, match=r"wheels topic '/wheel/odom'.*holds /imu/data.*ros.bag_topics.wheels"):
+    wanted = r"wheels topic '/wheel/odom'.*holds /imu/data.*ros.bag_topics.wheels"
+    with pytest.raises(LogFormatError, match=wanted):
         read_bag(tmp_path / "nowheels", CFG)
     # The configured topics pick other names.
     other = load_config(
