@@ -272,10 +272,7 @@ def _recording(cfg: Config, record: Path | None) -> Iterator[None]:
     try:
         yield
     finally:
-        rec.close()
-        logging.getLogger("mfrpinp.record").info(
-            "recorded %d messages to %s", sum(rec.snapshot().values()), record
-        )
+        rec.close()  # logs "recorded N messages" (once)
 
 
 def _lf_only(flag: bool) -> list[str]:

@@ -265,15 +265,24 @@ def test_plot_of_a_run_folder_and_a_recording_without_truth(tmp_path, router):
 @pytest.mark.slow
 def test_record_option_on_a_service_captures_its_whole_output(router, spawn, tmp_path):
     """`service sensors --record`: the recorder is ready before the first sample goes out, so
-    the MCAP holds exactly the replayed log (lossless replay of a recorded CSV)."""
+    the MCAP holds exactly the replayed log (lossless replay of a recorded CSV); it logs its
+    summary once and declares no estimate channel that nothing fills."""
     cfg = load_config(WARTHOG_CFG, env={})
     want = open_log(WARTHOG_HEAD, cfg).counts()
     out = tmp_path / "sensors.mcap"
     p = spawn("service", "sensors", "--source", str(WARTHOG_HEAD), "--config", str(WARTHOG_CFG),
               "--speed", "20", "--record", str(out), *router.overrides())  # fmt: skip
     assert p.wait(60) == 0, p.stderr.read().decode()
+    err = p.stderr.read().decode()
+    assert err.count("recorded ") == 1, err  # the summary line once, not twice
     keys = Keys(cfg.key_prefix, cfg.robot_id)
     counts = recording_counts(out)
+    from mcap.reader import make_reader
+
+    with out.open("rb") as fh:
+        channels = {c.topic for c in make_reader(fh).get_summary().channels.values()}
+    # No inference ran: no empty nav_msgs/Odometry estimate channel is declared.
+    assert cfg.ros.topics.estimate not in channels and keys.wheels in channels
     assert counts[keys.wheels] == want["wheels"]
     assert counts[keys.imu] == want["imu"]
     assert counts[keys.odom("icp")] == want["icp"]

@@ -109,9 +109,10 @@ class Recorder:
         self._lock = threading.Lock()  # guards counts (read by other threads)
         self.counts: Counter[str] = Counter()
         self.dropped = 0
+        # The nav_msgs/Odometry channel of the estimate is declared with its first message: a
+        # recording without inference has no empty /mfrpinp/odom channel.
         self._ros_channel: int | None = None
-        if self._ros.topics.estimate:
-            self._ros_channel = self._register_ros_estimate()
+        self._ros_wanted = bool(self._ros.topics.estimate)
         self._cv = threading.Condition()
         self._inbox: collections.deque[tuple[int, str, bytes]] = collections.deque()
         self._max_queue = max_queue
@@ -191,7 +192,12 @@ class Recorder:
         )
         with self._lock:
             self.counts[key] += 1
-        if self._ros_channel is not None and isinstance(msg, Estimate):
+        if self._ros_wanted and isinstance(msg, Estimate):
+            if self._ros_channel is None:
+                self._ros_channel = self._register_ros_estimate()
+                self._ros_wanted = self._ros_channel is not None
+                if self._ros_channel is None:
+                    return
             from mfrpinp.ros import cdr
 
             r = self._ros
