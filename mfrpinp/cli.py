@@ -128,8 +128,8 @@ def service_sensors(
         str,
         typer.Option(
             help="'sim' for the simulated robot, 'ros' for live ROS 2 topics (ros section), "
-            "or a log: sim .npz, Warthog CSV, rosbag2 (.db3, .mcap or bag folder; topics from "
-            "ros.bag_topics)."
+            "or a log: sim .npz, Warthog CSV, rosbag2 (.db3, .mcap or bag folder) or ROS 1 .bag "
+            "(topics from ros.bag_topics)."
         ),
     ] = "sim",
     speed: Annotated[float, typer.Option(help="Playback speed (1 = real time).", min=0.01)] = 1.0,
@@ -222,7 +222,7 @@ def service_trainer(
     seed_log: Annotated[
         list[Path] | None,
         typer.Option(
-            help="A recorded log (sim .npz, Warthog CSV) to start training from at once, "
+            help="A recorded log (sim .npz, Warthog CSV, ROS bag) to start training from at once, "
             "before online data arrive (repeatable; ignored when resuming a checkpoint).",
         ),
     ] = None,
@@ -279,9 +279,15 @@ def _lf_only(flag: bool) -> list[str]:
     return ["groundtruth.sources=[wheels, imu]"] if flag else []
 
 
+LOG_HELP = (
+    "A log: sim .npz, Warthog CSV, rosbag2 (.db3, .mcap or bag folder) or ROS 1 .bag (topics "
+    "from ros.bag_topics; docs/log-formats.md)."
+)
+
+
 @app.command()
 def groundtruth(
-    log: Annotated[Path, typer.Option("--log", help="Sim .npz log or Warthog CSV.")],
+    log: Annotated[Path, typer.Option("--log", help=LOG_HELP)],
     out: Annotated[Path, typer.Option("--out", "-o", help="Fused trajectory (.npz or .csv).")],
     lf_only: Annotated[
         bool, typer.Option("--lf-only", help="Fuse encoders + IMU only (the GPS-denied baseline).")
@@ -534,7 +540,7 @@ def show_config(config: ConfigOpt = None, set_: SetOpt = None) -> None:
 @app.command()
 def train(
     log: Annotated[
-        list[Path], typer.Option("--log", help="Log to train on (sim .npz or Warthog CSV; repeat).")
+        list[Path], typer.Option("--log", help=LOG_HELP + " Repeatable.")
     ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output directory.")],
     iterations: Annotated[
@@ -577,7 +583,7 @@ def train(
 
 @app.command()
 def identify(
-    log: Annotated[Path, typer.Option("--log", help="Sim .npz log or Warthog CSV.")],
+    log: Annotated[Path, typer.Option("--log", help=LOG_HELP)],
     out: Annotated[
         Path | None,
         typer.Option("--out", "-o", help="Config snippet to write (YAML, the robot section)."),
@@ -731,7 +737,11 @@ def eval_(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output directory.")],
     log: Annotated[
         Path | None,
-        typer.Option("--log", help="warthog only: the log (default ../shared/datasets/…)."),
+        typer.Option(
+            "--log",
+            help="warthog only: the real robot's log, any format (default the Warthog CSV in "
+            "../shared/datasets); for your own robot's bag pass its --config.",
+        ),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed: simulator, weights, batches.", min=0)] = 0,
     seeds: Annotated[
