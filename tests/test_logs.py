@@ -119,3 +119,43 @@ def test_meta_is_json(tmp_path):
     with np.load(p) as z:
         meta = json.loads(bytes(z["meta.json"]).decode())
     assert meta["config_fingerprint"] == Config().fingerprint()
+
+
+def test_npz_without_imu_and_with_yaw_and_wheel_twist(tmp_path):
+    """The optional fields round-trip; a log with no IMU arrays loads as "no IMU"; a log with
+    no wheels is refused."""
+    from dataclasses import replace
+
+    from mfrpinp.core.streams import ImuStream, WheelStream
+
+    log = simulate(Config(), 5.0, seed=4)
+    n, m = len(log.wheels.stamp_ns), len(log.imu.stamp_ns)
+    w = WheelStream(log.wheels.stamp_ns, log.wheels.omega, np.ones((n, 3)),
+                    np.broadcast_to(np.eye(3), (n, 3, 3)).copy())  # fmt: skip
+    imu = replace(log.imu, yaw=np.linspace(-1, 1, m))
+    back = open_log(save_log(replace(log, wheels=w, imu=imu), tmp_path / "full.npz"))
+    np.testing.assert_array_equal(back.wheels.twist, w.twist)
+    np.testing.assert_array_equal(back.imu.yaw, imu.yaw)
+    no_imu = open_log(save_log(replace(log, imu=ImuStream.empty()), tmp_path / "noimu.npz"))
+    assert not no_imu.has_imu and "imu" in no_imu.meta["absent"]
+    assert no_imu.duration_s() == pytest.approx(log.duration_s(), abs=0.05)
+    np.savez(tmp_path / "nowheels.npz", **{"format.version": np.array([1]),
+             "imu.stamp_ns": log.imu.stamp_ns, "imu.gyro": log.imu.gyro,
+             "imu.accel": log.imu.accel})  # fmt: skip
+    with pytest.raises(LogFormatError, match="wheels"):
+        open_log(tmp_path / "nowheels.npz")
+
+
+def test_sensors_source_takes_a_ros1_bag(tmp_path):
+    """`service sensors --source run.bag` loads through the same reader."""
+    from rosbag_writer import T0_NS, BagData, write
+
+    from mfrpinp.services.sensors.service import load_source
+
+    log = simulate(Config(), 3.0, seed=2)
+    n = len(log.wheels.stamp_ns)
+    d = BagData(odom_ns=log.wheels.stamp_ns + T0_NS, odom_pose=np.zeros((n, 3)),
+                odom_twist=np.zeros((n, 3)))  # fmt: skip
+    got = load_source(Config(), str(write(tmp_path / "w", d, "ros1")), 0.0, None)
+    assert got.meta["source"] == "rosbag1" and got.counts()["wheels"] == n
+    assert not got.has_imu and got.wheels.twist is None  # zero covariance: no twist to fuse
