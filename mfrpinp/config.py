@@ -677,7 +677,14 @@ class RosConfig(_Section):
     enabled: bool = False
     domain_id: int = Field(0, ge=0, le=232, description="ROS_DOMAIN_ID")
     bridge_mode: Literal["rmw_zenoh", "ros2dds"] = "rmw_zenoh"
-    namespace: RosTopic | Literal[""] = Field("", description="ROS namespace, e.g. /robot1")
+    distro: Literal["humble", "jazzy", "kilted", "rolling"] = Field(
+        "jazzy",
+        description="ROS 2 distribution of the rmw_zenoh peers: humble writes the literal "
+        "TypeHashNotSupported where the others write RIHS01 type hashes (keys and tokens)",
+    )
+    namespace: RosTopic | Literal[""] = Field(
+        "", description="ROS namespace, e.g. /robot1 (robot1 is taken as /robot1, / as none)"
+    )
     node_name: str = Field("mfrpinp", pattern=r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")
     topics: RosTopics = RosTopics()
     bag_topics: RosTopics = RosTopics()
@@ -701,6 +708,15 @@ class RosConfig(_Section):
         description="variance written for the states we do not estimate (z, roll,"
         " pitch and their rates) in nav_msgs/Odometry covariances",
     )
+
+    @field_validator("namespace", mode="before")
+    @classmethod
+    def _absolute_namespace(cls, v: Any) -> Any:
+        # rcl always holds an absolute namespace; a relative one in a token would be one that
+        # no ROS node ever announces. (The name's syntax is checked after this.)
+        if not isinstance(v, str) or v in ("", "/"):
+            return "" if v == "/" else v
+        return v if v.startswith("/") else "/" + v
 
     @model_validator(mode="after")
     def _wheels(self) -> RosConfig:

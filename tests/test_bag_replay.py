@@ -286,6 +286,8 @@ def test_bag_replays_to_nav_msgs_odometry_over_rmw_zenoh(router, spawn, collecto
         assert checked >= 0.6 * n_est
         # One publisher GID; sequence numbers count up from 1 (gaps only where samples dropped).
         assert len(gids) == 1 and seqs == sorted(set(seqs)) and seqs[0] >= 1 and seqs[-1] <= n_est
+        # ... and it is rmw_zenoh's: the XXH3-128 of the publisher's liveliness token.
+        assert gids == {rz.make_gid(pubs[0])}
         # Anchored on the UKF's fused states, the estimate follows the robot (physics mode).
         truth = {
             int(t) + T0_NS: s for t, s in zip(log.truth.stamp_ns, log.truth.state, strict=True)
@@ -328,11 +330,13 @@ def test_live_ros_topics_come_in_through_the_bridge(router, spawn, collector, mo
         pubs = {s: raw.session.declare_publisher(k) for s, k in key.items()}
         # Publish only once the router has told this session about the bridge's subscribers.
         wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), 10, "matching")
-        gid = rz.make_gid("test", 1)
+        gid = rz.make_gid("test")
         n = 20
         for i in range(n):
             t = T0_NS + i * 20_000_000
-            att = rz.Attachment(i + 1, time.time_ns(), gid).encode()
+            # Both layouts come in: odd samples as an rmw_zenoh before 0.2.4 sends them.
+            a = rz.Attachment(i + 1, time.time_ns(), gid)
+            att = a.encode_legacy() if i % 2 else a.encode()
             imu = Imu(stamp_ns=t, seq=i, gyro=(0, 0, 0.1 * i), accel=(0, 0, 9.81))
             pubs["imu"].put(cdr.imu_to_cdr(imu), attachment=att)
             w = Wheels(stamp_ns=t, seq=i, omega=(10.0, 10.0 + i))

@@ -92,5 +92,63 @@ def test_attachment_layout_is_the_documented_33_bytes():
         rz.Attachment.decode(raw[:16] + b"\x0f" + raw[17:])
     with pytest.raises(ValueError):
         rz.Attachment(0, 0, b"short").encode()
-    gid = rz.make_gid("aa", 1)
-    assert len(gid) == 16 and gid == rz.make_gid("aa", 1) != rz.make_gid("aa", 2)
+    tok = "@ros2_lv/0/aa/0/1/MP/%/%/n/%t/std_msgs::msg::dds_::String_/h/::,10:,:,:,,"
+    gid = rz.make_gid(tok)
+    assert len(gid) == 16 and gid != rz.make_gid(tok.replace("/0/1/", "/0/2/"))
+
+
+DX = json.loads((FIXTURES / "rmw_zenoh_distros.json").read_text())
+
+
+def test_humble_keys_and_tokens_carry_type_hash_not_supported():
+    h = DX["humble"]
+    hash_ = rz.type_hash(h["ros_type"], "humble")
+    assert hash_ == rz.HUMBLE_TYPE_HASH == "TypeHashNotSupported"
+    assert rz.topic_key(h["domain_id"], h["topic"], h["ros_type"], hash_) == h["key"]
+    tok = rz.entity_token("MP", 0, "ab", 0, 1, "n", "/chatter", h["ros_type"], hash_=hash_)
+    assert tok.split("/")[11] == "TypeHashNotSupported"
+    # Jazzy and later: the RIHS01 hash; an unknown distro is refused.
+    odom = "nav_msgs/msg/Odometry"
+    assert rz.type_hash(odom, "kilted") == FX["type_hashes"][odom]
+    with pytest.raises(ValueError, match="distro"):
+        rz.type_hash("nav_msgs/msg/Odometry", "iron")
+
+
+def test_legacy_77_byte_attachment_is_accepted():
+    a = DX["legacy_attachment"]
+    raw = bytes.fromhex(a["hex"])
+    att = rz.Attachment.decode(raw)
+    assert len(raw) == rz.LEGACY_ATTACHMENT_SIZE == 77
+    assert (att.sequence_number, att.source_timestamp_ns, att.gid.hex()) == (
+        a["sequence_number"], a["source_timestamp_ns"], a["gid_hex"]
+    )
+    assert att.encode_legacy() == raw and len(att.encode()) == 33
+    bad_key = raw.replace(b"source_gid", b"source_gix")
+    for bad in (bad_key, raw[:1] + b"X" + raw[2:], raw[:-17] + b"\x0f" + raw[-16:]):
+        with pytest.raises(rz.AttachmentError):
+            rz.Attachment.decode(bad)
+
+
+def test_gid_is_xxh3_128_of_the_token_low_then_high():
+    x = DX["xxh3_128"]
+    assert rz.make_gid(x["input"]).hex() == x["gid_hex"]
+    h = bytes.fromhex(x["hash_hex"])
+    assert rz.make_gid(x["input"]) == h[8:][::-1] + h[:8][::-1]  # low64 LE, high64 LE
+
+
+def test_namespace_is_made_absolute_or_refused():
+    from mfrpinp.config import ConfigError, load_config
+
+    cfg = load_config(env={}, overrides=["ros.namespace=robot1"])
+    assert cfg.ros.namespace == "/robot1"
+    tok = rz.node_token(0, "ab", 0, "mfrpinp", cfg.ros.namespace)
+    assert tok.endswith("/NN/%/%robot1/mfrpinp")  # what rcl announces for /robot1
+    assert load_config(env={}, overrides=["ros.namespace=/"]).ros.namespace == ""
+    for bad in ("1robot", "a//b", "a/"):
+        with pytest.raises(ConfigError, match="namespace"):
+            load_config(env={}, overrides=[f"ros.namespace={bad}"])
+    assert rz.normalize_namespace("a/b") == "/a/b" and rz.normalize_namespace("/") == ""
+    with pytest.raises(ValueError):
+        rz.normalize_namespace("a b")
+    with pytest.raises(ConfigError, match="distro"):
+        load_config(env={}, overrides=["ros.distro=iron"])

@@ -34,11 +34,12 @@ log = logging.getLogger(__name__)
 class RosPublisher:
     """Publishes CDR payloads of one ROS type on one topic."""
 
-    def __init__(self, bridge: RosBridge, topic: str, ros_type: str, entity_id: int) -> None:
+    def __init__(self, bridge: RosBridge, topic: str, ros_type: str, token: str | None) -> None:
         self.topic, self.ros_type = topic, ros_type
         self.key = bridge.key(topic, ros_type)
         self._bridge = bridge
-        self._gid = rz.make_gid(bridge.session_id, entity_id)
+        # rmw_zenoh's GID: the hash of the publisher's liveliness token (ros2dds: unused).
+        self._gid = rz.make_gid(token) if token is not None else bytes(rz.GID_SIZE)
         self._seq = 0
         # put() runs on a service's dispatcher thread while close() may run on its main thread:
         # a put on an undeclared publisher is an error, so both take this lock.
@@ -121,31 +122,34 @@ class RosBridge:
     def key(self, topic: str, ros_type: str) -> str:
         """The Zenoh key of ``topic`` in this bridge's mode."""
         if self.mode == "rmw_zenoh":
-            return rz.topic_key(self.cfg.domain_id, self.fq(topic), ros_type)
+            hash_ = rz.type_hash(ros_type, self.cfg.distro)
+            return rz.topic_key(self.cfg.domain_id, self.fq(topic), ros_type, hash_)
         return rz.ros2dds_key(self.fq(topic))
 
     def _token(self, key: str) -> None:
         self._tokens.append(self.session.liveliness().declare_token(key))
 
-    def _entity(self, kind: str, topic: str, ros_type: str) -> int:
+    def _entity(self, kind: str, topic: str, ros_type: str) -> str | None:
+        """Declare an entity's liveliness token (rmw_zenoh mode); returns the token's key."""
         eid = self._next_entity
         self._next_entity += 1
-        if self.mode == "rmw_zenoh":
-            self._token(
-                rz.entity_token(
-                    kind,
-                    self.cfg.domain_id,
-                    self.session_id,
-                    0,
-                    eid,
-                    self.cfg.node_name,
-                    self.fq(topic),
-                    ros_type,
-                    namespace=self.cfg.namespace,
-                    qos=rz.qos_keyexpr(self.cfg.depth),
-                )
-            )
-        return eid
+        if self.mode != "rmw_zenoh":
+            return None
+        token = rz.entity_token(
+            kind,
+            self.cfg.domain_id,
+            self.session_id,
+            0,
+            eid,
+            self.cfg.node_name,
+            self.fq(topic),
+            ros_type,
+            namespace=self.cfg.namespace,
+            qos=rz.qos_keyexpr(self.cfg.depth),
+            hash_=rz.type_hash(ros_type, self.cfg.distro),
+        )
+        self._token(token)
+        return token
 
     # -- endpoints -------------------------------------------------------------------------
     def publisher(self, topic: str, ros_type: str) -> RosPublisher:

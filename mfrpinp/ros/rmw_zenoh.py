@@ -22,13 +22,25 @@ From rmw_zenoh's ``docs/design.md`` (ros2/rmw_zenoh, Jazzy and later):
   ``<reliability>:<durability>:<history>,<depth>:<deadline s>,<ns>:<lifespan s>,<ns>:
   <liveliness>,<lease s>,<ns>`` (e.g. ``::,10:,:,:,,`` for reliable, volatile, keep-last 10).
 
+Distributions (``ros.distro``): Jazzy, Kilted and Rolling put the RIHS01 hash in keys and
+tokens; Humble's rmw_zenoh puts the literal ``TypeHashNotSupported`` there (Humble has no type
+hashes), so a Humble node matches only that key.
+
+Publisher GID (as rmw_zenoh's ``liveliness_utils.cpp``): the XXH3-128 hash of the entity's
+whole liveliness key expression, its low 64 bits then its high 64 bits, each little-endian, so
+the GID in attachments is the one ``ros2 topic info -v`` shows.
+
+Attachments on input: the 33-byte layout above, or the one of rmw_zenoh before 0.2.4 (77 bytes,
+zenoh's serializer: ``"sequence_number"`` + int64, ``"source_timestamp"`` + int64,
+``"source_gid"`` + 16 bytes, each string and buffer prefixed by its LEB128 length). On output
+we write the 33-byte layout.
+
 zenoh-bridge-ros2dds instead routes each topic on the plain key ``<topic without the leading
 />`` (its own ``namespace`` option prefixes it) with a CDR payload and no attachment.
 """
 
 from __future__ import annotations
 
-import hashlib
 import re
 import struct
 from dataclasses import dataclass
@@ -39,6 +51,10 @@ ATTACHMENT_SIZE = 8 + 8 + 1 + GID_SIZE  # = 33
 _ATTACHMENT = struct.Struct(f"<qqB{GID_SIZE}s")
 _TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _TYPE = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)/(msg|srv|action)/([A-Za-z_][A-Za-z0-9_]*)")
+DISTROS = ("humble", "jazzy", "kilted", "rolling")
+HUMBLE_TYPE_HASH = "TypeHashNotSupported"
+LEGACY_ATTACHMENT_SIZE = 77
+_LEGACY_KEYS = (b"sequence_number", b"source_timestamp", b"source_gid")
 
 
 class AttachmentError(ValueError):
@@ -71,11 +87,31 @@ def dds_type_name(ros_type: str) -> str:
     return f"{pkg}::{kind}::dds_::{name}_"
 
 
-def type_hash(ros_type: str) -> str:
-    """REP-2016 ``RIHS01_<hex>`` hash of ``ros_type`` (from rosbags' typestore)."""
+def type_hash(ros_type: str, distro: str = "jazzy") -> str:
+    """REP-2016 ``RIHS01_<hex>`` hash of ``ros_type`` (from rosbags' typestore), or Humble's
+    ``TypeHashNotSupported``."""
+    if distro not in DISTROS:
+        raise ValueError(f"ROS distro {distro!r} is not one of {', '.join(DISTROS)}")
+    if distro == "humble":
+        return HUMBLE_TYPE_HASH
     from mfrpinp.ros.cdr import typestore
 
     return str(typestore().hash_rihs01(ros_type))
+
+
+def normalize_namespace(namespace: str) -> str:
+    """A node namespace as rcl holds it: absolute (``robot1`` -> ``/robot1``), ``""`` for the
+    root (``/`` too). Raises :class:`ValueError` for an invalid name."""
+    if namespace in ("", "/"):
+        return ""
+    ns = namespace if namespace.startswith("/") else "/" + namespace
+    tokens = ns[1:].split("/")
+    if any(_TOKEN.fullmatch(t) is None for t in tokens):
+        raise ValueError(
+            f"namespace {namespace!r} is not a valid ROS 2 namespace (tokens of [A-Za-z0-9_] "
+            "not starting with a digit, separated by single /)"
+        )
+    return ns
 
 
 def topic_key(domain_id: int, topic: str, ros_type: str, hash_: str | None = None) -> str:
@@ -139,9 +175,48 @@ def entity_token(
     )
 
 
-def make_gid(session_id: str, entity_id: int) -> bytes:
-    """A 16-byte publisher GID, unique per (session, entity) and stable for its lifetime."""
-    return hashlib.sha256(f"{session_id}/{entity_id}".encode()).digest()[:GID_SIZE]
+def make_gid(liveliness_token: str) -> bytes:
+    """The 16-byte GID rmw_zenoh gives the entity with this liveliness key expression: XXH3-128
+    of the key's bytes, low 64 bits then high 64 bits, little-endian (``xxhash``, imported
+    here: only the rmw_zenoh mode needs it)."""
+    import xxhash
+
+    return xxhash.xxh3_128(liveliness_token.encode()).intdigest().to_bytes(GID_SIZE, "little")
+
+
+def _leb128(b: bytes, i: int) -> tuple[int, int]:
+    n = shift = 0
+    while True:
+        if i >= len(b) or shift > 28:
+            raise AttachmentError("truncated or overlong length in a legacy attachment")
+        c = b[i]
+        i += 1
+        n |= (c & 0x7F) << shift
+        shift += 7
+        if not c & 0x80:
+            return n, i
+
+
+def _decode_legacy(b: bytes) -> Attachment:
+    """The string-keyed attachment of rmw_zenoh before 0.2.4 (see the module docstring)."""
+    i, vals = 0, []
+    for key in _LEGACY_KEYS:
+        n, i = _leb128(b, i)
+        if b[i : i + n] != key:
+            raise AttachmentError(f"legacy attachment: expected key {key.decode()!r}")
+        i += n
+        if key == b"source_gid":
+            n, i = _leb128(b, i)
+            if n != GID_SIZE:
+                raise AttachmentError(f"legacy attachment GID has {n} bytes, expected 16")
+            vals.append(b[i : i + n])
+            i += n
+        else:
+            vals.append(struct.unpack_from("<q", b, i)[0] if i + 8 <= len(b) else None)
+            i += 8
+    if i != len(b) or any(v is None for v in vals):
+        raise AttachmentError("legacy attachment has trailing or missing bytes")
+    return Attachment(int(vals[0]), int(vals[1]), bytes(vals[2]))
 
 
 @dataclass(frozen=True, slots=True)
@@ -159,12 +234,29 @@ class Attachment:
             raise ValueError(f"GID must be {GID_SIZE} bytes, got {len(self.gid)}")
         return _ATTACHMENT.pack(self.sequence_number, self.source_timestamp_ns, GID_SIZE, self.gid)
 
+    def encode_legacy(self) -> bytes:
+        """The 77-byte layout of rmw_zenoh before 0.2.4 (what such a node sends)."""
+        if len(self.gid) != GID_SIZE:
+            raise ValueError(f"GID must be {GID_SIZE} bytes, got {len(self.gid)}")
+        k1, k2, k3 = _LEGACY_KEYS
+        return (
+            bytes([len(k1)]) + k1 + struct.pack("<q", self.sequence_number)
+            + bytes([len(k2)]) + k2 + struct.pack("<q", self.source_timestamp_ns)
+            + bytes([len(k3)]) + k3 + bytes([GID_SIZE]) + self.gid
+        )  # fmt: skip
+
     @classmethod
     def decode(cls, data: bytes | bytearray | memoryview) -> Attachment:
-        """Parse 33 bytes; raises :class:`AttachmentError` for any other length or GID size."""
+        """Parse the 33-byte layout or the legacy 77-byte one; raises :class:`AttachmentError`
+        for anything else."""
         b = bytes(data)
+        if len(b) == LEGACY_ATTACHMENT_SIZE:
+            return _decode_legacy(b)
         if len(b) != ATTACHMENT_SIZE:
-            raise AttachmentError(f"attachment has {len(b)} bytes, expected {ATTACHMENT_SIZE}")
+            raise AttachmentError(
+                f"attachment has {len(b)} bytes, expected {ATTACHMENT_SIZE} (or the legacy "
+                f"{LEGACY_ATTACHMENT_SIZE})"
+            )
         seq, stamp, n, gid = _ATTACHMENT.unpack(b)
         if n != GID_SIZE:
             raise AttachmentError(f"attachment GID length byte is {n}, expected {GID_SIZE}")
@@ -174,6 +266,9 @@ class Attachment:
 __all__ = [
     "ADMIN_SPACE",
     "ATTACHMENT_SIZE",
+    "DISTROS",
+    "HUMBLE_TYPE_HASH",
+    "LEGACY_ATTACHMENT_SIZE",
     "Attachment",
     "AttachmentError",
     "dds_type_name",
@@ -181,6 +276,7 @@ __all__ = [
     "make_gid",
     "mangle",
     "node_token",
+    "normalize_namespace",
     "normalize_topic",
     "qos_keyexpr",
     "ros2dds_key",
