@@ -60,6 +60,15 @@ RecordOpt = Annotated[
         show_default=False,
     ),
 ]
+RecordRos2Opt = Annotated[
+    Path | None,
+    typer.Option(
+        "--record-ros2",
+        help="Record the run's sensor streams and estimate as a ros2-profile MCAP (ROS types in "
+        "CDR: ros2 bag play, rosbags, `--source FILE` read it).",
+        show_default=False,
+    ),
+]
 LogLevelOpt = Annotated[
     str, typer.Option("--log-level", help="debug, info, warning or error.", case_sensitive=False)
 ]
@@ -155,6 +164,7 @@ def service_sensors(
         ),
     ] = None,
     record: RecordOpt = None,
+    record_ros2: RecordRos2Opt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -168,7 +178,7 @@ def service_sensors(
         typer.echo(f"error: --source {source!r}: no such file (use 'sim' or a log path)", err=True)
         raise typer.Exit(2)
     try:
-        with _recording(cfg, record):
+        with _recording(cfg, record, record_ros2):
             code = run(cfg, source, speed, duration, seed, loop, restamp, lossless)
     except LogFormatError as exc:
         typer.echo(f"error: {exc}", err=True)
@@ -182,6 +192,7 @@ def service_groundtruth(
         bool, typer.Option("--lf-only", help="Fuse encoders + IMU only (groundtruth.sources).")
     ] = False,
     record: RecordOpt = None,
+    record_ros2: RecordRos2Opt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -190,7 +201,7 @@ def service_groundtruth(
     cfg = _setup(config, [*(set_ or []), *_lf_only(lf_only)], log_level, "groundtruth")
     from mfrpinp.services.groundtruth.service import run
 
-    with _recording(cfg, record):
+    with _recording(cfg, record, record_ros2):
         raise typer.Exit(run(cfg))
 
 
@@ -200,6 +211,7 @@ def service_calibrator(
         str | None, typer.Option(help="'split' or 'aci' (default: calibrator.mode).")
     ] = None,
     record: RecordOpt = None,
+    record_ros2: RecordRos2Opt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -209,7 +221,7 @@ def service_calibrator(
     cfg = _setup(config, [*(set_ or []), *extra], log_level, "calibrator")
     from mfrpinp.services.calibrator.service import run
 
-    with _recording(cfg, record):
+    with _recording(cfg, record, record_ros2):
         raise typer.Exit(run(cfg))
 
 
@@ -227,6 +239,7 @@ def service_trainer(
         ),
     ] = None,
     record: RecordOpt = None,
+    record_ros2: RecordRos2Opt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -241,13 +254,14 @@ def service_trainer(
     except LogFormatError as exc:
         typer.echo(f"error: --seed-log: {exc}", err=True)
         raise typer.Exit(2) from None
-    with _recording(cfg, record):
+    with _recording(cfg, record, record_ros2):
         raise typer.Exit(run(cfg, state_dir, seed_logs=seeds))
 
 
 @service_app.command("inference")
 def service_inference(
     record: RecordOpt = None,
+    record_ros2: RecordRos2Opt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -256,23 +270,25 @@ def service_inference(
     cfg = _setup(config, set_, log_level, "inference")
     from mfrpinp.services.inference.service import run
 
-    with _recording(cfg, record):
+    with _recording(cfg, record, record_ros2):
         raise typer.Exit(run(cfg))
 
 
 @contextlib.contextmanager
-def _recording(cfg: Config, record: Path | None) -> Iterator[None]:
-    """Record every message on this robot's keys to ``record`` (MCAP) while the body runs."""
-    if record is None:
-        yield
-        return
+def _recording(
+    cfg: Config, record: Path | None, record_ros2: Path | None = None
+) -> Iterator[None]:
+    """Record every message on this robot's keys to ``record`` (MCAP), and the ROS form of the
+    streams to ``record_ros2`` (ros2-profile MCAP), while the body runs."""
     from mfrpinp.io.mcap_record import Recorder
 
-    rec = Recorder(cfg, record)
+    recs = [Recorder(cfg, p, ros2=ros2) for p, ros2 in ((record, False), (record_ros2, True))
+            if p is not None]  # fmt: skip
     try:
         yield
     finally:
-        rec.close()  # logs "recorded N messages" (once)
+        for rec in recs:
+            rec.close()  # logs "recorded N messages" (once)
 
 
 def _lf_only(flag: bool) -> list[str]:
@@ -427,6 +443,7 @@ def up(
         ),
     ] = None,
     record: RecordOpt = None,
+    record_ros2: RecordRos2Opt = None,
     deny_hf: Annotated[
         str | None,
         typer.Option(
@@ -461,7 +478,8 @@ def up(
     if run_dir is None:
         run_dir = Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     raise typer.Exit(
-        run_up(cfg, config, set_ or [], speed, duration, router_, log_level, run_dir, record)
+        run_up(cfg, config, set_ or [], speed, duration, router_, log_level, run_dir, record,
+               record_ros2)  # fmt: skip
     )
 
 
@@ -648,6 +666,14 @@ def record(
     duration: Annotated[
         float, typer.Option(help="Stop after this many seconds (0: until Ctrl-C).", min=0)
     ] = 0.0,
+    ros2: Annotated[
+        bool,
+        typer.Option(
+            "--ros2",
+            help="A ros2-profile file: the sensor streams and estimate as ROS types in CDR "
+            "(ros2 bag play, rosbags, `--source FILE`); without it, JSON channels (Foxglove).",
+        ),
+    ] = False,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -658,7 +684,7 @@ def record(
     from mfrpinp.io.mcap_record import Recorder
 
     with ServiceRuntime(cfg, "recorder") as rt:
-        rec = Recorder(cfg, out, session=rt.bus.session, counters=rt.bus.counters)
+        rec = Recorder(cfg, out, session=rt.bus.session, counters=rt.bus.counters, ros2=ros2)
         rt.extra_counters.append(lambda: {"recorded": sum(rec.snapshot().values())})
         rt.status = "ok"
         rt.stop.wait(duration if duration > 0 else None)

@@ -226,6 +226,7 @@ def run_up(
     log_level: str,
     run_dir: Path,
     record: Path | None = None,
+    record_ros2: Path | None = None,
 ) -> int:
     from rich.console import Console
     from rich.live import Live
@@ -260,6 +261,7 @@ def run_up(
     procs: dict[str, subprocess.Popen] = {}
     mon = None
     rec = None  # --record: every message of the run to MCAP
+    rec2 = None  # --record-ros2: the streams and estimate as a ros2-profile MCAP
     try:
         specs = process_specs(speed, duration, with_router, endpoint, str(run_dir / "trainer"))
         for spec in specs:
@@ -269,6 +271,10 @@ def run_up(
                     from mfrpinp.io.mcap_record import Recorder
 
                     rec = Recorder(cfg, record)
+                if record_ros2 is not None and rec2 is None:
+                    from mfrpinp.io.mcap_record import Recorder
+
+                    rec2 = Recorder(cfg, record_ros2, ros2=True)
             procs[spec.name] = _spawn(spec, common, run_dir / "logs")
             if spec.name == "router" and not wait_port(host, port, 10.0, procs["router"]):
                 console.print(f"[red]error:[/] the router did not start on {endpoint}")
@@ -294,10 +300,12 @@ def run_up(
             mon.close()
         codes = stop_all(procs)
         remove_ephemeral_key(run_dir / "keys")
-        if rec is not None:
-            rec.close()  # after the services stopped: their last messages are in
-    if rec is not None:
-        console.print(f"recording: {record} ({sum(rec.snapshot().values())} messages)")
+        for r in (rec, rec2):
+            if r is not None:
+                r.close()  # after the services stopped: their last messages are in
+    for r in (rec, rec2):
+        if r is not None:
+            console.print(f"recording: {r.path} ({sum(r.snapshot().values())} messages)")
     if figs is not None:
         console.print(f"run folder: {run_dir} (estimates.csv, metrics.json, trajectory.png, logs/)")
         console.print_json(data=figs)

@@ -288,3 +288,66 @@ def test_record_option_on_a_service_captures_its_whole_output(router, spawn, tmp
     assert counts[keys.odom("icp")] == want["icp"]
     first = next(m for _t, k, m in read_recording(out) if k == keys.wheels)
     assert first.stamp_ns == int(open_log(WARTHOG_HEAD, cfg).wheels.stamp_ns[0])
+
+
+@pytest.mark.slow
+def test_ros2_profile_recording_opens_in_rosbags_and_replays(router, spawn, collector, tmp_path):
+    """`service sensors --record-ros2` and `record --ros2`: ros2-profile MCAPs that rosbags (the
+    rosbag2 tools' format) opens, with every sensor sample as its ROS type and the estimate as
+    nav_msgs/Odometry; `--source` reads it back to the streams that were replayed."""
+    from rosbags.highlevel import AnyReader
+
+    from mfrpinp.io.simlog import save_log
+
+    cfg = load_config(env={})
+    sim = simulate(cfg, DURATION_S, 3)
+    src = save_log(sim, tmp_path / "src.npz")
+    sen_rec, inf_rec = tmp_path / "sensors.mcap", tmp_path / "inference.mcap"
+    got = collector([KEYS.health("inference"), KEYS.health("recorder")])
+    rec = spawn("record", "--ros2", str(inf_rec), *router.overrides())
+    inf = spawn("service", "inference", *router.overrides())
+    wait_for(lambda: _health(got, "inference") and _health(got, "recorder"), 60, "services up")
+    sensors = spawn("service", "sensors", "--source", str(src), "--speed", "8",
+                    "--record-ros2", str(sen_rec), *router.overrides())  # fmt: skip
+    assert sensors.wait(60) == 0, sensors.stderr.read().decode()
+    n_w = len(sim.wheels.stamp_ns)
+
+    def sent() -> int:
+        h = _health(got, "inference")
+        return 0 if h is None else h.counters.get(f"tx:{KEYS.estimate}", 0)
+
+    wait_for(lambda: sent() == n_w - 1, 30, "every estimate sent")
+    for p in (inf, rec):
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(30) == 0, p.stderr.read().decode()[-2000:]
+
+    t = cfg.ros.topics
+    with AnyReader([sen_rec]) as r:
+        counts = {c.topic: (c.msgtype, c.msgcount) for c in r.connections}
+        counts.pop(t.estimate, None)  # this recorder also hears the inference running beside it
+        assert counts == {
+            t.wheels: ("nav_msgs/msg/Odometry", n_w),
+            t.imu: ("sensor_msgs/msg/Imu", len(sim.imu.stamp_ns)),
+            t.icp: ("nav_msgs/msg/Odometry", len(sim.icp.stamp_ns)),
+            t.vo: ("nav_msgs/msg/Odometry", len(sim.vo.stamp_ns)),
+        }
+        imu_conn = [c for c in r.connections if c.topic == t.imu]
+        first = next(iter(r.messages(connections=imu_conn)))
+        m = r.deserialize(first[2], first[0].msgtype)  # rosbags' own deserialiser
+        assert m.angular_velocity.z == sim.imu.gyro[0, 2]
+    back = open_log(sen_rec, cfg)  # what `service sensors --source sensors.mcap` replays
+    np.testing.assert_array_equal(back.imu.stamp_ns, sim.imu.stamp_ns)
+    np.testing.assert_array_equal(back.imu.accel, sim.imu.accel)
+    np.testing.assert_allclose(back.wheels.omega, sim.wheels.omega, atol=1e-9)
+    np.testing.assert_allclose(back.icp.pose[:, :2], sim.icp.pose[:, :2])
+    assert back.vo.twist is not None  # VO's body twist survives the round trip
+    with AnyReader([inf_rec]) as r:
+        est = [c for c in r.connections if c.topic == t.estimate]
+        assert len(est) == 1 and est[0].msgtype == "nav_msgs/msg/Odometry"
+        assert est[0].msgcount >= 0.8 * (n_w - 1)  # DROP congestion control on the way
+        stamps = set(int(s) for s in sim.wheels.stamp_ns)
+        for conn, _t, raw in r.messages(connections=est):
+            o = r.deserialize(raw, conn.msgtype)
+            cov = np.asarray(o.pose.covariance).reshape(6, 6)
+            assert np.all(np.isfinite(cov)) and cov[0, 0] > 0
+            assert o.header.stamp.sec * 1_000_000_000 + o.header.stamp.nanosec in stamps

@@ -13,6 +13,15 @@ Layout of a recording (MCAP, zstd chunks):
   bridge publishes, so Foxglove's 3D panel shows the estimate with its covariance. The channel's
   metadata says ``derived_from``; replay ignores it.
 
+With ``ros2=True`` (``record --ros2``, ``--record-ros2``) the file is a **ros2-profile** MCAP
+instead, for rosbag2 tools (``ros2 bag play``, rosbags) and ``sensors --source``: only ROS
+channels, each a topic of ``ros.topics`` with its ROS type in CDR and a ``ros2msg`` schema —
+wheels (``nav_msgs/Odometry`` wheel odometry, or ``sensor_msgs/JointState`` with
+``ros.wheels_type``), ``sensor_msgs/Imu``, ICP and VO (``nav_msgs/Odometry``) and the estimate
+(``nav_msgs/Odometry`` with its published covariance, stamped with its target step). Other
+messages (health, model, fused states) have no ROS form there and are counted, not written.
+``log_time`` is the message's stamp, as rosbag2 records.
+
 Only valid schema messages are recorded: every payload is decoded and validated first; malformed
 ones are rejected and counted. Replay validates every message again (nothing is
 unpickled; JSON only) and refuses a file that is not MCAP with a :class:`RecordingError`.
@@ -38,7 +47,18 @@ import zenoh
 from mfrpinp.bus.bus import Counters, RateLimitedLog
 from mfrpinp.bus.session import open_session
 from mfrpinp.config import Config
-from mfrpinp.schemas import MESSAGE_TYPES, DecodeError, Estimate, Keys, Message, Weights, decode
+from mfrpinp.schemas import (
+    MESSAGE_TYPES,
+    DecodeError,
+    Estimate,
+    Imu,
+    Keys,
+    Message,
+    Odometry,
+    Weights,
+    Wheels,
+    decode,
+)
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +110,7 @@ class Recorder:
         session: zenoh.Session | None = None,
         counters: Counters | None = None,
         max_queue: int = 1_000_000,
+        ros2: bool = False,
     ) -> None:
         from mcap.writer import Writer
 
@@ -97,13 +118,16 @@ class Recorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.keys = Keys(cfg.key_prefix, cfg.robot_id)
         self._ros = cfg.ros
+        self._robot = cfg.robot
+        self.ros2 = ros2
+        self.not_ros = 0  # ros2 mode: messages with no ROS form, not written
         self._max_bytes = cfg.zenoh.max_payload_bytes
         self.counters = counters if counters is not None else Counters()
         self._own_session = session is None
         self.session = session if session is not None else open_session(cfg.zenoh)
         self._fh: IO[bytes] = self.path.open("wb")
         self._writer = Writer(self._fh)
-        self._writer.start(profile="", library="mfrpinp")
+        self._writer.start(profile="ros2" if ros2 else "", library="mfrpinp")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._lock = threading.Lock()  # guards counts (read by other threads)
@@ -112,7 +136,8 @@ class Recorder:
         # The nav_msgs/Odometry channel of the estimate is declared with its first message: a
         # recording without inference has no empty /mfrpinp/odom channel.
         self._ros_channel: int | None = None
-        self._ros_wanted = bool(self._ros.topics.estimate)
+        self._ros_wanted = bool(self._ros.topics.estimate) and not ros2
+        self._ros2_channels: dict[str, int] = {}
         self._cv = threading.Condition()
         self._inbox: collections.deque[tuple[int, str, bytes]] = collections.deque()
         self._max_queue = max_queue
@@ -186,7 +211,59 @@ class Recorder:
             self._channels[key] = cid
         return cid
 
+    def _ros_form(self, key: str, msg: Message) -> tuple[str, str, bytes, int] | None:
+        """``(topic, ROS type, CDR, stamp)`` of a message in the ros2 profile, or None."""
+        from mfrpinp.ros import cdr
+
+        r, t = self._ros, self._ros.topics
+        if isinstance(msg, Wheels) and t.wheels:
+            if r.wheels_type == "joint_state":
+                data = cdr.wheels_to_joint_state_cdr(msg, r.left_joints[0], r.right_joints[0])
+                return t.wheels, cdr.JOINT_STATE, data, msg.stamp_ns
+            data = cdr.wheels_to_odometry_cdr(
+                msg, self._robot, r.frame_id, r.child_frame_id, unknown_variance=r.unknown_variance
+            )
+            return t.wheels, cdr.ODOMETRY, data, msg.stamp_ns
+        if isinstance(msg, Imu) and t.imu:
+            return t.imu, cdr.IMU, cdr.imu_to_cdr(msg), msg.stamp_ns
+        if isinstance(msg, Odometry):
+            for source in ("icp", "vo"):
+                topic = getattr(t, source)
+                if key == self.keys.odom(source) and topic:
+                    data = cdr.odometry_to_cdr(
+                        msg, r.frame_id, r.child_frame_id, r.unknown_variance
+                    )
+                    return topic, cdr.ODOMETRY, data, msg.stamp_ns
+        if isinstance(msg, Estimate) and t.estimate:
+            data = cdr.estimate_to_cdr(msg, r.frame_id, r.child_frame_id, r.unknown_variance)
+            return t.estimate, cdr.ODOMETRY, data, msg.target_stamp_ns
+        return None
+
+    def _write_ros2(self, key: str, msg: Message) -> None:
+        form = self._ros_form(key, msg)
+        if form is None:
+            self.not_ros += 1
+            return
+        topic, ros_type, data, stamp = form
+        cid = self._ros2_channels.get(topic)
+        if cid is None:
+            from mfrpinp.ros import cdr
+
+            sid = self._schemas.get(ros_type)
+            if sid is None:
+                msgdef, _ = cdr.typestore().generate_msgdef(ros_type, ros_version=2)
+                sid = self._writer.register_schema(ros_type, "ros2msg", msgdef.encode())
+                self._schemas[ros_type] = sid
+            cid = self._writer.register_channel(topic, "cdr", sid, {"derived_from": key})
+            self._ros2_channels[topic] = cid
+        self._writer.add_message(cid, stamp, data, stamp, msg.seq & 0xFFFFFFFF)
+        with self._lock:
+            self.counts[topic] += 1
+
     def _write(self, now: int, key: str, msg: Message) -> None:
+        if self.ros2:
+            self._write_ros2(key, msg)
+            return
         self._writer.add_message(
             self._channel(key, msg), now, to_json(msg), msg.stamp_ns, msg.seq & 0xFFFFFFFF
         )
@@ -229,6 +306,9 @@ class Recorder:
             self.session.close()
         if self.dropped:
             log.warning("recorder: %d messages dropped (queue full)", self.dropped)
+        if self.not_ros:
+            log.info("recorder: %d messages without a ROS form not written (ros2 profile)",
+                     self.not_ros)  # fmt: skip
         log.info("recorded %d messages to %s", sum(self.counts.values()), self.path)
 
     def __enter__(self) -> Recorder:
