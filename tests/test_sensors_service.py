@@ -122,7 +122,7 @@ def test_bad_source_is_a_clear_error(spawn, tmp_path, router):
     bad.write_text("a,b\n1,2\n")
     p = spawn("service", "sensors", "--source", str(bad), *router.overrides())
     assert p.wait(20) == 2
-    assert "neither a sim .npz log nor a Warthog CSV" in p.stderr.read().decode()
+    assert "neither a sim .npz log, a Warthog CSV nor a ROS bag" in p.stderr.read().decode()
     p = spawn("service", "sensors", "--source", str(tmp_path / "nope.npz"), *router.overrides())
     assert p.wait(20) == 2
     assert "no such file" in p.stderr.read().decode()
