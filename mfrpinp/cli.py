@@ -60,6 +60,15 @@ RecordOpt = Annotated[
         show_default=False,
     ),
 ]
+RecordRos2Opt = Annotated[
+    Path | None,
+    typer.Option(
+        "--record-ros2",
+        help="Record the run's sensor streams and estimate as a ros2-profile MCAP (ROS types in "
+        "CDR: ros2 bag play, rosbags, `--source FILE` read it).",
+        show_default=False,
+    ),
+]
 LogLevelOpt = Annotated[
     str, typer.Option("--log-level", help="debug, info, warning or error.", case_sensitive=False)
 ]
@@ -128,8 +137,8 @@ def service_sensors(
         str,
         typer.Option(
             help="'sim' for the simulated robot, 'ros' for live ROS 2 topics (ros section), "
-            "or a log: sim .npz, Warthog CSV, rosbag2 (.db3, .mcap or bag folder; topics from "
-            "ros.bag_topics)."
+            "or a log: sim .npz, Warthog CSV, rosbag2 (.db3, .mcap or bag folder) or ROS 1 .bag "
+            "(topics from ros.bag_topics)."
         ),
     ] = "sim",
     speed: Annotated[float, typer.Option(help="Playback speed (1 = real time).", min=0.01)] = 1.0,
@@ -155,6 +164,7 @@ def service_sensors(
         ),
     ] = None,
     record: RecordOpt = None,
+    record_ros2: RecordRos2Opt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -168,7 +178,7 @@ def service_sensors(
         typer.echo(f"error: --source {source!r}: no such file (use 'sim' or a log path)", err=True)
         raise typer.Exit(2)
     try:
-        with _recording(cfg, record):
+        with _recording(cfg, record, record_ros2):
             code = run(cfg, source, speed, duration, seed, loop, restamp, lossless)
     except LogFormatError as exc:
         typer.echo(f"error: {exc}", err=True)
@@ -182,6 +192,7 @@ def service_groundtruth(
         bool, typer.Option("--lf-only", help="Fuse encoders + IMU only (groundtruth.sources).")
     ] = False,
     record: RecordOpt = None,
+    record_ros2: RecordRos2Opt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -190,7 +201,7 @@ def service_groundtruth(
     cfg = _setup(config, [*(set_ or []), *_lf_only(lf_only)], log_level, "groundtruth")
     from mfrpinp.services.groundtruth.service import run
 
-    with _recording(cfg, record):
+    with _recording(cfg, record, record_ros2):
         raise typer.Exit(run(cfg))
 
 
@@ -200,6 +211,7 @@ def service_calibrator(
         str | None, typer.Option(help="'split' or 'aci' (default: calibrator.mode).")
     ] = None,
     record: RecordOpt = None,
+    record_ros2: RecordRos2Opt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -209,7 +221,7 @@ def service_calibrator(
     cfg = _setup(config, [*(set_ or []), *extra], log_level, "calibrator")
     from mfrpinp.services.calibrator.service import run
 
-    with _recording(cfg, record):
+    with _recording(cfg, record, record_ros2):
         raise typer.Exit(run(cfg))
 
 
@@ -222,11 +234,12 @@ def service_trainer(
     seed_log: Annotated[
         list[Path] | None,
         typer.Option(
-            help="A recorded log (sim .npz, Warthog CSV) to start training from at once, "
+            help="A recorded log (sim .npz, Warthog CSV, ROS bag) to start training from at once, "
             "before online data arrive (repeatable; ignored when resuming a checkpoint).",
         ),
     ] = None,
     record: RecordOpt = None,
+    record_ros2: RecordRos2Opt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -245,13 +258,14 @@ def service_trainer(
     except LogFormatError as exc:
         typer.echo(f"error: --seed-log: {exc}", err=True)
         raise typer.Exit(2) from None
-    with _recording(cfg, record):
+    with _recording(cfg, record, record_ros2):
         raise typer.Exit(run(cfg, state_dir, seed_logs=seeds))
 
 
 @service_app.command("inference")
 def service_inference(
     record: RecordOpt = None,
+    record_ros2: RecordRos2Opt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -260,35 +274,40 @@ def service_inference(
     cfg = _setup(config, set_, log_level, "inference")
     from mfrpinp.services.inference.service import run
 
-    with _recording(cfg, record):
+    with _recording(cfg, record, record_ros2):
         raise typer.Exit(run(cfg))
 
 
 @contextlib.contextmanager
-def _recording(cfg: Config, record: Path | None) -> Iterator[None]:
-    """Record every message on this robot's keys to ``record`` (MCAP) while the body runs."""
-    if record is None:
-        yield
-        return
+def _recording(
+    cfg: Config, record: Path | None, record_ros2: Path | None = None
+) -> Iterator[None]:
+    """Record every message on this robot's keys to ``record`` (MCAP), and the ROS form of the
+    streams to ``record_ros2`` (ros2-profile MCAP), while the body runs."""
     from mfrpinp.io.mcap_record import Recorder
 
-    rec = Recorder(cfg, record)
+    recs = [Recorder(cfg, p, ros2=ros2) for p, ros2 in ((record, False), (record_ros2, True))
+            if p is not None]  # fmt: skip
     try:
         yield
     finally:
-        rec.close()
-        logging.getLogger("mfrpinp.record").info(
-            "recorded %d messages to %s", sum(rec.snapshot().values()), record
-        )
+        for rec in recs:
+            rec.close()  # logs "recorded N messages" (once)
 
 
 def _lf_only(flag: bool) -> list[str]:
     return ["groundtruth.sources=[wheels, imu]"] if flag else []
 
 
+LOG_HELP = (
+    "A log: sim .npz, Warthog CSV, rosbag2 (.db3, .mcap or bag folder) or ROS 1 .bag (topics "
+    "from ros.bag_topics; docs/log-formats.md)."
+)
+
+
 @app.command()
 def groundtruth(
-    log: Annotated[Path, typer.Option("--log", help="Sim .npz log or Warthog CSV.")],
+    log: Annotated[Path, typer.Option("--log", help=LOG_HELP)],
     out: Annotated[Path, typer.Option("--out", "-o", help="Fused trajectory (.npz or .csv).")],
     lf_only: Annotated[
         bool, typer.Option("--lf-only", help="Fuse encoders + IMU only (the GPS-denied baseline).")
@@ -308,7 +327,7 @@ def groundtruth(
         typer.echo(f"error: --out {out}: must end in .npz or .csv", err=True)
         raise typer.Exit(2)
     try:
-        data = open_log(log, cfg.replay)
+        data = open_log(log, cfg)
     except LogFormatError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
@@ -473,6 +492,7 @@ def up(
         ),
     ] = None,
     record: RecordOpt = None,
+    record_ros2: RecordRos2Opt = None,
     deny_hf: Annotated[
         str | None,
         typer.Option(
@@ -515,8 +535,9 @@ def up(
         run_dir = Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     raise typer.Exit(
         run_up(
-            cfg, config, set_ or [], speed, duration, router_, log_level, run_dir, record, foxglove
-        )
+            cfg, config, set_ or [], speed, duration, router_, log_level, run_dir, record,
+            foxglove, record_ros2,
+        )  # fmt: skip
     )
 
 
@@ -595,7 +616,7 @@ def show_config(config: ConfigOpt = None, set_: SetOpt = None) -> None:
 @app.command()
 def train(
     log: Annotated[
-        list[Path], typer.Option("--log", help="Log to train on (sim .npz or Warthog CSV; repeat).")
+        list[Path], typer.Option("--log", help=LOG_HELP + " Repeatable.")
     ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output directory.")],
     iterations: Annotated[
@@ -638,7 +659,7 @@ def train(
 
 @app.command()
 def identify(
-    log: Annotated[Path, typer.Option("--log", help="Sim .npz log or Warthog CSV.")],
+    log: Annotated[Path, typer.Option("--log", help=LOG_HELP)],
     out: Annotated[
         Path | None,
         typer.Option("--out", "-o", help="Config snippet to write (YAML, the robot section)."),
@@ -664,7 +685,7 @@ def identify(
     from mfrpinp.training_run import TrainingInputError, hf_states
 
     try:
-        data = open_log(log, cfg.replay)
+        data = open_log(log, cfg)
         stamp, state, source = hf_states(data, cfg, hf, str(log))  # type: ignore[arg-type]
         res = fit(
             data.wheels.stamp_ns,
@@ -703,6 +724,14 @@ def record(
     duration: Annotated[
         float, typer.Option(help="Stop after this many seconds (0: until Ctrl-C).", min=0)
     ] = 0.0,
+    ros2: Annotated[
+        bool,
+        typer.Option(
+            "--ros2",
+            help="A ros2-profile file: the sensor streams and estimate as ROS types in CDR "
+            "(ros2 bag play, rosbags, `--source FILE`); without it, JSON channels (Foxglove).",
+        ),
+    ] = False,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     log_level: LogLevelOpt = "info",
@@ -713,7 +742,7 @@ def record(
     from mfrpinp.io.mcap_record import Recorder
 
     with ServiceRuntime(cfg, "recorder") as rt:
-        rec = Recorder(cfg, out, session=rt.bus.session, counters=rt.bus.counters)
+        rec = Recorder(cfg, out, session=rt.bus.session, counters=rt.bus.counters, ros2=ros2)
         rt.extra_counters.append(lambda: {"recorded": sum(rec.snapshot().values())})
         rt.status = "ok"
         rt.stop.wait(duration if duration > 0 else None)
@@ -792,7 +821,11 @@ def eval_(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output directory.")],
     log: Annotated[
         Path | None,
-        typer.Option("--log", help="warthog only: the log (default ../shared/datasets/…)."),
+        typer.Option(
+            "--log",
+            help="warthog only: the real robot's log, any format (default the Warthog CSV in "
+            "../shared/datasets); for your own robot's bag pass its --config.",
+        ),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed: simulator, weights, batches.", min=0)] = 0,
     seeds: Annotated[

@@ -117,10 +117,15 @@ def test_joint_state_wheels_bad_messages_and_bad_bags(tmp_path, sim_log):
     assert got.counts()["imu"] == counts["imu"]  # the two bad ones are not in the stream
     assert got.meta["bag_rejected"] == {"imu": 2}
 
-    # Required topic missing: the error names what the bag holds and the setting to change.
+    # The IMU is optional: a bag without one reads as an empty IMU stream.
     write_bag(tmp_path / "noimu", sim_log, topics={"wheels": "/wheel/odom", "icp": "/lidar/odom"})
-    with pytest.raises(LogFormatError, match=r"required imu topic '/imu/data'.*ros.bag_topics"):
-        read_bag(tmp_path / "noimu", CFG)
+    noimu = read_bag(tmp_path / "noimu", CFG)
+    assert not noimu.has_imu and noimu.counts()["wheels"] == len(sim_log.wheels.stamp_ns)
+    # The wheels are required: the error names what the bag holds and the setting to change.
+    write_bag(tmp_path / "nowheels", sim_log, topics={"imu": "/imu/data"})
+    wanted = r"wheels topic '/wheel/odom'.*holds /imu/data.*ros.bag_topics.wheels"
+    with pytest.raises(LogFormatError, match=wanted):
+        read_bag(tmp_path / "nowheels", CFG)
     # The configured topics pick other names.
     other = load_config(
         env={}, overrides=["ros.bag_topics.imu=/imu/data", "ros.bag_topics.wheels=/w"]
@@ -134,7 +139,7 @@ def test_joint_state_wheels_bad_messages_and_bad_bags(tmp_path, sim_log):
     # Not a bag at all.
     junk = tmp_path / "junk.db3"
     junk.write_bytes(b"not sqlite")
-    with pytest.raises(LogFormatError, match="not a readable rosbag2"):
+    with pytest.raises(LogFormatError, match="not a readable bag"):
         read_bag(junk, CFG)
 
 
@@ -281,6 +286,8 @@ def test_bag_replays_to_nav_msgs_odometry_over_rmw_zenoh(router, spawn, collecto
         assert checked >= 0.6 * n_est
         # One publisher GID; sequence numbers count up from 1 (gaps only where samples dropped).
         assert len(gids) == 1 and seqs == sorted(set(seqs)) and seqs[0] >= 1 and seqs[-1] <= n_est
+        # ... and it is rmw_zenoh's: the XXH3-128 of the publisher's liveliness token.
+        assert gids == {rz.make_gid(pubs[0])}
         # Anchored on the UKF's fused states, the estimate follows the robot (physics mode).
         truth = {
             int(t) + T0_NS: s for t, s in zip(log.truth.stamp_ns, log.truth.state, strict=True)
@@ -323,11 +330,13 @@ def test_live_ros_topics_come_in_through_the_bridge(router, spawn, collector, mo
         pubs = {s: raw.session.declare_publisher(k) for s, k in key.items()}
         # Publish only once the router has told this session about the bridge's subscribers.
         wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), 10, "matching")
-        gid = rz.make_gid("test", 1)
+        gid = rz.make_gid("test")
         n = 20
         for i in range(n):
             t = T0_NS + i * 20_000_000
-            att = rz.Attachment(i + 1, time.time_ns(), gid).encode()
+            # Both layouts come in: odd samples as an rmw_zenoh before 0.2.4 sends them.
+            a = rz.Attachment(i + 1, time.time_ns(), gid)
+            att = a.encode_legacy() if i % 2 else a.encode()
             imu = Imu(stamp_ns=t, seq=i, gyro=(0, 0, 0.1 * i), accel=(0, 0, 9.81))
             pubs["imu"].put(cdr.imu_to_cdr(imu), attachment=att)
             w = Wheels(stamp_ns=t, seq=i, omega=(10.0, 10.0 + i))
