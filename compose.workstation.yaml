@@ -18,7 +18,9 @@ services:
     command: ["router", "--config", "config/zenoh/workstation-router.yaml",
               "--listen", "tcp/0.0.0.0:7447", "--listen", "tls/0.0.0.0:7448"]
     ports:
-      - "7448:7448/tcp"  # the robot link (TLS); 7447 stays inside this compose network
+      # the robot link (TLS); 7447 stays inside this compose network. MFRPINP_LINK_PUBLISH:
+      # where on the host, e.g. 192.168.1.20:7448 for one interface (default: all, port 7448).
+      - "${MFRPINP_LINK_PUBLISH:-7448}:7448/tcp"
     volumes:
       - ./config:/app/config:ro
       - ./certs:/app/certs:ro

@@ -6,8 +6,10 @@
 #   mfrpinp keys --out keys [--owner 1000]   # once: the pair that signs weights and quantiles
 #   docker compose up --build
 #
-# The router's 7447/tcp is published on the host's loopback only, so tools on this host
-# (`mfrpinp topics`) see everything and nothing else on the network does. Opening it to the
+# The router is `mfrpinp router` from the same image (Zenoh's router in this process; no second
+# image to fetch). Its 7447/tcp is published on the host's loopback only (MFRPINP_PORT picks
+# another host port), so tools on this host (`mfrpinp topics`) see everything and nothing else on
+# the network does. Opening it to the
 # network is a deliberate override (docs/deployment.md, "Laptop"): anyone who reaches it can
 # then read every key and publish sensor data; weights and quantiles stay signed.
 # The private key (keys/model.key) is mounted into the trainer and calibrator only; inference
@@ -15,12 +17,18 @@
 
 services:
   router:
-    image: eclipse/zenoh:1.10.2
+    build: .
+    image: mfrpinp:0.1.0
     init: true
     restart: unless-stopped
-    command: ["-l", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    command: ["router", "--listen", "tcp/0.0.0.0:7447"]
     ports:
-      - "127.0.0.1:7447:7447/tcp"
+      - "127.0.0.1:${MFRPINP_PORT:-7447}:7447/tcp"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 2)"]
+      interval: 15s
+      timeout: 5s
+      retries: 3
 
   groundtruth:
     build: .

@@ -1,5 +1,6 @@
 """compose.yaml: valid per the Compose Specification, and the same commands as `mfrpinp up`."""
 
+import re
 from pathlib import Path
 
 import pytest
@@ -20,7 +21,7 @@ def compose() -> dict:
 def test_validates_against_the_compose_specification():
     from compose_spec import PyCompose  # a maintained, spec-complete validator (Rust)
 
-    parsed = PyCompose.from_yaml(COMPOSE.read_text())
+    parsed = PyCompose_from(COMPOSE)
     assert set(parsed.service_names()) == {"router", *SERVICES}
     with pytest.raises(ValueError):
         PyCompose.from_yaml("services:\n  a:\n    image: x\n    restart: sometimes\n")
@@ -46,8 +47,13 @@ def test_every_service_is_a_client_of_the_router(compose, tmp_path):
         cfg = load_config(env={**env, "MFRPINP_CONFIG": str(cfg_path)})
         assert cfg.zenoh.connect == ("tcp/router:7447",) and cfg.zenoh.mode == "client"
     assert "trainer-state:/data" in compose["services"]["trainer"]["volumes"]
-    # Closed by default: the router is reachable from this host's loopback only.
-    assert compose["services"]["router"]["ports"] == ["127.0.0.1:7447:7447/tcp"]
+    # Closed by default: the router is reachable from this host's loopback only (the host port
+    # defaults to 7447; scripts/compose-test picks a free one).
+    router = compose["services"]["router"]
+    assert router["ports"] == ["127.0.0.1:${MFRPINP_PORT:-7447}:7447/tcp"]
+    # The router is `mfrpinp router` from the project's image (no other image to fetch).
+    assert router["image"] == "mfrpinp:0.1.0" and router["command"][0] == "router"
+    assert "tcp/0.0.0.0:7447" in router["command"]
 
 
 def test_model_keys_are_mounted_where_they_are_used(compose):
@@ -148,13 +154,26 @@ def test_split_routers_run_the_tested_router_config(side):
         assert "ports" not in router  # the robot's bus is reached only through the link
         assert "monitor" in _acl_usernames(ROOT / zc.access_control_file)
     else:
-        assert "tls/0.0.0.0:7448" in cmd and router["ports"] == ["7448:7448/tcp"]
+        assert "tls/0.0.0.0:7448" in cmd
+        assert router["ports"] == ["${MFRPINP_LINK_PUBLISH:-7448}:7448/tcp"]
 
 
 def PyCompose_from(path: Path):  # noqa: N802 - mirrors the validator's class name
     from compose_spec import PyCompose
 
-    return PyCompose.from_yaml(path.read_text())
+    return PyCompose.from_yaml(with_defaults(path.read_text()))
+
+
+def with_defaults(text: str) -> str:
+    """``${VAR:-default}`` -> ``default``, as compose interpolates with VAR unset (compose
+    validates after interpolation; the validator does not interpolate)."""
+    return re.sub(r"\$\{[A-Z_]+:-([^}]*)\}", r"\1", text)
+
+
+def test_with_defaults_interpolates_like_compose():
+    text = '- "127.0.0.1:${MFRPINP_PORT:-7447}:7447/tcp"'
+    assert with_defaults(text) == '- "127.0.0.1:7447:7447/tcp"'
+    assert "${MFRPINP_WORKSTATION:?" in with_defaults("${MFRPINP_WORKSTATION:?set it}")
 
 
 def test_the_robot_image_has_no_torch():

@@ -1,0 +1,109 @@
+"""Watch a running deployment's bus and print what flows, one JSON line every ``--every`` s.
+
+Used by tests/compose_run.py (scripts/compose-test): on the host through the laptop router's
+published port, or inside a robot container (``docker exec -i CID python - ARGS < this file``)
+where no port is published. Standard library and mfrpinp only: it runs in the project image.
+
+Each line: ``t`` (this probe's monotonic clock [s]), ``counts`` (key suffix -> valid messages),
+``errors`` (key suffix -> {decode error kind -> n}, e.g. ``non_finite``), ``est`` (estimates
+received), ``est_last`` (arrival of the latest estimate [s], probe clock), ``gaps`` (silences
+between estimates over 0.5 s so far: [end of the silence, its length] in s), ``model_version`` and
+``quantile_version`` (the largest in estimates), ``weights_version`` (largest Weights.version),
+``trainer`` (the latest trainer Health's counters: ``resumed``, ``buffer``, ``buffer_lf``...).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+
+from mfrpinp.bus.session import open_session
+from mfrpinp.config import ZenohConfig
+from mfrpinp.schemas import DecodeError, Estimate, Health, Keys, Weights, decode
+
+GAP_S = 0.5  # a silence this long between 50 Hz estimates is an outage, not jitter
+
+
+class Watch:
+    def __init__(self, keys: Keys) -> None:
+        self.keys, self.lock = keys, threading.Lock()
+        self.counts: dict[str, int] = {}
+        self.errors: dict[str, dict[str, int]] = {}
+        self.est = 0
+        self.est_last: float | None = None
+        self.gaps: list[tuple[float, float]] = []
+        self.model_version = self.quantile_version = self.weights_version = 0
+        self.trainer: dict[str, int] = {}
+
+    def on_sample(self, sample) -> None:  # a Zenoh callback: decode, count, return
+        now = time.monotonic()
+        key = str(sample.key_expr).removeprefix(self.keys.base + "/")
+        try:
+            msg = decode(sample.payload.to_bytes())
+        except DecodeError as exc:
+            with self.lock:
+                kinds = self.errors.setdefault(key, {})
+                kinds[exc.kind.value] = kinds.get(exc.kind.value, 0) + 1
+            return
+        with self.lock:
+            self.counts[key] = self.counts.get(key, 0) + 1
+            if isinstance(msg, Estimate):
+                if self.est_last is not None and now - self.est_last > GAP_S:
+                    self.gaps.append((round(now, 3), round(now - self.est_last, 3)))
+                self.est, self.est_last = self.est + 1, now
+                self.model_version = max(self.model_version, msg.model_version)
+                self.quantile_version = max(self.quantile_version, msg.quantile_version)
+            elif isinstance(msg, Weights):
+                self.weights_version = max(self.weights_version, msg.version)
+            elif isinstance(msg, Health) and msg.service == "trainer":
+                self.trainer = dict(msg.counters)
+
+    def line(self) -> str:
+        with self.lock:
+            return json.dumps(
+                {
+                    "t": round(time.monotonic(), 3),
+                    "counts": self.counts,
+                    "errors": self.errors,
+                    "est": self.est,
+                    "est_last": self.est_last,
+                    "gaps": self.gaps,
+                    "model_version": self.model_version,
+                    "quantile_version": self.quantile_version,
+                    "weights_version": self.weights_version,
+                    "trainer": self.trainer,
+                }
+            )
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--connect", required=True, help="router endpoint, e.g. tcp/router:7447")
+    ap.add_argument("--user")
+    ap.add_argument("--password-file")
+    ap.add_argument("--duration", type=float, required=True, help="exit after this many s")
+    ap.add_argument("--every", type=float, default=0.5, help="seconds between lines")
+    a = ap.parse_args()
+    zc = ZenohConfig(connect=(a.connect,), user=a.user, password_file=a.password_file)
+    keys = Keys("mfrpinp", "sim0")
+    watch = Watch(keys)
+    session = open_session(zc)
+    try:
+        sub = session.declare_subscriber(keys.base + "/**", watch.on_sample)
+        t_end = time.monotonic() + a.duration
+        while time.monotonic() < t_end:
+            time.sleep(a.every)  # the reporting cadence (a clock, not a wait on anything)
+            print(watch.line(), flush=True)
+        sub.undeclare()
+    except BrokenPipeError:  # the reader went away: nothing left to report to
+        pass
+    finally:
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,612 @@
+"""The run phase of scripts/compose-test: the compose deployments on a real Docker engine.
+
+Laptop (compose.yaml): ``up`` -> five services healthy, estimates >= 45 Hz over 10 s, weights
+and quantiles flowing, nothing non-finite; ``kill`` the inference container -> the engine
+restarts it (``restart: unless-stopped``), estimates resume, the gap is measured; ``restart
+trainer`` -> it resumes from its checkpoint in the named volume (weights version does not go
+back, replay buffer restored); ``down`` -> every container exits 0 within its grace period.
+
+Split (compose.workstation.yaml + compose.robot.yaml, two compose projects on this host): the
+robot's router dials the workstation's over mutual TLS (certificates from scripts/gen-certs)
+through a network of their own; the robot router is cut from it (``docker network disconnect``)
+for 10 s: the robot keeps estimating at 50 Hz and takes new weights within lease + 2 s of the link
+coming back.
+
+Each project runs from a scratch folder laid out as a user's checkout would be (compose files,
+``config/``, ``keys/`` from ``mfrpinp keys``, ``certs/`` from ``scripts/gen-certs``); the test's
+own settings are small override files there. Whatever happens, every project is taken down with
+its volumes, the link network removed and the scratch folder deleted.
+
+Environment: ``COMPOSE`` (``docker compose`` or ``docker-compose``), ``DOCKER_HOST``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PROBE = ROOT / "tests" / "compose_probe.py"
+LAPTOP_SERVICES = ("router", "groundtruth", "trainer", "calibrator", "inference", "sensors")
+ROBOT_SERVICES = ("router", "sensors", "inference")
+WS_SERVICES = ("router", "groundtruth", "trainer", "calibrator")
+MIN_HZ = 45.0
+LEASE_S = 3.0  # config/zenoh/*-router.yaml: lease_ms
+CUT_S = 10.0
+
+
+class StepError(Exception):
+    """A step failed; the message says which."""
+
+
+def sh(
+    cmd: list[str],
+    timeout: float,
+    what: str,
+    cwd: Path | None = None,
+    env: dict[str, str] | None = None,
+    check: bool = True,
+) -> subprocess.CompletedProcess:
+    """Run ``cmd`` with a timeout; failing or timing out raises :class:`StepError` (``what``)."""
+    try:
+        r = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired as exc:
+        raise StepError(f"{what}: `{shlex.join(cmd)}` took over {timeout:.0f} s") from exc
+    if check and r.returncode != 0:
+        raise StepError(
+            f"{what}: `{shlex.join(cmd)}` exited {r.returncode}:\n{(r.stdout + r.stderr)[-3000:]}"
+        )
+    return r
+
+
+def wait_until(pred: Callable[[], object], timeout_s: float, what: str, poll_s: float = 0.2):
+    """Poll ``pred`` until it returns something true (returned); :class:`StepError` on time-out."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        v = pred()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise StepError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+        time.sleep(poll_s)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Project:
+    """One compose project (``-p NAME``) run from ``work`` with the given compose files."""
+
+    def __init__(self, name: str, work: Path, files: list[str], env: dict[str, str]) -> None:
+        self.name, self.work, self.files = name, work, files
+        self.env = {**os.environ, **env}
+        self.base = [*shlex.split(os.environ["COMPOSE"]), "-p", name]
+        for f in files:
+            self.base += ["-f", f]
+        self.started = False
+
+    def compose(
+        self, *args: str, timeout: float = 120, what: str = "", check: bool = True
+    ) -> subprocess.CompletedProcess:
+        return sh(
+            [*self.base, *args],
+            timeout,
+            what or f"{self.name}: compose {args[0]}",
+            cwd=self.work,
+            env=self.env,
+            check=check,
+        )
+
+    def cid(self, service: str) -> str:
+        out = self.compose("ps", "-q", service, timeout=30).stdout.split()
+        if not out:
+            raise StepError(f"{self.name}: no container for service {service}")
+        return out[0]
+
+    def up(self) -> None:
+        self.started = True
+        self.compose("up", "-d", "--no-build", timeout=600, what=f"{self.name}: compose up")
+
+    def wait_healthy(self, services: tuple[str, ...], timeout_s: float) -> float:
+        """Wait for every service's healthcheck to pass; returns the seconds it took."""
+        t0 = time.monotonic()
+        cids = {s: self.cid(s) for s in services}
+        state: dict[str, str] = {}
+
+        def all_healthy() -> bool:
+            for s, c in cids.items():
+                r = sh(
+                    [
+                        "docker",
+                        "inspect",
+                        "-f",
+                        "{{.State.Status}} {{if .State.Health}}{{.State.Health.Status}}{{end}}",
+                        c,
+                    ],
+                    30,
+                    "docker inspect",
+                )
+                state[s] = r.stdout.strip()
+            return all(v == "running healthy" for v in state.values())
+
+        try:
+            wait_until(all_healthy, timeout_s, f"{self.name}: all services healthy", poll_s=1.0)
+        except StepError:
+            bad = [s for s, v in state.items() if v != "running healthy"]
+            raise StepError(
+                f"{self.name}: never healthy in {timeout_s:.0f} s: "
+                + ", ".join(f"{s} ({state[s]})" for s in bad)
+                + self.logs(bad)
+            ) from None
+        return time.monotonic() - t0
+
+    def logs(self, services: list[str] | tuple[str, ...], n: int = 25) -> str:
+        out = []
+        for s in services:
+            r = self.compose("logs", "--no-color", "--tail", str(n), s, timeout=30, check=False)
+            out.append(
+                f"\n--- last log lines of {self.name}/{s} ---\n{(r.stdout + r.stderr)[-4000:]}"
+            )
+        return "".join(out)
+
+    def down_checked(self, timeout_s: float) -> dict[str, str]:
+        """``down`` while ``docker events`` records each container's exit code."""
+        ev = subprocess.Popen(
+            [
+                "docker",
+                "events",
+                "--filter",
+                "type=container",
+                "--filter",
+                "event=die",
+                "--filter",
+                f"label=com.docker.compose.project={self.name}",
+                "--format",
+                "{{.Actor.Attributes.name}} {{.Actor.Attributes.exitCode}}",
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+            env=self.env,
+        )
+        time.sleep(0.5)  # `docker events` gives no sign that it is subscribed; let it attach
+        try:
+            self.compose(
+                "down",
+                "-v",
+                "--remove-orphans",
+                timeout=timeout_s,
+                what=f"{self.name}: compose down",
+            )
+            self.started = False
+            time.sleep(0.5)  # the last die events reach the events stream just after `down`
+        finally:
+            ev.terminate()
+            out, _ = ev.communicate(timeout=10)
+        codes = {}
+        for line in out.splitlines():
+            name, _, code = line.rpartition(" ")
+            codes[name] = code
+        return codes
+
+    def remove(self) -> None:
+        """Best effort: down with volumes (cleanup path)."""
+        if self.started:
+            self.compose("down", "-v", "--remove-orphans", "-t", "5", timeout=180, check=False)
+            self.started = False
+
+
+class Probe:
+    """tests/compose_probe.py running (on the host, or in a container), its lines read here."""
+
+    def __init__(self, cmd: list[str], stdin_file: Path | None = None) -> None:
+        self.proc = subprocess.Popen(
+            cmd,
+            stdin=stdin_file.open("rb") if stdin_file else subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        self.lines: list[dict] = []
+        self.lock = threading.Lock()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            try:
+                d = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            d["host_t"] = time.monotonic()
+            with self.lock:
+                self.lines.append(d)
+
+    def last(self) -> dict | None:
+        with self.lock:
+            return self.lines[-1] if self.lines else None
+
+    def after(self, t: float) -> dict | None:
+        """The first line read at or after host time ``t``."""
+        with self.lock:
+            return next((d for d in self.lines if d["host_t"] >= t), None)
+
+    def wait(self, pred: Callable[[dict], bool], timeout_s: float, what: str) -> dict:
+        def ok():
+            if self.proc.poll() is not None:
+                err = self.proc.stderr.read() if self.proc.stderr else ""
+                raise StepError(f"the bus probe exited {self.proc.returncode}: {err[-2000:]}")
+            d = self.last()
+            return d if d is not None and pred(d) else None
+
+        return wait_until(ok, timeout_s, what)
+
+    def rate(self, seconds: float) -> tuple[float, dict, dict]:
+        """Estimates per second over the next ``seconds`` (probe clock), and both lines."""
+        a = self.wait(lambda d: True, 10, "a probe line")
+        b = self.wait(lambda d: d["t"] >= a["t"] + seconds, seconds + 10, f"{seconds} s of bus")
+        return (b["est"] - a["est"]) / (b["t"] - a["t"]), a, b
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+
+
+def no_errors(d: dict, what: str) -> None:
+    if d["errors"]:
+        raise StepError(
+            f"{what}: messages that do not decode (non-finite, bad fields): {d['errors']}"
+        )
+
+
+def prepare(work: Path, image: str, robot_image: str) -> None:
+    """A user's checkout in ``work``: compose files, config, keys (owned by the image's user)."""
+    for f in ("compose.yaml", "compose.robot.yaml", "compose.workstation.yaml"):
+        shutil.copy(ROOT / f, work / f)
+    shutil.copytree(ROOT / "config", work / "config")
+    sh(
+        [sys.executable, "-m", "mfrpinp", "keys", "--out", str(work / "keys"), "--owner", "1000"],
+        60,
+        "mfrpinp keys",
+    )
+    sh(
+        [str(ROOT / "scripts" / "gen-certs"), "--out", str(work / "certs"), "--owner", "1000"],
+        60,
+        "scripts/gen-certs",
+    )
+
+
+# -- laptop ------------------------------------------------------------------------------------
+
+
+def laptop(work: Path, tag: str, projects: list[Project]) -> dict:
+    port = free_port()
+    p = Project(f"mfrpinp-ct-{tag}", work, ["compose.yaml"], {"MFRPINP_PORT": str(port)})
+    projects.append(p)
+    t0 = time.monotonic()
+    p.up()
+    t_healthy = p.wait_healthy(LAPTOP_SERVICES, 300)
+    print(f"compose-test: laptop: six containers up and healthy in {time.monotonic() - t0:.0f} s")
+    # The bus as a user sees it: through the router's port published on this host's loopback.
+    probe = Probe(
+        [sys.executable, str(PROBE), "--connect", f"tcp/127.0.0.1:{port}", "--duration", "900"]
+    )
+    try:
+        return _laptop_checks(p, probe, t0, t_healthy)
+    finally:
+        probe.close()
+
+
+def _laptop_checks(p: Project, probe: Probe, t0: float, t_healthy: float) -> dict:
+    fig: dict = {"healthy_s": t_healthy}
+    d = probe.wait(
+        lambda d: d["model_version"] > 0 and d["quantile_version"] > 0,
+        240,
+        "estimates with weights and a quantile (laptop)",
+    )
+    fig["learned_after_s"] = time.monotonic() - t0
+    hz, a, b = probe.rate(10.0)
+    no_errors(b, "laptop")
+    c = b["counts"]
+    print(
+        f"compose-test: laptop: estimates {hz:.1f} Hz over 10 s; weights v{b['weights_version']}"
+        f" ({c.get('model/weights', 0)} seen), {c.get('model/quantile', 0)} quantiles, "
+        f"first learned estimate {fig['learned_after_s']:.0f} s after up; no decode errors"
+    )
+    if hz < MIN_HZ:
+        raise StepError(f"laptop: estimates at {hz:.1f} Hz over 10 s, want >= {MIN_HZ}")
+    for key in ("model/weights", "model/quantile"):
+        if c.get(key, 0) <= a["counts"].get(key, 0) and key == "model/quantile":
+            raise StepError(f"laptop: no new {key} in 10 s")
+    fig["hz"] = hz
+    probe.wait(
+        lambda d: d["counts"].get("model/weights", 0) > a["counts"].get("model/weights", 0),
+        30,
+        "new weights (laptop)",
+    )
+
+    # kill the inference container: the engine starts it again (restart: unless-stopped).
+    cid = p.cid("inference")
+    restarts0 = int(
+        sh(["docker", "inspect", "-f", "{{.RestartCount}}", cid], 30, "docker inspect").stdout
+    )
+    n_gaps = len(probe.last()["gaps"])
+    t_kill = time.monotonic()
+    sh(["docker", "kill", cid], 30, "docker kill inference")
+    d = probe.wait(
+        lambda d: len(d["gaps"]) > n_gaps,
+        120,
+        "estimates again after the inference container was killed",
+    )
+    gap = d["gaps"][n_gaps][1]
+    restarts1 = int(
+        sh(["docker", "inspect", "-f", "{{.RestartCount}}", cid], 30, "docker inspect").stdout
+    )
+    if restarts1 != restarts0 + 1:
+        raise StepError(f"laptop: inference restart count {restarts0} -> {restarts1}")
+    hz2, _, b2 = probe.rate(5.0)
+    no_errors(b2, "laptop after the inference restart")
+    if hz2 < MIN_HZ:
+        raise StepError(f"laptop: after the restart estimates at {hz2:.1f} Hz, want >= {MIN_HZ}")
+    fig["gap_s"] = gap
+    print(
+        f"compose-test: laptop: killed inference; the engine restarted it (restart count "
+        f"{restarts0} -> {restarts1}); estimates resumed after a {gap:.1f} s gap, then {hz2:.1f} Hz"
+        f" ({time.monotonic() - t_kill:.0f} s after the kill)"
+    )
+
+    # restart the trainer: it resumes from its checkpoint in the named volume.
+    before = probe.wait(lambda d: d["trainer"].get("buffer", 0) > 0, 60, "a trainer health report")
+    v_a, buf_a = before["weights_version"], before["trainer"]["buffer"]
+    t_r = time.monotonic()
+    p.compose("restart", "-t", "30", "trainer", timeout=90, what="compose restart trainer")
+    after = probe.wait(
+        lambda d: (
+            d["host_t"] > t_r and d["trainer"].get("resumed") == 1 and d["weights_version"] > v_a
+        ),
+        180,
+        "the restarted trainer's health (resumed) and its next weights",
+    )
+    v_b, buf_b = after["weights_version"], after["trainer"]["buffer"]
+    logs = p.compose("logs", "--no-color", "trainer", timeout=30).stdout
+    resumed = [ln for ln in logs.splitlines() if "resumed: iteration" in ln]
+    if not resumed:
+        raise StepError("laptop: the trainer's log has no 'resumed:' line" + p.logs(["trainer"]))
+    if buf_b < buf_a:
+        raise StepError(f"laptop: trainer replay buffer {buf_a} -> {buf_b} after the restart")
+    fig.update(v_a=v_a, v_b=v_b)
+    print(
+        f"compose-test: laptop: restarted trainer: {resumed[-1].split('|')[-1].strip()}; "
+        f"weights v{v_a} -> v{v_b}, HF buffer {buf_a} -> {buf_b} "
+        f"({time.monotonic() - t_r:.0f} s to the next weights)"
+    )
+    no_errors(probe.last(), "laptop")
+
+    # down: every container exits 0 within its grace period (none is SIGKILLed).
+    probe.close()
+    t_d = time.monotonic()
+    codes = p.down_checked(timeout_s=120)
+    took = time.monotonic() - t_d
+    bad = {n: c for n, c in codes.items() if c != "0"}
+    if len(codes) < len(LAPTOP_SERVICES) or bad:
+        raise StepError(f"laptop: down: exit codes {codes} (want {len(LAPTOP_SERVICES)} zeros)")
+    print(f"compose-test: laptop: down in {took:.1f} s, all {len(codes)} containers exited 0")
+    fig["down_s"] = took
+    return fig
+
+
+# -- split -------------------------------------------------------------------------------------
+
+LINK_WS = """\
+# compose-test: the two projects share one host; their routers meet on the network "link"
+# (a cable between two hosts), where the workstation's router answers as "workstation".
+services:
+  router:
+    networks:
+      default: {}
+      link: {aliases: [workstation]}
+  trainer:
+    environment:  # weights often, so "new weights after the link returns" is measurable
+      MFRPINP__TRAINER__WARMUP_SAMPLES: "300"
+      MFRPINP__TRAINER__PUBLISH_EVERY_S: "1"
+      MFRPINP__TRAINER__PUBLISH_EVERY_ITERATIONS: "5"
+networks:
+  link: {external: true, name: NET}
+"""
+LINK_ROBOT = """\
+services:
+  router:
+    networks:
+      default: {}
+      link: {}
+networks:
+  link: {external: true, name: NET}
+"""
+
+
+def split(work: Path, tag: str, projects: list[Project], networks: list[str]) -> dict:
+    net = f"mfrpinp-ct-link-{tag}"
+    sh(["docker", "network", "create", net], 30, "docker network create (link)")
+    networks.append(net)
+    (work / "link.workstation.yaml").write_text(LINK_WS.replace("NET", net))
+    (work / "link.robot.yaml").write_text(LINK_ROBOT.replace("NET", net))
+    ws = Project(
+        f"mfrpinp-ct-ws-{tag}",
+        work,
+        ["compose.workstation.yaml", "link.workstation.yaml"],
+        {"MFRPINP_LINK_PUBLISH": f"127.0.0.1:{free_port()}"},
+    )
+    robot = Project(
+        f"mfrpinp-ct-robot-{tag}",
+        work,
+        ["compose.robot.yaml", "link.robot.yaml"],
+        {"MFRPINP_WORKSTATION": "workstation"},
+    )
+    projects += [ws, robot]
+    t0 = time.monotonic()
+    ws.up()
+    robot.up()
+    ws.wait_healthy(WS_SERVICES, 300)
+    robot.wait_healthy(ROBOT_SERVICES, 300)
+    print(
+        f"compose-test: split: workstation and robot projects healthy in "
+        f"{time.monotonic() - t0:.0f} s"
+    )
+    # The robot's bus seen from inside its own compose network (no port is published there),
+    # as the "monitor" user.
+    probe = Probe(
+        [
+            "docker",
+            "exec",
+            "-i",
+            robot.cid("inference"),
+            "python",
+            "-",
+            "--connect",
+            "tcp/router:7447",
+            "--user",
+            "monitor",
+            "--password-file",
+            "/app/certs/monitor.password",
+            "--duration",
+            "400",
+        ],
+        stdin_file=PROBE,
+    )
+    try:
+        probe.wait(
+            lambda d: d["model_version"] > 0 and d["weights_version"] > 0,
+            240,
+            "the robot's estimates with weights from the workstation",
+        )
+        hz0, _, _ = probe.rate(5.0)
+        router = robot.cid("router")
+        v_cut = probe.last()["weights_version"]
+        t_cut = time.monotonic()
+        sh(["docker", "network", "disconnect", net, router], 30, "docker network disconnect")
+        hz_cut, a, b = probe.rate(CUT_S - 0.5)
+        during = [g for g in b["gaps"] if g not in a["gaps"]]
+        v_during = b["weights_version"]
+        wait_until(lambda: time.monotonic() - t_cut >= CUT_S, CUT_S + 5, "the 10 s cut")
+        t_up = time.monotonic()
+        sh(["docker", "network", "connect", net, router], 30, "docker network connect")
+        budget = LEASE_S + 2.0
+        d = probe.wait(
+            lambda d: d["weights_version"] > v_during,
+            budget + 20,
+            "new weights on the robot after the link returns",
+        )
+        # The first line showing them: its host time bounds when they arrived (+ one line).
+        t_new = next(x["host_t"] for x in probe.lines if x["weights_version"] > v_during)
+        took = t_new - t_up
+        no_errors(d, "split (robot)")
+    finally:
+        probe.close()
+    print(
+        f"compose-test: split: robot estimates {hz0:.1f} Hz before the cut, {hz_cut:.1f} Hz "
+        f"during the {CUT_S:.0f} s cut (silences over 0.5 s: {len(during)}; weights "
+        f"v{v_cut} -> v{v_during} while cut); new weights v{d['weights_version']} on the robot "
+        f"{took:.2f} s after the link returned (budget lease + 2 = {budget:.0f} s)"
+    )
+    if hz_cut < MIN_HZ or during:
+        raise StepError(
+            f"split: the robot estimated at {hz_cut:.1f} Hz during the cut "
+            f"(gaps {during}); want >= {MIN_HZ} without gaps"
+        )
+    if took > budget:
+        raise StepError(
+            f"split: new weights {took:.2f} s after the link returned, budget {budget} s"
+        )
+    for prj in (robot, ws):
+        codes = prj.down_checked(timeout_s=120)
+        if any(c != "0" for c in codes.values()):
+            raise StepError(f"{prj.name}: down: exit codes {codes}")
+    sh(["docker", "network", "rm", net], 30, "docker network rm (link)")
+    networks.remove(net)
+    return {"hz_cut": hz_cut, "weights_after_s": took}
+
+
+def leftovers(tag: str) -> list[str]:
+    found = []
+    for kind in ("ps -a", "network ls", "volume ls"):
+        r = sh(
+            ["docker", *kind.split(), "-q", "--filter", "name=mfrpinp-ct-"],
+            30,
+            f"docker {kind}",
+            check=False,
+        )
+        found += [f"{kind.split()[0]} {x}" for x in r.stdout.split()]
+    return found
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--image", required=True)
+    ap.add_argument("--robot-image", required=True)
+    ap.add_argument("--no-split", action="store_true", help="the laptop deployment only")
+    a = ap.parse_args()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # run the cleanup below
+    tag = f"{os.getpid()}"
+    work = Path(tempfile.mkdtemp(prefix="mfrpinp-compose-"))
+    projects: list[Project] = []
+    networks: list[str] = []
+    code = 1
+    try:
+        prepare(work, a.image, a.robot_image)
+        fig = laptop(work, tag, projects)
+        if not a.no_split:
+            split(work, tag, projects, networks)
+        code = 0
+    except StepError as exc:
+        print(f"compose-test: FAILED: {exc}", file=sys.stderr)
+        for p in projects:
+            if p.started:
+                print(
+                    p.logs(
+                        p.compose("config", "--services", timeout=30, check=False).stdout.split(),
+                        n=15,
+                    ),
+                    file=sys.stderr,
+                )
+    finally:
+        for p in reversed(projects):
+            try:
+                p.remove()
+            except StepError as exc:
+                print(f"compose-test: cleanup: {exc}", file=sys.stderr)
+        for net in networks:
+            sh(["docker", "network", "rm", net], 30, "docker network rm", check=False)
+        shutil.rmtree(work, ignore_errors=True)
+        left = leftovers(tag)
+        if left:
+            print(f"compose-test: FAILED: left behind: {left}", file=sys.stderr)
+            code = 1
+    if code == 0:
+        print(
+            f"compose: estimates {fig['hz']:.1f} Hz, inference restart gap {fig['gap_s']:.1f} s, "
+            f"trainer v{fig['v_a']} -> v{fig['v_b']}, down ok"
+        )
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
