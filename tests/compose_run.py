@@ -1,7 +1,7 @@
 """The run phase of scripts/compose-test: the compose deployments on a real Docker engine.
 
 Laptop (compose.yaml): ``up`` -> five services healthy, estimates >= 45 Hz over 10 s, weights
-and quantiles flowing, nothing non-finite; ``kill`` the inference container -> the engine
+and quantiles flowing, nothing non-finite; ``kill -9`` the inference service -> the engine
 restarts it (``restart: unless-stopped``), estimates resume, the gap is measured; ``restart
 trainer`` -> it resumes from its checkpoint in the named volume (weights version does not go
 back, replay buffer restored); ``down`` -> every container exits 0 within its grace period.
@@ -206,7 +206,7 @@ class Project:
     def remove(self) -> None:
         """Best effort: down with volumes (cleanup path)."""
         if self.started:
-            self.compose("down", "-v", "--remove-orphans", "-t", "5", timeout=180, check=False)
+            self.compose("down", "-v", "--remove-orphans", "-t", "5", timeout=600, check=False)
             self.started = False
 
 
@@ -269,6 +269,20 @@ class Probe:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(10)
+
+
+def crash(cid: str) -> None:
+    """SIGKILL the service process in container ``cid``, as a crash would end it.
+
+    Not ``docker kill``: the engine takes that for a deliberate stop and leaves the container
+    down, whatever its restart policy. The service is the only child of the container's init
+    (``init: true``), whose PID on this host the engine reports.
+    """
+    pid = sh(["docker", "inspect", "-f", "{{.State.Pid}}", cid], 30, "docker inspect").stdout
+    children = Path(f"/proc/{int(pid)}/task/{int(pid)}/children").read_text().split()
+    if len(children) != 1:
+        raise StepError(f"the container's init has children {children}, want the one service")
+    os.kill(int(children[0]), signal.SIGKILL)
 
 
 def no_errors(d: dict, what: str) -> None:
@@ -344,14 +358,15 @@ def _laptop_checks(p: Project, probe: Probe, t0: float, t_healthy: float) -> dic
         "new weights (laptop)",
     )
 
-    # kill the inference container: the engine starts it again (restart: unless-stopped).
+    # kill -9 the inference service: the engine starts its container again (restart:
+    # unless-stopped).
     cid = p.cid("inference")
     restarts0 = int(
         sh(["docker", "inspect", "-f", "{{.RestartCount}}", cid], 30, "docker inspect").stdout
     )
     n_gaps = len(probe.last()["gaps"])
     t_kill = time.monotonic()
-    sh(["docker", "kill", cid], 30, "docker kill inference")
+    crash(cid)
     d = probe.wait(
         lambda d: len(d["gaps"]) > n_gaps,
         120,
@@ -369,7 +384,7 @@ def _laptop_checks(p: Project, probe: Probe, t0: float, t_healthy: float) -> dic
         raise StepError(f"laptop: after the restart estimates at {hz2:.1f} Hz, want >= {MIN_HZ}")
     fig["gap_s"] = gap
     print(
-        f"compose-test: laptop: killed inference; the engine restarted it (restart count "
+        f"compose-test: laptop: kill -9 of inference; the engine restarted it (restart count "
         f"{restarts0} -> {restarts1}); estimates resumed after a {gap:.1f} s gap, then {hz2:.1f} Hz"
         f" ({time.monotonic() - t_kill:.0f} s after the kill)"
     )
@@ -404,7 +419,7 @@ def _laptop_checks(p: Project, probe: Probe, t0: float, t_healthy: float) -> dic
     # down: every container exits 0 within its grace period (none is SIGKILLed).
     probe.close()
     t_d = time.monotonic()
-    codes = p.down_checked(timeout_s=120)
+    codes = p.down_checked(timeout_s=300)
     took = time.monotonic() - t_d
     bad = {n: c for n, c in codes.items() if c != "0"}
     if len(codes) < len(LAPTOP_SERVICES) or bad:
@@ -537,7 +552,7 @@ def split(work: Path, tag: str, projects: list[Project], networks: list[str]) ->
             f"split: new weights {took:.2f} s after the link returned, budget {budget} s"
         )
     for prj in (robot, ws):
-        codes = prj.down_checked(timeout_s=120)
+        codes = prj.down_checked(timeout_s=300)
         if any(c != "0" for c in codes.values()):
             raise StepError(f"{prj.name}: down: exit codes {codes}")
     sh(["docker", "network", "rm", net], 30, "docker network rm (link)")
