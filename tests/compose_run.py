@@ -378,14 +378,16 @@ def _laptop_checks(p: Project, probe: Probe, t0: float, t_healthy: float) -> dic
     )
     if restarts1 != restarts0 + 1:
         raise StepError(f"laptop: inference restart count {restarts0} -> {restarts1}")
-    hz2, _, b2 = probe.rate(5.0)
+    # The new process catches up for a moment (imports, the latest weights); then the rate.
+    probe.wait(lambda x: x["t"] >= d["t"] + 2.0, 10, "2 s after the restart")
+    hz2, _, b2 = probe.rate(10.0)
     no_errors(b2, "laptop after the inference restart")
     if hz2 < MIN_HZ:
         raise StepError(f"laptop: after the restart estimates at {hz2:.1f} Hz, want >= {MIN_HZ}")
     fig["gap_s"] = gap
     print(
         f"compose-test: laptop: kill -9 of inference; the engine restarted it (restart count "
-        f"{restarts0} -> {restarts1}); estimates resumed after a {gap:.1f} s gap, then {hz2:.1f} Hz"
+        f"{restarts0} -> {restarts1}); estimates resumed after a {gap:.1f} s gap, then {hz2:.1f} Hz over 10 s"
         f" ({time.monotonic() - t_kill:.0f} s after the kill)"
     )
 

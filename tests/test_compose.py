@@ -1,6 +1,9 @@
 """compose.yaml: valid per the Compose Specification, and the same commands as `mfrpinp up`."""
 
+import os
 import re
+import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -194,3 +197,41 @@ def test_the_robot_image_has_no_torch():
     assert "ARG EXTRAS=model" in dockerfile and '".${EXTRAS:+[$EXTRAS]}"' in dockerfile
     work = yaml.safe_load((ROOT / "compose.workstation.yaml").read_text())["services"]
     assert all("args" not in str(s.get("build", "")) for s in work.values())
+
+
+def test_dockerfile_defaults_suit_a_machine_with_a_registry():
+    """The build arguments scripts/compose-test sets have defaults for everyone else."""
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    assert "ARG BASE_IMAGE=python:3.11-slim\nFROM ${BASE_IMAGE}" in dockerfile
+    assert 'ARG TORCH_PIP_ARGS="--index-url https://download.pytorch.org/whl/cpu"' in dockerfile
+    ignored = (ROOT / ".dockerignore").read_text().split()
+    assert {"keys", "certs", "certs-ca", ".venv", ".git"} <= set(ignored)  # no secrets in images
+
+
+def _compose_test(tmp_path, *args: str, **env: str) -> subprocess.CompletedProcess:
+    run_env = {**os.environ, "DOCKER_HOST": f"unix://{tmp_path}/none.sock",
+               "MFRPINP_DOCKER_CACHE": str(tmp_path / "cache"), **env}  # fmt: skip
+    if "MFRPINP_SKIP_COMPOSE" not in env:
+        run_env.pop("MFRPINP_SKIP_COMPOSE", None)
+    return subprocess.run([str(ROOT / "scripts" / "compose-test"), *args], env=run_env,
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+
+
+def test_compose_test_says_when_it_is_skipped_and_refuses_unknown_arguments(tmp_path):
+    r = _compose_test(tmp_path, MFRPINP_SKIP_COMPOSE="1")
+    assert r.returncode == 0 and r.stdout.startswith("compose: SKIPPED (MFRPINP_SKIP_COMPOSE=1)")
+    r = _compose_test(tmp_path, "--bogus")
+    assert r.returncode == 2 and "unknown argument --bogus" in r.stderr
+
+
+@pytest.mark.skipif(shutil.which("dockerd") is None, reason="needs dockerd installed")
+def test_compose_test_fails_loudly_when_the_engine_does_not_start(tmp_path):
+    """A storage driver dockerd cannot use: the script names the step, shows dockerd's own
+    last log lines, exits non-zero and leaves no dockerd behind."""
+    r = _compose_test(tmp_path, "--build-only", MFRPINP_DOCKER_STORAGE="no-such-driver")
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "FAILED at engine: dockerd did not start" in r.stderr
+    assert "no-such-driver" in r.stderr  # dockerd's log, not just our message
+    pidfile = tmp_path / "cache" / "docker.pid"
+    if pidfile.exists() and pidfile.read_text().strip():
+        assert not Path(f"/proc/{pidfile.read_text().strip()}").exists()
