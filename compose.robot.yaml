@@ -5,14 +5,15 @@
 # of `mfrpinp up` (tests/test_compose.py checks both files). Certificates and passwords:
 # scripts/gen-certs (see docs/deployment.md; copy the same certs/ folder to both hosts).
 #
-#   MFRPINP_WORKSTATION=192.168.1.20 docker compose -f compose.robot.yaml up --build
+#   MFRPINP_WORKSTATION=192.168.1.20 docker compose -p mfrpinp-robot -f compose.robot.yaml up --build
+#
+# (No top-level `name:`: docker-compose v1 refuses it; -p names the project.)
 #
 # The router's port is not published: nothing outside this compose network reaches the robot's
 # bus except through the workstation link.
 #
 # The robot's image has no torch (EXTRAS=ros, see the Dockerfile): inference serves the model
 # through the numpy forward built from the weights message.
-name: mfrpinp-robot
 
 services:
   router:

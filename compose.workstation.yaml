@@ -6,8 +6,7 @@
 # (tests/test_compose.py checks it). Certificates and passwords: scripts/gen-certs with the
 # workstation's address in --workstation-san (docs/deployment.md).
 #
-#   docker compose -f compose.workstation.yaml up --build
-name: mfrpinp-workstation
+#   docker compose -p mfrpinp-workstation -f compose.workstation.yaml up --build
 
 services:
   router:

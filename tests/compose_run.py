@@ -387,8 +387,8 @@ def _laptop_checks(p: Project, probe: Probe, t0: float, t_healthy: float) -> dic
     fig["gap_s"] = gap
     print(
         f"compose-test: laptop: kill -9 of inference; the engine restarted it (restart count "
-        f"{restarts0} -> {restarts1}); estimates resumed after a {gap:.1f} s gap, then {hz2:.1f} Hz over 10 s"
-        f" ({time.monotonic() - t_kill:.0f} s after the kill)"
+        f"{restarts0} -> {restarts1}); estimates resumed after a {gap:.1f} s gap, then "
+        f"{hz2:.1f} Hz over 10 s ({time.monotonic() - t_kill:.0f} s after the kill)"
     )
 
     # restart the trainer: it resumes from its checkpoint in the named volume.
@@ -580,6 +580,7 @@ def main() -> int:
     ap.add_argument("--image", required=True)
     ap.add_argument("--robot-image", required=True)
     ap.add_argument("--no-split", action="store_true", help="the laptop deployment only")
+    ap.add_argument("--no-laptop", action="store_true", help="the split deployment only")
     a = ap.parse_args()
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # run the cleanup below
     tag = f"{os.getpid()}"
@@ -587,9 +588,10 @@ def main() -> int:
     projects: list[Project] = []
     networks: list[str] = []
     code = 1
+    fig = None
     try:
         prepare(work, a.image, a.robot_image)
-        fig = laptop(work, tag, projects)
+        fig = None if a.no_laptop else laptop(work, tag, projects)
         if not a.no_split:
             split(work, tag, projects, networks)
         code = 0
@@ -617,7 +619,9 @@ def main() -> int:
         if left:
             print(f"compose-test: FAILED: left behind: {left}", file=sys.stderr)
             code = 1
-    if code == 0:
+    if code == 0 and fig is None:
+        print("compose: split only (--no-laptop); laptop not run")
+    elif code == 0:
         print(
             f"compose: estimates {fig['hz']:.1f} Hz, inference restart gap {fig['gap_s']:.1f} s, "
             f"trainer v{fig['v_a']} -> v{fig['v_b']}, down ok"
