@@ -12,6 +12,9 @@
 # the network does. Opening it to the
 # network is a deliberate override (docs/deployment.md, "Laptop"): anyone who reaches it can
 # then read every key and publish sensor data; weights and quantiles stay signed.
+# No depends_on: each service keeps dialling until its router answers (mfrpinp/bus/session.py),
+# and docker-compose v1 cannot extend a service that has one (compose.robot.yaml and
+# compose.workstation.yaml extend these; they add depends_on themselves).
 # The private key (keys/model.key) is mounted into the trainer and calibrator only; inference
 # gets the public key.
 
@@ -35,7 +38,6 @@ services:
     image: mfrpinp:0.1.0
     init: true
     restart: unless-stopped
-    depends_on: [router]
     command: ["service", "groundtruth"]
     environment:
       MFRPINP_CONFIG: /app/config/default.yaml
@@ -55,7 +57,6 @@ services:
     image: mfrpinp:0.1.0
     init: true
     restart: unless-stopped
-    depends_on: [router]
     command: ["service", "trainer", "--state-dir", "/data/trainer"]
     environment:
       MFRPINP_CONFIG: /app/config/default.yaml
@@ -79,7 +80,6 @@ services:
     image: mfrpinp:0.1.0
     init: true
     restart: unless-stopped
-    depends_on: [router]
     command: ["service", "calibrator"]
     environment:
       MFRPINP_CONFIG: /app/config/default.yaml
@@ -101,7 +101,6 @@ services:
     image: mfrpinp:0.1.0
     init: true
     restart: unless-stopped
-    depends_on: [router]
     command: ["service", "inference"]
     environment:
       MFRPINP_CONFIG: /app/config/default.yaml
@@ -123,7 +122,6 @@ services:
     image: mfrpinp:0.1.0
     init: true
     restart: unless-stopped
-    depends_on: [router]
     command: ["service", "sensors", "--source", "sim", "--speed", "1", "--duration", "600"]
     environment:
       MFRPINP_CONFIG: /app/config/default.yaml

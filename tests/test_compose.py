@@ -43,6 +43,8 @@ def test_every_service_is_a_client_of_the_router(compose, tmp_path):
         assert env["MFRPINP__ZENOH__MODE"] == "client"
         assert env["MFRPINP__ZENOH__CONNECT"] == '["tcp/router:7447"]'
         assert svc["init"] is True and svc["restart"] == "unless-stopped"
+        # docker-compose v1 cannot extend a service that has depends_on (the split files do).
+        assert "depends_on" not in svc
         assert svc["healthcheck"]["test"][:4] == ["CMD", "mfrpinp", "health", name]
         assert "./config:/app/config:ro" in svc["volumes"]
         # The environment the container gets is a valid configuration.
