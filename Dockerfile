@@ -23,6 +23,8 @@ EXPOSE 7447/tcp 7448/tcp
 ENTRYPOINT ["mfrpinp"]
 CMD ["--help"]
 # The build context is the project less what .dockerignore leaves out (tests, keys, certs, ...).
+# Once installed, the sources go: a `python` started in /app would import them instead of the
+# installed package (whose mfrpinp.schemas lives in schemas/). config/ stays (the default config).
 COPY . ./
 # uid 1000: the split deployment mounts certs/ read-only; its keys are mode 600, so generate them
 # with `scripts/gen-certs --owner 1000` (docs/deployment.md). /data: the trainer's state (a named
@@ -31,6 +33,7 @@ RUN set -e; \
     case ",$EXTRAS," in *,model,*) \
       pip install -c constraints.txt $TORCH_PIP_ARGS torch;; esac; \
     pip install -c constraints.txt ".${EXTRAS:+[$EXTRAS]}"; \
+    rm -rf build mfrpinp schemas services ./*.egg-info; \
     useradd --create-home --uid 1000 mfrpinp; \
     mkdir -p /data; chown mfrpinp /data
 USER mfrpinp
