@@ -293,7 +293,8 @@ def no_errors(d: dict, what: str) -> None:
 
 
 def prepare(work: Path, image: str, robot_image: str) -> None:
-    """A user's checkout in ``work``: compose files, config, keys (owned by the image's user)."""
+    """A user's checkout in ``work``: compose files, config, keys (owned by the image's user);
+    ``certs/`` comes with the split deployment (it names the workstation's address)."""
     for f in ("compose.yaml", "compose.robot.yaml", "compose.workstation.yaml"):
         shutil.copy(ROOT / f, work / f)
     shutil.copytree(ROOT / "config", work / "config")
@@ -301,11 +302,6 @@ def prepare(work: Path, image: str, robot_image: str) -> None:
         [sys.executable, "-m", "mfrpinp", "keys", "--out", str(work / "keys"), "--owner", "1000"],
         60,
         "mfrpinp keys",
-    )
-    sh(
-        [str(ROOT / "scripts" / "gen-certs"), "--out", str(work / "certs"), "--owner", "1000"],
-        60,
-        "scripts/gen-certs",
     )
 
 
@@ -435,12 +431,13 @@ def _laptop_checks(p: Project, probe: Probe, t0: float, t_healthy: float) -> dic
 
 LINK_WS = """\
 # compose-test: the two projects share one host; their routers meet on the network "link"
-# (a cable between two hosts), where the workstation's router answers as "workstation".
+# (a cable between two hosts), where the workstation's router has a fixed address, as a
+# workstation would (the robot dials an IP: no name to resolve while the link is down).
 services:
   router:
     networks:
       default: {}
-      link: {aliases: [workstation]}
+      link: {ipv4_address: WSIP}
   trainer:
     environment:  # weights often, so "new weights after the link returns" is measurable
       MFRPINP__TRAINER__WARMUP_SAMPLES: "300"
@@ -462,9 +459,16 @@ networks:
 
 def split(work: Path, tag: str, projects: list[Project], networks: list[str]) -> dict:
     net = f"mfrpinp-ct-link-{tag}"
-    sh(["docker", "network", "create", net], 30, "docker network create (link)")
+    # A private range of this engine's own (its pool for compose networks is 10.232.0.0/16).
+    octet = 20 + os.getpid() % 200
+    ws_ip = f"10.233.{octet}.2"
+    sh(["docker", "network", "create", "--subnet", f"10.233.{octet}.0/24", net], 30,
+       "docker network create (link)")  # fmt: skip
     networks.append(net)
-    (work / "link.workstation.yaml").write_text(LINK_WS.replace("NET", net))
+    # As docs/deployment.md says: the workstation's certificate names the address dialled.
+    sh([str(ROOT / "scripts" / "gen-certs"), "--out", str(work / "certs"), "--owner", "1000",
+        "--workstation-san", f"DNS:workstation,IP:{ws_ip}"], 60, "scripts/gen-certs")  # fmt: skip
+    (work / "link.workstation.yaml").write_text(LINK_WS.replace("NET", net).replace("WSIP", ws_ip))
     (work / "link.robot.yaml").write_text(LINK_ROBOT.replace("NET", net))
     ws = Project(
         f"mfrpinp-ct-ws-{tag}",
@@ -476,7 +480,7 @@ def split(work: Path, tag: str, projects: list[Project], networks: list[str]) ->
         f"mfrpinp-ct-robot-{tag}",
         work,
         ["compose.robot.yaml", "link.robot.yaml"],
-        {"MFRPINP_WORKSTATION": "workstation"},
+        {"MFRPINP_WORKSTATION": ws_ip},
     )
     projects += [ws, robot]
     t0 = time.monotonic()
