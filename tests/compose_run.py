@@ -447,12 +447,16 @@ networks:
   link: {external: true, name: NET}
 """
 LINK_ROBOT = """\
+# The robot's own network is internal (no route off it through this host), so the link is the
+# robot's only way to the workstation, as on a robot whose radio drops: cut, a dial fails at
+# once instead of sending SYNs into a host that drops them.
 services:
   router:
     networks:
       default: {}
       link: {}
 networks:
+  default: {internal: true}
   link: {external: true, name: NET}
 """
 
