@@ -5,7 +5,8 @@ published port, or inside a robot container (``docker exec -i CID python - ARGS 
 where no port is published. Standard library and mfrpinp only: it runs in the project image.
 
 Each line: ``t`` (this probe's monotonic clock [s]), ``counts`` (key suffix -> valid messages),
-``errors`` (key suffix -> {decode error kind -> n}, e.g. ``non_finite``), ``est`` (estimates
+``errors`` (key suffix -> {decode error kind -> n}, e.g. ``non_finite``; keys in ``CHECKED``
+and health are decoded, sensor keys only counted), ``est`` (estimates
 received), ``est_last`` (arrival of the latest estimate [s], probe clock), ``gaps`` (silences
 between estimates over 0.5 s so far: [end of the silence, its length] in s), ``model_version`` and
 ``quantile_version`` (the largest in estimates), ``weights_version`` (largest Weights.version),
@@ -25,6 +26,9 @@ from mfrpinp.config import ZenohConfig
 from mfrpinp.schemas import DecodeError, Estimate, Health, Keys, Weights, decode
 
 GAP_S = 0.5  # a silence this long between 50 Hz estimates is an outage, not jitter
+# What the services compute and publish: every message of these keys is decoded (a non-finite
+# value fails to decode); sensor keys are counted only.
+CHECKED = ("state/estimate", "state/groundtruth", "model/weights", "model/quantile")
 
 
 class Watch:
@@ -41,6 +45,12 @@ class Watch:
     def on_sample(self, sample) -> None:  # a Zenoh callback: decode, count, return
         now = time.monotonic()
         key = str(sample.key_expr).removeprefix(self.keys.base + "/")
+        if key not in CHECKED and not key.startswith("health/"):
+            # Counted, not decoded: on a loaded 2-core host the probe's own decoding of every
+            # sensor message would take CPU from the system it measures.
+            with self.lock:
+                self.counts[key] = self.counts.get(key, 0) + 1
+            return
         try:
             msg = decode(sample.payload.to_bytes())
         except DecodeError as exc:
