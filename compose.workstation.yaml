@@ -6,8 +6,7 @@
 # (tests/test_compose.py checks it). Certificates and passwords: scripts/gen-certs with the
 # workstation's address in --workstation-san (docs/deployment.md).
 #
-#   docker compose -f compose.workstation.yaml up --build
-name: mfrpinp-workstation
+#   docker compose -p mfrpinp-workstation -f compose.workstation.yaml up --build
 
 services:
   router:
@@ -18,7 +17,9 @@ services:
     command: ["router", "--config", "config/zenoh/workstation-router.yaml",
               "--listen", "tcp/0.0.0.0:7447", "--listen", "tls/0.0.0.0:7448"]
     ports:
-      - "7448:7448/tcp"  # the robot link (TLS); 7447 stays inside this compose network
+      # the robot link (TLS); 7447 stays inside this compose network. MFRPINP_LINK_PUBLISH:
+      # where on the host, e.g. 192.168.1.20:7448 for one interface (default: all, port 7448).
+      - "${MFRPINP_LINK_PUBLISH:-7448}:7448/tcp"
     volumes:
       - ./config:/app/config:ro
       - ./certs:/app/certs:ro

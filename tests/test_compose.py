@@ -1,5 +1,9 @@
 """compose.yaml: valid per the Compose Specification, and the same commands as `mfrpinp up`."""
 
+import os
+import re
+import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -20,7 +24,7 @@ def compose() -> dict:
 def test_validates_against_the_compose_specification():
     from compose_spec import PyCompose  # a maintained, spec-complete validator (Rust)
 
-    parsed = PyCompose.from_yaml(COMPOSE.read_text())
+    parsed = PyCompose_from(COMPOSE)
     assert set(parsed.service_names()) == {"router", *SERVICES, "foxglove"}
     with pytest.raises(ValueError):
         PyCompose.from_yaml("services:\n  a:\n    image: x\n    restart: sometimes\n")
@@ -39,6 +43,8 @@ def test_every_service_is_a_client_of_the_router(compose, tmp_path):
         assert env["MFRPINP__ZENOH__MODE"] == "client"
         assert env["MFRPINP__ZENOH__CONNECT"] == '["tcp/router:7447"]'
         assert svc["init"] is True and svc["restart"] == "unless-stopped"
+        # docker-compose v1 cannot extend a service that has depends_on (the split files do).
+        assert "depends_on" not in svc
         assert svc["healthcheck"]["test"][:4] == ["CMD", "mfrpinp", "health", name]
         assert "./config:/app/config:ro" in svc["volumes"]
         # The environment the container gets is a valid configuration.
@@ -46,8 +52,13 @@ def test_every_service_is_a_client_of_the_router(compose, tmp_path):
         cfg = load_config(env={**env, "MFRPINP_CONFIG": str(cfg_path)})
         assert cfg.zenoh.connect == ("tcp/router:7447",) and cfg.zenoh.mode == "client"
     assert "trainer-state:/data" in compose["services"]["trainer"]["volumes"]
-    # Closed by default: the router is reachable from this host's loopback only.
-    assert compose["services"]["router"]["ports"] == ["127.0.0.1:7447:7447/tcp"]
+    # Closed by default: the router is reachable from this host's loopback only (the host port
+    # defaults to 7447; scripts/compose-test picks a free one).
+    router = compose["services"]["router"]
+    assert router["ports"] == ["127.0.0.1:${MFRPINP_PORT:-7447}:7447/tcp"]
+    # The router is `mfrpinp router` from the project's image (no other image to fetch).
+    assert router["image"] == "mfrpinp:0.1.0" and router["command"][0] == "router"
+    assert "tcp/0.0.0.0:7447" in router["command"]
 
 
 def test_model_keys_are_mounted_where_they_are_used(compose):
@@ -173,13 +184,26 @@ def test_split_routers_run_the_tested_router_config(side):
         assert "ports" not in router  # the robot's bus is reached only through the link
         assert "monitor" in _acl_usernames(ROOT / zc.access_control_file)
     else:
-        assert "tls/0.0.0.0:7448" in cmd and router["ports"] == ["7448:7448/tcp"]
+        assert "tls/0.0.0.0:7448" in cmd
+        assert router["ports"] == ["${MFRPINP_LINK_PUBLISH:-7448}:7448/tcp"]
 
 
 def PyCompose_from(path: Path):  # noqa: N802 - mirrors the validator's class name
     from compose_spec import PyCompose
 
-    return PyCompose.from_yaml(path.read_text())
+    return PyCompose.from_yaml(with_defaults(path.read_text()))
+
+
+def with_defaults(text: str) -> str:
+    """``${VAR:-default}`` -> ``default``, as compose interpolates with VAR unset (compose
+    validates after interpolation; the validator does not interpolate)."""
+    return re.sub(r"\$\{[A-Z_]+:-([^}]*)\}", r"\1", text)
+
+
+def test_with_defaults_interpolates_like_compose():
+    text = '- "127.0.0.1:${MFRPINP_PORT:-7447}:7447/tcp"'
+    assert with_defaults(text) == '- "127.0.0.1:7447:7447/tcp"'
+    assert "${MFRPINP_WORKSTATION:?" in with_defaults("${MFRPINP_WORKSTATION:?set it}")
 
 
 def test_the_robot_image_has_no_torch():
@@ -200,3 +224,41 @@ def test_the_robot_image_has_no_torch():
     assert "ARG EXTRAS=model" in dockerfile and '".${EXTRAS:+[$EXTRAS]}"' in dockerfile
     work = yaml.safe_load((ROOT / "compose.workstation.yaml").read_text())["services"]
     assert all("args" not in str(s.get("build", "")) for s in work.values())
+
+
+def test_dockerfile_defaults_suit_a_machine_with_a_registry():
+    """The build arguments scripts/compose-test sets have defaults for everyone else."""
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    assert "ARG BASE_IMAGE=python:3.11-slim\nFROM ${BASE_IMAGE}" in dockerfile
+    assert 'ARG TORCH_PIP_ARGS="--index-url https://download.pytorch.org/whl/cpu"' in dockerfile
+    ignored = (ROOT / ".dockerignore").read_text().split()
+    assert {"keys", "certs", "certs-ca", ".venv", ".git"} <= set(ignored)  # no secrets in images
+
+
+def _compose_test(tmp_path, *args: str, **env: str) -> subprocess.CompletedProcess:
+    run_env = {**os.environ, "DOCKER_HOST": f"unix://{tmp_path}/none.sock",
+               "MFRPINP_DOCKER_CACHE": str(tmp_path / "cache"), **env}  # fmt: skip
+    if "MFRPINP_SKIP_COMPOSE" not in env:
+        run_env.pop("MFRPINP_SKIP_COMPOSE", None)
+    return subprocess.run([str(ROOT / "scripts" / "compose-test"), *args], env=run_env,
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+
+
+def test_compose_test_says_when_it_is_skipped_and_refuses_unknown_arguments(tmp_path):
+    r = _compose_test(tmp_path, MFRPINP_SKIP_COMPOSE="1")
+    assert r.returncode == 0 and r.stdout.startswith("compose: SKIPPED (MFRPINP_SKIP_COMPOSE=1)")
+    r = _compose_test(tmp_path, "--bogus")
+    assert r.returncode == 2 and "unknown argument --bogus" in r.stderr
+
+
+@pytest.mark.skipif(shutil.which("dockerd") is None, reason="needs dockerd installed")
+def test_compose_test_fails_loudly_when_the_engine_does_not_start(tmp_path):
+    """A storage driver dockerd cannot use: the script names the step, shows dockerd's own
+    last log lines, exits non-zero and leaves no dockerd behind."""
+    r = _compose_test(tmp_path, "--build-only", MFRPINP_DOCKER_STORAGE="no-such-driver")
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "FAILED at engine: dockerd did not start" in r.stderr
+    assert "no-such-driver" in r.stderr  # dockerd's log, not just our message
+    pidfile = tmp_path / "cache" / "docker.pid"
+    if pidfile.exists() and pidfile.read_text().strip():
+        assert not Path(f"/proc/{pidfile.read_text().strip()}").exists()
