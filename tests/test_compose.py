@@ -87,7 +87,7 @@ def test_foxglove_service_runs_the_live_view_of_up(compose):
     specs = {s.name: list(s.args) for s in process_specs(1.0, 600.0, False, "", "", True)}
     svc = compose["services"]["foxglove"]
     assert svc["command"] == specs["foxglove"]
-    assert svc["profiles"] == ["viz"] and svc["depends_on"] == ["router"]
+    assert svc["profiles"] == ["viz"] and "depends_on" not in svc  # dials like the others
     assert svc["healthcheck"]["test"][:4] == ["CMD", "mfrpinp", "health", "foxglove"]
     env = svc["environment"]
     cfg = load_config(env={**env, "MFRPINP_CONFIG": str(ROOT / "config" / "default.yaml")})
