@@ -129,7 +129,7 @@ def test_warthog_from_any_path(tmp_path):
 def test_deterministic_for_a_seed(tmp_path):
     figures = []
     for run in range(2):
-        sc = build_scenario("sim-stationary", seed=3, quick=True, overrides=TINY, duration=40)
+        sc = build_scenario("sim-stationary", seed=3, quick=True, overrides=TINY, duration=55)
         r = run_eval(sc, tmp_path / str(run), seed=3, iterations=3, progress=False)
         figures.append(
             {

@@ -155,8 +155,11 @@ def test_partition_inference_keeps_going_and_recovers(split, seen):
         pairs = list(zip(robot.msgs[KEYS.estimate], robot.arrivals[KEYS.estimate], strict=True))
     during = [(m, t) for m, t in pairs if t_down + 1.0 < t < t_up]  # past anything in flight
     assert len(during) > 100, len(during)
-    v_part = during[0][0].model_version
-    q_part = during[0][0].quantile_version
+    # The version in use: from the first learned estimate (a step the guard rails refuse is
+    # published as physics, with model_version 0 — the first of the cut can be one).
+    first_learned = next((m for m, _ in during if m.mode == "learned"), None)
+    assert first_learned is not None, Counter((m.mode, m.model_version) for m, _ in during)
+    v_part, q_part = first_learned.model_version, first_learned.quantile_version
     assert v_part >= v_before
     # Learned with those weights throughout; a step the guard rails refuse is published as the
     # physics fallback (mode "physics", model_version 0), the weights staying loaded.
