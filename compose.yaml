@@ -86,6 +86,9 @@ services:
     init: true
     restart: unless-stopped
     command: ["service", "calibrator"]
+    # Workstation work, like the trainer: its own denials (the estimator over 30 s of data,
+    # every 30 s) must not take the robot path's CPU when the machine is contended.
+    cpu_shares: 256
     environment:
       MFRPINP_CONFIG: /app/config/default.yaml
       MFRPINP__ZENOH__MODE: client
