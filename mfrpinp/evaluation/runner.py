@@ -714,8 +714,8 @@ def run_eval(
         models[name]["trajectory_rmse_per_state"] = [float(v) for v in rmse_by_state(e)]
         models[name]["step_latency_ms"] = _percentiles(lat.get(src, []))
         if src in std_traj and name != "mfrpinp_aci":
-            # The band each would publish: SC scales the filter's σ by the trajectory q̂
-            # calibrated above; the others are Gaussian boxes (Šidák z) on their own σ.
+            # The band each would publish: SC scales the filter's σ by the q̂ of each step's
+            # horizon calibrated above; the others are Gaussian boxes (Šidák z) on their own σ.
             S = np.concatenate(std_traj[src])[good]
             if name == "mfrpinp_sc":
                 age = np.concatenate(age_traj[src])[good]
