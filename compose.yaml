@@ -133,6 +133,9 @@ services:
     init: true
     restart: unless-stopped
     command: ["service", "sensors", "--source", "sim", "--speed", "1", "--duration", "600"]
+    # Seen once in CI (split project, loaded 2-core machine): SIGKILLed (137) after the default
+    # 10 s before it had closed its session; a clean stop must not be cut short.
+    stop_grace_period: 30s
     environment:
       MFRPINP_CONFIG: /app/config/default.yaml
       MFRPINP__ZENOH__MODE: client
