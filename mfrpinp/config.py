@@ -356,6 +356,24 @@ class TrainConfig(_Section):
         "the estimator's own recursion over denials of the training part are added "
         "(mfrpinp.core.recursion_samples); 0: HF-anchored samples only",
     )
+    labels: Literal["smoothed", "fused"] = Field(
+        "smoothed",
+        description="HF training labels (and anchors): the fused states' poses through a "
+        "fixed-interval RTS smoother, velocities their derivatives "
+        "(mfrpinp.core.label_smoother), or the fused states as they are (their one-step "
+        "differences are mostly the HF corrections, their velocities carry the fuser's "
+        "wheel-model bias)",
+    )
+    label_smoothing_s: float = Field(
+        0.2,
+        gt=0,
+        le=10,
+        description="the smoother's time scale [s]: longer than the HF sensors' period "
+        "(ICP/VO at 10 Hz), shorter than the robot's dynamics",
+    )
+    label_max_gap_s: float = Field(
+        0.5, gt=0, description="a gap in the HF states longer than this splits the smoothing [s]"
+    )
     recursion_deny_s: float = Field(20.0, gt=0, description="... denial length [s]")
     recursion_warm_s: float = Field(10.0, ge=0, description="... HF warm-up before each [s]")
     seed: int = Field(0, ge=0)

@@ -33,6 +33,7 @@ from mfrpinp.core.features import (
     samples_from_hf,
     split_heldout,
 )
+from mfrpinp.core.label_smoother import hf_label_states
 from mfrpinp.core.streams import SensorLog
 
 log = logging.getLogger(__name__)
@@ -108,8 +109,12 @@ def _find_fuse_log() -> Any:
 def log_samples(
     sensor_log: SensorLog, cfg: Config, hf: HfMode = "auto", name: str = "log"
 ) -> tuple[Samples, str]:
-    """Every labelled sample of one log and the HF source used (offline training, seed logs)."""
+    """Every labelled sample of one log and the HF source used (offline training, seed logs).
+    Fused states are read through the label operator (``train.labels``: smoothed by default);
+    a simulator's truth as it is."""
     stamp, state, source = hf_states(sensor_log, cfg, hf, name)
+    if source == "ukf":
+        state = hf_label_states(cfg, stamp, state)
     s = samples_from_hf(
         sensor_log.wheels.stamp_ns,
         sensor_log.wheels.omega,

@@ -17,6 +17,7 @@ from mfrpinp.core.conformal import (
 from mfrpinp.core.denial_calibration import denial_scores, online_denial_scores
 from mfrpinp.core.estimator_replay import replay_estimator
 from mfrpinp.core.features import align_states
+from mfrpinp.core.label_smoother import hf_label_states
 from mfrpinp.core.recursion_samples import RecentStreams
 from mfrpinp.core.sim import simulate
 from mfrpinp.core.units import NS
@@ -112,7 +113,9 @@ def test_denial_scores_are_the_propagated_band_against_the_hf_states(log):
         CFG, w.stamp_ns, w.omega, log.imu, tr.stamp_ns, tr.state, hc, t0 - 2 * NS, t1,
         deny_from=t0,
     )  # fmt: skip
-    ref, ok = align_states(w.stamp_ns, tr.stamp_ns, tr.state, CFG.model.hf_max_age_s)
+    # The reference: the HF states through the training label operator (smoothed).
+    lab = hf_label_states(CFG, tr.stamp_ns, tr.state)
+    ref, ok = align_states(w.stamp_ns, tr.stamp_ns, lab, CFG.model.hf_max_age_s)
     pos = np.searchsorted(r.index, ds.index)
     want = joint_scores(ref[ds.index], r.mean[pos], r.std[pos])
     np.testing.assert_allclose(ds.scores, want, rtol=1e-12)

@@ -14,7 +14,13 @@ from mfrpinp.core.sim import simulate
 @pytest.fixture(scope="module")
 def cfg():
     return load_config(
-        overrides=["model.context_len=4", "trainer.build_every=7", "trainer.history_s=2"], env={}
+        overrides=[
+            "model.context_len=4",
+            "trainer.build_every=7",
+            "trainer.history_s=2",
+            "train.labels=fused",
+        ],
+        env={},
     )
 
 
@@ -64,6 +70,39 @@ def test_hf_samples_match_the_offline_builder_each_stamp_once(cfg, log):
         # Equal up to float rounding (numpy's SIMD paths depend on the array length).
         a, b = getattr(online, name), getattr(offline, name)[pos]
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, err_msg=name)
+
+
+def test_smoothed_labels_online_agree_with_the_whole_log_smoothed(cfg, log):
+    """With ``train.labels=smoothed`` the online builder smooths its 2 s history and emits a
+    sample only once it is ``label_lag_s`` behind the newest HF state: its anchors and labels
+    are those of smoothing the whole log (offline training) to well under the noise the
+    smoother removes, and every target stamp comes once."""
+    from mfrpinp.core.label_smoother import hf_label_states, label_lag_s
+
+    c = cfg.model_copy(update={"train": cfg.train.model_copy(update={"labels": "smoothed"})})
+    assert label_lag_s(c) == pytest.approx(1.0)
+    hf, _ = _feed(c, log)
+    online = F.Samples.concat(hf)
+    assert np.all(np.diff(online.stamp_ns) > 0)
+    w, tr = log.wheels, log.truth
+    mc = c.model
+    smoothed = hf_label_states(c, tr.stamp_ns, tr.state)
+    offline = F.samples_from_hf(
+        w.stamp_ns, w.omega, tr.stamp_ns, smoothed, c.robot, mc.context_len,
+        mc.hf_max_age_s, mc.max_step_s,
+        imu=F.log_imu_features(w.stamp_ns, log.imu, mc.imu_age),
+    )  # fmt: skip
+    offline = offline.select(offline.has_label)
+    pos = np.searchsorted(offline.stamp_ns, online.stamp_ns)
+    assert np.array_equal(offline.stamp_ns[pos], online.stamp_ns)
+    assert len(online) > 0.8 * len(offline)
+    da = np.abs(online.anchor - offline.anchor[pos])
+    assert np.max(da[:, :2]) < 1e-3 and np.max(da[:, 3:5]) < 5e-3, da.max(axis=0)
+    dl = np.abs(online.label - offline.label[pos])
+    assert np.max(dl[:, 3:5]) < 5e-3, dl.max(axis=0)
+    # Not the fused states themselves: the smoother moved them (it is not a no-op).
+    moved = np.abs(smoothed[:, 3:5] - tr.state[:, 3:5]).max()
+    assert moved > 1e-3
 
 
 def test_lf_samples_are_anchored_on_the_estimates_without_labels(cfg, log):

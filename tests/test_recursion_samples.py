@@ -9,6 +9,7 @@ import pytest
 
 from mfrpinp.config import load_config
 from mfrpinp.core.features import align_states, to_increment
+from mfrpinp.core.label_smoother import hf_label_states
 from mfrpinp.core.recursion_samples import (
     RecentStreams,
     denial_windows,
@@ -52,8 +53,20 @@ def test_samples_are_anchored_on_the_recursion_and_labelled_with_the_hf_motion(l
     s = recursion_samples(CFG, w.stamp_ns, w.omega, log.imu, hn, hs, hc, wins, 2.0)
     assert len(s) > 200
     assert not s.residual_observed.any() and s.has_label.all()
-    hf, _ = align_states(w.stamp_ns, hn, hs, CFG.model.hf_max_age_s)
+    # Labels: the HF motion read through the label operator (smoothed by default); the
+    # estimator itself was fed the fused states.
+    lab = hf_label_states(CFG, hn, hs)
+    assert np.abs(lab[:, 3:5] - hs[:, 3:5]).max() > 1e-4
+    hf, _ = align_states(w.stamp_ns, hn, lab, CFG.model.hf_max_age_s)
     np.testing.assert_allclose(s.label, to_increment(hf[s.index + 1], hf[s.index]), atol=1e-12)
+    raw = recursion_samples(
+        CFG, w.stamp_ns, w.omega, log.imu, hn, hs, hc, wins, 2.0, label_state=hs
+    )
+    np.testing.assert_allclose(raw.anchor, s.anchor, atol=1e-12)  # same recursion
+    hf_raw, _ = align_states(w.stamp_ns, hn, hs, CFG.model.hf_max_age_s)
+    np.testing.assert_allclose(
+        raw.label, to_increment(hf_raw[raw.index + 1], hf_raw[raw.index]), atol=1e-12
+    )
     # Every target lies inside a denial, and its anchor is the recursion's, not the HF state.
     t = w.stamp_ns[s.index]
     assert all(any(a < x <= b for a, b in wins) for x in t)

@@ -25,6 +25,7 @@ from mfrpinp.core.conformal import residuals
 from mfrpinp.core.estimator import Predict
 from mfrpinp.core.estimator_replay import EstimatorRun, replay_estimator
 from mfrpinp.core.features import align_states
+from mfrpinp.core.label_smoother import hf_label_states
 from mfrpinp.core.recursion_samples import RecentStreams
 from mfrpinp.core.streams import ImuStream
 from mfrpinp.core.units import NS
@@ -59,18 +60,25 @@ def denial_scores(
     model=None,
     predict: Predict | None = None,
     hf_distance: np.ndarray | None = None,
+    ref_state: np.ndarray | None = None,
 ) -> DenialScores:
     """Run the estimator over ``[deny_from − warm_s, deny_to]`` [ns] with the HF states after
-    ``deny_from`` withheld, and score its steps inside the denial against those HF states.
+    ``deny_from`` withheld, and score its steps inside the denial against those HF states
+    (read through :func:`~mfrpinp.core.label_smoother.hf_label_states`).
 
     With a model, only its learned steps are scored (a physics step's σ is not the model's and
-    is published without q̂). Arrays as :func:`replay_estimator`'s."""
+    is published without q̂). Arrays as :func:`replay_estimator`'s; ``ref_state`` ``[M, 6]``:
+    the reference at ``hf_ns`` when already computed (default: ``hf_label_states``)."""
     r = replay_estimator(
         cfg, wheel_ns, omega, imu, hf_ns, hf_state, hf_cov,
         deny_from - int(warm_s * NS), deny_to, deny_from=deny_from, model=model,
         predict=predict, hf_distance=hf_distance,
     )  # fmt: skip
-    ref, ok = align_states(wheel_ns, hf_ns, hf_state, cfg.model.hf_max_age_s)
+    # The reference through the training label operator (the estimator was fed the fused
+    # states): the band is calibrated on what the model is taught to predict.
+    if ref_state is None:
+        ref_state = hf_label_states(cfg, hf_ns, hf_state)
+    ref, ok = align_states(wheel_ns, hf_ns, ref_state, cfg.model.hf_max_age_s)
     m = np.isfinite(r.denied_s) & ok[r.index] & np.isfinite(r.hf_age_s)
     if model is not None:
         m &= r.learned

@@ -7,7 +7,11 @@ the last ``trainer.history_s`` seconds and returns only the samples it has not r
 (each target stamp once):
 
 * **HF samples** (``D^high``): anchors and labels are the HF states aligned to the wheel stamps
-  (:func:`~mfrpinp.core.features.samples_from_hf`); only labelled ones.
+  (:func:`~mfrpinp.core.features.samples_from_hf`), read through the one label operator
+  (:func:`~mfrpinp.core.label_smoother.hf_label_states`, the smoother by default) over the
+  history; only labelled ones, and only for wheel stamps at least
+  :func:`~mfrpinp.core.label_smoother.label_lag_s` behind the newest HF state, where the
+  smoothed label no longer waits on later states (a fixed-lag smoother).
 * **LF samples** (``D^low``): anchors are the inference's own estimates at the wheel stamps
   (an estimate is *for* a wheel stamp, ``target_stamp_ns``), no label — the LF NP's target is
   g1 of the anchor, so it learns on the anchors it meets inside a recursion, HF or not.
@@ -30,6 +34,7 @@ from mfrpinp.core.features import (
     build_samples,
     samples_from_hf,
 )
+from mfrpinp.core.label_smoother import hf_label_states, label_lag_s
 
 
 class _Series:
@@ -111,7 +116,8 @@ class OnlineSampleBuilder:
             return None
         mc = self.cfg.model
         h_t, h_x = self.hf.arrays()
-        w_t, w_u = self._wheels_until(int(h_t[-1]))
+        h_x = hf_label_states(self.cfg, h_t, h_x)
+        w_t, w_u = self._wheels_until(int(h_t[-1]) - int(label_lag_s(self.cfg) * NS))
         s = samples_from_hf(
             w_t, w_u, h_t, h_x, self.cfg.robot, mc.context_len, mc.hf_max_age_s, mc.max_step_s,
             imu=self._imu_at(w_t),

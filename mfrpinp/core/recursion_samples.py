@@ -11,7 +11,9 @@ than g2's). These samples show it exactly those inputs:
   the current model or g2) over denial windows of a *training* log, built by the one feature
   builder (:func:`~mfrpinp.core.features.build_samples`), ``residual_observed`` False;
 * label: the HF one-step motion ``to_increment(x^HF_{k+1}, x^HF_k)`` — what the robot really
-  did over the step, in the body frame. From a drifted anchor the model is taught the true
+  did over the step, in the body frame — read from the label states (the smoothed HF states,
+  :func:`~mfrpinp.core.label_smoother.hf_label_states`, while the estimator is fed the fused
+  ones, as a robot's is). From a drifted anchor the model is taught the true
   motion (displacement, heading change, body velocity, yaw rate), never to jump back towards
   the HF state, which it cannot know inside a denial.
 
@@ -34,6 +36,7 @@ from mfrpinp.core.features import (
     log_imu_features,
     to_increment,
 )
+from mfrpinp.core.label_smoother import hf_label_states
 from mfrpinp.core.streams import ImuStream
 from mfrpinp.core.units import NS
 
@@ -61,6 +64,7 @@ def recursion_samples(
     warm_s: float,
     model=None,
     predict: Predict | None = None,
+    label_state: np.ndarray | None = None,
 ) -> Samples:
     """Labelled samples anchored on the estimator's recursion over each denial window.
 
@@ -69,13 +73,17 @@ def recursion_samples(
         hf_ns / hf_state / hf_cov: its fused HF states ``[M]``, ``[M, 6]``, ``[M, 6, 6]``.
         windows: ``(deny_from, deny_to)`` [ns]; each run starts ``warm_s`` before with HF.
         model / predict: the model whose recursion anchors the samples (None: g2's filter).
+        label_state: ``[M, 6]`` the states the labels are read from, at ``hf_ns`` (default:
+            :func:`~mfrpinp.core.label_smoother.hf_label_states` of ``hf_state``).
 
     Returns:
         Samples with ``residual_observed`` False and HF one-step labels (see module docstring);
         empty when no window yields a full context.
     """
     mc = cfg.model
-    hf, hf_ok = align_states(wheel_ns, hf_ns, hf_state, mc.hf_max_age_s)
+    if label_state is None:
+        label_state = hf_label_states(cfg, hf_ns, hf_state)
+    hf, hf_ok = align_states(wheel_ns, hf_ns, label_state, mc.hf_max_age_s)
     feats = log_imu_features(wheel_ns, imu, mc.imu_age)
     parts: list[Samples] = []
     for t0, t1 in windows:

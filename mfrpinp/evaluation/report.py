@@ -110,7 +110,8 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
         f"Samples: {r['samples']['train']} train / {r['samples']['calib']} calibration / "
         f"{r['samples']['test']} test; {len(r['segments'])} test segments with "
         f"{', '.join(r['segments'][0]['withheld']) if r['segments'] else '–'} withheld; "
-        f"trajectory reference: {r['reference']}; one-step labels: {r['labels']}; "
+        f"trajectory reference: {r['reference']}; one-step labels: {r['labels']} "
+        f"({r.get('label_operator', 'fused')}); "
         f"{r['iterations']} iterations at batch {r['batch_size']} for both learned models; "
         f"α = {r['alpha']}. Run time {r['seconds']:.0f} s.",
         "",

@@ -88,6 +88,7 @@ from mfrpinp.core.features import (
 )
 from mfrpinp.core.groundtruth import fuse_log
 from mfrpinp.core.hf_drift import travelled_m, world_std
+from mfrpinp.core.label_smoother import hf_label_states
 from mfrpinp.core.model import Trainer, physics_baselines, predict_states
 from mfrpinp.core.physics import g1, g2
 from mfrpinp.core.recursion_samples import denial_windows, recursion_samples
@@ -270,8 +271,8 @@ def run_eval(
     def usable_samples(cfg: Config, fused: Any) -> Samples:
         if labels == "truth" and sl.truth is not None:
             hf_ns, hf_x = sl.truth.stamp_ns, sl.truth.state
-        else:
-            hf_ns, hf_x = fused.stamp_ns, fused.state
+        else:  # the one label operator of training (train.labels: smoothed by default)
+            hf_ns, hf_x = fused.stamp_ns, hf_label_states(cfg, fused.stamp_ns, fused.state)
         mc = cfg.model
         s = samples_from_hf(
             w.stamp_ns, w.omega, hf_ns, hf_x, cfg.robot, mc.context_len, mc.hf_max_age_s,
@@ -314,15 +315,19 @@ def run_eval(
                 )
                 fused = fuse_log(sl, cfg)  # re-fuse with the identified r_w, L (wheel twist)
         bar.update()
-        # HF withheld on every test segment: what the LF-only UKF comparator sees there.
+        # HF withheld on one test segment at a time: what the LF-only UKF comparator sees in
+        # that denial. Each segment is a denial of its own, entered with the HF-fed state, as
+        # for the estimators (with all withheld in one run, a segment right after another
+        # would start the UKF from the previous denial's drift).
         segs = _segments(w.stamp_ns, sc, cuts[1])
         if not segs:
             raise EvalInputError(f"{sc.name}: the test part is shorter than one segment")
-        denied = sl
+        lf_fused = []
         for i0, i1 in segs:
+            denied = sl
             for stream in sc.withheld:
                 denied = denied.withheld(stream, int(w.stamp_ns[i0]) + 1, int(w.stamp_ns[i1]) + 1)
-        fused_denied = fuse_log(denied, cfg)
+            lf_fused.append(fuse_log(denied, cfg))
         bar.update()
 
     mc = cfg.model
@@ -349,8 +354,9 @@ def run_eval(
     train_s = {"mfrpinp": 0.0, "dkf": 0.0}
 
     # The calibration reference is what a robot has: the full-sensor fused states, read with
-    # the training label operator (align_states), never the simulator's truth.
-    cref, cref_ok = align_states(w.stamp_ns, fused.stamp_ns, fused.state, mc.hf_max_age_s)
+    # the training label operator (hf_label_states, align_states), never the simulator's truth.
+    rec_labels = hf_label_states(cfg, fused.stamp_ns, fused.state)
+    cref, cref_ok = align_states(w.stamp_ns, fused.stamp_ns, rec_labels, mc.hf_max_age_s)
     estimators: dict[str, tuple[Any, Any]] = {
         "mfrpinp": (mf.model, None),
         "dkf": (dk.model, dkf_predictor(dk.model)),
@@ -449,7 +455,7 @@ def run_eval(
             trainer.model.eval()
             rs = recursion_samples(
                 cfg, w.stamp_ns, w.omega, sl.imu, fused.stamp_ns, fused.state, fused.cov,
-                rec_windows, tc.recursion_warm_s, trainer.model, pred,
+                rec_windows, tc.recursion_warm_s, trainer.model, pred, rec_labels,
             )  # fmt: skip
             trainer.model.train()
             if len(rs):
@@ -571,7 +577,6 @@ def run_eval(
         ref, ref_ok = icp_reference(w.stamp_ns, sl.icp, fused)
     else:
         ref, ref_ok = align_states(w.stamp_ns, fused.stamp_ns, fused.state, 0.1)
-    lfu, lfu_ok = align_states(w.stamp_ns, fused_denied.stamp_ns, fused_denied.state, 0.1)
     mf.model.eval()
     dk.model.eval()
 
@@ -603,7 +608,7 @@ def run_eval(
                 denial_scores(
                     cfg_s, w.stamp_ns, w.omega, sl.imu, fused.stamp_ns, fused.state,
                     fused.cov, int(w.stamp_ns[i0]), int(w.stamp_ns[i1]), sc.warmup_s, model,
-                    pred, fused_dist,
+                    pred, fused_dist, rec_labels,
                 )  # fmt: skip
                 for i0, i1 in band_segs
             ]
@@ -673,7 +678,9 @@ def run_eval(
             st, ms = _dead_reckoning(g, w.stamp_ns, w.omega, anchors[i0], i0, i1, cfg)
             seg_states[name] = st
             lat[name].extend(ms)
-        seg_states["ukf_lf"] = np.where(lfu_ok[idx, None], lfu[idx], np.nan)
+        lfd = lf_fused[si]
+        lfu, lfu_ok = align_states(w.stamp_ns[idx], lfd.stamp_ns, lfd.state, 0.1)
+        seg_states["ukf_lf"] = np.where(lfu_ok[:, None], lfu, np.nan)
         ok = ref_ok[idx] & np.all(np.isfinite(seg_states["mfrpinp"]), axis=1)
         for name, st in seg_states.items():
             traj[name].append(st[ok])
@@ -695,7 +702,7 @@ def run_eval(
                 "withheld": list(sc.withheld),
             }
         )
-    ukf_ms = _ukf_step_latency(denied, cfg, segs[0], w.stamp_ns)
+    ukf_ms = _ukf_step_latency(sl, cfg, segs[0], w.stamp_ns)
     lat["ukf_lf"] = ukf_ms
     R = np.concatenate(ref_traj) if ref_traj else np.zeros((0, 6))
     D = np.concatenate(den_traj) if den_traj else np.zeros(0)
@@ -772,6 +779,13 @@ def run_eval(
         "batch_size": cfg.train.batch_size,
         "alpha": alpha,
         "labels": "truth" if labels == "truth" and sl.truth is not None else "ukf",
+        "label_operator": (
+            "truth"
+            if labels == "truth" and sl.truth is not None
+            else "fused"
+            if cfg.train.labels == "fused"
+            else f"smoothed (RTS, tau {cfg.train.label_smoothing_s:g} s)"
+        ),
         "reference": sc.reference,
         "samples": {"train": len(sp.train), "calib": len(sp.calib), "test": len(sp.test)},
         "segments": seg_info,
@@ -879,7 +893,7 @@ def _segments(
 
 
 def _ukf_step_latency(
-    denied, cfg: Config, seg: tuple[int, int], wheel_ns: np.ndarray
+    sensor_log, cfg: Config, seg: tuple[int, int], wheel_ns: np.ndarray
 ) -> list[float]:
     """Compute [ms] of each measurement an encoders+IMU UKF fuses over one segment (one
     ``feed_*`` call: predict to the stamp, update, and any grid outputs that became due)."""
@@ -892,14 +906,14 @@ def _ukf_step_latency(
     fuser = GroundTruthFuser(lf_cfg)
     lo, hi = int(wheel_ns[seg[0]]), int(wheel_ns[seg[1]])
     ms: list[float] = []
-    for ev in merged_events(denied, ("wheels", "imu")):
+    for ev in merged_events(sensor_log, ("wheels", "imu")):
         if ev.stamp_ns < lo or ev.stamp_ns > hi:
             continue
         t0 = time.perf_counter()
         if ev.stream == "wheels":
-            fuser.feed_wheels(ev.stamp_ns, denied.wheels.omega[ev.index])
+            fuser.feed_wheels(ev.stamp_ns, sensor_log.wheels.omega[ev.index])
         else:
-            im = denied.imu
+            im = sensor_log.imu
             mag = None if im.mag is None else im.mag[ev.index]
             fuser.feed_imu(ev.stamp_ns, im.gyro[ev.index], im.accel[ev.index], mag)
         ms.append((time.perf_counter() - t0) * 1e3)

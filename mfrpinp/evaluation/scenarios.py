@@ -156,7 +156,8 @@ def _terrain_change(seed, quick, log, overrides, config, duration) -> Scenario:
 
 def _hf_denied(seed, quick, log, overrides, config, duration) -> Scenario:
     seg = 10.0 if quick else 60.0
-    d = duration or (60.0 if quick else 500.0)
+    # 800 s: the test part (its last fifth) holds two 60 s denials, not one draw.
+    d = duration or (60.0 if quick else 800.0)
     _check_duration(d, 30.0, "sim-hf-denied")
     cfg = _cfg(config, ["sim.plant.terrain=[{duration_s: 100000, friction: 1.0}]", *overrides])
     return Scenario(
