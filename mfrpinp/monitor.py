@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import zenoh
 
 from mfrpinp.bus.bus import Bus
+from mfrpinp.bus.qos import SENSOR
 from mfrpinp.config import ZenohConfig
 
 
@@ -44,31 +45,24 @@ class TopicMonitor:
 
     def __init__(self, zc: ZenohConfig, prefix: str = "mfrpinp", window_s: float = 2.0) -> None:
         self.prefix, self.window_s = prefix, window_s
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # the stats: written by the dispatcher, read by rows()
         self._stats: dict[str, KeyStats] = {}
         self._arrivals: dict[str, collections.deque[tuple[float, int | None]]] = {}
         self._alive: set[str] = set()
-        self._pending: collections.deque[tuple[float, str, bytes]] = collections.deque(
-            maxlen=200_000
-        )
         self._bus = Bus(zc, name="monitor")
-        self._bus.session.declare_subscriber(f"{prefix}/**", self._on_sample)
+        # Raw bytes on the Bus's dispatcher (its inbox drops the oldest when full and discards
+        # on close): a monitor counts invalid payloads too, and what it shows is the recent
+        # rate, which a backlog would only distort.
+        self._bus.subscribe_raw(f"{prefix}/**", self._count, SENSOR, queue_depth=200_000)
         self._live_sub = self._bus.session.liveliness().declare_subscriber(
             f"{prefix}/**", self._on_liveliness, history=True
         )
         self._t0 = time.monotonic()
 
-    # Zenoh callbacks only copy and enqueue; decoding happens in rows(), on the caller's thread.
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        item = (time.monotonic(), str(sample.key_expr), sample.payload.to_bytes())
+    def _count(self, payload: bytes, key: str) -> None:  # the Bus's dispatcher thread
+        now = time.monotonic()
+        stamp = _peek_stamp(payload)
         with self._lock:
-            self._pending.append(item)
-
-    def _drain(self) -> None:
-        with self._lock:
-            items, self._pending = self._pending, collections.deque(maxlen=self._pending.maxlen)
-        for now, key, payload in items:
-            stamp = _peek_stamp(payload)
             st = self._stats.setdefault(key, KeyStats(key))
             st.count += 1
             st.bytes += len(payload)
@@ -79,6 +73,7 @@ class TopicMonitor:
                 st.last_stamp_ns = stamp
             self._arrivals.setdefault(key, collections.deque()).append((now, stamp))
 
+    # Zenoh thread: a set update under a lock, nothing more.
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         with self._lock:
@@ -88,7 +83,10 @@ class TopicMonitor:
                 self._alive.discard(key)
 
     def rows(self) -> list[TopicRow]:
-        self._drain()
+        with self._lock:
+            return self._rows()
+
+    def _rows(self) -> list[TopicRow]:
         now = time.monotonic()
         out = []
         for key in sorted(self._stats):

@@ -1,24 +1,23 @@
 """Typed publish/subscribe over one Zenoh session, with no work inside Zenoh callbacks.
 
 Zenoh callbacks run on Zenoh's own threads; blocking or calling Zenoh there stalls the whole
-session. Our callbacks therefore only copy the payload into a bounded per-subscription inbox
-(oldest dropped when full — latest wins) and wake one dispatcher thread. The dispatcher decodes,
-validates and calls the user's handler. A malformed payload is rejected, counted and logged
-(rate-limited); the service keeps running.
+session. Our callbacks therefore only copy the payload into a bounded per-subscription lane of
+one :class:`~mfrpinp.bus.inbox.Inbox` (oldest dropped when full — latest wins) whose one
+dispatcher thread decodes, validates and calls the user's handler. A malformed payload is
+rejected, counted and logged (rate-limited); the service keeps running.
 """
 
 from __future__ import annotations
 
-import collections
 import logging
-import threading
-import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
 import zenoh
 
+from mfrpinp.bus.counters import Counters, RateLimitedLog
+from mfrpinp.bus.inbox import Inbox, Lane
 from mfrpinp.bus.qos import BULK, SENSOR, QoS
 from mfrpinp.bus.session import open_session
 from mfrpinp.config import ZenohConfig
@@ -27,47 +26,6 @@ from mfrpinp.schemas import DecodeError, decode, encode
 log = logging.getLogger(__name__)
 
 M = TypeVar("M")
-
-
-class Counters:
-    """Thread-safe named integer counters (exported in health messages)."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._values: dict[str, int] = collections.defaultdict(int)
-
-    def inc(self, name: str, by: int = 1) -> None:
-        with self._lock:
-            self._values[name] += by
-
-    def get(self, name: str) -> int:
-        with self._lock:
-            return self._values.get(name, 0)
-
-    def snapshot(self) -> dict[str, int]:
-        with self._lock:
-            return dict(self._values)
-
-
-class RateLimitedLog:
-    """Logs at most one message per ``period_s`` per key, reporting how many were suppressed."""
-
-    def __init__(self, logger: logging.Logger, period_s: float = 5.0) -> None:
-        self._logger, self._period = logger, period_s
-        self._last: dict[str, float] = {}
-        self._suppressed: dict[str, int] = collections.defaultdict(int)
-        self._lock = threading.Lock()
-
-    def warning(self, key: str, msg: str, *args: Any) -> None:
-        now = time.monotonic()
-        with self._lock:
-            if now - self._last.get(key, -1e18) < self._period:
-                self._suppressed[key] += 1
-                return
-            self._last[key] = now
-            n = self._suppressed.pop(key, 0)
-        suffix = f" ({n} similar suppressed)" if n else ""
-        self._logger.warning(msg + suffix, *args)
 
 
 class TypedPublisher(Generic[M]):
@@ -95,19 +53,8 @@ class TypedPublisher(Generic[M]):
 @dataclass
 class _Subscription:
     key: str
-    msg_type: type | None
-    handler: Callable[[Any, str], None]
-    inbox: collections.deque[tuple[int, str, bytes]]  # (arrival number, key, payload)
+    lane: Lane[tuple[str, bytes]]  # (key, payload)
     zsub: Any = None
-    dropped: int = 0
-
-
-@dataclass
-class _QueryServer:
-    key: str
-    provide: Callable[[], Any | None]
-    queries: collections.deque[Any] = field(default_factory=lambda: collections.deque(maxlen=64))
-    zq: Any = None
 
 
 class Bus:
@@ -123,15 +70,15 @@ class Bus:
         self.max_payload_bytes = max_payload_bytes or zc.max_payload_bytes
         self._session = open_session(zc)
         self._subs: list[_Subscription] = []
-        self._servers: list[_QueryServer] = []
+        self._servers: list[Any] = []
         self._tokens: list[Any] = []
         self._publishers: list[TypedPublisher[Any]] = []
-        self._cv = threading.Condition()
-        self._closed = False
-        self._arrivals = 0  # global arrival counter: the dispatcher keeps arrival order
+        # Close discards what is queued: draining it could take for ever under a steady stream,
+        # and close() would then undeclare the publishers under a running handler (seen:
+        # "Undeclared publisher", then SIGABRT at exit). A service that stops loses at most one
+        # queue of samples it would have acted on after deciding to stop.
+        self._inbox = Inbox(f"{name}-dispatch", on_close="discard")
         self._rlog = RateLimitedLog(log)
-        self._thread = threading.Thread(target=self._dispatch, name=f"{name}-dispatch", daemon=True)
-        self._thread.start()
 
     @property
     def session(self) -> zenoh.Session:
@@ -155,36 +102,56 @@ class Bus:
 
         ``msg_type=None`` accepts any schema message (for tools such as ``topics``).
         """
-        sub = _Subscription(
-            key, msg_type, handler, collections.deque(maxlen=queue_depth or qos.queue_depth)
-        )
+
+        def deliver(item: tuple[str, bytes]) -> None:
+            self._deliver(key, msg_type, handler, *item)
+
+        self._declare(key, deliver, queue_depth or qos.queue_depth)
+
+    def subscribe_raw(
+        self,
+        key: str,
+        handler: Callable[[bytes, str], None],
+        qos: QoS = SENSOR,
+        queue_depth: int | None = None,
+    ) -> None:
+        """Call ``handler(payload, key)`` on the dispatcher thread with each sample's bytes,
+        not decoded: for tools that count what arrives, valid or not (``topics``)."""
+
+        def deliver(item: tuple[str, bytes]) -> None:
+            sample_key, payload = item
+            try:
+                handler(payload, sample_key)
+            except Exception:  # noqa: BLE001 - one bad message must not stop the service
+                self.counters.inc(f"handler_errors:{key}")
+                log.exception("handler for %s failed", sample_key)
+
+        self._declare(key, deliver, queue_depth or qos.queue_depth)
+
+    def _declare(self, key: str, deliver: Callable[[tuple[str, bytes]], None], depth: int) -> None:
+        # Samples lane after queries (priority 1): a query's asker waits on its answer.
+        lane: Lane[tuple[str, bytes]] = self._inbox.lane(key, deliver, depth, "drop_oldest", 1)
 
         def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: copy, enqueue, return.
-            if sample.kind != zenoh.SampleKind.PUT:
-                return
-            key, payload = str(sample.key_expr), sample.payload.to_bytes()
-            with self._cv:
-                self._arrivals += 1
-                item = (self._arrivals, key, payload)
-                if len(sub.inbox) == sub.inbox.maxlen:
-                    sub.dropped += 1
-                sub.inbox.append(item)
-                self._cv.notify()
+            if sample.kind == zenoh.SampleKind.PUT:
+                lane.put((str(sample.key_expr), sample.payload.to_bytes()))
 
+        sub = _Subscription(key, lane)
         sub.zsub = self._session.declare_subscriber(key, on_sample)
         self._subs.append(sub)
 
     def serve_latest(self, key: str, provide: Callable[[], Any | None]) -> None:
         """Answer queries on ``key`` with ``provide()`` (the latest message, or nothing)."""
-        server = _QueryServer(key, provide)
+
+        def answer(query: zenoh.Query) -> None:
+            self._answer(key, provide, query)
+
+        lane: Lane[zenoh.Query] = self._inbox.lane(f"query:{key}", answer, 64, "drop_oldest", 0)
 
         def on_query(query: zenoh.Query) -> None:  # Zenoh thread: hand over, answer later.
-            with self._cv:
-                server.queries.append(query)
-                self._cv.notify()
+            lane.put(query)
 
-        server.zq = self._session.declare_queryable(key, on_query)
-        self._servers.append(server)
+        self._servers.append(self._session.declare_queryable(key, on_query))
 
     def get_latest(self, key: str, msg_type: type[M], timeout_s: float = 2.0) -> M | None:
         """Query ``key`` and return the newest valid reply (by stamp), or None."""
@@ -206,78 +173,51 @@ class Bus:
         self._tokens.append(self._session.liveliness().declare_token(key))
 
     # -- dispatcher ----------------------------------------------------------------------
-    def _next_work(self) -> tuple[str, Any, Any] | None:
-        for server in self._servers:
-            if server.queries:
-                return ("query", server, server.queries.popleft())
-        # Oldest arrival first across all subscriptions, so a handler sees samples of different
-        # keys in the order they arrived (the UKF rejects data older than its filter time).
-        heads = [s for s in self._subs if s.inbox]
-        if not heads:
-            return None
-        sub = min(heads, key=lambda s: s.inbox[0][0])
-        _, key, payload = sub.inbox.popleft()
-        return ("sample", sub, (key, payload))
-
-    def _dispatch(self) -> None:
-        while True:
-            with self._cv:
-                if self._closed:
-                    # Shutting down: drop what is queued. Draining it could take for ever under
-                    # a steady stream, and close() would then undeclare the publishers under a
-                    # running handler (seen: "Undeclared publisher", then SIGABRT at exit).
-                    return
-                work = self._next_work()
-                while work is None and not self._closed:
-                    self._cv.wait(0.5)
-                    work = self._next_work()
-                if work is None:
-                    return
-            kind, target, item = work
-            if kind == "query":
-                self._answer(target, item)
-            else:
-                self._deliver(target, *item)
-
-    def _answer(self, server: _QueryServer, query: Any) -> None:
+    def _answer(self, key: str, provide: Callable[[], Any | None], query: Any) -> None:
         try:
             with query:
-                msg = server.provide()
+                msg = provide()
                 if msg is not None:
-                    query.reply(server.key, encode(msg))
+                    query.reply(key, encode(msg))
         except Exception:  # noqa: BLE001 - a failing provider must not kill the dispatcher
-            self.counters.inc(f"query_errors:{server.key}")
-            log.exception("answering query on %s failed", server.key)
+            self.counters.inc(f"query_errors:{key}")
+            log.exception("answering query on %s failed", key)
 
-    def _deliver(self, sub: _Subscription, key: str, payload: bytes) -> None:
+    def _deliver(
+        self,
+        sub_key: str,
+        msg_type: type | None,
+        handler: Callable[[Any, str], None],
+        key: str,
+        payload: bytes,
+    ) -> None:
         try:
-            msg = decode(payload, sub.msg_type, self.max_payload_bytes)
+            msg = decode(payload, msg_type, self.max_payload_bytes)
         except DecodeError as exc:
-            self.counters.inc(f"rejected:{sub.key}")
+            self.counters.inc(f"rejected:{sub_key}")
             self.counters.inc(f"rejected_{exc.kind}")
-            self._rlog.warning(f"rx:{sub.key}", "rejected message on %s: %s", key, exc)
+            self._rlog.warning(f"rx:{sub_key}", "rejected message on %s: %s", key, exc)
             return
-        self.counters.inc(f"rx:{sub.key}")
+        self.counters.inc(f"rx:{sub_key}")
         try:
-            sub.handler(msg, key)
+            handler(msg, key)
         except Exception:  # noqa: BLE001 - one bad message must not stop the service
-            self.counters.inc(f"handler_errors:{sub.key}")
+            self.counters.inc(f"handler_errors:{sub_key}")
             log.exception("handler for %s failed", key)
 
     def dropped(self) -> dict[str, int]:
         """Samples dropped per subscription because its inbox was full."""
-        with self._cv:
-            return {s.key: s.dropped for s in self._subs}
+        got = self._inbox.dropped()
+        return {s.key: got.get(s.key, 0) for s in self._subs}
 
     # -- lifecycle -----------------------------------------------------------------------
     def close(self) -> None:
-        with self._cv:
-            if self._closed:
-                return
-            self._closed = True
-            self._cv.notify_all()
-        self._thread.join(timeout=2.0)
-        for obj in [*self._tokens, *(s.zsub for s in self._subs), *(q.zq for q in self._servers)]:
+        """Stop the dispatcher (queued samples are discarded), undeclare everything, close the
+        session. Idempotent."""
+        if self._inbox.closed:
+            return
+        self._inbox.close()
+        for obj in [*self._tokens, *(s.zsub for s in self._subs), *self._servers]:
             try:
                 obj.undeclare()
             except Exception:  # noqa: BLE001 - best effort; the session close below frees all

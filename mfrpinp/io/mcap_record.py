@@ -30,7 +30,6 @@ unpickled; JSON only) and refuses a file that is not MCAP with a :class:`Recordi
 from __future__ import annotations
 
 import base64
-import collections
 import fnmatch
 import json
 import logging
@@ -44,7 +43,8 @@ from typing import IO, Any
 import pydantic_core
 import zenoh
 
-from mfrpinp.bus.bus import Counters, RateLimitedLog
+from mfrpinp.bus.counters import Counters, RateLimitedLog
+from mfrpinp.bus.inbox import Inbox
 from mfrpinp.bus.session import open_session
 from mfrpinp.config import Config
 from mfrpinp.schemas import (
@@ -98,9 +98,10 @@ class Recorder:
     ``session``: subscribe on this Zenoh session (a service's); default: open one of our own.
     ``counters``: where ``rx:<key expr>`` / ``rejected:<key expr>`` are counted (a service's
     health counters); default: our own. As on the bus, the Zenoh callback only copies the sample
-    into an inbox; one writer thread validates (:func:`~mfrpinp.schemas.decode`: malformed
-    payloads are rejected and counted, never written) and writes. :meth:`close` stops the
-    subscription first, then writes everything still queued, then finishes the file.
+    into an :class:`~mfrpinp.bus.inbox.Inbox` of ``max_queue`` messages; its one writer thread
+    validates (:func:`~mfrpinp.schemas.decode`: malformed payloads are rejected and counted,
+    never written) and writes. :meth:`close` stops the subscription first, then writes
+    everything still queued (for at most ``drain_timeout_s``), then finishes the file.
     """
 
     def __init__(
@@ -111,6 +112,7 @@ class Recorder:
         counters: Counters | None = None,
         max_queue: int = 1_000_000,
         ros2: bool = False,
+        drain_timeout_s: float = 60.0,
     ) -> None:
         from mcap.writer import Writer
 
@@ -132,22 +134,22 @@ class Recorder:
         self._channels: dict[str, int] = {}
         self._lock = threading.Lock()  # guards counts (read by other threads)
         self.counts: Counter[str] = Counter()
-        self.dropped = 0
         # The nav_msgs/Odometry channel of the estimate is declared with its first message: a
         # recording without inference has no empty /mfrpinp/odom channel.
         self._ros_channel: int | None = None
         self._ros_wanted = bool(self._ros.topics.estimate) and not ros2
         self._ros2_channels: dict[str, int] = {}
-        self._cv = threading.Condition()
-        self._inbox: collections.deque[tuple[int, str, bytes]] = collections.deque()
-        self._max_queue = max_queue
-        self._stopping = False
         self._rlog = RateLimitedLog(log)
         self._sel = self.keys.all()
-        self._thread = threading.Thread(target=self._work, name="recorder", daemon=True)
-        self._thread.start()
+        # Drop newest when full (bounded memory: a recorder that cannot keep up loses the tail,
+        # and what it has queued stays a contiguous record); close drains, since every queued
+        # message is part of the recording. The drain is bounded only so that a writer stuck on
+        # a hung disk cannot hang the service's shutdown; what is left then is logged.
+        self._inbox = Inbox(
+            "recorder", on_close="drain", drain_timeout_s=drain_timeout_s, join_timeout_s=30.0
+        )
+        self._lane = self._inbox.lane("record", self._work, max_queue, "drop_newest")
         self._sub = self.session.declare_subscriber(self._sel, self._on_sample)
-        self._closed = False
         # A query round trip through the router: it handles a link's messages in order, so once
         # the (empty) answer is back the router knows our subscription, and a service started
         # after this (`--record` on `service`/`up`) gets it with the router's declarations
@@ -167,36 +169,28 @@ class Recorder:
         )
 
     def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh thread: copy, enqueue, return
-        if sample.kind != zenoh.SampleKind.PUT:
-            return
-        item = (time.time_ns(), str(sample.key_expr), sample.payload.to_bytes())
-        with self._cv:
-            if len(self._inbox) >= self._max_queue:
-                self.dropped += 1  # bounded memory: a recorder that cannot keep up loses data
-                return
-            self._inbox.append(item)
-            self._cv.notify()
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._lane.put((time.time_ns(), str(sample.key_expr), sample.payload.to_bytes()))
 
-    def _work(self) -> None:
-        while True:
-            with self._cv:
-                while not self._inbox and not self._stopping:
-                    self._cv.wait(0.5)
-                if not self._inbox:
-                    return  # stopping, and everything queued is written
-                now, key, payload = self._inbox.popleft()
-            try:
-                msg = decode(payload, None, self._max_bytes)
-            except DecodeError as exc:
-                self.counters.inc(f"rejected:{self._sel}")
-                self._rlog.warning(f"rec:{key}", "not recorded, bad message on %s: %s", key, exc)
-                continue
-            self.counters.inc(f"rx:{self._sel}")
-            try:
-                self._write(now, key, msg)
-            except Exception:  # noqa: BLE001 - one bad write must not stop the recording
-                self.counters.inc("record_errors")
-                log.exception("recording a message of %s failed", key)
+    @property
+    def dropped(self) -> int:
+        """Messages not recorded because the queue was full."""
+        return self._lane.dropped
+
+    def _work(self, item: tuple[int, str, bytes]) -> None:  # the inbox's writer thread
+        now, key, payload = item
+        try:
+            msg = decode(payload, None, self._max_bytes)
+        except DecodeError as exc:
+            self.counters.inc(f"rejected:{self._sel}")
+            self._rlog.warning(f"rec:{key}", "not recorded, bad message on %s: %s", key, exc)
+            return
+        self.counters.inc(f"rx:{self._sel}")
+        try:
+            self._write(now, key, msg)
+        except Exception:  # noqa: BLE001 - one bad write must not stop the recording
+            self.counters.inc("record_errors")
+            log.exception("recording a message of %s failed", key)
 
     def _channel(self, key: str, msg: Message) -> int:
         cid = self._channels.get(key)
@@ -289,19 +283,20 @@ class Recorder:
 
     def close(self) -> None:
         """Stop receiving, write what is queued, finish the file (and close our session)."""
-        if self._closed:
+        if self._inbox.closed:
             return
-        self._closed = True
         try:
             self._sub.undeclare()
         except Exception:  # noqa: BLE001 - a closed session has undeclared it already
             log.debug("undeclare failed", exc_info=True)
-        with self._cv:
-            self._stopping = True
-            self._cv.notify_all()
-        self._thread.join()  # arrivals have stopped: the queue is finite
-        self._writer.finish()
-        self._fh.close()
+        finished = self._inbox.close()
+        if finished:
+            self._writer.finish()
+            self._fh.close()
+        else:
+            # A write still runs 30 s on: finishing the file under it would corrupt what is
+            # written. Leave it unfinished (its complete chunks are readable) and say so.
+            log.error("recorder: the writer is stuck; %s is left unfinished", self.path)
         if self._own_session:
             self.session.close()
         if self.dropped:

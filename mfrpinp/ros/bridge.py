@@ -5,15 +5,15 @@ and every publisher/subscription holds an ``@ros2_lv`` liveliness token (plus on
 so ``ros2 topic list``/``echo`` on ``rmw_zenoh_cpp`` see them through the same router.
 ``"ros2dds"``: the plain keys of zenoh-bridge-ros2dds (which does the DDS discovery itself).
 
-As on the rest of the bus, Zenoh callbacks only copy the sample into a bounded inbox (oldest
-dropped when full); one worker thread converts and hands it on. A payload that does not convert
+As on the rest of the bus, Zenoh callbacks only copy the sample into a bounded lane of an
+:class:`~mfrpinp.bus.inbox.Inbox` (oldest dropped when full); its one worker thread converts
+and hands it on. A payload that does not convert
 is rejected, counted (``ros_rejected:<topic>``) and logged rate-limited; the service keeps
 running.
 """
 
 from __future__ import annotations
 
-import collections
 import logging
 import threading
 import time
@@ -23,7 +23,8 @@ from typing import Any
 
 import zenoh
 
-from mfrpinp.bus.bus import Counters, RateLimitedLog
+from mfrpinp.bus.counters import Counters, RateLimitedLog
+from mfrpinp.bus.inbox import Inbox, Lane
 from mfrpinp.config import RosConfig
 from mfrpinp.ros import rmw_zenoh as rz
 from mfrpinp.ros.cdr import CdrError
@@ -78,9 +79,8 @@ class RosPublisher:
 class _RosSub:
     topic: str
     handler: Callable[[bytes, rz.Attachment | None], None]
-    inbox: collections.deque[tuple[int, bytes, bytes | None]]
+    lane: Lane[tuple[bytes, bytes | None]] | None = None  # (CDR, attachment)
     zsub: Any = None
-    dropped: int = 0
 
 
 @dataclass
@@ -98,16 +98,16 @@ class RosBridge:
     _pubs: list[RosPublisher] = field(default_factory=list)
     _subs: list[_RosSub] = field(default_factory=list)
     _next_entity: int = 1
-    _arrivals: int = 0
-    _closed: bool = False
 
     def __post_init__(self) -> None:
         self.mode = self.cfg.bridge_mode
         # rmw_zenoh's session id: the Zenoh id as lowercase hex.
         self.session_id = str(self.session.info.zid())
-        self._cv = threading.Condition()
         self._rlog = RateLimitedLog(log)
-        self._thread: threading.Thread | None = None
+        # Close drains (for up to 2 s): what ROS delivered before the stop is still converted and
+        # published on our bus, which stays open until after the bridge is closed (the services
+        # close the bridge first); a late put on a closed RosPublisher is a no-op.
+        self._inbox = Inbox("ros-bridge", on_close="drain", drain_timeout_s=2.0)
         if self.mode == "rmw_zenoh":
             self._token(
                 rz.node_token(
@@ -169,79 +169,52 @@ class RosBridge:
         Returns the key subscribed to."""
         self._entity("MS", topic, ros_type)
         key = self.key(topic, ros_type)
-        sub = _RosSub(self.fq(topic), handler, collections.deque(maxlen=self.queue_depth))
-        max_bytes = self.cfg.max_payload_bytes
+        sub = _RosSub(self.fq(topic), handler)
+        sub.lane = self._inbox.lane(
+            sub.topic, lambda item: self._handle(sub, *item), self.queue_depth, "drop_oldest"
+        )
+        lane, counters, max_bytes = sub.lane, self.counters, self.cfg.max_payload_bytes
 
         def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: copy, enqueue, return.
             if sample.kind != zenoh.SampleKind.PUT:
                 return
             payload = sample.payload.to_bytes()
             if len(payload) > max_bytes:  # refused before it is even queued
-                self.counters.inc(f"ros_rejected:{sub.topic}")
+                counters.inc(f"ros_rejected:{sub.topic}")
                 return
             att = sample.attachment
-            with self._cv:
-                self._arrivals += 1
-                if len(sub.inbox) == sub.inbox.maxlen:
-                    sub.dropped += 1
-                sub.inbox.append((self._arrivals, payload, None if att is None else att.to_bytes()))
-                self._cv.notify()
+            lane.put((payload, None if att is None else att.to_bytes()))
 
         sub.zsub = self.session.declare_subscriber(key, on_sample)
         self._subs.append(sub)
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._work, name="ros-bridge", daemon=True)
-            self._thread.start()
         log.info("ros bridge (%s): subscribed to %s on %s", self.mode, ros_type, key)
         return key
 
     # -- worker ----------------------------------------------------------------------------
-    def _next(self) -> tuple[_RosSub, bytes, bytes | None] | None:
-        heads = [s for s in self._subs if s.inbox]
-        if not heads:
-            return None
-        sub = min(heads, key=lambda s: s.inbox[0][0])  # arrival order across topics
-        _, payload, att = sub.inbox.popleft()
-        return sub, payload, att
-
-    def _work(self) -> None:
-        while True:
-            with self._cv:
-                item = self._next()
-                while item is None and not self._closed:
-                    self._cv.wait(0.5)
-                    item = self._next()
-                if item is None:
-                    return
-            sub, payload, raw_att = item
-            try:
-                att = None
-                if raw_att is not None and self.mode == "rmw_zenoh":
-                    att = rz.Attachment.decode(raw_att)
-                sub.handler(payload, att)
-                self.counters.inc(f"ros_rx:{sub.topic}")
-            except (CdrError, rz.AttachmentError, ValueError) as exc:
-                self.counters.inc(f"ros_rejected:{sub.topic}")
-                self._rlog.warning(
-                    f"ros:{sub.topic}", "rejected ROS message on %s: %s", sub.topic, exc
-                )
-            except Exception:  # noqa: BLE001 - one bad message must not stop the bridge
-                self.counters.inc(f"ros_handler_errors:{sub.topic}")
-                log.exception("ROS handler for %s failed", sub.topic)
+    def _handle(self, sub: _RosSub, payload: bytes, raw_att: bytes | None) -> None:
+        try:
+            att = None
+            if raw_att is not None and self.mode == "rmw_zenoh":
+                att = rz.Attachment.decode(raw_att)
+            sub.handler(payload, att)
+            self.counters.inc(f"ros_rx:{sub.topic}")
+        except (CdrError, rz.AttachmentError, ValueError) as exc:
+            self.counters.inc(f"ros_rejected:{sub.topic}")
+            self._rlog.warning(f"ros:{sub.topic}", "rejected ROS message on %s: %s", sub.topic, exc)
+        except Exception:  # noqa: BLE001 - one bad message must not stop the bridge
+            self.counters.inc(f"ros_handler_errors:{sub.topic}")
+            log.exception("ROS handler for %s failed", sub.topic)
 
     def dropped(self) -> dict[str, int]:
-        with self._cv:
-            return {f"ros_dropped:{s.topic}": s.dropped for s in self._subs}
+        got = self._inbox.dropped()
+        return {f"ros_dropped:{s.topic}": got.get(s.topic, 0) for s in self._subs}
 
     def close(self) -> None:
-        """Undeclare everything (call before the session is closed)."""
-        with self._cv:
-            if self._closed:
-                return
-            self._closed = True
-            self._cv.notify_all()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
+        """Hand on what is queued (up to 2 s), undeclare everything (call before the session is
+        closed). Idempotent."""
+        if self._inbox.closed:
+            return
+        self._inbox.close()
         for obj in [*self._tokens, *(s.zsub for s in self._subs), *self._pubs]:
             try:
                 obj.undeclare()

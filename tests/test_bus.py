@@ -1,0 +1,91 @@
+"""The Bus and the topic monitor on its inbox: real Zenoh sessions through a real router."""
+
+from __future__ import annotations
+
+import threading
+
+from conftest import wait_for
+from mfrpinp.bus.bus import Bus
+from mfrpinp.bus.qos import SENSOR_LOSSLESS
+from mfrpinp.monitor import TopicMonitor
+from mfrpinp.schemas import Wheels, encode
+
+KEY = "mfrpinp/test/sensors/wheels"
+
+
+def _wheels(seq: int) -> Wheels:
+    return Wheels(stamp_ns=1_000_000 * (seq + 1), seq=seq, omega=(1.0, 2.0))
+
+
+def test_a_slow_handler_loses_the_oldest_samples_counted_and_sees_the_latest(router):
+    zc = router.zenoh()
+    seen: list[int] = []
+    entered, release = threading.Event(), threading.Event()
+
+    def slow(msg: Wheels, _key: str) -> None:
+        entered.set()
+        assert release.wait(10)
+        seen.append(msg.seq)
+
+    with Bus(zc, name="sub") as sub, Bus(zc, name="pub") as pub:
+        sub.subscribe(KEY, Wheels, slow, queue_depth=2)
+        p = pub.publisher(KEY, SENSOR_LOSSLESS)
+        # Until the router knows the subscription, samples vanish: send until one arrives.
+        n = 0
+        while not entered.wait(0.05):
+            assert n < 200, "the subscription never got a sample"
+            p.put(_wheels(n))
+            n += 1
+        first = n  # 0..first-1 sent; one of them is in the blocked handler
+        for i in range(first, first + 10):
+            p.put(_wheels(i))
+        last = first + 9
+        wait_for(lambda: sub.dropped()[KEY] >= 8, 10, "the full inbox to drop")
+        release.set()
+        wait_for(lambda: len(seen) == 3, 10, "the two queued samples")
+        assert seen[1:] == [last - 1, last]  # latest wins
+        assert sub.counters.get(f"rx:{KEY}") == 3
+        assert sub.dropped()[KEY] == last - 2 - seen[0]
+    sub.close()  # idempotent after the with block
+
+
+def test_invalid_payloads_are_rejected_typed_and_delivered_raw(router):
+    zc = router.zenoh()
+    typed: list[int] = []
+    raw: list[bytes] = []
+    with Bus(zc, name="sub") as sub, Bus(zc, name="pub") as pub:
+        sub.subscribe(KEY, Wheels, lambda m, _k: typed.append(m.seq))
+        sub.subscribe_raw(KEY, lambda b, _k: raw.append(b))
+        p = pub.publisher(KEY, SENSOR_LOSSLESS)
+        wait_for(lambda: p.put(_wheels(0)) or typed, 10, "the subscription")
+        assert sub.counters.get(f"rejected:{KEY}") == 0
+        pub.session.put(KEY, b"not a message")
+        p.put(_wheels(7))
+        wait_for(lambda: b"not a message" in raw and 7 in typed, 10, "both samples")
+        assert encode(_wheels(7)) in raw  # the raw handler gets the bytes as sent
+        assert sub.counters.get(f"rejected:{KEY}") == 1
+        assert set(typed) == {0, 7}  # the typed handler never sees the invalid one
+
+
+def test_the_monitor_counts_on_the_bus_dispatcher_valid_or_not(router):
+    zc = router.zenoh()
+    mon = TopicMonitor(zc, prefix="mfrpinp")
+    try:
+        with Bus(zc, name="pub") as pub:
+            p = pub.publisher(KEY, SENSOR_LOSSLESS)
+
+            def count() -> int:
+                rows = {r.key: r for r in mon.rows()}
+                return rows[KEY].count if KEY in rows else 0
+
+            # No rows() call drains anything any more: counts grow on their own.
+            wait_for(lambda: p.put(_wheels(0)) or count() > 0, 10, "the monitor to see a sample")
+            before = {r.key: r for r in mon.rows()}[KEY]
+            pub.session.put(KEY, b"\x00garbage")
+            wait_for(lambda: {r.key: r for r in mon.rows()}[KEY].invalid == before.invalid + 1,
+                     10, "the invalid sample")  # fmt: skip
+            row = {r.key: r for r in mon.rows()}[KEY]
+            assert row.count >= before.count + 1
+            assert row.hz_stamp >= 0.0
+    finally:
+        mon.close()
