@@ -14,11 +14,31 @@ from typing import Annotated
 
 import numpy as np
 import typer
+from typer.core import TyperGroup
 
 from mfrpinp import __version__
-from mfrpinp.config import Config, ConfigError, load_config
+from mfrpinp.config import Config, load_config
+from mfrpinp.errors import MfrpinpError
+
+
+class _Commands(TyperGroup):
+    """Every command runs inside :meth:`invoke`: the one place bad input becomes exit code 2."""
+
+    def invoke(self, ctx: typer.Context) -> object:
+        try:
+            return super().invoke(ctx)
+        except MfrpinpError as exc:
+            # One line: the message names the field, file or key; the traceback would only
+            # bury it.
+            lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+            head = lines[0] if lines else type(exc).__name__
+            one_line = " ".join([head, "; ".join(lines[1:])]) if len(lines) > 1 else head
+            typer.echo(f"error: {one_line}", err=True)
+            raise typer.Exit(2) from None
+
 
 app = typer.Typer(
+    cls=_Commands,
     help=(
         "MFR-PINP: a learned, calibrated state estimator for ground robots, over Zenoh.\n\n"
         "Start here: `mfrpinp up` runs the whole system on this machine with a simulated robot."
@@ -28,6 +48,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 service_app = typer.Typer(
+    cls=_Commands,
     help="Run one service of the system as its own process (what `up` and compose start).",
     no_args_is_help=True,
 )
@@ -81,12 +102,8 @@ def _setup(config: Path | None, sets: list[str] | None, log_level: str, name: st
     logging.basicConfig(
         level=level, format=f"%(asctime)s {name} %(levelname)s %(message)s", stream=sys.stderr
     )
-    try:
-        # config=None lets load_config apply $MFRPINP_CONFIG itself; typer already did that.
-        return load_config(config, sets or ())
-    except ConfigError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+    # config=None lets load_config apply $MFRPINP_CONFIG itself; typer already did that.
+    return load_config(config, sets or ())
 
 
 def _version(value: bool) -> None:
@@ -171,18 +188,13 @@ def service_sensors(
 ) -> None:
     """Publish wheels, IMU, ICP and VO streams (simulated or replayed) on the bus."""
     cfg = _setup(config, set_, log_level, "sensors")
-    from mfrpinp.io.warthog import LogFormatError
     from mfrpinp.services.sensors.service import run
 
     if source not in ("sim", "ros") and not Path(source).exists():  # a bag may be a folder
         typer.echo(f"error: --source {source!r}: no such file (use 'sim' or a log path)", err=True)
         raise typer.Exit(2)
-    try:
-        with _recording(cfg, record, record_ros2):
-            code = run(cfg, source, speed, duration, seed, loop, restamp, lossless)
-    except LogFormatError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+    with _recording(cfg, record, record_ros2):
+        code = run(cfg, source, speed, duration, seed, loop, restamp, lossless)
     raise typer.Exit(code)
 
 
@@ -321,16 +333,11 @@ def groundtruth(
     from mfrpinp.core.groundtruth import fuse_log
     from mfrpinp.io.fused import save_fused
     from mfrpinp.io.logs import open_log
-    from mfrpinp.io.warthog import LogFormatError
 
     if out.suffix.lower() not in (".npz", ".csv"):
         typer.echo(f"error: --out {out}: must end in .npz or .csv", err=True)
         raise typer.Exit(2)
-    try:
-        data = open_log(log, cfg)
-    except LogFormatError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+    data = open_log(log, cfg)
     t0 = time.perf_counter()
     fused = fuse_log(data, cfg)
     save_fused(fused, out)
@@ -588,14 +595,14 @@ def keys(
     goes to every inference as one of security.trusted_keys. `mfrpinp up` makes its own pair
     per run; this is for compose and the split deployment (docs/deployment.md).
     """
-    from mfrpinp.io.keys import KeyFileError, generate_keypair, key_id_of_file
+    from mfrpinp.io.keys import generate_keypair, key_id_of_file
 
     try:
         priv, pub = generate_keypair(out, name, force)
         if owner is not None:
             for p in (priv, pub):
                 os.chown(p, owner, -1)  # the key stays mode 600, readable by that uid only
-    except (KeyFileError, OSError) as exc:
+    except OSError as exc:  # cannot write or chown (a KeyFileError is mapped like any other)
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     typer.echo(f"wrote {priv} (private, mode 600) and {pub} (key id {key_id_of_file(pub)})")
@@ -641,14 +648,9 @@ def train(
     cfg = _setup(config, set_, log_level, "train")
     if hf not in ("auto", "ukf", "truth"):
         raise typer.BadParameter("use auto, ukf or truth", param_hint="--hf")
-    from mfrpinp.io.warthog import LogFormatError
-    from mfrpinp.training_run import TrainingInputError, run_training
+    from mfrpinp.training_run import run_training
 
-    try:
-        s = run_training(cfg, log, out, iterations, seed, hf, progress)  # type: ignore[arg-type]
-    except (LogFormatError, TrainingInputError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+    s = run_training(cfg, log, out, iterations, seed, hf, progress)  # type: ignore[arg-type]
     f, b = s["final"], s["baselines"]
     typer.echo(
         f"wrote {out}: {s['iterations']} iterations in {s['seconds']:.1f} s; held-out one-step "
@@ -678,27 +680,22 @@ def identify(
     cfg = _setup(config, set_, log_level, "identify")
     if hf not in ("auto", "ukf", "truth"):
         raise typer.BadParameter("use auto, ukf or truth", param_hint="--hf")
-    from mfrpinp.core.identify import PARAMS, IdentifyError
+    from mfrpinp.core.identify import PARAMS
     from mfrpinp.core.identify import identify as fit
     from mfrpinp.io.logs import open_log
-    from mfrpinp.io.warthog import LogFormatError
-    from mfrpinp.training_run import TrainingInputError, hf_states
+    from mfrpinp.training_run import hf_states
 
-    try:
-        data = open_log(log, cfg)
-        stamp, state, source = hf_states(data, cfg, hf, str(log))  # type: ignore[arg-type]
-        res = fit(
-            data.wheels.stamp_ns,
-            data.wheels.omega,
-            stamp,
-            state,
-            cfg.robot,
-            horizon_s=horizon,
-            max_step_s=cfg.model.max_step_s,
-        )
-    except (LogFormatError, TrainingInputError, IdentifyError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+    data = open_log(log, cfg)
+    stamp, state, source = hf_states(data, cfg, hf, str(log))  # type: ignore[arg-type]
+    res = fit(
+        data.wheels.stamp_ns,
+        data.wheels.omega,
+        stamp,
+        state,
+        cfg.robot,
+        horizon_s=horizon,
+        max_step_s=cfg.model.max_step_s,
+    )
     typer.echo(
         f"identified from {log} ({source} states, {res.n_windows} windows of "
         f"{res.horizon_steps} steps, {res.iterations} LM iterations; normalised velocity "
@@ -772,19 +769,14 @@ def replay(
 ) -> None:
     """Play an MCAP recording back into the system, paced as recorded, stamps kept."""
     cfg = _setup(config, set_, log_level, "replay")
-    from mfrpinp.io.mcap_record import DEFAULT_REPLAY, RecordingError
+    from mfrpinp.io.mcap_record import DEFAULT_REPLAY
     from mfrpinp.io.mcap_record import replay as play
 
     patterns = ["sensors/*", "sim/*", "state/*", "model/*"] if all_ else topic or DEFAULT_REPLAY
     if not recording.is_file():
         typer.echo(f"error: {recording}: no such file", err=True)
         raise typer.Exit(2)
-    try:
-        code = play(cfg, recording, speed, patterns)
-    except RecordingError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
-    raise typer.Exit(code)
+    raise typer.Exit(play(cfg, recording, speed, patterns))
 
 
 @app.command()
@@ -798,15 +790,10 @@ def plot(
 ) -> None:
     """Trajectory with uncertainty band, per-state error and coverage over time, to PNG."""
     cfg = _setup(config, set_, "warning", "plot")
-    from mfrpinp.io.mcap_record import RecordingError
-    from mfrpinp.plot import PlotInputError, plot_run
+    from mfrpinp.plot import plot_run
 
     out = out or (run if run.is_dir() else run.with_suffix("").with_name(run.stem + "-plots"))
-    try:
-        files = plot_run(run, out, alpha=cfg.calibrator.alpha)
-    except (PlotInputError, RecordingError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+    files = plot_run(run, out, alpha=cfg.calibrator.alpha)
     typer.echo("wrote " + ", ".join(str(f) for f in files))
 
 
@@ -861,8 +848,6 @@ def eval_(
     _setup(None, None, log_level, "eval")  # logging only: the scenario builds its own config
     if labels not in ("ukf", "truth"):
         raise typer.BadParameter("use ukf or truth", param_hint="--labels")
-    from mfrpinp.config import ConfigError
-    from mfrpinp.core.identify import IdentifyError
     from mfrpinp.evaluation.report import seed_summary
     from mfrpinp.evaluation.runner import EvalInputError, run_eval
     from mfrpinp.evaluation.scenarios import ScenarioError, build_scenario
@@ -873,7 +858,7 @@ def eval_(
             sc = build_scenario(scenario, k, quick, log, tuple(set_ or ()), config, duration)
             where = out if seeds == 1 else out / f"seed{k}"
             reports.append(run_eval(sc, where, k, iterations, progress, labels))
-    except (ScenarioError, EvalInputError, IdentifyError, ConfigError) as exc:
+    except (ScenarioError, EvalInputError) as exc:  # not MfrpinpErrors yet (evaluation/)
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     if seeds > 1:

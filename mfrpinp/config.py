@@ -36,11 +36,12 @@ from pydantic import (
 )
 
 from mfrpinp.core.ukf.settings import UkfConfig
+from mfrpinp.errors import MfrpinpError
 
 ENV_PREFIX = "MFRPINP__"
 
 
-class ConfigError(ValueError):
+class ConfigError(MfrpinpError):
     """Raised for any invalid configuration; the message names the offending field."""
 
 

@@ -25,11 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
+from mfrpinp.errors import MfrpinpError
+
 STATES = ("x", "y", "theta", "xdot", "ydot", "thetadot")
 LABELS = ("x [m]", "y [m]", "θ [rad]", "ẋ [m/s]", "ẏ [m/s]", "θ̇ [rad/s]")
 
 
-class PlotInputError(ValueError):
+class PlotInputError(MfrpinpError):
     """Nothing to plot: not a run folder / MCAP, or no estimates in it."""
 
 

@@ -34,6 +34,7 @@ from mfrpinp.core.features import (
     split_heldout,
 )
 from mfrpinp.core.streams import SensorLog
+from mfrpinp.errors import MfrpinpError
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +56,7 @@ CURVE_FIELDS = (
 )
 
 
-class TrainingInputError(ValueError):
+class TrainingInputError(MfrpinpError):
     """The logs cannot be turned into training data (no HF source, too short …)."""
 
 

@@ -38,6 +38,8 @@ from typing import Any, TypeVar, overload
 import msgpack
 from pydantic import ValidationError
 
+from mfrpinp.errors import MfrpinpError
+
 from .messages import MESSAGE_TYPES, SUPPORTED_VERSIONS, Message, Weights
 
 M = TypeVar("M", bound=Message)
@@ -61,7 +63,7 @@ class DecodeErrorKind(StrEnum):
     BAD_HASH = "bad_hash"
 
 
-class DecodeError(ValueError):
+class DecodeError(MfrpinpError):
     """The only error :func:`decode` raises for bad bytes.
 
     ``kind``: a :class:`DecodeErrorKind`. ``type_name``: the envelope's message type when known.

@@ -39,6 +39,40 @@ def test_invalid_config_fails_at_start_naming_the_field(tmp_path):
     assert not (tmp_path / "x.npz").exists()
 
 
+def test_bad_input_to_any_command_exits_2_with_one_line_naming_it(tmp_path):
+    """Every MfrpinpError (config, recording, plot input, key file, log format) reaches the
+    user the same way: exit code 2, one ``error:`` line on stderr, no traceback."""
+    from typer.testing import CliRunner
+
+    from mfrpinp.cli import app
+
+    not_mcap = tmp_path / "x.mcap"
+    not_mcap.write_bytes(b"not an mcap file")
+    bad_csv = tmp_path / "log.csv"
+    bad_csv.write_text("this,is\nnot,a warthog log\n")
+    keys = tmp_path / "keys"
+    assert CliRunner().invoke(app, ["keys", "--out", str(keys)]).exit_code == 0
+    cases = {
+        ("config", "--set", "robot.m=-1"): "robot.m",
+        ("replay", str(not_mcap)): "not a readable MCAP recording",
+        ("plot", str(tmp_path / "nothing")): "neither a run folder nor an .mcap",
+        ("keys", "--out", str(keys)): "exists",
+        ("groundtruth", "--log", str(bad_csv), "--out", str(tmp_path / "f.npz")): str(bad_csv),
+    }
+    for args, named in cases.items():
+        res = CliRunner().invoke(app, list(args))
+        assert res.exit_code == 2, (args, res.output)
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: "), (args, res.stderr)
+        assert named in lines[0], (args, lines[0])
+        assert "Traceback" not in res.output
+    assert not (tmp_path / "f.npz").exists()
+    # The same through a real process (the installed entry point's path).
+    out = run("replay", str(not_mcap))
+    assert out.returncode == 2 and out.stderr.strip().startswith("error: ")
+    assert len(out.stderr.strip().splitlines()) == 1
+
+
 def test_config_command_prints_effective_values():
     out = run("config", "--set", "robot.m=12.5")
     assert out.returncode == 0 and "m: 12.5" in out.stdout and "fingerprint" in out.stdout

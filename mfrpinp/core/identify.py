@@ -37,11 +37,12 @@ import numpy as np
 from mfrpinp.config import RobotParams
 from mfrpinp.core.features import NS, align_states
 from mfrpinp.core.physics import body_velocity, g2, wrap_angle
+from mfrpinp.errors import MfrpinpError
 
 PARAMS = ("r_w", "L", "C_t", "C_alpha", "I_z")
 
 
-class IdentifyError(ValueError):
+class IdentifyError(MfrpinpError):
     """The log cannot identify the parameters (too short, no motion, no fused states)."""
 
 

@@ -25,11 +25,12 @@ from cryptography.hazmat.primitives.serialization import (
 
 from mfrpinp.config import SecurityConfig
 from mfrpinp.core.signing import Signer, TrustedKeys, public_key_id
+from mfrpinp.errors import MfrpinpError
 
 MAX_KEY_FILE_BYTES = 16 * 1024  # a PEM Ed25519 key is ~120 bytes; refuse reading anything huge
 
 
-class KeyFileError(ValueError):
+class KeyFileError(MfrpinpError):
     """A key file is missing, unreadable, of the wrong kind, or too open."""
 
 

@@ -47,6 +47,7 @@ from mfrpinp.bus.counters import Counters, RateLimitedLog
 from mfrpinp.bus.inbox import Inbox
 from mfrpinp.bus.session import open_session
 from mfrpinp.config import Config
+from mfrpinp.errors import MfrpinpError
 from mfrpinp.schemas import (
     MESSAGE_TYPES,
     DecodeError,
@@ -68,7 +69,7 @@ DEFAULT_REPLAY = ("sensors/*", "sim/*")
 """Key suffixes replayed by default: the robot's data, so the services recompute the rest."""
 
 
-class RecordingError(ValueError):
+class RecordingError(MfrpinpError):
     """A recording that cannot be read (not MCAP, truncated, or a message that is invalid)."""
 
 

@@ -26,6 +26,7 @@ import numpy as np
 from mfrpinp.config import ReplayConfig
 from mfrpinp.core.physics import wrap_angle
 from mfrpinp.core.streams import ImuStream, OdomStream, SensorLog, WheelStream
+from mfrpinp.errors import MfrpinpError
 
 REQUIRED_COLUMNS = (
     "stamp_ns",
@@ -47,7 +48,7 @@ REQUIRED_COLUMNS = (
 )
 
 
-class LogFormatError(ValueError):
+class LogFormatError(MfrpinpError):
     """A log file that cannot be read; the message names the file, line and column."""
 
 

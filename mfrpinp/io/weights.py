@@ -18,13 +18,14 @@ from pydantic import ValidationError
 
 from mfrpinp.config import Config, ModelConfig
 from mfrpinp.core.serving import NumpyMFRPINP
+from mfrpinp.errors import MfrpinpError
 
 FORMAT = "mfrpinp-checkpoint"
 CHECKPOINT_VERSION = 1
 FINGERPRINT_SECTIONS = ("robot", "model")
 
 
-class CheckpointError(ValueError):
+class CheckpointError(MfrpinpError):
     """A checkpoint (file or message) is missing, corrupt, tampered with or for another config."""
 
 

@@ -48,6 +48,7 @@ import numpy as np
 
 from mfrpinp.config import RobotParams
 from mfrpinp.core.imu_mount import ImuToBase, matrix_yaw, quat_matrix
+from mfrpinp.errors import MfrpinpError
 from mfrpinp.schemas import Estimate, Imu, Odometry, Wheels
 
 IMU = "sensor_msgs/msg/Imu"
@@ -65,7 +66,7 @@ PLANAR = (0, 1, 5)
 DEFAULT_MAX_BYTES = 1024 * 1024
 
 
-class CdrError(ValueError):
+class CdrError(MfrpinpError):
     """A CDR payload that is refused; ``kind`` names the class of fault."""
 
     def __init__(self, kind: str, message: str) -> None:

@@ -45,6 +45,8 @@ import re
 import struct
 from dataclasses import dataclass
 
+from mfrpinp.errors import MfrpinpError
+
 ADMIN_SPACE = "@ros2_lv"
 GID_SIZE = 16
 ATTACHMENT_SIZE = 8 + 8 + 1 + GID_SIZE  # = 33
@@ -57,7 +59,7 @@ LEGACY_ATTACHMENT_SIZE = 77
 _LEGACY_KEYS = (b"sequence_number", b"source_timestamp", b"source_gid")
 
 
-class AttachmentError(ValueError):
+class AttachmentError(MfrpinpError):
     """Bytes that are not an rmw_zenoh attachment."""
 
 
