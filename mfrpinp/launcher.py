@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mfrpinp.config import Config, SecurityConfig, load_config
+from mfrpinp.io.atomic import atomic_write_bytes
 
 
 @dataclass(frozen=True)
@@ -198,9 +199,8 @@ class Supervisor:
             }
             for name, p in self.procs.items()
         }
-        tmp = self.state_file.with_suffix(".tmp")
-        tmp.write_text(json.dumps(state, indent=1))
-        tmp.replace(self.state_file)  # atomic: readers never see half a file
+        # Atomic: readers never see half a file.
+        atomic_write_bytes(self.state_file, json.dumps(state, indent=1).encode(), mode=0o644)
 
 
 def stop_all(procs: dict[str, subprocess.Popen], timeout_s: float = 15.0) -> dict[str, int | None]:

@@ -24,7 +24,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,6 +41,7 @@ from mfrpinp.core.features import FeatureStats
 from mfrpinp.core.model.networks import MFRPINP
 
 # The wire's facts live in the torch-free module (the robot side reads weights without torch).
+from mfrpinp.io.atomic import atomic_write_bytes
 from mfrpinp.io.weights import (
     CHECKPOINT_VERSION,
     FINGERPRINT_SECTIONS,
@@ -78,20 +78,6 @@ class LoadedCheckpoint:
 
 def _architecture(model: MFRPINP) -> dict[str, list[int]]:
     return {k: list(v.shape) for k, v in model.state_dict().items()}
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a checkpoint is meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def save_checkpoint(
@@ -141,8 +127,10 @@ def save_checkpoint(
         "weights_sha256": hashlib.sha256(blob).hexdigest(),
         "extra": dict(extra or {}),
     }
-    _atomic_write(d / WEIGHTS_FILE, blob)
-    _atomic_write(d / META_FILE, (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode())
+    # 0644: a checkpoint is meant to be shared (the helper's default is owner-only).
+    atomic_write_bytes(d / WEIGHTS_FILE, blob, mode=0o644)
+    meta_json = (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode()
+    atomic_write_bytes(d / META_FILE, meta_json, mode=0o644)
     return d
 
 

@@ -7,13 +7,12 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from mfrpinp.core.streams import FusedStream
+from mfrpinp.io.atomic import atomic_write
 from mfrpinp.io.warthog import LogFormatError
 
 STATE_COLUMNS = ("x", "y", "theta", "xdot", "ydot", "thetadot")
@@ -26,31 +25,23 @@ def save_fused(fused: FusedStream, path: str | Path) -> Path:
     if suffix not in (".npz", ".csv"):
         raise ValueError(f"{path}: output must end in .npz or .csv")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            if suffix == ".npz":
-                np.savez_compressed(
-                    fh,
-                    **{
-                        "fused.stamp_ns": fused.stamp_ns,
-                        "fused.state": fused.state,
-                        "fused.cov": fused.cov,
-                    },
-                )
-            else:
-                std = np.sqrt(np.clip(np.diagonal(fused.cov, axis1=1, axis2=2), 0, None))
-                header = ",".join(
-                    ["stamp_ns", *STATE_COLUMNS, *(f"std_{c}" for c in STATE_COLUMNS)]
-                )
-                fh.write((header + "\n").encode())
-                for t, s, d in zip(fused.stamp_ns, fused.state, std, strict=True):
-                    row = [str(int(t)), *(f"{v:.9g}" for v in s), *(f"{v:.6g}" for v in d)]
-                    fh.write((",".join(row) + "\n").encode())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as fh:
+        if suffix == ".npz":
+            np.savez_compressed(
+                fh,
+                **{
+                    "fused.stamp_ns": fused.stamp_ns,
+                    "fused.state": fused.state,
+                    "fused.cov": fused.cov,
+                },
+            )
+        else:
+            std = np.sqrt(np.clip(np.diagonal(fused.cov, axis1=1, axis2=2), 0, None))
+            header = ",".join(["stamp_ns", *STATE_COLUMNS, *(f"std_{c}" for c in STATE_COLUMNS)])
+            fh.write((header + "\n").encode())
+            for t, s, d in zip(fused.stamp_ns, fused.state, std, strict=True):
+                row = [str(int(t)), *(f"{v:.9g}" for v in s), *(f"{v:.6g}" for v in d)]
+                fh.write((",".join(row) + "\n").encode())
     return path
 
 

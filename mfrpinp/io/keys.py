@@ -8,7 +8,6 @@ raises :class:`KeyFileError` with the path and what to do.
 
 from __future__ import annotations
 
-import os
 import stat
 from collections.abc import Sequence
 from pathlib import Path
@@ -26,6 +25,7 @@ from cryptography.hazmat.primitives.serialization import (
 from mfrpinp.config import SecurityConfig
 from mfrpinp.core.signing import Signer, TrustedKeys, public_key_id
 from mfrpinp.errors import MfrpinpError
+from mfrpinp.io.atomic import atomic_write_bytes
 
 MAX_KEY_FILE_BYTES = 16 * 1024  # a PEM Ed25519 key is ~120 bytes; refuse reading anything huge
 
@@ -51,14 +51,10 @@ def generate_keypair(out_dir: Path, name: str = "model", force: bool = False) ->
     key = Ed25519PrivateKey.generate()
     pem = key.private_bytes(Encoding.PEM, PrivateFormat.PKCS8, NoEncryption())
     pub = key.public_key().public_bytes(Encoding.PEM, PublicFormat.SubjectPublicKeyInfo)
-    # The private key is created 0600 from the first byte (no window where it is readable).
-    tmp = priv_path.with_name(f".{name}.key.tmp")
-    tmp.unlink(missing_ok=True)
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    with os.fdopen(fd, "wb") as fh:
-        fh.write(pem)
-    tmp.replace(priv_path)
-    pub_path.write_bytes(pub)
+    # The private key is 0600 from the first byte (the helper's temporary file is created so:
+    # no window where it is readable); the public key is meant to be handed out.
+    atomic_write_bytes(priv_path, pem)
+    atomic_write_bytes(pub_path, pub, mode=0o644)
     return priv_path, pub_path
 
 

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
 from mfrpinp.core.model.trainer import ReplayBuffer
+from mfrpinp.io.atomic import atomic_write_bytes
 from mfrpinp.io.checkpoint import CheckpointError
 
 
@@ -26,14 +26,7 @@ def save_replay(buf: ReplayBuffer, path: str | os.PathLike[str]) -> None:
             else (buf._next + torch.arange(buf.capacity)) % buf.capacity  # noqa: SLF001
         )
         tensors = {k: v[order].contiguous() for k, v in data.items()}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata={"rows": str(len(buf))})
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(path, save(tensors, metadata={"rows": str(len(buf))}))
 
 
 def load_replay(path: str | os.PathLike[str], capacity: int) -> ReplayBuffer:

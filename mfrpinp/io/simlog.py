@@ -9,8 +9,6 @@ us is refused, never unpickled.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import fields
 from pathlib import Path
@@ -19,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from mfrpinp.core.streams import ImuStream, OdomStream, SensorLog, TruthStream, WheelStream
+from mfrpinp.io.atomic import atomic_write
 from mfrpinp.io.warthog import LogFormatError
 
 FORMAT_VERSION = 1
@@ -45,14 +44,8 @@ def save_log(log: SensorLog, path: str | Path) -> Path:
                 arrays[f"{name}.{f.name}"] = value
     arrays["meta.json"] = np.frombuffer(json.dumps(log.meta, default=str).encode(), np.uint8)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as fh:
+        np.savez_compressed(fh, **arrays)
     return path
 
 
