@@ -36,12 +36,22 @@ class Gate:
             return list(self.seen)
 
 
-def _blocked(inbox: Inbox, gate: Gate, maxlen: int, overflow: str):
-    """A lane whose worker holds item 0 in its (blocked) handler."""
+def _blocked(inbox: Inbox, gate: Gate, maxlen: int, overflow: str, queued: int = 0):
+    """A lane whose worker holds item 0 in its (blocked) handler, with items 1..queued queued."""
     lane = inbox.lane("l", gate, maxlen, overflow)  # type: ignore[arg-type]
     assert lane.put(0)
     assert gate.entered.wait(T)
+    for i in range(1, queued + 1):
+        assert lane.put(i)
     return lane
+
+
+def _closing(inbox: Inbox) -> tuple[threading.Thread, list[bool]]:
+    """close() started on another thread (it waits for the blocked handler); its result."""
+    result: list[bool] = []
+    closer = threading.Thread(target=lambda: result.append(inbox.close()))
+    closer.start()
+    return closer, result
 
 
 def test_drop_oldest_keeps_the_latest_and_counts_the_drops():
@@ -66,31 +76,28 @@ def test_drop_newest_keeps_what_is_queued_and_refuses_the_rest():
     assert gate.seen == [0, 1, 2]
 
 
-def test_drain_close_hands_on_everything_queued_then_refuses_new_items():
-    inbox, gate = Inbox("t", on_close="drain", drain_timeout_s=T), Gate()
-    lane = _blocked(inbox, gate, 100, "drop_oldest")
-    for i in range(1, 6):
-        lane.put(i)
-    result: list[bool] = []
-    closer = threading.Thread(target=lambda: result.append(inbox.close()))
-    closer.start()
+@pytest.mark.parametrize(
+    ("policy", "handled", "discarded"), [("drain", [0, 1, 2, 3, 4, 5], 0), ("discard", [0], 5)]
+)
+def test_close_drains_or_discards_the_queue_then_refuses_new_items(policy, handled, discarded):
+    inbox, gate = Inbox("t", on_close=policy, drain_timeout_s=T, join_timeout_s=T), Gate()
+    lane = _blocked(inbox, gate, 100, "drop_oldest", queued=5)
+    closer, result = _closing(inbox)
+    # Release the handler only once close has begun (a discard has then already happened).
+    wait_for(lambda: inbox.closed, T, "close to begin")
     gate.release.set()
     closer.join(T)
     assert result == [True]
-    assert gate.seen == [0, 1, 2, 3, 4, 5]
-    assert inbox.discarded() == {"l": 0}
+    assert gate.seen == handled
+    assert inbox.discarded() == {"l": discarded}
     assert lane.put(6) is False and lane.refused == 1
-    assert gate.seen == [0, 1, 2, 3, 4, 5]
+    assert gate.seen == handled
 
 
 def test_drain_close_gives_up_after_its_timeout_and_discards_the_rest():
     inbox, gate = Inbox("t", on_close="drain", drain_timeout_s=0.2, join_timeout_s=T), Gate()
-    lane = _blocked(inbox, gate, 100, "drop_oldest")
-    for i in range(1, 4):
-        lane.put(i)
-    result: list[bool] = []
-    closer = threading.Thread(target=lambda: result.append(inbox.close()))
-    closer.start()
+    _blocked(inbox, gate, 100, "drop_oldest", queued=3)
+    closer, result = _closing(inbox)
     # The handler stays blocked past the drain timeout: close discards the queue, then waits
     # for the item in hand.
     wait_for(lambda: inbox.discarded() == {"l": 3}, T, "the drain to time out")
@@ -99,22 +106,6 @@ def test_drain_close_gives_up_after_its_timeout_and_discards_the_rest():
     closer.join(T)
     assert result == [True]
     assert gate.seen == [0]
-
-
-def test_discard_close_forgets_the_queue_and_stops_after_the_item_in_hand():
-    inbox, gate = Inbox("t", on_close="discard", join_timeout_s=T), Gate()
-    lane = _blocked(inbox, gate, 100, "drop_oldest")
-    lane.put(1)
-    lane.put(2)
-    result: list[bool] = []
-    closer = threading.Thread(target=lambda: result.append(inbox.close()))
-    closer.start()
-    gate.release.set()
-    closer.join(T)
-    assert result == [True]
-    assert gate.seen == [0]
-    assert inbox.discarded() == {"l": 2}
-    assert lane.put(3) is False
 
 
 def test_a_failing_handler_is_counted_and_logged_and_the_worker_goes_on(caplog):
