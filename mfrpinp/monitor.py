@@ -71,7 +71,10 @@ class TopicMonitor:
             else:
                 st.first_stamp_ns = stamp if st.first_stamp_ns is None else st.first_stamp_ns
                 st.last_stamp_ns = stamp
-            self._arrivals.setdefault(key, collections.deque()).append((now, stamp))
+            arr = self._arrivals.setdefault(key, collections.deque())
+            arr.append((now, stamp))
+            while now - arr[0][0] > self.window_s:  # bounded even when no one calls rows()
+                arr.popleft()
 
     # Zenoh thread: a set update under a lock, nothing more.
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
