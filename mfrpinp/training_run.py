@@ -35,6 +35,7 @@ from mfrpinp.core.features import (
 )
 from mfrpinp.core.label_smoother import hf_label_states
 from mfrpinp.core.streams import SensorLog
+from mfrpinp.errors import MfrpinpError
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +57,7 @@ CURVE_FIELDS = (
 )
 
 
-class TrainingInputError(ValueError):
+class TrainingInputError(MfrpinpError):
     """The logs cannot be turned into training data (no HF source, too short …)."""
 
 
