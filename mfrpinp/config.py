@@ -350,12 +350,16 @@ class TrainConfig(_Section):
         "features are hidden (zeros, flag 0), as online when an IMU sample is late or missing",
     )
     recursion_rounds: int = Field(
-        2,
+        0,
         ge=0,
         le=20,
         description="offline: times during training (evenly spaced) that samples anchored on "
         "the estimator's own recursion over denials of the training part are added "
-        "(mfrpinp.core.recursion_samples); 0: HF-anchored samples only",
+        "(mfrpinp.core.recursion_samples); 0 (default): HF-anchored samples only. Off since "
+        "the labels are smoothed: their label asks a drifted anchor's velocity back to the "
+        "HF one in one step, and with smoothed labels (a small out_scale) those samples ruled "
+        "the loss (measured, sim-hf-denied 800 s, seeds 0/1: calibration one-step RMSE "
+        "0.0020/0.0015 before the first round, 0.052/0.040 after; denial RMSE no better)",
     )
     labels: Literal["smoothed", "fused"] = Field(
         "smoothed",
@@ -433,11 +437,12 @@ class TrainerServiceConfig(_Section):
         "warning) on a 1-CPU machine or where none of them is available",
     )
     recursion_every_s: float = Field(
-        30.0,
+        0.0,
         ge=0,
         description="trained as served: every this much stream time, samples anchored on the "
         "model's own recursion over the newest train.recursion_deny_s of the stream (after "
-        "recursion_warm_s of HF run-in) join the HF buffer; 0: never",
+        "recursion_warm_s of HF run-in) join the HF buffer; 0 (default): never — see "
+        "train.recursion_rounds for why",
     )
     batch_size: int | None = Field(
         None, ge=1, description="online batch (default: train.batch_size, capped at the buffer)"
