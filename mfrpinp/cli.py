@@ -802,7 +802,8 @@ def eval_(
     scenario: Annotated[
         str,
         typer.Option(
-            help="sim-stationary, sim-terrain-change, sim-hf-denied or warthog.",
+            help="sim-stationary, sim-terrain-change, sim-hf-denied, warthog or bag (your "
+            "robot's log: --log, --config).",
         ),
     ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output directory.")],
@@ -810,8 +811,9 @@ def eval_(
         Path | None,
         typer.Option(
             "--log",
-            help="warthog only: the real robot's log, any format (default the Warthog CSV in "
-            "../shared/datasets); for your own robot's bag pass its --config.",
+            help="warthog and bag: the real robot's log, any format (ROS bag .db3/.mcap/.bag, "
+            "Warthog CSV, sim .npz; warthog's default: the Warthog CSV in ../shared/datasets); "
+            "bag reads it with --config (default config/default.yaml) and --set.",
         ),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed: simulator, weights, batches.", min=0)] = 0,

@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 from mfrpinp.cli import app
 from mfrpinp.evaluation import report_schema
 from mfrpinp.evaluation.runner import ALL_MODELS, run_eval
-from mfrpinp.evaluation.scenarios import build_scenario
+from mfrpinp.evaluation.scenarios import REPO, ScenarioError, build_scenario
 from mfrpinp.io.tum import tum_position_ape
 
 FIXTURE = Path(__file__).parent / "fixtures" / "warthog-grass-a-head.csv"
@@ -246,3 +246,79 @@ def test_the_icp_reference_puts_raw_icp_poses_at_the_nearest_wheel_rows():
         k = int(np.argmin(np.abs(sl.icp.stamp_ns - sl.wheels.stamp_ns[j])))
         np.testing.assert_array_equal(ref[j, :3], sl.icp.pose[k])
     assert np.all(np.isnan(ref[~ok]))
+
+
+def _bag(tmp_path: Path, seconds: float, icp: bool = True) -> Path:
+    """A rosbag2 (sqlite3) of a simulated run, written by rosbags (tests/rosbag_writer.py):
+    IMU, wheel odometry and, with ``icp``, LiDAR odometry on the default topics."""
+    from rosbag_writer import T0_NS, BagData, write
+
+    from mfrpinp.config import load_config
+    from mfrpinp.core.sim import simulate
+
+    cfg = load_config(env={})
+    log = simulate(cfg, seconds, 5)
+    w = log.wheels
+    r, L = cfg.robot.r_w, cfg.robot.L
+    u = r * (w.omega[:, 0] + w.omega[:, 1]) / 2
+    yr = r * (w.omega[:, 1] - w.omega[:, 0]) / L
+    n = len(w.stamp_ns)
+    d = BagData(
+        imu_ns=log.imu.stamp_ns + T0_NS, gyro=log.imu.gyro, accel=log.imu.accel,
+        odom_ns=w.stamp_ns + T0_NS, odom_pose=np.zeros((n, 3)),
+        odom_twist=np.stack([u, np.zeros(n), yr], 1),
+        odom_twist_cov=np.broadcast_to(np.diag([0.02, 0.03, 0.01]), (n, 3, 3)),
+        icp_ns=log.icp.stamp_ns + T0_NS if icp else None, icp_pose=log.icp.pose if icp else None,
+    )  # fmt: skip
+    return write(tmp_path / ("run" if icp else "noicp"), d, "sqlite3")
+
+
+def test_bag_scenario_reference_and_refusals(tmp_path):
+    """``bag``: ICP poses the reference, VO when the log has no ICP; identification on; a log
+    with neither, a short one or no --log is refused naming what is missing."""
+    bag = _bag(tmp_path, 40.0)
+    sc = build_scenario("bag", quick=True, log=bag, overrides=TINY)
+    assert (sc.name, sc.reference, sc.identify) == ("bag", "icp", True)
+    assert sc.withheld == ("icp", "vo") and sc.log.meta["source"] == "rosbag2"
+    # The bag's only odometry read as VO: VO becomes the reference, with a note on its frame.
+    as_vo = ('ros.bag_topics.icp=""', "ros.bag_topics.vo=/lidar/odom")
+    vo = build_scenario("bag", quick=True, log=bag, overrides=(*TINY, *as_vo))
+    assert vo.log.icp is None and vo.reference == "vo" and "VO's own" in vo.notes[0]
+    # The warthog scenario keeps requiring ICP and its own config.
+    assert build_scenario("warthog", quick=True, log=FIXTURE).identify
+    with pytest.raises(ScenarioError, match="needs a log with ICP poses.*it has vo"):
+        build_scenario("warthog", quick=True, log=bag, config=REPO / "config" / "default.yaml",
+                       overrides=as_vo)  # fmt: skip
+    run = CliRunner().invoke
+    r = run(app, ["eval", "--scenario", "bag", "--out", str(tmp_path / "o"),
+                  "--log", str(_bag(tmp_path, 40.0, icp=False))])  # fmt: skip
+    assert r.exit_code == 2 and "needs a log with ICP or VO poses" in r.output
+    assert "neither ICP nor VO" in r.output and "'/lidar/odom'" in r.output
+    short = tmp_path / "short"
+    short.mkdir()
+    r = run(app, ["eval", "--scenario", "bag", "--out", str(tmp_path / "o"),
+                  "--log", str(_bag(short, 20.0))])  # fmt: skip
+    assert r.exit_code == 2 and "too short" in r.output
+    r = run(app, ["eval", "--scenario", "bag", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "needs --log" in r.output
+    assert not (tmp_path / "o" / "report.json").exists()
+
+
+@pytest.mark.slow
+def test_cli_bag_scenario_end_to_end(tmp_path):
+    """``mfrpinp eval --scenario bag --log BAG --quick`` on a rosbag2 written by rosbags: the
+    report names the scenario and the ICP reference, validates, and has identified the robot
+    on the training part (measured: ~55 s on a loaded 2-core machine)."""
+    out = tmp_path / "ev"
+    r = CliRunner().invoke(app, ["eval", "--scenario", "bag", "--log", str(_bag(tmp_path, 60.0)),
+                                 "--out", str(out), "--quick", "--iterations", "3",
+                                 "--no-progress", *_set_args()])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    report = json.loads((out / "report.json").read_text())
+    _validate(report)
+    assert report["scenario"] == "bag" and report["reference"] == "icp"
+    assert "raw ICP poses" in report["description"]
+    assert report["identified"]["params"]["r_w"] > 0
+    assert any("min(LF-only UKF, g2)" in g["goal"] for g in report["goals"])
+    assert report["models"]["mfrpinp"]["trajectory_rmse_position"] is not None
+    assert (out / "tum" / "seg00_reference.tum").stat().st_size > 0

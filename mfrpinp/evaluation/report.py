@@ -196,6 +196,8 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
         "truth does not share",
         "icp": "the log's raw ICP poses for x, y, θ (scored at the wheel steps nearest each "
         "ICP stamp), the full-sensor UKF for the velocities",
+        "vo": "the log's raw VO poses for x, y, θ (scored at the wheel steps nearest each VO "
+        "stamp), the full-sensor UKF for the velocities",
     }.get(
         r["reference"],
         "the full-sensor UKF (encoders, IMU, ICP) — it fuses the same wheels and gyro",

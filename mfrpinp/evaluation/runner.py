@@ -288,7 +288,7 @@ def run_eval(
         cuts = split_times(usable_samples(cfg, fused), w.stamp_ns, sc)
         bar.update()
         identified = None
-        if sc.name == "warthog":
+        if sc.identify:
             from mfrpinp.core.identify import IdentifyError, identify
 
             cut = cuts[0]
@@ -573,8 +573,8 @@ def run_eval(
     # 4. Trajectories on the HF-withheld test segments, by the shipped estimator.
     if sl.truth is not None and sc.reference == "truth":
         ref, ref_ok = align_states(w.stamp_ns, sl.truth.stamp_ns, sl.truth.state, 1e-3)
-    elif sc.reference == "icp" and sl.icp is not None:
-        ref, ref_ok = icp_reference(w.stamp_ns, sl.icp, fused)
+    elif sc.reference in ("icp", "vo") and getattr(sl, sc.reference) is not None:
+        ref, ref_ok = icp_reference(w.stamp_ns, getattr(sl, sc.reference), fused)
     else:
         ref, ref_ok = align_states(w.stamp_ns, fused.stamp_ns, fused.state, 0.1)
     mf.model.eval()
@@ -949,7 +949,10 @@ def goals(r: dict[str, Any]) -> list[dict[str, Any]]:
     tp = {k: m[k].get("trajectory_rmse_position") for k in m}
     sc = m["mfrpinp_sc"]
     best = None
-    if r["scenario"] == "warthog":
+    # A real log (scored against its own ICP/VO poses): its robot parameters are identified,
+    # so the physics model g2 is a baseline as well.
+    real = r["reference"] in ("icp", "vo")
+    if real:
         best = min((tp[k] for k in ("g2", "ukf_lf") if tp.get(k) is not None), default=None)
         q = ratio(tp["mfrpinp_sc"], best)
         add(
@@ -963,11 +966,11 @@ def goals(r: dict[str, Any]) -> list[dict[str, Any]]:
     # As deployed: the physics filter where the gate (calibration denials) refuses the model.
     dep = sc.get("deployment", {}).get("served", "learned")
     tp_dep = tp["mfrpinp_sc"] if dep == "learned" else tp.get("filter_g2")
-    base = best if r["scenario"] == "warthog" else tp["ukf_lf"]
+    base = best if real else tp["ukf_lf"]
     q = ratio(tp_dep, base)
     add(
         f"as deployed ({dep}): trajectory position RMSE <= 0.8x "
-        + ("min(LF-only UKF, g2)" if r["scenario"] == "warthog" else "LF-only UKF"),
+        + ("min(LF-only UKF, g2)" if real else "LF-only UKF"),
         q,
         None if q is None else q <= 0.8,
     )

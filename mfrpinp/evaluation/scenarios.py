@@ -15,6 +15,11 @@ last fused state before the segment (data from the past) and run recursively.
   test segments; robot parameters from :func:`mfrpinp.core.identify.identify` on the
   training part's fused states; the trajectory reference is the log's raw ICP poses (the UKF
   fuses the same wheels and gyro as the estimators it would judge).
+* ``bag`` — any real log :func:`mfrpinp.io.logs.open_log` reads (``--log``: a rosbag2 or ROS 1
+  bag, a Warthog CSV, a sim ``.npz``), treated as ``warthog`` is (robot parameters identified
+  on the training part, ICP/VO withheld on the test segments); the reference is the log's raw
+  ICP poses, else its VO poses; the configuration is ``--config`` (default
+  ``config/default.yaml``) with ``--set``.
 """
 
 from __future__ import annotations
@@ -27,7 +32,9 @@ from pathlib import Path
 from mfrpinp.config import Config, load_config
 from mfrpinp.core.streams import SensorLog
 
-SCENARIOS = ("sim-stationary", "sim-terrain-change", "sim-hf-denied", "warthog")
+SCENARIOS = ("sim-stationary", "sim-terrain-change", "sim-hf-denied", "warthog", "bag")
+# Scenarios that read a real log (``--log``); the others simulate theirs.
+LOG_SCENARIOS = ("warthog", "bag")
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -45,13 +52,17 @@ class Scenario:
     calib_end: float
     segment_s: float
     withheld: tuple[str, ...]
-    # "truth" (simulator), "icp" (the log's raw ICP poses) or "ukf" (the full-sensor fused states)
+    # "truth" (simulator), "icp"/"vo" (the log's raw ICP/VO poses) or "ukf" (the full-sensor
+    # fused states)
     reference: str
     notes: list[str] = field(default_factory=list)
     terrain_change_s: float | None = None  # log time of a friction change, if any
     # Each denial starts this long before its window: the estimator runs with HF states over
     # it (past data), as a robot's estimator has been running when its LiDAR is lost.
     warmup_s: float = 20.0
+    # Identify the robot's parameters (r_w, L, ...) on the training part's fused states and
+    # evaluate with them (a real robot's config holds nominal values).
+    identify: bool = False
 
 
 def _sim(cfg: Config, duration: float, seed: int) -> SensorLog:
@@ -89,11 +100,16 @@ def build_scenario(
         "sim-terrain-change": _terrain_change,
         "sim-hf-denied": _hf_denied,
         "warthog": _warthog,
+        "bag": _bag,
     }
     if name not in builders:
         raise ScenarioError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}")
-    if name != "warthog" and log is not None:
-        raise ScenarioError(f"--log is only used by the warthog scenario, not {name!r}")
+    if name not in LOG_SCENARIOS and log is not None:
+        raise ScenarioError(
+            f"--log is only used by the {' and '.join(LOG_SCENARIOS)} scenarios, not {name!r}"
+        )
+    if name == "bag" and log is None:
+        raise ScenarioError("the bag scenario needs --log FILE (a ROS bag, Warthog CSV or .npz)")
     sc = builders[name](seed, quick, log, overrides, config, duration)
     if quick:
         sc.warmup_s = 5.0  # short logs: a short HF-fed run-in before each denial
@@ -173,29 +189,84 @@ def _hf_denied(seed, quick, log, overrides, config, duration) -> Scenario:
     )
 
 
-def _warthog(seed, quick, log, overrides, config, duration) -> Scenario:
+def _real_log(
+    name: str, path: Path, cfg: Config, quick: bool, description: str, need_icp: bool
+) -> Scenario:
+    """A scenario on a real log (``warthog``, ``bag``): split 0.6/0.7, HF withheld on the test
+    segments, robot parameters identified on the training part; the reference is the log's raw
+    ICP poses, else (``need_icp`` False) its VO poses.
+
+    Raises:
+        ScenarioError: unreadable log, no ICP (nor VO) poses, or shorter than 30 s.
+    """
     from mfrpinp.io.logs import open_log
     from mfrpinp.io.warthog import LogFormatError
 
-    path = warthog_path(log)
-    base = config if config is not None else REPO / "config" / "warthog.yaml"
-    cfg = _cfg(base, list(overrides))
     try:
         sl = open_log(path, cfg)
     except LogFormatError as exc:
         raise ScenarioError(str(exc)) from None
-    if sl.icp is None or len(sl.icp.stamp_ns) < 20:
-        raise ScenarioError(f"{path}: the warthog scenario needs a log with ICP poses")
-    _check_duration(sl.duration_s(), 30.0, "warthog")
+    # Fewer than this many poses cannot anchor a trajectory reference.
+    min_poses = 20
+
+    def enough(s) -> bool:
+        return s is not None and len(s.stamp_ns) >= min_poses
+
+    if enough(sl.icp):
+        reference = "icp"
+    elif enough(sl.vo) and not need_icp:
+        reference = "vo"
+    else:
+        have = ", ".join(
+            f"{k} {len(getattr(sl, k).stamp_ns)} poses" for k in ("icp", "vo") if getattr(sl, k)
+        )
+        what = "ICP" if need_icp else "ICP or VO"
+        hint = ""
+        if str(sl.meta.get("source", "")).startswith("rosbag"):
+            t = cfg.ros.topics_for_bags()
+            hint = (
+                f" (read ICP from {t.icp!r}, VO from {t.vo!r}: set ros.bag_topics.icp / .vo to "
+                "the bag's odometry topics)"
+            )
+        raise ScenarioError(
+            f"{path}: the {name} scenario needs a log with {what} poses (at least {min_poses}) as "
+            f"the trajectory reference; it has {have or 'neither ICP nor VO'}{hint}"
+        )
+    _check_duration(sl.duration_s(), 30.0, name)
+    notes = []
+    if reference == "vo":
+        notes.append(
+            "reference: the log's raw VO poses, in VO's own (drifting) frame; the full-sensor UKF "
+            "fuses VO differentially, so the position figures include the offset between the "
+            "two frames at each segment's start (ICP poses, when a log has them, are the better "
+            "reference)"
+        )
     return Scenario(
-        "warthog",
-        f"real Clearpath Warthog log ({path.name}); ICP withheld on the test segments; robot "
-        "parameters identified on the training part",
+        name,
+        f"{description}; ICP/VO withheld on the test segments; robot parameters identified on "
+        f"the training part; reference: the log's raw {reference.upper()} poses",
         cfg,
         sl,
         0.6,
         0.7,
         10.0 if quick else 30.0,
         ("icp", "vo"),
-        "icp",
+        reference,
+        notes=notes,
+        identify=True,
     )
+
+
+def _warthog(seed, quick, log, overrides, config, duration) -> Scenario:
+    path = warthog_path(log)
+    base = config if config is not None else REPO / "config" / "warthog.yaml"
+    cfg = _cfg(base, list(overrides))
+    return _real_log(
+        "warthog", path, cfg, quick, f"real Clearpath Warthog log ({path.name})", need_icp=True
+    )
+
+
+def _bag(seed, quick, log, overrides, config, duration) -> Scenario:
+    path = Path(log)
+    cfg = _cfg(config if config is not None else REPO / "config" / "default.yaml", list(overrides))
+    return _real_log("bag", path, cfg, quick, f"real robot log ({path.name})", need_icp=False)
