@@ -781,19 +781,37 @@ def replay(
 
 @app.command()
 def plot(
-    run: Annotated[Path, typer.Argument(help="Run folder of `up` or an MCAP recording.")],
+    run: Annotated[
+        Path,
+        typer.Argument(
+            help="Run folder of `up`, an MCAP recording, or a sensor log (ROS bag .db3/.mcap/"
+            ".bag or folder, Warthog CSV, sim .npz)."
+        ),
+    ],
     out: Annotated[
         Path | None, typer.Option("--out", "-o", help="Folder for the PNGs (default: next to it).")
     ] = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
 ) -> None:
-    """Trajectory with uncertainty band, per-state error and coverage over time, to PNG."""
+    """A run: trajectory with uncertainty band, per-state error and coverage over time. A sensor
+    log: its streams (wheel speeds, IMU yaw rate, ICP/VO/truth paths), one line each. To PNG."""
     cfg = _setup(config, set_, "warning", "plot")
-    from mfrpinp.plot import plot_run
+    from mfrpinp.plot import PlotInputError, describe_log, is_run, plot_log, plot_run
 
-    out = out or (run if run.is_dir() else run.with_suffix("").with_name(run.stem + "-plots"))
-    files = plot_run(run, out, alpha=cfg.calibrator.alpha)
+    if not run.exists():
+        raise PlotInputError(f"{run}: no such file or folder")
+    if is_run(run):
+        out = out or (run if run.is_dir() else run.with_suffix("").with_name(run.stem + "-plots"))
+        files = plot_run(run, out, alpha=cfg.calibrator.alpha)
+    else:
+        from mfrpinp.io.logs import open_log
+
+        data = open_log(run, cfg)
+        for line in describe_log(data):
+            typer.echo(line)
+        out = out or run.parent / f"{run.name if run.is_dir() else run.stem}-plots"
+        files = plot_log(data, out)
     typer.echo("wrote " + ", ".join(str(f) for f in files))
 
 

@@ -14,6 +14,15 @@ Input: a run folder of ``mfrpinp up`` (its ``estimates.csv``) or an MCAP recordi
 
 The reference is the simulator's truth when the run has it (``sim/truth``), else the ground-
 truth UKF (``state/groundtruth``, nearest stamp within 30 ms; an MCAP of a real robot).
+
+A raw sensor log (anything :func:`mfrpinp.io.logs.open_log` reads: a ROS bag, a ros2-profile
+MCAP, a Warthog CSV, a sim ``.npz``) is drawn by :func:`plot_log` instead, stream by stream:
+
+- ``wheels.png``: the wheel speeds ω_L, ω_R [rad/s] over time;
+- ``imu.png``: the IMU's yaw rate (gyro z, body frame) [rad/s] over time, when it has an IMU;
+- ``path.png``: the x-y paths of the ICP, VO and truth poses the log holds.
+
+:func:`describe_log` says in one line per stream what the log holds (count, span, rate).
 """
 
 from __future__ import annotations
@@ -25,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mfrpinp.core.streams import SensorLog
 from mfrpinp.errors import MfrpinpError
 
 STATES = ("x", "y", "theta", "xdot", "ydot", "thetadot")
@@ -50,6 +60,26 @@ class RunData:
 
 def _wrap(a: np.ndarray) -> np.ndarray:
     return np.arctan2(np.sin(a), np.cos(a))
+
+
+def is_run(path: str | Path) -> bool:
+    """Whether ``path`` is a run's output (a run folder with ``estimates.csv``, or one of our
+    JSON MCAP recordings), not a raw sensor log. A ros2-profile MCAP is a log (a bag)."""
+    p = Path(path)
+    if p.is_dir():
+        return (p / "estimates.csv").is_file() or not (p / "metadata.yaml").is_file()
+    return p.suffix.lower() == ".mcap" and _mcap_profile(p) != "ros2"
+
+
+def _mcap_profile(p: Path) -> str | None:
+    """The MCAP header's profile ("" for our JSON recordings), None when unreadable."""
+    from mcap.reader import make_reader
+
+    try:
+        with p.open("rb") as fh:
+            return str(make_reader(fh).get_header().profile)
+    except Exception:  # noqa: BLE001 - not an MCAP: load_run says so
+        return None
 
 
 def load_run(path: str | Path) -> RunData:
@@ -218,6 +248,92 @@ def plot_run(
     return written
 
 
+def _stamps_line(name: str, stamp_ns: np.ndarray, extra: str = "") -> str:
+    """``name: N samples over S s at R Hz`` (R from the median interval)."""
+    n = int(stamp_ns.size)
+    span = (int(stamp_ns[-1]) - int(stamp_ns[0])) * 1e-9 if n else 0.0
+    rate = 1e9 / float(np.median(np.diff(stamp_ns))) if n > 1 else math.nan
+    return f"{name}: {n} samples over {span:.1f} s at {rate:.3g} Hz{extra}"
+
+
+def describe_log(data: SensorLog) -> list[str]:
+    """One line per stream of ``data``: count, span [s], median rate [Hz]; absent ones too."""
+    w = data.wheels
+    lines = [_stamps_line("wheels", w.stamp_ns, " (with odometry twist)" if w.twist is not None
+                          else "")]  # fmt: skip
+    if data.has_imu:
+        yaw = " (with orientation yaw)" if data.imu.yaw is not None else ""
+        lines.append(_stamps_line("imu", data.imu.stamp_ns, yaw))
+    else:
+        lines.append("imu: absent")
+    for name in ("icp", "vo", "truth"):
+        st = getattr(data, name)
+        if st is not None and len(st.stamp_ns):
+            lines.append(_stamps_line(name, st.stamp_ns))
+        elif name != "truth":
+            lines.append(f"{name}: absent")
+    return lines
+
+
+def plot_log(data: SensorLog, out_dir: str | Path) -> list[Path]:
+    """Draw a raw sensor log's streams (module docstring) into ``out_dir``; returns the PNGs.
+
+    Times are seconds since the log's first wheel/IMU stamp; paths are ``[x, y]`` [m] in each
+    source's own frame."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = data.start_ns()
+    written: list[Path] = []
+
+    def save(fig, name: str) -> None:
+        fig.tight_layout()
+        written.append(out / name)
+        fig.savefig(written[-1], dpi=110)
+        plt.close(fig)
+
+    def secs(stamp_ns: np.ndarray) -> np.ndarray:
+        return (np.asarray(stamp_ns, dtype=np.int64) - t0) * 1e-9
+
+    w = data.wheels
+    fig, ax = plt.subplots(figsize=(10, 4))
+    ax.plot(secs(w.stamp_ns), w.omega[:, 0], lw=0.7, label="ω_L")
+    ax.plot(secs(w.stamp_ns), w.omega[:, 1], lw=0.7, label="ω_R")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("wheel speed [rad/s]")
+    ax.set_title("wheels")
+    ax.legend(loc="best")
+    save(fig, "wheels.png")
+
+    if data.has_imu:
+        fig, ax = plt.subplots(figsize=(10, 4))
+        ax.plot(secs(data.imu.stamp_ns), data.imu.gyro[:, 2], lw=0.7, color="tab:purple")
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("yaw rate (gyro z) [rad/s]")
+        ax.set_title("IMU")
+        save(fig, "imu.png")
+
+    paths = [(name, st.pose[:, :2] if name != "truth" else st.state[:, :2])
+             for name in ("icp", "vo", "truth")
+             for st in [getattr(data, name)] if st is not None and len(st.stamp_ns)]  # fmt: skip
+    if paths:
+        fig, ax = plt.subplots(figsize=(7, 6))
+        style = {"icp": "tab:blue", "vo": "tab:orange", "truth": "k"}
+        for name, xy in paths:
+            ax.plot(xy[:, 0], xy[:, 1], lw=1, color=style[name], label=f"{name} poses")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_title("paths (each in its own frame)")
+        ax.legend(loc="best")
+        save(fig, "path.png")
+    return written
+
+
 def coverage(d: RunData) -> float:
     """Joint coverage of ``μ ± σ`` over the steps that have a reference (NaN if none)."""
     err = d.mean - d.ref
@@ -226,4 +342,13 @@ def coverage(d: RunData) -> float:
     return float(np.mean((np.abs(err[ok]) <= d.std[ok]).all(axis=1))) if ok.any() else math.nan
 
 
-__all__ = ["PlotInputError", "RunData", "coverage", "load_run", "plot_run"]
+__all__ = [
+    "PlotInputError",
+    "RunData",
+    "coverage",
+    "describe_log",
+    "is_run",
+    "load_run",
+    "plot_log",
+    "plot_run",
+]

@@ -55,7 +55,8 @@ def test_bad_input_to_any_command_exits_2_with_one_line_naming_it(tmp_path):
     cases = {
         ("config", "--set", "robot.m=-1"): "robot.m",
         ("replay", str(not_mcap)): "not a readable MCAP recording",
-        ("plot", str(tmp_path / "nothing")): "neither a run folder nor an .mcap",
+        ("plot", str(tmp_path / "nothing")): "no such file or folder",
+        ("plot", str(bad_csv)): "neither a sim .npz log",
         ("keys", "--out", str(keys)): "exists",
         ("groundtruth", "--log", str(bad_csv), "--out", str(tmp_path / "f.npz")): str(bad_csv),
     }

@@ -159,3 +159,76 @@ def test_sensors_source_takes_a_ros1_bag(tmp_path):
     got = load_source(Config(), str(write(tmp_path / "w", d, "ros1")), 0.0, None)
     assert got.meta["source"] == "rosbag1" and got.counts()["wheels"] == n
     assert not got.has_imu and got.wheels.twist is None  # zero covariance: no twist to fuse
+
+
+def test_plot_draws_a_raw_log_stream_by_stream(tmp_path):
+    """`mfrpinp plot LOG` on a sim .npz and on a rosbag2 bag written by rosbags: one line per
+    stream (count, span, rate; absent ones named), PNGs next to the log; an unreadable file or
+    a missing one exits 2 with one error line and writes nothing."""
+    from rosbag_writer import T0_NS, BagData, write
+    from typer.testing import CliRunner
+
+    from mfrpinp.cli import app
+
+    log = simulate(Config(), 20.0, seed=4)
+    npz = save_log(log, tmp_path / "run.npz")
+    r = CliRunner().invoke(app, ["plot", str(npz)])
+    assert r.exit_code == 0, r.output
+    lines = r.stdout.splitlines()
+    assert lines[0] == "wheels: 1000 samples over 20.0 s at 50 Hz", lines
+    assert "imu: 1000 samples" in lines[1] and lines[2].startswith("icp: 19")
+    assert lines[3].startswith("vo: ") and "5 Hz" in lines[3] and lines[4].startswith("truth: ")
+    out = tmp_path / "run-plots"
+    for png in ("wheels", "imu", "path"):
+        assert (out / f"{png}.png").stat().st_size > 5000
+    assert str(out / "path.png") in lines[-1]
+
+    # A bag with wheel odometry and ICP but no IMU: no imu.png, and the line says so.
+    w = log.wheels
+    n = len(w.stamp_ns)
+    bag = write(tmp_path / "bag", BagData(
+        odom_ns=w.stamp_ns + T0_NS, odom_pose=np.zeros((n, 3)), odom_twist=np.zeros((n, 3)),
+        odom_twist_cov=np.broadcast_to(np.eye(3) * 0.01, (n, 3, 3)),
+        icp_ns=log.icp.stamp_ns + T0_NS, icp_pose=log.icp.pose))  # fmt: skip
+    out = tmp_path / "figs"
+    r = CliRunner().invoke(app, ["plot", str(bag), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "wheels: 1000 samples over 20.0 s at 50 Hz (with odometry twist)" in r.stdout
+    assert "imu: absent" in r.stdout and "vo: absent" in r.stdout
+    assert f"icp: {len(log.icp.stamp_ns)} samples" in r.stdout
+    assert sorted(p.name for p in out.iterdir()) == ["path.png", "wheels.png"]
+
+    bad = tmp_path / "bad.csv"
+    bad.write_text("not,a,log\n1,2,3\n")
+    for path, named in ((bad, "neither a sim .npz log"), (tmp_path / "gone.bag", "no such file")):
+        r = CliRunner().invoke(app, ["plot", str(path)])
+        assert r.exit_code == 2, r.output
+        err = r.stderr.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: ") and named in err[0], err
+        assert "Traceback" not in r.output
+    assert not (tmp_path / "bad-plots").exists() and not (tmp_path / "gone-plots").exists()
+
+
+def test_plot_tells_run_outputs_from_logs(tmp_path):
+    """A run folder and our JSON MCAP recordings are runs; a rosbag2 folder and a ros2-profile
+    MCAP (rosbag2's, or `record --ros2`'s) are logs."""
+    from mcap.writer import Writer
+    from rosbag_writer import T0_NS, BagData, write
+
+    from mfrpinp.plot import is_run
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "estimates.csv").write_text("stamp_ns\n")
+    rec = tmp_path / "rec.mcap"
+    with rec.open("wb") as fh:
+        w = Writer(fh)
+        w.start(profile="", library="mfrpinp")
+        w.finish()
+    ns = np.arange(10, dtype=np.int64) * 20_000_000 + T0_NS
+    bag = write(tmp_path / "bag", BagData(odom_ns=ns, odom_pose=np.zeros((10, 3)),
+                                          odom_twist=np.zeros((10, 3))), "mcap")  # fmt: skip
+    (inner,) = bag.glob("*.mcap")
+    assert is_run(run) and is_run(rec)
+    assert not is_run(bag) and not is_run(inner)
+    assert open_log(inner).counts()["wheels"] == 10
