@@ -43,6 +43,28 @@ class BagData:
     )  # fmt: skip
 
 
+def from_sim(log, r_w: float, L: float, imu: bool = True) -> BagData:
+    """A bag of a simulated run (a ``SensorLog``): level IMU at the base (``imu``), wheel
+    odometry (body twist from the wheel speeds with radius ``r_w`` and track ``L`` [m]), ICP;
+    stamps moved to a realistic ROS time (``T0_NS`` on)."""
+    w = log.wheels
+    u = r_w * (w.omega[:, 0] + w.omega[:, 1]) / 2
+    yr = r_w * (w.omega[:, 1] - w.omega[:, 0]) / L
+    n = len(w.stamp_ns)
+    cov = np.broadcast_to(np.diag([0.02, 0.03, 0.01]), (n, 3, 3))
+    d = BagData(
+        odom_ns=w.stamp_ns + T0_NS,
+        odom_pose=np.zeros((n, 3)),
+        odom_twist=np.stack([u, np.zeros(n), yr], 1),
+        odom_twist_cov=cov,
+        icp_ns=log.icp.stamp_ns + T0_NS,
+        icp_pose=log.icp.pose,
+    )
+    if imu:
+        d.imu_ns, d.gyro, d.accel = log.imu.stamp_ns + T0_NS, log.imu.gyro, log.imu.accel
+    return d
+
+
 def _store(ros1: bool):
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 

@@ -251,25 +251,15 @@ def test_the_icp_reference_puts_raw_icp_poses_at_the_nearest_wheel_rows():
 def _bag(tmp_path: Path, seconds: float, icp: bool = True) -> Path:
     """A rosbag2 (sqlite3) of a simulated run, written by rosbags (tests/rosbag_writer.py):
     IMU, wheel odometry and, with ``icp``, LiDAR odometry on the default topics."""
-    from rosbag_writer import T0_NS, BagData, write
+    from rosbag_writer import from_sim, write
 
     from mfrpinp.config import load_config
     from mfrpinp.core.sim import simulate
 
     cfg = load_config(env={})
-    log = simulate(cfg, seconds, 5)
-    w = log.wheels
-    r, L = cfg.robot.r_w, cfg.robot.L
-    u = r * (w.omega[:, 0] + w.omega[:, 1]) / 2
-    yr = r * (w.omega[:, 1] - w.omega[:, 0]) / L
-    n = len(w.stamp_ns)
-    d = BagData(
-        imu_ns=log.imu.stamp_ns + T0_NS, gyro=log.imu.gyro, accel=log.imu.accel,
-        odom_ns=w.stamp_ns + T0_NS, odom_pose=np.zeros((n, 3)),
-        odom_twist=np.stack([u, np.zeros(n), yr], 1),
-        odom_twist_cov=np.broadcast_to(np.diag([0.02, 0.03, 0.01]), (n, 3, 3)),
-        icp_ns=log.icp.stamp_ns + T0_NS if icp else None, icp_pose=log.icp.pose if icp else None,
-    )  # fmt: skip
+    d = from_sim(simulate(cfg, seconds, 5), cfg.robot.r_w, cfg.robot.L)
+    if not icp:
+        d.icp_ns = d.icp_pose = None
     return write(tmp_path / ("run" if icp else "noicp"), d, "sqlite3")
 
 

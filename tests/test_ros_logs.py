@@ -18,7 +18,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from rosbag_writer import T0_NS, BagData, write
+from rosbag_writer import T0_NS, BagData, from_sim, write
 
 from conftest import _child_env, mfrpinp_cmd
 from mfrpinp.config import Config, load_config
@@ -39,25 +39,7 @@ def sim_log() -> SensorLog:
 
 
 def _from_sim(log: SensorLog, imu: bool = True) -> BagData:
-    """A bag of a simulated run: level IMU at the base, wheel odometry, ICP; stamps moved to
-    a realistic ROS time."""
-    r, L = CFG.robot.r_w, CFG.robot.L
-    w = log.wheels
-    u = r * (w.omega[:, 0] + w.omega[:, 1]) / 2
-    yr = r * (w.omega[:, 1] - w.omega[:, 0]) / L
-    n = len(w.stamp_ns)
-    cov = np.broadcast_to(np.diag([0.02, 0.03, 0.01]), (n, 3, 3))
-    d = BagData(
-        odom_ns=w.stamp_ns + T0_NS,
-        odom_pose=np.zeros((n, 3)),
-        odom_twist=np.stack([u, np.zeros(n), yr], 1),
-        odom_twist_cov=cov,
-        icp_ns=log.icp.stamp_ns + T0_NS,
-        icp_pose=log.icp.pose,
-    )
-    if imu:
-        d.imu_ns, d.gyro, d.accel = log.imu.stamp_ns + T0_NS, log.imu.gyro, log.imu.accel
-    return d
+    return from_sim(log, CFG.robot.r_w, CFG.robot.L, imu)
 
 
 @pytest.mark.parametrize("kind", ["sqlite3", "mcap", "ros1"])
