@@ -781,19 +781,37 @@ def replay(
 
 @app.command()
 def plot(
-    run: Annotated[Path, typer.Argument(help="Run folder of `up` or an MCAP recording.")],
+    run: Annotated[
+        Path,
+        typer.Argument(
+            help="Run folder of `up`, an MCAP recording, or a sensor log (ROS bag .db3/.mcap/"
+            ".bag or folder, Warthog CSV, sim .npz)."
+        ),
+    ],
     out: Annotated[
         Path | None, typer.Option("--out", "-o", help="Folder for the PNGs (default: next to it).")
     ] = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
 ) -> None:
-    """Trajectory with uncertainty band, per-state error and coverage over time, to PNG."""
+    """A run: trajectory with uncertainty band, per-state error and coverage over time. A sensor
+    log: its streams (wheel speeds, IMU yaw rate, ICP/VO/truth paths), one line each. To PNG."""
     cfg = _setup(config, set_, "warning", "plot")
-    from mfrpinp.plot import plot_run
+    from mfrpinp.plot import PlotInputError, describe_log, is_run, plot_log, plot_run
 
-    out = out or (run if run.is_dir() else run.with_suffix("").with_name(run.stem + "-plots"))
-    files = plot_run(run, out, alpha=cfg.calibrator.alpha)
+    if not run.exists():
+        raise PlotInputError(f"{run}: no such file or folder")
+    if is_run(run):
+        out = out or (run if run.is_dir() else run.with_suffix("").with_name(run.stem + "-plots"))
+        files = plot_run(run, out, alpha=cfg.calibrator.alpha)
+    else:
+        from mfrpinp.io.logs import open_log
+
+        data = open_log(run, cfg)
+        for line in describe_log(data):
+            typer.echo(line)
+        out = out or run.parent / f"{run.name if run.is_dir() else run.stem}-plots"
+        files = plot_log(data, out)
     typer.echo("wrote " + ", ".join(str(f) for f in files))
 
 
@@ -802,7 +820,8 @@ def eval_(
     scenario: Annotated[
         str,
         typer.Option(
-            help="sim-stationary, sim-terrain-change, sim-hf-denied or warthog.",
+            help="sim-stationary, sim-terrain-change, sim-hf-denied, warthog or bag (your "
+            "robot's log: --log, --config).",
         ),
     ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output directory.")],
@@ -810,8 +829,9 @@ def eval_(
         Path | None,
         typer.Option(
             "--log",
-            help="warthog only: the real robot's log, any format (default the Warthog CSV in "
-            "../shared/datasets); for your own robot's bag pass its --config.",
+            help="warthog and bag: the real robot's log, any format (ROS bag .db3/.mcap/.bag, "
+            "Warthog CSV, sim .npz; warthog's default: the Warthog CSV in ../shared/datasets); "
+            "bag reads it with --config (default config/default.yaml) and --set.",
         ),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed: simulator, weights, batches.", min=0)] = 0,
