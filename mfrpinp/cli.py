@@ -869,18 +869,14 @@ def eval_(
     if labels not in ("ukf", "truth"):
         raise typer.BadParameter("use ukf or truth", param_hint="--labels")
     from mfrpinp.evaluation.report import seed_summary
-    from mfrpinp.evaluation.runner import EvalInputError, run_eval
-    from mfrpinp.evaluation.scenarios import ScenarioError, build_scenario
+    from mfrpinp.evaluation.runner import run_eval
+    from mfrpinp.evaluation.scenarios import build_scenario
 
-    reports = []
-    try:
-        for k in range(seed, seed + seeds):
-            sc = build_scenario(scenario, k, quick, log, tuple(set_ or ()), config, duration)
-            where = out if seeds == 1 else out / f"seed{k}"
-            reports.append(run_eval(sc, where, k, iterations, progress, labels))
-    except (ScenarioError, EvalInputError) as exc:  # not MfrpinpErrors yet (evaluation/)
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+    reports = []  # a ScenarioError / EvalInputError (MfrpinpErrors) exits 2 with its message
+    for k in range(seed, seed + seeds):
+        sc = build_scenario(scenario, k, quick, log, tuple(set_ or ()), config, duration)
+        where = out if seeds == 1 else out / f"seed{k}"
+        reports.append(run_eval(sc, where, k, iterations, progress, labels))
     if seeds > 1:
         import json
 

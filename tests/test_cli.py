@@ -59,6 +59,8 @@ def test_bad_input_to_any_command_exits_2_with_one_line_naming_it(tmp_path):
         ("plot", str(bad_csv)): "neither a sim .npz log",
         ("keys", "--out", str(keys)): "exists",
         ("groundtruth", "--log", str(bad_csv), "--out", str(tmp_path / "f.npz")): str(bad_csv),
+        ("eval", "--scenario", "nope", "--out", str(tmp_path / "ev")): "unknown scenario",
+        ("eval", "--scenario", "bag", "--out", str(tmp_path / "ev")): "--log",
     }
     for args, named in cases.items():
         res = CliRunner().invoke(app, list(args))

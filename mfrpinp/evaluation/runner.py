@@ -93,6 +93,7 @@ from mfrpinp.core.model import Trainer, physics_baselines, predict_states
 from mfrpinp.core.physics import g1, g2
 from mfrpinp.core.recursion_samples import denial_windows, recursion_samples
 from mfrpinp.core.units import NS
+from mfrpinp.errors import MfrpinpError
 from mfrpinp.evaluation.scenarios import Scenario
 from mfrpinp.io.tum import position_ape, write_tum
 
@@ -107,7 +108,7 @@ STATE_NAMES = ("x", "y", "theta", "xdot", "ydot", "thetadot")
 ROLLING_WINDOW = 200
 
 
-class EvalInputError(ValueError):
+class EvalInputError(MfrpinpError):
     """The scenario's data cannot be evaluated (too few samples, no HF states …)."""
 
 

@@ -31,6 +31,7 @@ from pathlib import Path
 
 from mfrpinp.config import Config, load_config
 from mfrpinp.core.streams import SensorLog
+from mfrpinp.errors import MfrpinpError
 
 SCENARIOS = ("sim-stationary", "sim-terrain-change", "sim-hf-denied", "warthog", "bag")
 # Scenarios that read a real log (``--log``); the others simulate theirs.
@@ -38,7 +39,7 @@ LOG_SCENARIOS = ("warthog", "bag")
 REPO = Path(__file__).resolve().parents[2]
 
 
-class ScenarioError(ValueError):
+class ScenarioError(MfrpinpError):
     """Unknown scenario, missing log, or a log too short for the scenario."""
 
 
