@@ -347,7 +347,8 @@ def test_live_ros_topics_come_in_through_the_bridge(router, spawn, collector, mo
             # One step at a time: the bridge feeds sensor queues that keep the newest sample
             # (as on a robot), so a burst faster than a loaded machine drains would lose some.
             wait_for(
-                lambda i=i: got.count(KEYS.imu) > i and got.count(KEYS.wheels) > i, 10,
+                lambda i=i: got.count(KEYS.imu) > i and got.count(KEYS.wheels) > i
+                and got.count(KEYS.odom("icp")) > i // 5, 30,
                 f"step {i} through the bridge",
             )  # fmt: skip
         pubs["imu"].put(b"\x00\x01\x00\x00\x01", attachment=att)  # malformed CDR
@@ -355,7 +356,7 @@ def test_live_ros_topics_come_in_through_the_bridge(router, spawn, collector, mo
         wait_for(
             lambda: got.count(KEYS.imu) >= n and got.count(KEYS.wheels) >= n
             and got.count(KEYS.odom("icp")) >= n // 5,
-            20,
+            30,
             "the ROS messages on our keys",
         )  # fmt: skip
         imus = got.msgs[KEYS.imu][:n]
