@@ -517,6 +517,15 @@ class InferenceConfig(_Section):
         "filter's g2 step on its gyro-fused yaw rate (the gyro measures yaw rate directly; "
         "the model was trained on the raw, biased gyro and cannot know today's bias)",
     )
+    gyro_bias_window_s: float = Field(
+        10.0,
+        ge=0,
+        le=600,
+        description="the bias is measured over this baseline of HF headings (raw gyro "
+        "integral minus the HF heading change, :mod:`mfrpinp.core.gyro_bias`) and the HF "
+        "updates leave it alone: a fused odometry turns with the raw gyro between its pose "
+        "fixes, so its short-term heading hides the bias. 0: the HF updates estimate it",
+    )
     gyro_bias_init_std: float = Field(0.01, ge=0, description="initial bias std [rad/s]")
     gyro_bias_rw: float = Field(5e-4, ge=0, description="bias random walk [rad/s/sqrt(s)]")
     gyro_gate_d2: float = Field(

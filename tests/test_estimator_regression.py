@@ -116,7 +116,9 @@ def run(cfg: Config, log, model: NumpyMFRPINP | None) -> dict[str, np.ndarray]:
 def _config(variant: str | None, jacobian: str = "central") -> Config:
     mc = TINY if variant is None else TINY.model_copy(update=VARIANTS[variant])
     cfg = Config()
-    inf = cfg.inference.model_copy(update={"jacobian": jacobian})
+    # The bias window (a science change made after the recording) is off: this test holds the
+    # step's computation, not the bias estimator, to the recorded run.
+    inf = cfg.inference.model_copy(update={"jacobian": jacobian, "gyro_bias_window_s": 0.0})
     return cfg.model_copy(update={"model": mc, "inference": inf})
 
 

@@ -24,8 +24,13 @@ with a 7×7 covariance P. What is published is the first six and their 6×6 bloc
   the fallback's uncertainty is its own, never the learned model's q̂.
 * **Gyro**: before each prediction, the newest IMU sample stamped ≤ t_k updates the state as a
   measurement of ``θ̇ + b`` (noise: the UKF's configured gyro noise; gated). While HF states
-  arrive the bias is observable (the HF heading and yaw rate pin θ̇), and it is held — with its
-  random walk in P — through a denial; the model is fed the de-biased gyro.
+  arrive the bias is observable, and it is held — with its random walk in P — through a
+  denial; the model is fed the de-biased gyro. The bias is measured over a baseline of
+  ``gyro_bias_window_s`` of HF headings (:mod:`mfrpinp.core.gyro_bias`: the raw gyro's integral
+  minus the HF heading change, fused as a measurement of b, gated), and the HF updates do not
+  touch it (a consider update): a fused odometry turns with the raw gyro between its pose
+  fixes, so state by state its heading hides the bias (measured: bias 0.002-0.007 rad/s off
+  at the start of every denial with per-state updates).
 * **Update** on a high-fidelity (fused) state with its own covariance R: a Kalman update, not a
   snap. A late HF state (stamped ≤ the newest step, at most ``reanchor_max_age_s`` older) is
   data from the past: it is propagated with g2 through the inputs recorded since its stamp,
@@ -72,6 +77,7 @@ import numpy as np
 
 from mfrpinp.config import Config
 from mfrpinp.core.features import FeatureStream, from_increment_one, to_increment_one
+from mfrpinp.core.gyro_bias import HeadingWindowBias
 from mfrpinp.core.hf_drift import Odometer, drift_std
 from mfrpinp.core.kalman import increment_covariance, kalman_update, numeric_jacobian, sanitize
 from mfrpinp.core.physics import g1_one, g2, g2_jacobian, g2_one
@@ -135,6 +141,7 @@ Predict = Callable[[object, bool], tuple[np.ndarray, np.ndarray]]
 N_STATE = 7  # [x, y, θ, ẋ, ẏ, θ̇, gyro bias]
 _H_HF = np.eye(6, N_STATE)
 _H_GYRO = np.array([[0.0, 0, 0, 0, 0, 1, 1]])
+_H_BIAS = np.array([[0.0, 0, 0, 0, 0, 0, 1]])
 
 
 def mfrpinp_predictor(model) -> Predict:
@@ -206,6 +213,18 @@ class OnlineEstimator:
         self._gyro_used = -1  # stamp of the gyro sample fused last
         # Distance travelled since the HF odometry's origin: its drift grows with it.
         self._odo = Odometer()
+        self._bias_win: HeadingWindowBias | None = None
+        if ic.gyro_bias and ic.gyro_bias_window_s > 0:
+            self._bias_win = HeadingWindowBias(
+                ic.gyro_bias_window_s,
+                ic.gyro_bias_rw,
+                gstd,
+                cfg.model.imu_max_age_s,
+                ic.reanchor_max_age_s + 1.0,
+            )
+        # The HF updates leave the bias alone once the window measures it (before its first
+        # measurement — a fresh start, a frame jump — they are all there is).
+        self._bias_measured = False
 
     def _initial_cov(self) -> np.ndarray:
         ic = self.cfg.inference
@@ -238,6 +257,10 @@ class OnlineEstimator:
             self.stream.reset(imu=True)  # the IMU's clock restarted
             self._gyro.clear()
             self._gyro_used = -1
+            if self._bias_win is not None:
+                self._bias_win.reset()
+        if self._bias_win is not None:
+            self._bias_win.add_gyro(int(t_ns), float(gyro[2]))
         self._last_imu_t = int(t_ns) if last is None or restarted else max(int(t_ns), last)
         if np.isfinite(gyro[2]) and (not self._gyro or int(t_ns) > self._gyro[-1][0]):
             self._gyro.append((int(t_ns), float(gyro[2])))
@@ -256,6 +279,9 @@ class OnlineEstimator:
         self._gyro.clear()
         self._gyro_used = -1
         self._odo.reset()
+        if self._bias_win is not None:
+            self._bias_win.reset()
+        self._bias_measured = False
         self.counters["clock_resets"] = self.counters.get("clock_resets", 0) + 1
 
     def _fuse_gyro(self) -> None:
@@ -280,6 +306,20 @@ class OnlineEstimator:
             self.counters["gyro_gated"] = self.counters.get("gyro_gated", 0) + 1
             return
         self._set(x, P)
+
+    def _fuse_bias(self, t_ns: int, theta: float, theta_var: float) -> None:
+        """Fuse the windowed bias measurement due at this HF state, if any (gated)."""
+        assert self._bias_win is not None
+        m = self._bias_win.add_hf(t_ns, theta, theta_var)
+        if m is None:
+            return
+        x, P, d2 = kalman_update(self._x, self._P, np.array([m[0]]), _H_BIAS, np.array([[m[1]]]))
+        if d2 > self.cfg.inference.gyro_gate_d2 or not np.all(np.isfinite(x)):
+            self.counters["bias_gated"] = self.counters.get("bias_gated", 0) + 1
+            return
+        self.counters["bias_updates"] = self.counters.get("bias_updates", 0) + 1
+        self._set(x, P)
+        self._bias_measured = True
 
     def _set(self, x: np.ndarray, P: np.ndarray) -> None:
         """Adopt a new filter state if it is finite (else keep the last good one)."""
@@ -345,13 +385,16 @@ class OnlineEstimator:
             cur, u = t, u_next
         if not np.all(np.isfinite(x)):
             return
+        cov_th = R[2, 2]
         R = R + np.diag(self._q_phys) * (age / NS)
         rows = self._hf_rows
         ang = tuple(j for j, r in enumerate(rows) if r == 2)
         xf, Pf, d2 = kalman_update(
-            self._x, self._P, x[rows], self._H_hf, R[np.ix_(rows, rows)], angle_rows=ang
-        )
-        if self._hf_t is None or d2 > self.cfg.inference.hf_reset_d2:
+            self._x, self._P, x[rows], self._H_hf, R[np.ix_(rows, rows)],
+            angle_rows=ang, frozen=(6,) if self._bias_measured else (),
+        )  # fmt: skip
+        reset = self._hf_t is None or d2 > self.cfg.inference.hf_reset_d2
+        if reset:
             # The first HF state defines the frame; a far one means we diverged: take it.
             xf = np.concatenate([x, self._x[6:]])
             Pf = self._P.copy()
@@ -371,6 +414,11 @@ class OnlineEstimator:
         with contextlib.suppress(RuntimeError):
             self.stream.replace_anchor(self._x[:6])
         self.counters["reanchors"] += 1
+        if self._bias_win is not None:
+            if reset:  # the HF frame may have moved: no heading baseline across it
+                self._bias_win.reset()
+                self._bias_measured = False
+            self._fuse_bias(t_ns, float(state[2]), float(cov_th))
 
     def on_wheels(self, t_ns: int, omega: np.ndarray) -> StepEstimate | None:
         """The estimate for ``t_ns``; None for the very first sample (nothing to step from)."""

@@ -68,11 +68,14 @@ def kalman_update(
     H: np.ndarray,
     R: np.ndarray,
     angle_rows: tuple[int, ...] = (),
+    frozen: tuple[int, ...] = (),
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """One linear(ised) Kalman update of ``x`` ``[n]``, ``P`` ``[n, n]`` with measurement ``z``
     ``[m]`` = ``H x`` + noise of covariance ``R`` ``[m, m]``.
 
-    ``angle_rows``: rows of ``z`` that are angles (their innovation is wrapped). Returns
+    ``angle_rows``: rows of ``z`` that are angles (their innovation is wrapped). ``frozen``:
+    state indices this measurement must not change (their gain rows are zero, a "consider"
+    update: the Joseph form keeps P exact for that gain, their variance is unchanged). Returns
     ``(x⁺, P⁺, d²)`` with ``d²`` the innovation's squared Mahalanobis distance (for gating).
     The updated heading (state index ``THETA``) is wrapped.
     """
@@ -83,6 +86,8 @@ def kalman_update(
     S = 0.5 * (S + S.T)
     PHt = P @ H.T
     K = np.linalg.solve(S, PHt.T).T
+    if frozen:
+        K[list(frozen)] = 0.0
     d2 = float(y @ np.linalg.solve(S, y))
     x_new = x + K @ y
     if x_new.shape[0] > THETA:
