@@ -1,8 +1,8 @@
 """``mfrpinp train``: offline MFR-PINP training over logs (the logic behind the thin CLI).
 
-For each log: high-fidelity states (the ground-truth UKF over the whole log, ``fuse_log`` of
-:mod:`mfrpinp.core.groundtruth` — or of ``mfrpinp.core.ukf.offline`` — when present; with
-``hf="truth"``, or when no filter is available, the log's truth stream), then samples by
+For each log: high-fidelity states (the ground-truth UKF over the whole log,
+:func:`mfrpinp.core.groundtruth.fuse_log`; with ``hf="truth"`` the log's truth stream), then
+samples by
 :func:`mfrpinp.core.features.samples_from_hf`, split in time (the final
 ``train.heldout_fraction`` of every log is held out). Normalisation is fitted on the
 training split only. Writes ``OUT/checkpoint/`` (safetensors + JSON), ``OUT/curves.csv``,
@@ -12,8 +12,6 @@ training split only. Writes ``OUT/checkpoint/`` (safetensors + JSON), ``OUT/curv
 from __future__ import annotations
 
 import csv
-import importlib
-import importlib.util
 import json
 import logging
 import math
@@ -33,6 +31,7 @@ from mfrpinp.core.features import (
     samples_from_hf,
     split_heldout,
 )
+from mfrpinp.core.groundtruth import fuse_log
 from mfrpinp.core.label_smoother import hf_label_states
 from mfrpinp.core.streams import SensorLog
 from mfrpinp.errors import MfrpinpError
@@ -40,8 +39,6 @@ from mfrpinp.errors import MfrpinpError
 log = logging.getLogger(__name__)
 
 HfMode = Literal["auto", "truth", "ukf"]
-# Where the offline ground-truth filter ``fuse_log(log, cfg) -> (stamp_ns, state, cov)`` lives.
-UKF_MODULES = ("mfrpinp.core.groundtruth", "mfrpinp.core.ukf.offline")
 CURVE_FIELDS = (
     "iteration",
     "loss",
@@ -74,37 +71,18 @@ def hf_states(
 ) -> tuple[np.ndarray, np.ndarray, str]:
     """High-fidelity ``(stamp_ns [M], state [M, 6], source)`` for one log.
 
-    ``auto``: the offline ground-truth filter when it exists, else the truth stream;
-    ``ukf``: the filter only; ``truth``: the truth stream only.
+    ``auto`` and ``ukf``: the offline ground-truth filter over the log's own sensors (``ukf``
+    is kept as a name for scripts); ``truth``: the log's truth stream (a simulator's).
     """
-    fuse_log = _find_fuse_log() if mode in ("auto", "ukf") else None
-    if fuse_log is not None:
+    if mode in ("auto", "ukf"):
         try:
-            stamp, state, *_ = fuse_log(sensor_log, cfg)
+            fused = fuse_log(sensor_log, cfg)
         except ValueError as exc:
             raise TrainingInputError(f"{name}: the ground-truth filter failed: {exc}") from None
-        return np.asarray(stamp, dtype=np.int64), np.asarray(state, dtype=np.float64), "ukf"
-    if mode == "ukf":
-        raise TrainingInputError(f"--hf ukf: no fuse_log in {' or '.join(UKF_MODULES)}")
+        return fused.stamp_ns, fused.state, "ukf"
     if sensor_log.truth is not None:
         return sensor_log.truth.stamp_ns, sensor_log.truth.state, "truth"
-    raise TrainingInputError(
-        f"{name}: no high-fidelity states: the log has no truth stream and the ground-truth "
-        f"filter (fuse_log in {' or '.join(UKF_MODULES)}) is not available"
-    )
-
-
-def _find_fuse_log() -> Any:
-    for mod in UKF_MODULES:
-        try:
-            spec = importlib.util.find_spec(mod)
-        except ModuleNotFoundError:
-            spec = None
-        if spec is not None:
-            fn = getattr(importlib.import_module(mod), "fuse_log", None)
-            if fn is not None:
-                return fn
-    return None
+    raise TrainingInputError(f"{name}: no high-fidelity states: the log has no truth stream")
 
 
 def log_samples(

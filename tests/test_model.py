@@ -440,20 +440,18 @@ def test_train_cli_without_hf_states_fails_clearly(tmp_path):
     assert "no high-fidelity states" in res.output
 
 
-def test_hf_source_prefers_the_ground_truth_filter(monkeypatch):
+def test_hf_source_is_the_ground_truth_filter_unless_truth_is_asked_for():
     from mfrpinp import training_run
+    from mfrpinp.core.groundtruth import fuse_log
 
-    sl = simulate(Config(), 2.0, seed=4)
-    fused = (sl.truth.stamp_ns[::2], sl.truth.state[::2] + 1.0, None)
-    monkeypatch.setattr(training_run, "_find_fuse_log", lambda: lambda log, cfg: fused)
+    sl = simulate(Config(), 3.0, seed=4)
     stamp, state, src = training_run.hf_states(sl, Config(), "auto")
-    assert src == "ukf" and np.array_equal(state, fused[1])
+    fused = fuse_log(sl, Config())
+    assert src == "ukf" and np.array_equal(state, fused.state)
+    assert np.array_equal(stamp, fused.stamp_ns)
+    assert training_run.hf_states(sl, Config(), "ukf")[2] == "ukf"
     stamp, state, src = training_run.hf_states(sl, Config(), "truth")
     assert src == "truth" and np.array_equal(state, sl.truth.state)
-    monkeypatch.setattr(training_run, "_find_fuse_log", lambda: None)
-    assert training_run.hf_states(sl, Config(), "auto")[2] == "truth"
-    with pytest.raises(training_run.TrainingInputError, match="no fuse_log"):
-        training_run.hf_states(sl, Config(), "ukf")
 
 
 def test_physics_gains_have_their_own_learning_rate(stats):

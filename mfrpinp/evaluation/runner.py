@@ -380,9 +380,11 @@ def run_eval(
         )  # fmt: skip
 
     # Denials in the calibration part (same estimator, same denial length where the part
-    # allows): checkpoint selection and the published band's calibration use them.
-    cal_segs = _calib_segments(w.stamp_ns, sc, cuts)
-    band_segs = _calib_segments(w.stamp_ns, sc, cuts, CALIB_STARTS)  # the band's calibration
+    # allows, CALIB_STARTS staggered starts): checkpoint selection and the published band's
+    # calibration use them. Selection on one denial was a coin toss between checkpoints
+    # (seen: sim-hf-denied seed 0 kept iteration 0 of 300, one-step RMSE 1.00 x g2, while
+    # its test denials favoured the trained model).
+    cal_segs = band_segs = _calib_segments(w.stamp_ns, sc, cuts, CALIB_STARTS)
 
     def denial_rmse(name: str, trainer: Any) -> float:
         """Position RMSE of the estimator around this model (``trainer`` None: the physics
