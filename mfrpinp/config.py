@@ -583,7 +583,13 @@ class CalibratorConfig(_Section):
         "(one q̂ from live pairs, HF present)",
     )
     denial_s: float = Field(30.0, gt=0, le=600, description="length of those denials [s]")
-    denial_warm_s: float = Field(10.0, ge=0, le=600, description="HF-fed run-in before each [s]")
+    denial_warm_s: float = Field(
+        30.0,
+        ge=0,
+        le=600,
+        description="HF-fed run-in before each [s]: longer than inference.gyro_bias_window_s, "
+        "so that the replayed estimator has measured the gyro bias as the served one has",
+    )
     horizon_window: int = Field(
         20_000,
         ge=10,
