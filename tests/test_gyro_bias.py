@@ -132,3 +132,20 @@ def test_the_estimator_learns_the_bias_from_an_odometry_that_follows_the_raw_gyr
     assert abs(windowed.gyro_bias - bias) < 0.15 * bias
     # State by state, the odometry's heading turns with the raw gyro: the bias looks smaller.
     assert abs(per_state.gyro_bias - bias) > 2 * abs(windowed.gyro_bias - bias)
+
+
+def test_a_consider_update_leaves_the_frozen_state_and_its_variance_alone():
+    from mfrpinp.core.kalman import kalman_update
+
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(7, 7))
+    P = A @ A.T + 0.1 * np.eye(7)
+    x = rng.normal(size=7)
+    H = np.eye(7)[[2]]  # a heading measurement, correlated with the bias through P
+    z, R = np.array([x[2] + 0.5]), np.array([[0.01]])
+    xf, Pf, _ = kalman_update(x, P, z, H, R, frozen=(6,))
+    xu, Pu, _ = kalman_update(x, P, z, H, R)
+    assert xf[6] == x[6] and Pf[6, 6] == pytest.approx(P[6, 6], rel=1e-12)
+    assert xu[6] != x[6] and Pu[6, 6] < P[6, 6]  # unfrozen, the heading moves the bias
+    assert xf[2] == pytest.approx(xu[2])  # the measured state is updated the same way
+    assert np.all(np.linalg.eigvalsh(Pf) > 0) and np.allclose(Pf, Pf.T)

@@ -103,7 +103,8 @@ LEARNED = ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci", "dkf")
 ALL_MODELS = ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci", "dkf", "ukf_lf", "g1", "g2")
 ESTIMATORS = ("mfrpinp", "dkf", "filter_g2")  # run through the shipped OnlineEstimator
 CALIB_STARTS = 4  # staggered calibration denials for the trajectory band (_calib_segments)
-PROCESS_NOISE_SCALES = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)  # × inference.process_noise_scale, tried on calib
+# × inference.process_noise_scale, tried on the calibration denials
+PROCESS_NOISE_SCALES = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
 STATE_NAMES = ("x", "y", "theta", "xdot", "ydot", "thetadot")
 ROLLING_WINDOW = 200
 
