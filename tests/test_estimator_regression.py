@@ -189,7 +189,9 @@ def test_on_wheels_outputs_equal_the_recorded_run(ref, drive, variant, jacobian)
         assert counters["learned"] > 500
     if variant == "imu":
         assert counters.get("imu_stale", 0) >= 1
-    assert json.loads(str(got["counters"])) == counters
+    # The recording predates the IMU stream's own restart counter (the stream clock): the run's
+    # IMU clock restarts once, with the wheels'; every recorded counter is held as it was.
+    assert json.loads(str(got["counters"])) == {**counters, "imu_clock_resets": 1}
     for k in ("none", "stamp_ns", "from_stamp_ns", "mode"):
         np.testing.assert_array_equal(got[k], want[k], err_msg=k)
     for k in FLOATS:

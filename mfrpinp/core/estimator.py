@@ -48,7 +48,9 @@ with a 7×7 covariance P. What is published is the first six and their 6×6 bloc
   estimator's own odometer since it started). See :mod:`mfrpinp.core.hf_drift`.
 * Wheel stamps more than ``rates.clock_reset_s`` behind the newest mean the source restarted
   (a log replayed again, a driver's clock reset): a fresh recursion starts; smaller steps back
-  are stale or duplicated samples and are dropped.
+  are stale or duplicated samples and are dropped (counted: ``stale_wheels``). The IMU stream
+  is judged on its own the same way (``imu_clock_resets``, ``stale_imu``). The rules are
+  :mod:`mfrpinp.core.stream_clock`'s.
 * A wheel gap longer than ``max_gap_s`` restarts the context window; one longer than
   ``model.max_step_s`` (the longest step the model was trained on) is stepped with g2 and
   restarts the window too (the same samples the trainer leaves out).
@@ -82,6 +84,7 @@ from mfrpinp.core.hf_drift import Odometer, drift_std
 from mfrpinp.core.kalman import increment_covariance, kalman_update, numeric_jacobian, sanitize
 from mfrpinp.core.physics import g1_one, g2, g2_jacobian, g2_one
 from mfrpinp.core.serving import NumpyMFRPINP, numpy_predictor
+from mfrpinp.core.stream_clock import StreamClock, Tick
 from mfrpinp.core.ukf.settings import RL_COMPONENTS
 from mfrpinp.core.units import NS
 
@@ -206,7 +209,9 @@ class OnlineEstimator:
         imu = cfg.ukf.sensors.get("imu")
         gstd = 0.02 if imu is None else float(imu.noise_std[RL_COMPONENTS.index("vyaw")])
         self._gyro_R = np.array([[gstd**2]])
-        self._last_imu_t: int | None = None
+        # Stream time of the wheels (its newest is ``_t``) and of the IMU.
+        self._wheel_clock = StreamClock.from_config(cfg)
+        self._imu_clock = StreamClock.from_config(cfg)
         # Recent gyro samples (stamp, yaw rate): the newest one stamped ≤ the newest step is
         # fused at the next prediction (later ones are future data for that step).
         self._gyro: collections.deque[tuple[int, float]] = collections.deque(maxlen=64)
@@ -251,17 +256,19 @@ class OnlineEstimator:
         """An IMU sample (body-frame gyro [3] rad/s, specific force [3] m/s²): model input and,
         with ``fuse_gyro``, a yaw-rate measurement (fused at the next step)."""
         gyro, accel = np.asarray(gyro, dtype=float), np.asarray(accel, dtype=float)
-        last = self._last_imu_t
-        restarted = last is not None and t_ns < last - int(self.cfg.rates.clock_reset_s * NS)
-        if restarted:
+        tick = self._imu_clock.observe(int(t_ns))
+        if tick is Tick.STALE:  # what follows would ignore it too: drop it once, counted
+            self.counters["stale_imu"] = self.counters.get("stale_imu", 0) + 1
+            return
+        if tick is Tick.RESTART:
             self.stream.reset(imu=True)  # the IMU's clock restarted
             self._gyro.clear()
             self._gyro_used = -1
             if self._bias_win is not None:
                 self._bias_win.reset()
+            self.counters["imu_clock_resets"] = self.counters.get("imu_clock_resets", 0) + 1
         if self._bias_win is not None:
             self._bias_win.add_gyro(int(t_ns), float(gyro[2]))
-        self._last_imu_t = int(t_ns) if last is None or restarted else max(int(t_ns), last)
         if np.isfinite(gyro[2]) and (not self._gyro or int(t_ns) > self._gyro[-1][0]):
             self._gyro.append((int(t_ns), float(gyro[2])))
         # The model sees the de-biased yaw rate (the bias is a filter state, held in a denial).
@@ -425,10 +432,12 @@ class OnlineEstimator:
         omega = np.asarray(omega, dtype=float).reshape(2)
         t_ns = int(t_ns)
         out: StepEstimate | None = None
-        if self._t is not None and t_ns < self._t - int(self.cfg.rates.clock_reset_s * NS):
+        tick = self._wheel_clock.observe(t_ns)
+        if tick is Tick.RESTART:
             self._clock_reset()
-        if self._t is not None and t_ns <= self._t:
-            return None  # stale or duplicated stamp: the recursion only moves forward
+        elif tick is Tick.STALE:  # stale or duplicated stamp: the recursion only moves forward
+            self.counters["stale_wheels"] = self.counters.get("stale_wheels", 0) + 1
+            return None
         if self._t is not None and (t_ns - self._t) > self.cfg.inference.max_gap_s * NS:
             self.stream.reset()
             self.counters["restarts"] += 1

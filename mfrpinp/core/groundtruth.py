@@ -22,6 +22,7 @@ import numpy as np
 
 from mfrpinp.config import Config
 from mfrpinp.core.physics import wheel_twist
+from mfrpinp.core.stream_clock import Tick, classify, reset_ns
 from mfrpinp.core.streams import FusedStream, SensorLog, merged_events
 from mfrpinp.core.ukf import FusionOutcome, InertialEstimate, PlanarUkf
 from mfrpinp.core.units import NS as _NS
@@ -57,16 +58,21 @@ class GroundTruthFuser:
         self.last_hf_ns: int | None = None  # stamp of the newest ICP/VO pose fused
         self.skipped: dict[str, int] = {}
         self.clock_resets = 0
-        self._reset_ns = int(cfg.rates.clock_reset_s * _NS)
+        self._reset_ns = reset_ns(cfg)
 
     def _check_clock(self, t_ns: int) -> None:
         """A stamp ``rates.clock_reset_s`` behind the filter means the sources restarted (a log
-        replayed again, a driver's clock reset): start a fresh filter instead of rejecting
-        every sample as out of order until the old clock is caught up."""
-        if self.ukf.time_ns is None or t_ns >= self.ukf.time_ns - self._reset_ns:
+        replayed again, a driver's clock reset; :mod:`mfrpinp.core.stream_clock`): start a fresh
+        filter instead of rejecting every sample as out of order until the old clock is caught
+        up. A smaller step back is left to the UKF (its late tolerance, its out_of_order
+        count): the reference is the filter's time, which only fused samples move."""
+        if classify(t_ns, self.ukf.time_ns, self._reset_ns, equal_is_new=True) is not Tick.RESTART:
             return
         self.ukf = PlanarUkf(self.cfg.ukf)
         self._last_wheels, self._next_tick, self._last_used_ns = None, None, None
+        # The old time line's newest pose lies in the new one's future: kept, every output for
+        # as long as the jump would pass as high fidelity without a pose.
+        self.last_hf_ns = None
         self.clock_resets += 1
 
     # -- inputs --------------------------------------------------------------------------

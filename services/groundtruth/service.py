@@ -18,6 +18,7 @@ from mfrpinp.config import Config
 from mfrpinp.core.groundtruth import GroundTruthFuser
 from mfrpinp.core.hf_drift import Odometer
 from mfrpinp.core.reorder import ReorderBuffer
+from mfrpinp.core.stream_clock import reset_ns
 from mfrpinp.core.ukf import InertialEstimate
 from mfrpinp.schemas import FusedState, Imu, Odometry, Wheels
 
@@ -31,7 +32,7 @@ def source_label(cfg: Config) -> str:
 
 def run(cfg: Config, install_signals: bool = True) -> int:
     fuser = GroundTruthFuser(cfg)
-    reorder = ReorderBuffer(int(cfg.groundtruth.reorder_s * 1e9))
+    reorder = ReorderBuffer(int(cfg.groundtruth.reorder_s * 1e9), reset_ns(cfg))
     lock = threading.Lock()  # the health thread reads counters while the dispatcher fuses
     label = source_label(cfg)
     with ServiceRuntime(cfg, "groundtruth", install_signals=install_signals) as rt:
@@ -84,6 +85,7 @@ def run(cfg: Config, install_signals: bool = True) -> int:
             with lock:
                 c = {f"ukf.{k}": v for k, v in fuser.counters().items()}
                 c["reorder.too_late"] = reorder.too_late
+                c["reorder.restarts"] = reorder.restarts
                 return c
 
         rt.bus.subscribe(rt.keys.wheels, Wheels, handler("wheels"), SENSOR)
