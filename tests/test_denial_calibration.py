@@ -20,6 +20,7 @@ from mfrpinp.core.features import align_states
 from mfrpinp.core.label_smoother import hf_label_states
 from mfrpinp.core.recursion_samples import RecentStreams
 from mfrpinp.core.sim import simulate
+from mfrpinp.core.stream_clock import reset_ns
 from mfrpinp.core.units import NS
 from mfrpinp.schemas import Quantile
 from mfrpinp.schemas.codec import decode, encode
@@ -125,7 +126,9 @@ def test_denial_scores_are_the_propagated_band_against_the_hf_states(log):
 
 def test_the_online_denial_is_the_offline_one_over_the_same_window(log):
     w, tr, imu = log.wheels, log.truth, log.imu
-    recent = RecentStreams(CFG.calibrator.denial_s + CFG.calibrator.denial_warm_s + 2.0)
+    recent = RecentStreams(
+        CFG.calibrator.denial_s + CFG.calibrator.denial_warm_s + 2.0, reset_ns(CFG)
+    )
     assert online_denial_scores(CFG, recent) is None  # nothing yet
     for t, u in zip(w.stamp_ns, w.omega, strict=True):
         recent.add_wheels(int(t), u)

@@ -157,6 +157,7 @@ def test_stale_and_duplicated_stamps_are_dropped(log):
     assert est.on_wheels(t_last, np.ones(2)) is None  # duplicate
     assert est.on_wheels(t_last - NS // 2, np.ones(2)) is None  # 0.5 s back: stale
     assert est.counters.get("clock_resets", 0) == 0
+    assert est.counters["stale_wheels"] == 2  # dropped, not silently
     assert est.on_wheels(t_last + NS // 50, np.ones(2)) is not None  # the recursion goes on
 
 
@@ -165,6 +166,8 @@ def test_a_restarted_source_restarts_the_recursion(log):
     first = _drive(est, log, shift_ns=60 * NS)  # the source ran once, 60 s later in its clock
     again = _drive(est, log)  # ... and restarts from its beginning
     assert est.counters["clock_resets"] == 1
+    assert est.counters["imu_clock_resets"] == 1  # the IMU's clock, judged on its own
+    assert "stale_wheels" not in est.counters and "stale_imu" not in est.counters
     assert again[0] is None and all(o is not None for o in again[1:])  # not stuck as stale
     # The fresh recursion is the same as a fresh estimator's (the old one left no trace).
     fresh = _drive(OnlineEstimator(CFG), log)

@@ -13,7 +13,7 @@ def _truth(x: float, vx: float) -> np.ndarray:
 
 
 def test_pairs_read_the_truth_with_the_training_label_operator():
-    p = EstimateTruthPairer(max_age_s=0.05)
+    p = EstimateTruthPairer(max_age_s=0.05, reset_ns=2 * NS)
     ms = 1_000_000
     assert p.add_estimate(15 * ms, np.ones(6), np.ones(6))
     assert p.add_truth(10 * ms, _truth(0.0, 2.0)) == []

@@ -17,6 +17,7 @@ from mfrpinp.core.recursion_samples import (
     recursion_samples,
 )
 from mfrpinp.core.sim import simulate
+from mfrpinp.core.stream_clock import reset_ns
 from mfrpinp.core.units import NS
 
 CFG = load_config(
@@ -77,7 +78,9 @@ def test_samples_are_anchored_on_the_recursion_and_labelled_with_the_hf_motion(l
 def test_the_online_streams_give_the_offline_samples_of_the_same_window(log):
     w, imu = log.wheels, log.imu
     hn, hs, hc = _hf(log)
-    recent = RecentStreams(CFG.train.recursion_deny_s + CFG.train.recursion_warm_s + 2.0)
+    recent = RecentStreams(
+        CFG.train.recursion_deny_s + CFG.train.recursion_warm_s + 2.0, reset_ns(CFG)
+    )
     assert recent.window(4.0, 2.0) is None
     # Fed one message at a time (as the trainer's dispatcher does), up to 12 s in.
     t_end = int(w.stamp_ns[0]) + 12 * NS
@@ -122,7 +125,7 @@ def test_the_trainer_adds_samples_from_its_models_own_recursion(log):
         imu=log_imu_features(w.stamp_ns, log.imu, mc.imu_age),
     )  # fmt: skip
     st = TrainerState(CFG, None)
-    recent = RecentStreams(8.0)
+    recent = RecentStreams(8.0, reset_ns(CFG))
     lock = threading.Lock()
     assert st.add_recursion_samples(recent, lock) == 0  # no model yet
     st.seed(base.select(base.has_label), "sim")

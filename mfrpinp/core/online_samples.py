@@ -16,6 +16,12 @@ the last ``trainer.history_s`` seconds and returns only the samples it has not r
   (an estimate is *for* a wheel stamp, ``target_stamp_ns``), no label — the LF NP's target is
   g1 of the anchor, so it learns on the anchors it meets inside a recursion, HF or not.
 
+Stream time (:mod:`mfrpinp.core.stream_clock`): each of the four series has its clock. A stamp
+at or behind its series' newest is stale (dropped, counted per series); one more than
+``rates.clock_reset_s`` behind it means the source restarted its clock: every series is cleared
+(nothing kept belongs to the new time line) and the samples already returned are forgotten, so
+the new time line's samples are built and returned from its start (``clock_resets``).
+
 Pure: no bus, no clock.
 """
 
@@ -35,19 +41,28 @@ from mfrpinp.core.features import (
     samples_from_hf,
 )
 from mfrpinp.core.label_smoother import hf_label_states, label_lag_s
+from mfrpinp.core.stream_clock import StreamClock, Tick, reset_ns
 
 
 class _Series:
-    """A time-ordered ``(stamp_ns, vector)`` history trimmed to a horizon."""
+    """A time-ordered ``(stamp_ns, vector)`` history trimmed to a horizon, with its clock."""
 
-    def __init__(self) -> None:
+    def __init__(self, reset_ns: int) -> None:
         self.items: collections.deque[tuple[int, np.ndarray]] = collections.deque()
+        self.clock = StreamClock(reset_ns)
 
-    def add(self, t: int, v: np.ndarray) -> bool:
-        if self.items and t <= self.items[-1][0]:
-            return False  # late or duplicated: the builder only moves forward
-        self.items.append((int(t), np.asarray(v, dtype=np.float64)))
-        return True
+    def add(self, t: int, v: np.ndarray) -> Tick:
+        """Append unless stale (late or duplicated: the builder only moves forward); on a
+        restart the caller clears every series, this one included, before it is appended."""
+        tick = self.clock.observe(int(t))
+        if tick is not Tick.STALE:
+            self.items.append((int(t), np.asarray(v, dtype=np.float64)))
+        return tick
+
+    def clear(self) -> None:
+        """Forget the items and the clock (another series' source restarted)."""
+        self.items.clear()
+        self.clock.forget()
 
     def trim(self, horizon_ns: int) -> None:
         while self.items and self.items[0][0] < horizon_ns:
@@ -68,10 +83,34 @@ class OnlineSampleBuilder:
 
     def __init__(self, cfg: Config) -> None:
         self.cfg = cfg
-        self.wheels, self.hf, self.est, self.imu = _Series(), _Series(), _Series(), _Series()
+        r = reset_ns(cfg)
+        self.wheels, self.hf, self.est, self.imu = _Series(r), _Series(r), _Series(r), _Series(r)
         self.last_hf_stamp = -1
         self.last_lf_stamp = -1
         self.since_build = 0
+        self.clock_resets = 0
+
+    def _series(self) -> dict[str, _Series]:
+        return {"wheels": self.wheels, "hf": self.hf, "estimates": self.est, "imu": self.imu}
+
+    def _add(self, series: _Series, t: int, v: np.ndarray) -> bool:
+        """Add to ``series`` by its clock (see the module docstring); False when stale."""
+        t = int(t)
+        if series.clock.peek(t) is Tick.RESTART:
+            for s in self._series().values():
+                if s is not series:
+                    s.clear()
+            series.items.clear()  # its clock moves to ``t`` (and counts) in add()
+            self.last_hf_stamp = self.last_lf_stamp = -1
+            self.since_build = 0
+            self.clock_resets += 1
+        return series.add(t, v) is not Tick.STALE
+
+    def counters(self) -> dict[str, int]:
+        """``clock_resets`` and, per series, ``stale_<series>`` (stamps dropped as stale)."""
+        c = {f"stale_{k}": s.clock.stale for k, s in self._series().items()}
+        c["clock_resets"] = self.clock_resets
+        return c
 
     def _trim(self, now_ns: int) -> None:
         horizon = now_ns - int(self.cfg.trainer.history_s * NS)
@@ -80,7 +119,7 @@ class OnlineSampleBuilder:
 
     def add_wheels(self, t: int, omega: np.ndarray) -> tuple[Samples | None, Samples | None]:
         """A wheel sample; every ``build_every`` of them, the new ``(HF, LF)`` samples."""
-        if not self.wheels.add(t, omega):
+        if not self._add(self.wheels, t, omega):
             return None, None
         self._trim(int(t))
         self.since_build += 1
@@ -90,15 +129,15 @@ class OnlineSampleBuilder:
         return self.build_hf(), self.build_lf()
 
     def add_hf(self, t: int, state: np.ndarray) -> None:
-        self.hf.add(t, state)
+        self._add(self.hf, t, state)
 
     def add_estimate(self, target_t: int, mean: np.ndarray) -> None:
-        self.est.add(target_t, mean)
+        self._add(self.est, target_t, mean)
 
     def add_imu(self, t: int, gyro_z: float, accel_xy: np.ndarray) -> None:
         v = np.array([gyro_z, *np.asarray(accel_xy, dtype=np.float64).reshape(2)])
         if np.all(np.isfinite(v)):
-            self.imu.add(t, v)
+            self._add(self.imu, t, v)
 
     def _imu_at(self, w_t: np.ndarray) -> np.ndarray | None:
         """IMU features at the wheel stamps, as :func:`~mfrpinp.core.features.align_imu`."""

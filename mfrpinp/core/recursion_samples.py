@@ -37,6 +37,7 @@ from mfrpinp.core.features import (
     to_increment,
 )
 from mfrpinp.core.label_smoother import hf_label_states
+from mfrpinp.core.stream_clock import StreamClock, Tick
 from mfrpinp.core.streams import ImuStream
 from mfrpinp.core.units import NS
 
@@ -123,32 +124,34 @@ def recursion_samples(
     return Samples.concat(parts)
 
 
-RESTART_BACK_NS = NS  # a stamp this far behind the newest is a restarted clock, not a late one
-
-
 class RecentStreams:
     """The last ``keep_s`` of wheels, IMU and HF states, as arrays for
     :func:`recursion_samples` — the online trainer's view of what the robot just did.
 
     Fed one message at a time (stamps must increase per stream; others are dropped and counted
-    in ``dropped``; one more than a second behind means the source restarted its clock, and
-    everything kept is cleared, counted in ``restarts``); :meth:`window` returns
+    in ``dropped``; one more than ``reset_ns`` behind its stream's newest means the source
+    restarted its clock — :mod:`mfrpinp.core.stream_clock` — and everything kept is cleared,
+    counted in ``restarts``); :meth:`window` returns
     ``(deny_from, deny_to)`` for the newest denial that fits: ``warm_s`` of HF-fed run-in,
     then ``deny_s`` whose HF states are withheld — but whose HF states exist, so every step
     can be labelled.
     """
 
-    def __init__(self, keep_s: float) -> None:
+    def __init__(self, keep_s: float, reset_ns: int) -> None:
+        """``keep_s``: how much of each stream is kept [s]; ``reset_ns``: a stamp this far behind
+        its stream's newest is a restarted clock (``rates.clock_reset_s``)."""
         self.keep_ns = int(keep_s * NS)
+        self.reset_ns = int(reset_ns)
         self.wheels: collections.deque[tuple[int, np.ndarray]] = collections.deque()
         self.imu: collections.deque[tuple[int, np.ndarray, np.ndarray]] = collections.deque()
         self.hf: collections.deque[tuple[int, np.ndarray, np.ndarray]] = collections.deque()
+        self._clocks = {k: StreamClock(self.reset_ns) for k in ("wheels", "imu", "hf")}
         self.dropped = 0
         self.restarts = 0
 
     def snapshot(self) -> RecentStreams:
         """A copy to read while the original keeps being fed (its arrays are not mutated)."""
-        out = RecentStreams(self.keep_ns / NS)
+        out = RecentStreams(self.keep_ns / NS, self.reset_ns)
         out.wheels, out.imu, out.hf = (
             collections.deque(self.wheels),
             collections.deque(self.imu),
@@ -156,15 +159,18 @@ class RecentStreams:
         )
         return out
 
-    def _push(self, q: collections.deque, item: tuple) -> None:
-        if q and item[0] < q[-1][0] - RESTART_BACK_NS:
+    def _push(self, stream: str, item: tuple) -> None:
+        q: collections.deque = getattr(self, stream)
+        tick = self._clocks[stream].observe(item[0])
+        if tick is Tick.RESTART:
             # A source restarted its clock (a log replayed again): what is kept belongs to
             # another time line, and keeping it would refuse every new sample.
-            self.wheels.clear()
-            self.imu.clear()
-            self.hf.clear()
+            for name, clock in self._clocks.items():
+                getattr(self, name).clear()
+                if name != stream:
+                    clock.forget()
             self.restarts += 1
-        if q and item[0] <= q[-1][0]:
+        elif tick is Tick.STALE:
             self.dropped += 1
             return
         q.append(item)
@@ -172,17 +178,17 @@ class RecentStreams:
             q.popleft()
 
     def add_wheels(self, t_ns: int, omega: np.ndarray) -> None:
-        self._push(self.wheels, (int(t_ns), np.asarray(omega, dtype=float).reshape(2)))
+        self._push("wheels", (int(t_ns), np.asarray(omega, dtype=float).reshape(2)))
 
     def add_imu(self, t_ns: int, gyro: np.ndarray, accel: np.ndarray) -> None:
         g = np.asarray(gyro, dtype=float).reshape(3)
         a = np.asarray(accel, dtype=float).reshape(3)
-        self._push(self.imu, (int(t_ns), g, a))
+        self._push("imu", (int(t_ns), g, a))
 
     def add_hf(self, t_ns: int, state: np.ndarray, cov: np.ndarray) -> None:
         s = np.asarray(state, dtype=float).reshape(6)
         c = np.asarray(cov, dtype=float).reshape(6, 6)
-        self._push(self.hf, (int(t_ns), s, c))
+        self._push("hf", (int(t_ns), s, c))
 
     def window(self, deny_s: float, warm_s: float) -> tuple[int, int] | None:
         """The newest ``(deny_from, deny_to)`` with HF states and wheels over all of

@@ -31,6 +31,7 @@ from mfrpinp.core.conformal import ConformalCalibrator, HorizonCalibrator
 from mfrpinp.core.denial_calibration import online_denial_scores
 from mfrpinp.core.pairing import EstimateTruthPairer, Pair
 from mfrpinp.core.recursion_samples import RecentStreams
+from mfrpinp.core.stream_clock import reset_ns
 from mfrpinp.core.units import NS
 from mfrpinp.io.keys import KeyFileError, signer_from_config
 from mfrpinp.schemas import Estimate, FusedState, Imu, Quantile, Weights, Wheels
@@ -48,7 +49,9 @@ def run(cfg: Config, install_signals: bool = True) -> int:
         return 2
     cc = cfg.calibrator
     cal = ConformalCalibrator(cc.alpha, cc.window, cc.mode, cc.aci_gamma, cc.window)
-    pairer = EstimateTruthPairer(cc.truth_buffer, cc.max_pending, cfg.model.hf_max_age_s)
+    pairer = EstimateTruthPairer(
+        cc.truth_buffer, cc.max_pending, cfg.model.hf_max_age_s, reset_ns=reset_ns(cfg)
+    )
     horizon = HorizonCalibrator(cc.alpha, cc.horizon_edges_s, cc.horizon_window)
     lock = threading.Lock()
     latest: list[Quantile | None] = [None]
@@ -56,7 +59,7 @@ def run(cfg: Config, install_signals: bool = True) -> int:
     since_publish = 0
     # The calibrator's own denials: recent streams and the model in use.
     denials = cc.denial_every_s > 0
-    recent = RecentStreams(cc.denial_warm_s + cc.denial_s + 2.0)
+    recent = RecentStreams(cc.denial_warm_s + cc.denial_s + 2.0, reset_ns(cfg))
     recent_lock = threading.Lock()  # the dispatcher writes, the denial thread reads
     model: list = [None]  # (forward, predict) of the verified weights in use
     scored_to: list[int | None] = [None]  # end of the last window scored [ns]
@@ -180,7 +183,9 @@ def run(cfg: Config, install_signals: bool = True) -> int:
 
         def counters() -> dict[str, int]:
             with lock:
-                return {f"pairs.{k}": v for k, v in pairer.counters.items()}
+                c = {f"pairs.{k}": v for k, v in pairer.counters.items()}
+            c["recent.dropped"], c["recent.restarts"] = recent.dropped, recent.restarts
+            return c
 
         rt.bus.subscribe(rt.keys.estimate, Estimate, on_estimate, SENSOR)
         rt.bus.subscribe(rt.keys.groundtruth, FusedState, on_truth, SENSOR)

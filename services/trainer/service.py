@@ -42,6 +42,7 @@ from mfrpinp.core.model.trainer import Trainer
 from mfrpinp.core.online_samples import OnlineSampleBuilder
 from mfrpinp.core.recursion_samples import RecentStreams, online_recursion_samples
 from mfrpinp.core.signing import Signer
+from mfrpinp.core.stream_clock import reset_ns
 from mfrpinp.core.streams import SensorLog
 from mfrpinp.core.units import NS
 from mfrpinp.io.checkpoint import (
@@ -286,7 +287,9 @@ def run(
     builder = OnlineSampleBuilder(cfg)
     tc = cfg.trainer
     # What the robot just did, for samples anchored on the model's own recursion.
-    recent = RecentStreams(cfg.train.recursion_warm_s + cfg.train.recursion_deny_s + 2.0)
+    recent = RecentStreams(
+        cfg.train.recursion_warm_s + cfg.train.recursion_deny_s + 2.0, reset_ns(cfg)
+    )
     recent_lock = threading.Lock()  # the dispatcher writes, the training thread reads
 
     with ServiceRuntime(cfg, "trainer", install_signals=install_signals) as rt:
@@ -323,6 +326,10 @@ def run(
         def counters() -> dict[str, int]:
             c, g = st.health()
             rt.gauges.update(g)
+            # Stream time of the online samples (stale stamps, restarted clocks) and the recent
+            # streams behind the recursion samples; plain ints, read without the dispatcher.
+            c.update({f"samples.{k}": v for k, v in builder.counters().items()})
+            c["recent.dropped"], c["recent.restarts"] = recent.dropped, recent.restarts
             return c
 
         rt.bus.subscribe(rt.keys.wheels, Wheels, on_wheels, SENSOR)
