@@ -9,6 +9,7 @@ from mfrpinp.config import load_config
 from mfrpinp.core import features as F  # noqa: N812
 from mfrpinp.core.online_samples import OnlineSampleBuilder
 from mfrpinp.core.sim import simulate
+from mfrpinp.core.units import NS
 
 
 @pytest.fixture(scope="module")
@@ -29,24 +30,27 @@ def log(cfg):
     return simulate(cfg, 12.0, seed=5)
 
 
-def _feed(cfg, log, estimates=None):
-    """Stream the log into a builder (HF state right after its wheel sample, as over the bus)."""
-    b = OnlineSampleBuilder(cfg)
+def _feed(cfg, log, estimates=None, b=None, shift_ns=0):
+    """Stream the log into a builder (HF state right after its wheel sample, as over the bus),
+    its stamps ``shift_ns`` later; a fresh builder unless ``b`` is given."""
+    b = OnlineSampleBuilder(cfg) if b is None else b
     w, tr = log.wheels, log.truth
     truth = dict(zip(tr.stamp_ns.tolist(), tr.state, strict=True))
     hf, lf = [], []
     imu, i_next = log.imu, 0
     for t, u in zip(w.stamp_ns.tolist(), w.omega, strict=True):
         while i_next < len(imu.stamp_ns) and imu.stamp_ns[i_next] <= t:
-            b.add_imu(int(imu.stamp_ns[i_next]), imu.gyro[i_next, 2], imu.accel[i_next, :2])
+            b.add_imu(
+                int(imu.stamp_ns[i_next]) + shift_ns, imu.gyro[i_next, 2], imu.accel[i_next, :2]
+            )
             i_next += 1
         if estimates is not None and t in estimates:
-            b.add_estimate(t, estimates[t])
-        h, low = b.add_wheels(t, u)
+            b.add_estimate(t + shift_ns, estimates[t])
+        h, low = b.add_wheels(t + shift_ns, u)
         hf += [h] if h is not None else []
         lf += [low] if low is not None else []
         if t in truth:
-            b.add_hf(t, truth[t])
+            b.add_hf(t + shift_ns, truth[t])
     return hf, lf
 
 
@@ -134,3 +138,25 @@ def test_no_estimates_no_lf_samples_and_late_stamps_ignored(cfg, log):
         h, low = b.add_wheels(t, u)
         assert low is None
     assert b.add_wheels(int(w.stamp_ns[10]), w.omega[10]) == (None, None)  # stale: ignored
+    assert b.counters()["stale_wheels"] == 1 and b.counters()["clock_resets"] == 0
+
+
+def test_a_restarted_clock_builds_the_new_time_line_from_its_start(cfg, log):
+    """The log replayed from its start after it ran 60 s later in its clock (the sensors'
+    clock restarted): the builder clears its history and returns the replay's HF and LF
+    samples as a fresh builder would — not nothing until the old clock is caught up."""
+    est = {int(t): s for t, s in zip(log.truth.stamp_ns.tolist(), log.truth.state, strict=True)}
+    b = OnlineSampleBuilder(cfg)
+    hf1, lf1 = _feed(cfg, log, est, b, shift_ns=60 * NS)
+    hf2, lf2 = _feed(cfg, log, est, b)
+    assert b.counters()["clock_resets"] == 1 and hf1 and lf1
+    hf_fresh, lf_fresh = _feed(cfg, log, est)
+    for got, want in ((hf2, hf_fresh), (lf2, lf_fresh)):
+        got, want = F.Samples.concat(got), F.Samples.concat(want)
+        np.testing.assert_array_equal(got.stamp_ns, want.stamp_ns)
+        for name in F.Samples.INPUTS + ("anchor",):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    # Nothing of the old time line leaks in: every returned stamp is the replay's.
+    assert F.Samples.concat(hf2).stamp_ns.max() <= log.wheels.stamp_ns[-1]
+    c = b.counters()
+    assert c["stale_wheels"] == c["stale_hf"] == c["stale_estimates"] == c["stale_imu"] == 0

@@ -141,3 +141,35 @@ def test_the_trainer_adds_samples_from_its_models_own_recursion(log):
     assert n > 100 and st.counters["recursion_samples"] == n
     assert st.trainer.model.training  # back in training mode
     assert st.step() and len(st.trainer.buffer) == before + n  # drained into the HF buffer
+
+
+def _feed_recent(recent: RecentStreams, log, shift_ns: int = 0) -> None:
+    w, imu = log.wheels, log.imu
+    hn, hs, hc = _hf(log)
+    for t, u in zip(w.stamp_ns, w.omega, strict=True):
+        recent.add_wheels(int(t) + shift_ns, u)
+    for i, t in enumerate(imu.stamp_ns):
+        recent.add_imu(int(t) + shift_ns, imu.gyro[i], imu.accel[i])
+    for i, t in enumerate(hn):
+        recent.add_hf(int(t) + shift_ns, hs[i], hc[i])
+
+
+def test_recent_streams_restart_at_the_configured_clock_reset(log):
+    """A stamp within ``rates.clock_reset_s`` behind is late (dropped); further is a restarted
+    source, after which the replay gives what a fresh buffer gives (window and arrays)."""
+    keep = CFG.train.recursion_deny_s + CFG.train.recursion_warm_s + 2.0
+    recent = RecentStreams(keep, reset_ns(CFG))
+    _feed_recent(recent, log, shift_ns=60 * NS)
+    newest = int(recent.wheels[-1][0])
+    recent.add_wheels(newest - reset_ns(CFG), np.zeros(2))  # exactly the distance: late
+    assert recent.dropped == 1 and recent.restarts == 0
+    _feed_recent(recent, log)  # replayed from the start
+    assert recent.restarts == 1 and recent.dropped == 1
+    fresh = RecentStreams(keep, reset_ns(CFG))
+    _feed_recent(fresh, log)
+    assert recent.window(4.0, 2.0) == fresh.window(4.0, 2.0) is not None
+    for a, b in zip(recent.arrays(), fresh.arrays(), strict=True):
+        if isinstance(a, np.ndarray):
+            np.testing.assert_array_equal(a, b)
+        else:
+            np.testing.assert_array_equal(a.stamp_ns, b.stamp_ns)

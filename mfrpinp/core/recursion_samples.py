@@ -23,6 +23,7 @@ Pure: no I/O.
 from __future__ import annotations
 
 import collections
+import copy
 
 import numpy as np
 
@@ -157,6 +158,7 @@ class RecentStreams:
             collections.deque(self.imu),
             collections.deque(self.hf),
         )
+        out._clocks = {k: copy.copy(c) for k, c in self._clocks.items()}
         return out
 
     def _push(self, stream: str, item: tuple) -> None:
