@@ -160,3 +160,5 @@ def test_a_restarted_clock_builds_the_new_time_line_from_its_start(cfg, log):
     assert F.Samples.concat(hf2).stamp_ns.max() <= log.wheels.stamp_ns[-1]
     c = b.counters()
     assert c["stale_wheels"] == c["stale_hf"] == c["stale_estimates"] == c["stale_imu"] == 0
+    n_hf = sum(len(x) for x in hf1 + hf2)
+    assert c["hf_samples"] == n_hf and c["lf_samples"] == sum(len(x) for x in lf1 + lf2)

@@ -89,6 +89,7 @@ class OnlineSampleBuilder:
         self.last_lf_stamp = -1
         self.since_build = 0
         self.clock_resets = 0
+        self.returned = {"hf_samples": 0, "lf_samples": 0}  # samples built and returned
 
     def _series(self) -> dict[str, _Series]:
         return {"wheels": self.wheels, "hf": self.hf, "estimates": self.est, "imu": self.imu}
@@ -107,9 +108,11 @@ class OnlineSampleBuilder:
         return series.add(t, v) is not Tick.STALE
 
     def counters(self) -> dict[str, int]:
-        """``clock_resets`` and, per series, ``stale_<series>`` (stamps dropped as stale)."""
+        """``hf_samples``/``lf_samples`` returned, ``clock_resets`` and, per series,
+        ``stale_<series>`` (stamps dropped as stale)."""
         c = {f"stale_{k}": s.clock.stale for k, s in self._series().items()}
         c["clock_resets"] = self.clock_resets
+        c.update(self.returned)
         return c
 
     def _trim(self, now_ns: int) -> None:
@@ -164,6 +167,7 @@ class OnlineSampleBuilder:
         s = self._new(s, s.has_label, self.last_hf_stamp)
         if s is not None:
             self.last_hf_stamp = int(s.stamp_ns.max())
+            self.returned["hf_samples"] += len(s)
         return s
 
     def build_lf(self) -> Samples | None:
@@ -183,6 +187,7 @@ class OnlineSampleBuilder:
         s = self._new(s, np.ones(len(s), dtype=bool), self.last_lf_stamp)
         if s is not None:
             self.last_lf_stamp = int(s.stamp_ns.max())
+            self.returned["lf_samples"] += len(s)
         return s
 
     def _wheels_until(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
