@@ -27,6 +27,7 @@ import math
 import numpy as np
 
 from mfrpinp.config import Config
+from mfrpinp.core.stream_clock import Tick, classify
 from mfrpinp.core.units import NS
 
 # A gap longer than this between two states adds nothing to the odometer: the robot's motion
@@ -56,7 +57,9 @@ class Odometer:
         more than ``MAX_GAP_S`` behind the last is a restarted source (a log replayed again, a
         clock reset): its odometry starts again from 0."""
         t_ns = int(t_ns)
-        if self._t is not None and t_ns < self._t - int(MAX_GAP_S * NS):
+        # The stream clock's restart rule (mfrpinp.core.stream_clock), at this gap: a source
+        # that restarted its clock restarts the odometry.
+        if classify(t_ns, self._t, int(MAX_GAP_S * NS)) is Tick.RESTART:
             self.reset()
         speed = math.hypot(float(state[3]), float(state[4]))
         if self._t is not None and t_ns > self._t and math.isfinite(speed):
