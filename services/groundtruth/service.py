@@ -20,6 +20,7 @@ from mfrpinp.core.hf_drift import Odometer
 from mfrpinp.core.reorder import ReorderBuffer
 from mfrpinp.core.stream_clock import reset_ns
 from mfrpinp.core.ukf import InertialEstimate
+from mfrpinp.core.units import NS
 from mfrpinp.schemas import FusedState, Imu, Odometry, Wheels
 
 log = logging.getLogger(__name__)
@@ -32,7 +33,7 @@ def source_label(cfg: Config) -> str:
 
 def run(cfg: Config, install_signals: bool = True) -> int:
     fuser = GroundTruthFuser(cfg)
-    reorder = ReorderBuffer(int(cfg.groundtruth.reorder_s * 1e9), reset_ns(cfg))
+    reorder = ReorderBuffer(int(cfg.groundtruth.reorder_s * NS), reset_ns(cfg))
     lock = threading.Lock()  # the health thread reads counters while the dispatcher fuses
     label = source_label(cfg)
     with ServiceRuntime(cfg, "groundtruth", install_signals=install_signals) as rt:
