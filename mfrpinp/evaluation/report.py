@@ -113,7 +113,10 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
         f"trajectory reference: {r['reference']}; one-step labels: {r['labels']} "
         f"({r.get('label_operator', 'fused')}); "
         f"{r['iterations']} iterations at batch {r['batch_size']} for both learned models; "
-        f"α = {r['alpha']}. Run time {r['seconds']:.0f} s.",
+        f"α = {r['alpha']}. Run time {r['seconds']:.0f} s. \"vs HF odometry\": position RMSE "
+        "against the un-denied fused states at the same steps — the error the denial adds, "
+        "without the HF odometry's own drift against the world that every estimator fed by it "
+        "carries into the denial.",
         "",
         "## The paper's tables, for this run",
         "",
@@ -123,9 +126,9 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
         "",
         "## All comparators",
         "",
-        "| model | one-step RMSE | one-step NLL | traj. RMSE pos [m] | traj. RMSE 6-state | "
-        "joint coverage | step p50 / p99 [ms] |",
-        "|---|---|---|---|---|---|---|",
+        "| model | one-step RMSE | one-step NLL | traj. RMSE pos [m] | vs HF odometry [m] | "
+        "traj. RMSE 6-state | joint coverage | step p50 / p99 [ms] |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for k, lab in LABELS.items():
         if k not in m:
@@ -134,7 +137,9 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
         lat = v.get("step_latency_ms") or {}
         L.append(
             f"| {lab} | {_f(v.get('rmse_one_step'))} | {_f(v.get('nll_one_step'))} | "
-            f"{_f(v.get('trajectory_rmse_position'))} | {_f(v.get('trajectory_rmse_state'))} | "
+            f"{_f(v.get('trajectory_rmse_position'))} | "
+            f"{_f(v.get('trajectory_rmse_position_vs_hf'))} | "
+            f"{_f(v.get('trajectory_rmse_state'))} | "
             f"{_f(v.get('coverage_joint'), '.3f')} | {_f(lat.get('p50'), '.3f')} / "
             f"{_f(lat.get('p99'), '.3f')} |"
         )

@@ -646,6 +646,7 @@ def run_eval(
     learned_traj: dict[str, list[np.ndarray]] = {k: [] for k in ESTIMATORS}
     den_traj: list[np.ndarray] = []
     ref_traj: list[np.ndarray] = []
+    hf_traj: list[np.ndarray] = []  # the un-denied fused states at the same steps
     lat: dict[str, list[float]] = {k: [] for k in ("mfrpinp", "dkf", "filter_g2", "g1", "g2")}
     fallbacks = {"mfrpinp": 0, "dkf": 0}
     seg_info = []
@@ -696,7 +697,11 @@ def run_eval(
             learned_traj[name].append(seg_learned[name][ok])
         den_traj.append((w.stamp_ns[idx][ok] - int(w.stamp_ns[i0])) / NS)
         ref_traj.append(ref[idx][ok])
+        hf_traj.append(anchors[idx][ok])
         write_tum(tum_dir / f"seg{si:02d}_reference.tum", w.stamp_ns[idx][ok], ref[idx][ok])
+        hf_ok = ok & np.all(np.isfinite(anchors[idx]), axis=1)
+        write_tum(tum_dir / f"seg{si:02d}_hf_odometry.tum", w.stamp_ns[idx][hf_ok],
+                  anchors[idx][hf_ok])  # fmt: skip
         seg_info.append(
             {
                 "index": si,
@@ -709,6 +714,7 @@ def run_eval(
     ukf_ms = _ukf_step_latency(sl, cfg, segs[0], w.stamp_ns)
     lat["ukf_lf"] = ukf_ms
     R = np.concatenate(ref_traj) if ref_traj else np.zeros((0, 6))
+    HF = np.concatenate(hf_traj) if hf_traj else np.zeros((0, 6))
     D = np.concatenate(den_traj) if den_traj else np.zeros(0)
     models["filter_g2"] = {"rmse_one_step": None, "nll_one_step": None}
     for name in (*ALL_MODELS, "filter_g2"):
@@ -721,6 +727,13 @@ def run_eval(
         tt = np.arange(int(good.sum())) * 1.0  # positions are already paired step by step
         ape = position_ape(tt, R[good][:, :2], tt, X[good][:, :2], 0.5) if good.any() else None
         models[name]["trajectory_rmse_position"] = ape["rmse"] if ape else None
+        # Against the HF odometry's own un-denied trajectory: the error the denial adds,
+        # without the HF odometry's drift against the world, which every estimator fed by it
+        # shares at the denial's start (sim: up to 0.1 rad of heading late in a log).
+        fin = good & np.all(np.isfinite(HF), axis=1)
+        th = np.arange(int(fin.sum())) * 1.0
+        ape_hf = position_ape(th, HF[fin][:, :2], th, X[fin][:, :2], 0.5) if fin.any() else None
+        models[name]["trajectory_rmse_position_vs_hf"] = ape_hf["rmse"] if ape_hf else None
         models[name]["trajectory_rmse_state"] = paper_rmse(e) if good.any() else None
         models[name]["trajectory_rmse_per_state"] = [float(v) for v in rmse_by_state(e)]
         models[name]["step_latency_ms"] = _percentiles(lat.get(src, []))
