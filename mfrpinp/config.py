@@ -584,11 +584,12 @@ class CalibratorConfig(_Section):
     )
     denial_s: float = Field(30.0, gt=0, le=600, description="length of those denials [s]")
     denial_warm_s: float = Field(
-        30.0,
+        10.0,
         ge=0,
         le=600,
-        description="HF-fed run-in before each [s]: longer than inference.gyro_bias_window_s, "
-        "so that the replayed estimator has measured the gyro bias as the served one has",
+        description="HF-fed run-in before each [s]. Longer than inference.gyro_bias_window_s "
+        "(e.g. 30) lets the replayed estimator measure the gyro bias as the served one has; "
+        "10 keeps the replay's CPU small on a shared 2-core machine",
     )
     horizon_window: int = Field(
         20_000,
