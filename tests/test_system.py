@@ -179,7 +179,10 @@ def test_online_system(router, spawn, collector, tmp_path, model_keys):
     t_kill = time.monotonic()
     wait_for(lambda: time.monotonic() - t_kill > 3, 4, "3 s without a trainer")
     arr = np.array(got.arrivals[KEYS.estimate][n0 - 1 :])
-    assert arr.size > 50 and np.max(np.diff(arr)) < 0.2
+    # Inference does not wait on the trainer: a blocked one would leave a gap of >= 3 s here.
+    # The bound is wall time on a shared 2-core machine, where reclaiming the killed trainer's
+    # ~1 GB costs CPU: a clean-clone CI run measured a 0.40 s gap (0.2 s was too tight).
+    assert arr.size > 50 and np.max(np.diff(arr)) < 1.0
     procs["trainer"] = spawn("service", "trainer", "--state-dir", str(state), *ov)
 
     def resumed() -> bool:
