@@ -78,31 +78,25 @@ def test_cli_sim_stationary_end_to_end(tmp_path):
     # evaluated ones).
     seg = [s for s in report["segments"]]
     assert len(seg) >= 1
-    for name in ("mfrpinp", "dkf", "ukf_lf", "g2"):
+    def pooled_ape(ref: str, name: str) -> float:
+        """Position RMSE of ``name`` against ``ref`` over every segment's TUM files."""
         pairs = [
             tum_position_ape(
-                out / "tum" / f"seg{s['index']:02d}_reference.tum",
+                out / "tum" / f"seg{s['index']:02d}_{ref}.tum",
                 out / "tum" / f"seg{s['index']:02d}_{name}.tum",
                 1e-4,
             )
             for s in seg
         ]
         n = sum(p["n"] for p in pairs)
-        rmse = math.sqrt(sum(p["rmse"] ** 2 * p["n"] for p in pairs) / n)
-        assert abs(rmse - report["models"][name]["trajectory_rmse_position"]) < 1e-6, name
+        return math.sqrt(sum(p["rmse"] ** 2 * p["n"] for p in pairs) / n)
+
+    for name in ("mfrpinp", "dkf", "ukf_lf", "g2"):
+        m = report["models"][name]
+        assert abs(pooled_ape("reference", name) - m["trajectory_rmse_position"]) < 1e-6, name
         # The same against the HF odometry's own un-denied trajectory.
-        hf = [
-            tum_position_ape(
-                out / "tum" / f"seg{s['index']:02d}_hf_odometry.tum",
-                out / "tum" / f"seg{s['index']:02d}_{name}.tum",
-                1e-4,
-            )
-            for s in seg
-        ]
-        n = sum(p["n"] for p in hf)
-        rmse_hf = math.sqrt(sum(p["rmse"] ** 2 * p["n"] for p in hf) / n)
-        got = report["models"][name]["trajectory_rmse_position_vs_hf"]
-        assert abs(rmse_hf - got) < 1e-6, name
+        got = m["trajectory_rmse_position_vs_hf"]
+        assert abs(pooled_ape("hf_odometry", name) - got) < 1e-6, name
     md = (out / "report.md").read_text()
     assert "Table II" in md and "Table III" in md and "Table IV" in md
     assert "Against the paper" in md
