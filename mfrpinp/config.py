@@ -653,6 +653,16 @@ class ZenohConfig(_Section):
     reconnect_max_ms: int = Field(
         4_000, ge=100, le=600_000, description="longest wait between two reconnection attempts"
     )
+    drop_wait_ms: float = Field(
+        20.0,
+        ge=0.0,
+        le=1000.0,
+        description="how long a message that may be dropped (the sensors and estimates QoS) "
+        "waits for room in a full link queue before it is dropped. Zenoh's 1 ms default lost "
+        "4-6 % of the estimates on the router's link to a host-side subscriber in the compose "
+        "test (2 cores, six containers: the link's writer was not scheduled within 1 ms); one "
+        "50 Hz period is the age at which an estimate is stale anyway",
+    )
 
     @model_validator(mode="after")
     def _endpoints_make_sense(self) -> ZenohConfig:

@@ -10,7 +10,9 @@ and health are decoded, sensor keys only counted), ``est`` (estimates
 received), ``est_last`` (arrival of the latest estimate [s], probe clock), ``gaps`` (silences
 between estimates over 0.5 s so far: [end of the silence, its length] in s), ``model_version`` and
 ``quantile_version`` (the largest in estimates), ``weights_version`` (largest Weights.version),
-``trainer`` (the latest trainer Health's counters: ``resumed``, ``buffer``, ``buffer_lf``...).
+``trainer`` (the latest trainer Health's counters: ``resumed``, ``buffer``, ``buffer_lf``...),
+``health`` (service -> its latest Health counters: ``rx:KEY``/``tx:KEY``, ``dropped:KEY``...),
+``est_missing`` (estimates published but not received here: the jumps in ``seq``).
 """
 
 from __future__ import annotations
@@ -41,6 +43,11 @@ class Watch:
         self.gaps: list[tuple[float, float]] = []
         self.model_version = self.quantile_version = self.weights_version = 0
         self.trainer: dict[str, int] = {}
+        self.health: dict[str, dict[str, int]] = {}  # service -> its latest Health counters
+        # Estimates the inference service published but this probe never got (jumps in seq):
+        # with them a low rate tells transport loss from an estimator that fell behind.
+        self.est_missing = 0
+        self.est_seq: int | None = None
 
     def on_sample(self, sample) -> None:  # a Zenoh callback: decode, count, return
         now = time.monotonic()
@@ -64,12 +71,17 @@ class Watch:
                 if self.est_last is not None and now - self.est_last > GAP_S:
                     self.gaps.append((round(now, 3), round(now - self.est_last, 3)))
                 self.est, self.est_last = self.est + 1, now
+                if self.est_seq is not None and msg.seq > self.est_seq:  # < : a restarted service
+                    self.est_missing += msg.seq - self.est_seq - 1
+                self.est_seq = msg.seq
                 self.model_version = max(self.model_version, msg.model_version)
                 self.quantile_version = max(self.quantile_version, msg.quantile_version)
             elif isinstance(msg, Weights):
                 self.weights_version = max(self.weights_version, msg.version)
-            elif isinstance(msg, Health) and msg.service == "trainer":
-                self.trainer = dict(msg.counters)
+            elif isinstance(msg, Health):
+                self.health[msg.service] = dict(msg.counters)
+                if msg.service == "trainer":
+                    self.trainer = self.health["trainer"]
 
     def line(self) -> str:
         with self.lock:
@@ -85,6 +97,8 @@ class Watch:
                     "quantile_version": self.quantile_version,
                     "weights_version": self.weights_version,
                     "trainer": self.trainer,
+                    "health": self.health,
+                    "est_missing": self.est_missing,
                 }
             )
 

@@ -285,6 +285,33 @@ def crash(cid: str) -> None:
     os.kill(int(children[0]), signal.SIGKILL)
 
 
+def why_slow(a: dict, b: dict) -> str:
+    """Where the estimates between probe lines ``a`` and ``b`` went: the wheel samples on the bus
+    (what the estimator was given), the estimates inference sent and the calibrator (another
+    subscriber, in a container) received, estimates lost on the way to this probe (``seq``
+    jumps), wheel samples the inference service dropped from its full inbox."""
+    dt = b["t"] - a["t"]
+
+    def delta(service: str, key: str) -> int | None:
+        ha, hb = a["health"].get(service, {}), b["health"].get(service, {})
+        return hb[key] - ha.get(key, 0) if key in hb else None
+
+    wheels = b["counts"].get("sensors/wheels", 0) - a["counts"].get("sensors/wheels", 0)
+    est_key = next(
+        (k for k in b["health"].get("inference", {}) if k.endswith("/state/estimate")), ""
+    )
+    inf = b["health"].get("inference", {})
+    dropped = {k: delta("inference", k) for k in inf if k.startswith("dropped")}
+    return (
+        f"wheel samples on the bus {wheels / dt:.1f} Hz; estimates sent by inference "
+        f"{delta('inference', est_key)}, received by the calibrator "
+        f"{delta('calibrator', est_key.replace('tx:', 'rx:'))}, by this probe {b['est'] - a['est']}"
+        f" ({b['est_missing'] - a['est_missing']} seq numbers missing); inference inbox drops "
+        f"{ {k: v for k, v in dropped.items() if v} or 'none' } (health counters are "
+        "published every few s: their deltas span a slightly different window)"
+    )
+
+
 def no_errors(d: dict, what: str) -> None:
     if d["errors"]:
         raise StepError(
@@ -342,8 +369,11 @@ def _laptop_checks(p: Project, probe: Probe, t0: float, t_healthy: float) -> dic
         f" ({c.get('model/weights', 0)} seen), {c.get('model/quantile', 0)} quantiles, "
         f"first learned estimate {fig['learned_after_s']:.0f} s after up; no decode errors"
     )
+    print(f"compose-test: laptop: {why_slow(a, b)}")
     if hz < MIN_HZ:
-        raise StepError(f"laptop: estimates at {hz:.1f} Hz over 10 s, want >= {MIN_HZ}")
+        raise StepError(
+            f"laptop: estimates at {hz:.1f} Hz over 10 s, want >= {MIN_HZ}; {why_slow(a, b)}"
+        )
     for key in ("model/weights", "model/quantile"):
         if c.get(key, 0) <= a["counts"].get(key, 0) and key == "model/quantile":
             raise StepError(f"laptop: no new {key} in 10 s")
@@ -376,10 +406,13 @@ def _laptop_checks(p: Project, probe: Probe, t0: float, t_healthy: float) -> dic
         raise StepError(f"laptop: inference restart count {restarts0} -> {restarts1}")
     # The new process catches up for a moment (imports, the latest weights); then the rate.
     probe.wait(lambda x: x["t"] >= d["t"] + 2.0, 10, "2 s after the restart")
-    hz2, _, b2 = probe.rate(10.0)
+    hz2, a2, b2 = probe.rate(10.0)
     no_errors(b2, "laptop after the inference restart")
     if hz2 < MIN_HZ:
-        raise StepError(f"laptop: after the restart estimates at {hz2:.1f} Hz, want >= {MIN_HZ}")
+        raise StepError(
+            f"laptop: after the restart estimates at {hz2:.1f} Hz, want >= {MIN_HZ}; "
+            + why_slow(a2, b2)
+        )
     fig["gap_s"] = gap
     print(
         f"compose-test: laptop: kill -9 of inference; the engine restarted it (restart count "

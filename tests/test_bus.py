@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import threading
+
+import pytest
 
 from conftest import wait_for
 from mfrpinp.bus.bus import Bus
 from mfrpinp.bus.qos import SENSOR_LOSSLESS
+from mfrpinp.bus.session import zenoh_config
+from mfrpinp.config import ZenohConfig
 from mfrpinp.monitor import TopicMonitor
 from mfrpinp.schemas import Wheels, encode
 
@@ -89,3 +94,14 @@ def test_the_monitor_counts_on_the_bus_dispatcher_valid_or_not(router):
             assert row.hz_stamp >= 0.0
     finally:
         mon.close()
+
+
+def test_drop_wait_reaches_zenoh_in_microseconds():
+    """A droppable message waits ``zenoh.drop_wait_ms`` for a full link queue (Zenoh's own 1 ms
+    lost estimates on a loaded machine); the unit is µs on Zenoh's side, and 0 is allowed."""
+    key = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
+    assert json.loads(zenoh_config(ZenohConfig()).get_json(key)) == 20_000
+    assert json.loads(zenoh_config(ZenohConfig(drop_wait_ms=2.5)).get_json(key)) == 2_500
+    assert json.loads(zenoh_config(ZenohConfig(drop_wait_ms=0)).get_json(key)) == 0
+    with pytest.raises(ValueError):
+        ZenohConfig(drop_wait_ms=-1)

@@ -59,6 +59,10 @@ def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
         }
         conf.insert_json5("connect/retry", json.dumps(retry))
     conf.insert_json5("transport/link/tx/lease", json.dumps(zc.lease_ms))
+    conf.insert_json5(  # [µs]; see ZenohConfig.drop_wait_ms
+        "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+        json.dumps(round(zc.drop_wait_ms * 1000)),
+    )
     tls = "transport/link/tls/"
     if zc.tls_root_ca is not None:
         conf.insert_json5(
