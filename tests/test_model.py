@@ -513,8 +513,8 @@ def test_trainer_keeps_two_fifo_buffers_and_draws_lf_batches(log, samples, stats
     assert len(t.buffer) == cap and len(t.lf_buffer) == cap  # FIFO: the newest cap rows
     assert t.counters["lf_samples_added"] == len(lf)
     newest = torch.as_tensor(lf.anchor[-cap:], dtype=torch.float64)
-    assert torch.equal(t.lf_buffer._data["anchor"], newest)
-    assert not bool(t.lf_buffer._data["has_label"].any())  # labels are never kept for LF
+    assert torch.equal(t.lf_buffer.rows()["anchor"], newest)
+    assert not bool(t.lf_buffer.rows()["has_label"].any())  # labels are never kept for LF
     with_lf = [t.step().loss for _ in range(3)]
     t2 = Trainer(TINY, SMALL_TRAIN.model_copy(update={"buffer_size": cap}), stats, seed=2)
     t2.add(samples)

@@ -97,6 +97,41 @@ class ReplayBuffer:
         self._next = (self._next + n) % self.capacity
         self._size = min(self.capacity, self._size + n)
 
+    def rows(self) -> dict[str, torch.Tensor]:
+        """The stored rows, oldest first: ``{field: [len(self), ...]}`` (copies, in the
+        :func:`to_tensors` layout; label NaNs stored as 0). Empty dict when nothing was added.
+        What persistence writes; :meth:`from_rows` rebuilds the same buffer from it."""
+        if self._data is None or self._size == 0:
+            return {}
+        n = self._size
+        # Once full, the oldest row sits where the next one will be written.
+        start = self._next if n == self.capacity else 0
+        order = (start + torch.arange(n)) % self.capacity
+        return {k: v[order].contiguous() for k, v in self._data.items()}
+
+    @classmethod
+    def from_rows(cls, rows: dict[str, torch.Tensor], capacity: int) -> ReplayBuffer:
+        """A buffer of ``capacity`` holding ``rows`` (oldest first, as :meth:`rows` gives;
+        only the newest ``capacity`` are kept). Raises ValueError if the fields have
+        different row counts."""
+        buf = cls(capacity)
+        if not rows:
+            return buf
+        sizes = {v.shape[0] for v in rows.values()}
+        if len(sizes) != 1:
+            raise ValueError("replay rows have different row counts per field")
+        n = sizes.pop()
+        keep = min(n, buf.capacity)
+        data = {}
+        for k, v in rows.items():
+            full = v.new_zeros((buf.capacity, *v.shape[1:]))
+            full[:keep] = v[n - keep :]
+            data[k] = full
+        buf._data = data
+        buf._size = keep
+        buf._next = keep % buf.capacity
+        return buf
+
     def sample(self, batch_size: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
         """A uniformly drawn batch (with replacement) of ``min(batch_size, len)`` rows."""
         if self._data is None or self._size == 0:
