@@ -106,22 +106,22 @@ def test_an_hf_state_is_fused_by_its_covariance_not_snapped(log):
     def offset_after(cov_scale: float) -> float:
         est = OnlineEstimator(CFG)
         _drive(est, log, until_s=2.0)
-        t = est._t
-        x = est._x[:6].copy()
+        t = est.stamp_ns
+        x = est.state[:6]
         x[0] += 1.0  # an HF state 1 m ahead in x
         est.on_hf(t, x, np.eye(6) * cov_scale)
-        return float(est._x[0] - (x[0] - 1.0))
+        return float(est.state[0] - (x[0] - 1.0))
 
     tight, loose = offset_after(1e-8), offset_after(1.0)
     assert tight > 0.99  # a near-certain HF state wins
     assert 0.0 < loose < 0.5  # an uncertain one moves the estimate only part of the way
     est = OnlineEstimator(CFG)
     _drive(est, log, until_s=1.0)
-    before = est._x.copy()
+    before = est.state
     bad = np.eye(6)
     bad[0, 0] = np.nan
-    est.on_hf(est._t, before[:6] + 1.0, bad)
-    np.testing.assert_array_equal(est._x, before)  # refused, counted
+    est.on_hf(est.stamp_ns, before[:6] + 1.0, bad)
+    np.testing.assert_array_equal(est.state, before)  # refused, counted
     assert est.counters["hf_rejected"] == 1
 
 
@@ -256,5 +256,5 @@ def test_the_estimator_takes_the_correction_scale_from_the_model(log):
     model = MFRPINP(CFG.model, FeatureStats.fit(samples))
     est = OnlineEstimator(CFG)
     est.set_model(model, 3)
-    assert np.array_equal(est._out_scale, model.out_scale.double().numpy())
-    assert np.allclose(est._out_scale, FeatureStats.fit(samples).out_scale, rtol=1e-6)
+    assert np.array_equal(est.out_scale, model.out_scale.double().numpy())
+    assert np.allclose(est.out_scale, FeatureStats.fit(samples).out_scale, rtol=1e-6)

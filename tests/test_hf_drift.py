@@ -100,7 +100,7 @@ def test_the_estimator_publishes_drift_that_grows_with_distance_and_follows_the_
     want = drift_std(dist, CFG)
     np.testing.assert_allclose(d[-1], want, rtol=0.1)
     # An HF state that says how far its odometry has travelled sets the odometer.
-    est.on_hf(int(w.stamp_ns[-1]), est._x[:6].copy(), np.eye(6) * 1e-4, distance_m=1000.0)
+    est.on_hf(int(w.stamp_ns[-1]), est.state[:6], np.eye(6) * 1e-4, distance_m=1000.0)
     o = est.on_wheels(int(w.stamp_ns[-1]) + NS // 50, w.omega[-1])
     np.testing.assert_allclose(o.drift_std, drift_std(1000.0, CFG), rtol=1e-3)
 

@@ -564,7 +564,7 @@ def test_a_log_with_perfectly_regular_steps_does_not_make_a_late_step_blow_up(sa
     assert stats.x_std[2] >= 0.002
     late = to_tensors(regular.select(slice(0, 4)))
     late["tgt_x"][:, 2] = 0.04
-    xt = _model(stats)._inputs(late)["xt"]
+    xt = _model(stats).standardised_inputs(late)["xt"]
     assert float(xt[:, 2].abs().max()) <= 10.0 + 1e-6
 
 

@@ -198,7 +198,7 @@ def test_planar_motion_model_matches_filterpy(alpha, beta, kappa, tol):
     pf = PlanarUkf()
 
     def fx_point(x, dt):
-        return pf._fx(x[None, :], dt)[0]
+        return pf.motion(x[None, :], dt)[0]
 
     def hx(x):
         return x[:3]
@@ -310,7 +310,7 @@ def test_planar_yaw_straddling_pi_predict_and_update():
     f = PlanarUkf()
     x = np.array([1.0, 2.0, math.pi - 1e-5, 0.5, 0.0, 0.0, 0.0, 0.0])
     f.set_state(x, np.diag([0.01, 0.01, 0.01, 0.01, 0.01, 1e-4, 0.01, 0.01]), t_ns=0)
-    sig = f._ukf.sigma_points()[:, 2]
+    sig = f.sigma_points()[:, 2]
     assert sig.max() > 3.14 and sig.min() < -3.14
     est = f.predict_to(20 * MS)
     assert _wrapdiff(est.mean[2], math.pi - 1e-5)[()] < 1e-6
@@ -377,7 +377,7 @@ def test_motion_model_keeps_a_circle_with_centripetal_acceleration():
     cfg = UkfConfig(accel_time_constant_s=None)
     f = PlanarUkf(cfg)
     x0 = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.5, 0.0, 0.5])
-    out = f._fx(x0[None], 3.0)[0]
+    out = f.motion(x0[None], 3.0)[0]
     # circle of radius 2 about (0, 2); after 3 s θ = 1.5 rad
     assert out[0] == pytest.approx(2 * math.sin(1.5), abs=1e-6)
     assert out[1] == pytest.approx(2 - 2 * math.cos(1.5), abs=1e-6)

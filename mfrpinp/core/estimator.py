@@ -252,6 +252,23 @@ class OnlineEstimator:
     def gyro_bias(self) -> float:
         return float(self._x[6])
 
+    @property
+    def state(self) -> np.ndarray:
+        """The filter state at the newest step ``[7]`` (a copy): ``x, y`` [m], ``θ`` [rad],
+        ``ẋ, ẏ`` [m/s], ``θ̇`` [rad/s] and the gyro's yaw-rate bias ``b`` [rad/s]."""
+        return self._x.copy()
+
+    @property
+    def stamp_ns(self) -> int | None:
+        """Stamp [ns] of the newest step; None before the first wheel sample (or a restart)."""
+        return self._t
+
+    @property
+    def out_scale(self) -> np.ndarray | None:
+        """The model's correction unit ``[6]`` the guard rails judge a learned step by (a copy;
+        None without a model, or a model that has none)."""
+        return None if self._out_scale is None else self._out_scale.copy()
+
     def on_imu(self, t_ns: int, gyro: np.ndarray, accel: np.ndarray) -> None:
         """An IMU sample (body-frame gyro [3] rad/s, specific force [3] m/s²): model input and,
         with ``fuse_gyro``, a yaw-rate measurement (fused at the next step)."""

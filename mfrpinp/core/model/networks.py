@@ -305,6 +305,12 @@ class MFRPINP(nn.Module):
         f = self.cfg.sigma_floor
         return self.out_scale * (f + (1 - f) * functional.softplus(raw))
 
+    def standardised_inputs(self, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """What the networks see of batch ``b`` (:func:`to_tensors` layout): its features
+        standardised by the model's statistics — ``xc [B,N,X]``, ``xt``, ``lc [B,N,S]``,
+        ``prior``, ``hc [B,N,X+F+12]``, ``ht`` (the scale each feature enters the network at)."""
+        return self._inputs(b)
+
     def _inputs(self, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Standardised inputs: ``xc [B,N,X]``, ``lc [B,N,S]``, ``hc [B,N,X+F+12]``, ``xt``..."""
         xc = (b["ctx_x"] - self.x_mean) / self.x_std

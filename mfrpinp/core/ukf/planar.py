@@ -251,6 +251,12 @@ class PlanarUkf:
         s[:, YAW] = wrap_angle(s[:, YAW])
         return s
 
+    def motion(self, states: np.ndarray, dt: float) -> np.ndarray:
+        """The motion model the prediction applies to each sigma point: states ``[N, 8]``
+        (:data:`STATE_NAMES` order) advanced ``dt`` [s] → ``[N, 8]`` (a new array; the filter
+        is untouched)."""
+        return self._fx(states, dt)
+
     # ------------------------------------------------------------------ time and output
 
     @property
@@ -316,6 +322,12 @@ class PlanarUkf:
             return self.estimate(stamp_ns=t)
         finally:
             self._ukf.x, self._ukf.P, self._ukf.sigmas_f, self._ukf.pd_repairs = saved
+
+    def sigma_points(self) -> np.ndarray:
+        """Sigma points ``[17, 8]`` of the current state and covariance (:data:`STATE_NAMES`
+        order; yaw wrapped to (−π, π], so a mean near ±π gives points on both sides). A
+        covariance that is not PD is repaired first (counted in ``pd_repairs``)."""
+        return self._ukf.sigma_points()
 
     def estimate(self, stamp_ns: int | None = None) -> InertialEstimate:
         """Inertial 6-state ``[x, y, θ, ẋ, ẏ, θ̇]`` and 6×6 covariance at the filter time."""
