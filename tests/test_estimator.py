@@ -156,9 +156,42 @@ def test_stale_and_duplicated_stamps_are_dropped(log):
     t_last = int(log.wheels.stamp_ns[len(outs) - 1])
     assert est.on_wheels(t_last, np.ones(2)) is None  # duplicate
     assert est.on_wheels(t_last - NS // 2, np.ones(2)) is None  # 0.5 s back: stale
-    assert est.counters.get("clock_resets", 0) == 0
+    assert est.counters["clock_resets"] == 0
     assert est.counters["stale_wheels"] == 2  # dropped, not silently
     assert est.on_wheels(t_last + NS // 50, np.ones(2)) is not None  # the recursion goes on
+
+
+def test_every_counter_exists_from_construction_and_no_key_appears_later(log):
+    """Health consumers see one fixed set of counter names from the first message: each starts
+    at 0, and driving the estimator through what it counts adds no key."""
+    from mfrpinp.core.estimator import COUNTERS
+    from mfrpinp.core.features import FeatureStats
+    from mfrpinp.core.model.networks import MFRPINP
+    from mfrpinp.training_run import log_samples
+
+    assert len(set(COUNTERS)) == len(COUNTERS)
+    est = OnlineEstimator(CFG)
+    assert est.counters == dict.fromkeys(COUNTERS, 0)
+    samples, _ = log_samples(log, CFG, "truth")
+    est.set_model(MFRPINP(CFG.model, FeatureStats.fit(samples)), 1)  # untrained: some refused
+    outs = _drive(est, log, until_s=3.0)
+    assert set(est.counters) == set(COUNTERS)
+    t = est.stamp_ns
+    est.on_wheels(t, np.ones(2))  # duplicate: stale
+    est.on_imu(int(log.imu.stamp_ns[0]), log.imu.gyro[0], log.imu.accel[0])  # long past: stale
+    bad = np.eye(6)
+    bad[1, 1] = np.nan
+    est.on_hf(t, est.state[:6], bad)  # refused
+    est.on_hf(t, est.state[:6] + np.array([50.0, 0, 0, 0, 0, 0]), np.eye(6) * 1e-4)  # far: reset
+    assert set(est.counters) == set(COUNTERS)
+    _drive(est, log, until_s=1.0)  # the source restarts from its beginning: clock resets
+    assert set(est.counters) == set(COUNTERS)
+    c = est.counters
+    assert c["steps"] >= len(outs) - 1 and c["reanchors"] > 0
+    assert c["learned"] + c["model_rejected"] > 0
+    for name in ("stale_wheels", "stale_imu", "hf_rejected", "hf_resets", "clock_resets"):
+        assert c[name] >= 1, name
+    assert c["imu_clock_resets"] == 1
 
 
 def test_a_restarted_source_restarts_the_recursion(log):
@@ -167,7 +200,7 @@ def test_a_restarted_source_restarts_the_recursion(log):
     again = _drive(est, log)  # ... and restarts from its beginning
     assert est.counters["clock_resets"] == 1
     assert est.counters["imu_clock_resets"] == 1  # the IMU's clock, judged on its own
-    assert "stale_wheels" not in est.counters and "stale_imu" not in est.counters
+    assert est.counters["stale_wheels"] == 0 and est.counters["stale_imu"] == 0
     assert again[0] is None and all(o is not None for o in again[1:])  # not stuck as stale
     # The fresh recursion is the same as a fresh estimator's (the old one left no trace).
     fresh = _drive(OnlineEstimator(CFG), log)

@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 
 from mfrpinp.config import Config, ModelConfig
-from mfrpinp.core.estimator import OnlineEstimator
+from mfrpinp.core.estimator import COUNTERS, OnlineEstimator
 from mfrpinp.core.serving import NumpyMFRPINP
 from mfrpinp.core.sim import simulate
 
@@ -190,8 +190,10 @@ def test_on_wheels_outputs_equal_the_recorded_run(ref, drive, variant, jacobian)
     if variant == "imu":
         assert counters.get("imu_stale", 0) >= 1
     # The recording predates the IMU stream's own restart counter (the stream clock): the run's
-    # IMU clock restarts once, with the wheels'; every recorded counter is held as it was.
-    assert json.loads(str(got["counters"])) == {**counters, "imu_clock_resets": 1}
+    # IMU clock restarts once, with the wheels'; every recorded counter is held as it was, and
+    # every counter the recording lacks (it predates all counters existing from the start) is 0.
+    want_counters = {**dict.fromkeys(COUNTERS, 0), **counters, "imu_clock_resets": 1}
+    assert json.loads(str(got["counters"])) == want_counters
     for k in ("none", "stamp_ns", "from_stamp_ns", "mode"):
         np.testing.assert_array_equal(got[k], want[k], err_msg=k)
     for k in FLOATS:

@@ -146,6 +146,29 @@ _H_HF = np.eye(6, N_STATE)
 _H_GYRO = np.array([[0.0, 0, 0, 0, 0, 1, 1]])
 _H_BIAS = np.array([[0.0, 0, 0, 0, 0, 0, 1]])
 
+# Every counter OnlineEstimator.counters holds, each from construction at 0: a health consumer
+# sees the same keys from the first message on (a count that never happened reads 0).
+COUNTERS: tuple[str, ...] = (
+    "steps",  # wheel steps predicted
+    "learned",  # ... by the model
+    "physics",  # ... by the physics fallback (g2)
+    "reanchors",  # HF states fused
+    "restarts",  # recursions restarted after a wheel gap > max_gap_s
+    "clock_resets",  # wheel source restarts (stamps jumped back)
+    "imu_clock_resets",  # IMU source restarts
+    "stale_wheels",  # wheel samples dropped as stale or duplicated
+    "stale_imu",  # IMU samples dropped as stale or duplicated
+    "imu_stale",  # model steps whose target had no fresh IMU sample
+    "model_rejected",  # learned steps refused by the guard rails (g2 used)
+    "nonfinite_step",  # non-finite steps or states refused (last good state kept)
+    "nonfinite_cov",  # covariances that could not be sanitised (last good kept)
+    "hf_rejected",  # HF states refused for their covariance (non-finite, negative)
+    "hf_resets",  # HF states too far (d² > hf_reset_d2): taken, not fused
+    "gyro_gated",  # gyro measurements gated out
+    "bias_gated",  # bias-window measurements gated out
+    "bias_updates",  # bias-window measurements fused
+)
+
 
 def mfrpinp_predictor(model) -> Predict:
     """The shipped :data:`Predict` of an MFR-PINP model: the numpy serving forward
@@ -200,7 +223,7 @@ class OnlineEstimator:
         # states: the estimate this service would publish with no model, for comparison.
         self._x_phys = np.zeros(6)
         self._steps: collections.deque[tuple[int, np.ndarray]] = collections.deque()
-        self.counters = {"steps": 0, "learned": 0, "physics": 0, "reanchors": 0, "restarts": 0}
+        self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
         self._q_phys = np.asarray(ic.physics_process_std, dtype=float) ** 2
         self._hf_R = np.diag(np.asarray(ic.hf_default_std, dtype=float) ** 2)
         names = ("x", "y", "theta", "xdot", "ydot", "thetadot")
@@ -275,7 +298,7 @@ class OnlineEstimator:
         gyro, accel = np.asarray(gyro, dtype=float), np.asarray(accel, dtype=float)
         tick = self._imu_clock.observe(int(t_ns))
         if tick is Tick.STALE:  # what follows would ignore it too: drop it once, counted
-            self.counters["stale_imu"] = self.counters.get("stale_imu", 0) + 1
+            self.counters["stale_imu"] += 1
             return
         if tick is Tick.RESTART:
             self.stream.reset(imu=True)  # the IMU's clock restarted
@@ -283,7 +306,7 @@ class OnlineEstimator:
             self._gyro_used = -1
             if self._bias_win is not None:
                 self._bias_win.reset()
-            self.counters["imu_clock_resets"] = self.counters.get("imu_clock_resets", 0) + 1
+            self.counters["imu_clock_resets"] += 1
         if self._bias_win is not None:
             self._bias_win.add_gyro(int(t_ns), float(gyro[2]))
         if np.isfinite(gyro[2]) and (not self._gyro or int(t_ns) > self._gyro[-1][0]):
@@ -306,7 +329,7 @@ class OnlineEstimator:
         if self._bias_win is not None:
             self._bias_win.reset()
         self._bias_measured = False
-        self.counters["clock_resets"] = self.counters.get("clock_resets", 0) + 1
+        self.counters["clock_resets"] += 1
 
     def _fuse_gyro(self) -> None:
         """Fuse the newest gyro sample stamped ≤ the newest step (once), if fresh enough."""
@@ -327,7 +350,7 @@ class OnlineEstimator:
         H = _H_GYRO if ic.gyro_bias else _H_GYRO * np.array([1, 1, 1, 1, 1, 1, 0])
         x, P, d2 = kalman_update(self._x, self._P, np.array([gz]), H, self._gyro_R)
         if d2 > ic.gyro_gate_d2 or not np.all(np.isfinite(x)):
-            self.counters["gyro_gated"] = self.counters.get("gyro_gated", 0) + 1
+            self.counters["gyro_gated"] += 1
             return
         self._set(x, P)
 
@@ -339,9 +362,9 @@ class OnlineEstimator:
             return
         x, P, d2 = kalman_update(self._x, self._P, np.array([m[0]]), _H_BIAS, np.array([[m[1]]]))
         if d2 > self.cfg.inference.gyro_gate_d2 or not np.all(np.isfinite(x)):
-            self.counters["bias_gated"] = self.counters.get("bias_gated", 0) + 1
+            self.counters["bias_gated"] += 1
             return
-        self.counters["bias_updates"] = self.counters.get("bias_updates", 0) + 1
+        self.counters["bias_updates"] += 1
         self._set(x, P)
         self._bias_measured = True
 
@@ -350,10 +373,10 @@ class OnlineEstimator:
         try:
             P = sanitize(P)
         except ValueError:
-            self.counters["nonfinite_cov"] = self.counters.get("nonfinite_cov", 0) + 1
+            self.counters["nonfinite_cov"] += 1
             return
         if not np.all(np.isfinite(x)):
-            self.counters["nonfinite_step"] = self.counters.get("nonfinite_step", 0) + 1
+            self.counters["nonfinite_step"] += 1
             return
         if not self.cfg.inference.gyro_bias:
             x[6], P[6, :], P[:, 6] = 0.0, 0.0, 0.0
@@ -378,7 +401,7 @@ class OnlineEstimator:
         if not self.cfg.inference.reanchor or not np.all(np.isfinite(state)):
             return
         if not np.all(np.isfinite(R)) or np.any(np.diag(R) < 0):
-            self.counters["hf_rejected"] = self.counters.get("hf_rejected", 0) + 1
+            self.counters["hf_rejected"] += 1
             return
         R = 0.5 * (R + R.T) + np.eye(6) * 1e-12
         if self._t is None:
@@ -426,7 +449,7 @@ class OnlineEstimator:
             Pf[:, :6] = 0.0
             Pf[:6, :6] = R
             if self._hf_t is not None:
-                self.counters["hf_resets"] = self.counters.get("hf_resets", 0) + 1
+                self.counters["hf_resets"] += 1
         self._set(xf, Pf)
         # The fused state's own error stays in the estimate (the filter cannot see it): it is
         # published on top of P and propagated with it (see _P_hf).
@@ -453,7 +476,7 @@ class OnlineEstimator:
         if tick is Tick.RESTART:
             self._clock_reset()
         elif tick is Tick.STALE:  # stale or duplicated stamp: the recursion only moves forward
-            self.counters["stale_wheels"] = self.counters.get("stale_wheels", 0) + 1
+            self.counters["stale_wheels"] += 1
             return None
         if self._t is not None and (t_ns - self._t) > self.cfg.inference.max_gap_s * NS:
             self.stream.reset()
@@ -498,7 +521,7 @@ class OnlineEstimator:
             sample = self.stream.sample(t_ns)
             if self.cfg.model.imu_features and sample.tgt_x[0, -1] == 0:
                 # No IMU sample fresh enough: the model sees zeros and the flag (counted).
-                self.counters["imu_stale"] = self.counters.get("imu_stale", 0) + 1
+                self.counters["imu_stale"] += 1
             mu, std_inc = self._predict(sample, self.stream.newest_residual_observed())
             kin = np.array(g1_one(x6, self._u, dt, self.cfg.robot))
             phys_i = to_increment_one(phys.tolist(), x6.tolist())
@@ -518,10 +541,10 @@ class OnlineEstimator:
                 q6 = increment_covariance(s, float(x6[2]))
                 self.counters["learned"] += 1
             else:
-                self.counters["model_rejected"] = self.counters.get("model_rejected", 0) + 1
+                self.counters["model_rejected"] += 1
         if mean is None:
             if not np.all(np.isfinite(phys)):
-                self.counters["nonfinite_step"] = self.counters.get("nonfinite_step", 0) + 1
+                self.counters["nonfinite_step"] += 1
                 return None
             mean, q6 = phys, np.diag(self._q_phys * dt)
             self.counters["physics"] += 1
