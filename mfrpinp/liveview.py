@@ -48,6 +48,7 @@ from mfrpinp.config import Config
 from mfrpinp.core.conformal import sidak_z
 from mfrpinp.core.hf_drift import world_std
 from mfrpinp.core.signing import TrustedKeys, Verdict
+from mfrpinp.core.units import NS
 from mfrpinp.schemas import Estimate, FusedState, Keys, Quantile
 
 log = logging.getLogger(__name__)
@@ -485,7 +486,7 @@ def layout_json(cfg: Config) -> str:
 def _timestamp(stamp_ns: int) -> Any:
     from foxglove.messages import Timestamp
 
-    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    sec, nsec = divmod(int(stamp_ns), NS)
     return Timestamp(sec, nsec)
 
 

@@ -33,13 +33,14 @@ import numpy as np
 from mfrpinp.config import Config
 from mfrpinp.core.imu_mount import ImuToBase, mount_from_config, quat_matrix
 from mfrpinp.core.streams import ImuStream, OdomStream, SensorLog, WheelStream
+from mfrpinp.core.units import NS
 from mfrpinp.io.warthog import LogFormatError
 
 log = logging.getLogger(__name__)
 
 BAG_SUFFIXES = (".db3", ".mcap", ".bag")
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
-SIM_TIME_BEFORE_NS = 946_684_800 * 1_000_000_000  # 2000-01-01: earlier stamps are sim time
+SIM_TIME_BEFORE_NS = 946_684_800 * NS  # 2000-01-01: earlier stamps are sim time
 
 
 def is_bag(path: str | Path) -> bool:
@@ -182,7 +183,7 @@ def read_bag(path: str | Path, cfg: Config) -> SensorLog:
                 msg = decode(raw, conn.msgtype)
                 if msg.header.stamp.sec == 0 and msg.header.stamp.nanosec == 0:
                     # A driver that never sets its stamps: the record time is the best we have.
-                    sec, nsec = divmod(int(t_rec), 1_000_000_000)
+                    sec, nsec = divmod(int(t_rec), NS)
                     msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nsec
                 out[stream].append(convert[stream](msg, len(out[stream])))
             except (cdr.CdrError, ValueError) as exc:

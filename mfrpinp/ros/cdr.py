@@ -48,6 +48,7 @@ import numpy as np
 
 from mfrpinp.config import RobotParams
 from mfrpinp.core.imu_mount import ImuToBase, matrix_yaw, quat_matrix
+from mfrpinp.core.units import NS
 from mfrpinp.errors import MfrpinpError
 from mfrpinp.schemas import Estimate, Imu, Odometry, Wheels
 
@@ -88,14 +89,14 @@ def typestore() -> Any:
 
 def stamp_to_ns(sec: int, nanosec: int) -> int:
     """``builtin_interfaces/Time`` -> ns; refuses negative or out-of-range stamps."""
-    if sec < 0 or not 0 <= nanosec < 1_000_000_000:
+    if sec < 0 or not 0 <= nanosec < NS:
         raise CdrError("bad_stamp", f"stamp sec={sec} nanosec={nanosec} is not a valid time >= 0")
-    return int(sec) * 1_000_000_000 + int(nanosec)
+    return int(sec) * NS + int(nanosec)
 
 
 def _time(stamp_ns: int) -> Any:
     T = typestore().types["builtin_interfaces/msg/Time"]
-    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    sec, nsec = divmod(int(stamp_ns), NS)
     if sec > 2**31 - 1:
         raise ValueError(f"stamp {stamp_ns} ns does not fit builtin_interfaces/Time (int32 s)")
     return T(sec=sec, nanosec=nsec)
