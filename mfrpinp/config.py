@@ -349,6 +349,17 @@ class TrainConfig(_Section):
         description="fraction of training points (targets and context points) whose IMU "
         "features are hidden (zeros, flag 0), as online when an IMU sample is late or missing",
     )
+    persistence_dropout: float = Field(
+        0.2,
+        ge=0,
+        le=1,
+        description="fraction of HF-anchored training samples whose residual persistence term "
+        "(beta * the newest observed g2 residual) is left out, as inside a recursion where "
+        "no residual is observed. Always on (0), beta goes to ~1 and the network leans on it: "
+        "measured (300 s sim, 300 iterations, truth labels), held-out one-step RMSE 0.00142 "
+        "with the residual observed but 0.00693 without, worse than g2's 0.00648; at 0.2: "
+        "0.00353 / 0.00524; at 0.5: 0.00511 / 0.00559",
+    )
     recursion_rounds: int = Field(
         0,
         ge=0,
@@ -525,6 +536,13 @@ class InferenceConfig(_Section):
         "integral minus the HF heading change, :mod:`mfrpinp.core.gyro_bias`) and the HF "
         "updates leave it alone: a fused odometry turns with the raw gyro between its pose "
         "fixes, so its short-term heading hides the bias. 0: the HF updates estimate it",
+    )
+    hf_velocity_floor: bool = Field(
+        True,
+        description="the published velocity covariance is at least the last fused state's "
+        "(its R): the learned velocity is taught the fused velocities, so their own error "
+        "against the world stays in it through a denial, while F (the velocity comes from "
+        "the wheels again each step) propagates it away. Off: P + P_hf as propagated",
     )
     gyro_bias_init_std: float = Field(0.01, ge=0, description="initial bias std [rad/s]")
     gyro_bias_rw: float = Field(5e-4, ge=0, description="bias random walk [rad/s/sqrt(s)]")

@@ -291,3 +291,55 @@ def test_the_estimator_takes_the_correction_scale_from_the_model(log):
     est.set_model(model, 3)
     assert np.array_equal(est.out_scale, model.out_scale.double().numpy())
     assert np.allclose(est.out_scale, FeatureStats.fit(samples).out_scale, rtol=1e-6)
+
+
+def test_velocity_floor_raises_only_what_is_below_and_stays_psd():
+    from mfrpinp.core.kalman import velocity_floor
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        A = rng.normal(size=(6, 6))
+        P = A @ A.T * rng.uniform(1e-4, 1.0)
+        B = rng.normal(size=(2, 2))
+        R = B @ B.T * rng.uniform(1e-4, 1.0)
+        out = velocity_floor(P, R)
+        np.testing.assert_allclose(out, out.T, atol=1e-14)
+        assert np.linalg.eigvalsh(out - P).min() >= -1e-12  # only adds
+        assert np.linalg.eigvalsh(out[3:5, 3:5] - R).min() >= -1e-12  # covers R
+        keep = np.ones((6, 6), bool)
+        keep[3:5, 3:5] = False
+        np.testing.assert_array_equal(out[keep], P[keep])  # nothing outside the block
+    P = np.diag([1.0, 1, 1, 0.5, 0.5, 1])
+    assert velocity_floor(P, np.diag([0.1, 0.2])) is P  # already covered: untouched
+
+
+def test_a_denial_publishes_at_least_the_fused_velocity_covariance(log):
+    """The learned velocity is taught the fused velocities, whose own error does not leave
+    through a denial: the published velocity block stays ⪰ the last fused state's R_vv. With
+    the floor off and a small step noise (as a learned step's) it falls below it, F taking the
+    velocity from the wheels again."""
+    R = np.diag([1e-4, 1e-4, 1e-4, 4e-3, 4e-3, 1e-3])
+    mins = {}
+    for floor in (True, False):
+        cfg = load_config(
+            overrides=[
+                "model.context_len=4",
+                f"inference.hf_velocity_floor={floor}",
+                "inference.physics_process_std=[0.001, 0.001, 0.001, 0.001, 0.001, 0.001]",
+            ],
+            env={},
+        )
+        est = OnlineEstimator(cfg)
+        w, tr = log.wheels, log.truth
+        n = 200
+        for i in range(n):
+            est.on_wheels(int(w.stamp_ns[i]), w.omega[i])
+            est.on_hf(int(tr.stamp_ns[i]), tr.state[i], R)
+        low = []
+        for i in range(n, n + 150):  # 3 s without HF
+            o = est.on_wheels(int(w.stamp_ns[i]), w.omega[i])
+            assert o is not None and np.all(np.isfinite(o.cov))
+            low.append(np.linalg.eigvalsh(o.cov[3:5, 3:5] - R[3:5, 3:5]).min())
+        mins[floor] = min(low)
+    assert mins[True] >= -1e-12
+    assert mins[False] < -1e-4

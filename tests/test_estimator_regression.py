@@ -116,9 +116,11 @@ def run(cfg: Config, log, model: NumpyMFRPINP | None) -> dict[str, np.ndarray]:
 def _config(variant: str | None, jacobian: str = "central") -> Config:
     mc = TINY if variant is None else TINY.model_copy(update=VARIANTS[variant])
     cfg = Config()
-    # The bias window (a science change made after the recording) is off: this test holds the
-    # step's computation, not the bias estimator, to the recorded run.
-    inf = cfg.inference.model_copy(update={"jacobian": jacobian, "gyro_bias_window_s": 0.0})
+    # The bias window and the velocity floor (science changes made after the recording) are
+    # off: this test holds the step's computation to the recorded run.
+    inf = cfg.inference.model_copy(
+        update={"jacobian": jacobian, "gyro_bias_window_s": 0.0, "hf_velocity_floor": False}
+    )
     return cfg.model_copy(update={"model": mc, "inference": inf})
 
 

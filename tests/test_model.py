@@ -586,3 +586,34 @@ def test_imu_dropout_hides_whole_points_and_nothing_else(samples):
         assert 0.2 < frac < 0.4, (key, frac)
     same = hide_imu(b, 0.0, torch.Generator().manual_seed(0))
     assert all(torch.equal(same[k], before[k]) for k in b)
+
+
+def test_persistence_dropout_hides_the_term_in_a_share_of_rows(samples):
+    from mfrpinp.core.model.trainer import hide_persistence
+
+    b = to_tensors(samples)
+    before = {k: v.clone() for k, v in b.items()}
+    out = hide_persistence(b, 0.3, torch.Generator().manual_seed(0))
+    assert all(torch.equal(b[k], before[k]) for k in b)  # the input batch is untouched
+    assert all(torch.equal(out[k], b[k]) for k in b if k != "residual_observed")
+    obs = out["residual_observed"]
+    assert set(obs.unique().tolist()) <= {0.0, 1.0}
+    assert 0.2 < float((obs == 0).double().mean()) < 0.4
+    # A row already unobserved (a recursion sample) stays so.
+    b["residual_observed"][:10] = 0
+    assert not bool(hide_persistence(b, 0.0, torch.Generator())["residual_observed"][:10].any())
+
+
+def test_with_full_persistence_dropout_beta_gets_no_gradient(samples, stats):
+    """β is trained only on rows where the term is in: with every row hidden it stays at its
+    initial 0; with none hidden it moves."""
+    moved = {}
+    for p in (1.0, 0.0):
+        torch.manual_seed(0)
+        t = Trainer(TINY, SMALL_TRAIN.model_copy(update={"persistence_dropout": p}), stats)
+        t.buffer.add(samples)
+        for _ in range(5):
+            t.step()
+        moved[p] = float(t.model.res.persist.detach().abs().max())
+    assert moved[1.0] == 0.0
+    assert moved[0.0] > 0.0

@@ -81,7 +81,13 @@ from mfrpinp.config import Config
 from mfrpinp.core.features import FeatureStream, from_increment_one, to_increment_one
 from mfrpinp.core.gyro_bias import HeadingWindowBias
 from mfrpinp.core.hf_drift import Odometer, drift_std
-from mfrpinp.core.kalman import increment_covariance, kalman_update, numeric_jacobian, sanitize
+from mfrpinp.core.kalman import (
+    increment_covariance,
+    kalman_update,
+    numeric_jacobian,
+    sanitize,
+    velocity_floor,
+)
 from mfrpinp.core.physics import g1_one, g2, g2_jacobian, g2_one
 from mfrpinp.core.serving import NumpyMFRPINP, numpy_predictor
 from mfrpinp.core.stream_clock import StreamClock, Tick
@@ -219,6 +225,9 @@ class OnlineEstimator:
         # state itself carries (seen: coverage 0.47 in a denial's first second). That error
         # is kept apart: the last fused state's R, propagated with F, published as P + _P_hf.
         self._P_hf = np.zeros((6, 6))
+        # The last fused state's velocity covariance [2, 2] (ẋ, ẏ): a floor under the published
+        # one (inference.hf_velocity_floor); None before the first HF state.
+        self._R_vel: np.ndarray | None = None
         # A shadow of the physics fallback, run on the same inputs and re-anchored on the same HF
         # states: the estimate this service would publish with no model, for comparison.
         self._x_phys = np.zeros(6)
@@ -323,6 +332,7 @@ class OnlineEstimator:
         self._steps.clear()
         self._x, self._P = np.zeros(N_STATE), self._initial_cov()
         self._P_hf = np.zeros((6, 6))
+        self._R_vel = None
         self._gyro.clear()
         self._gyro_used = -1
         self._odo.reset()
@@ -455,6 +465,8 @@ class OnlineEstimator:
         # published on top of P and propagated with it (see _P_hf).
         self._P_hf = np.zeros((6, 6))
         self._P_hf[np.ix_(rows, rows)] = R[np.ix_(rows, rows)]
+        if 3 in rows and 4 in rows:
+            self._R_vel = R[3:5, 3:5].copy()
         self._hf_t = t_ns if self._hf_t is None else max(self._hf_t, t_ns)
         self._x_phys = x.copy()
         # The ring may have just been reset by bad input: then the next push uses _x.
@@ -563,6 +575,8 @@ class OnlineEstimator:
         self._P_hf = F6 @ self._P_hf @ F6.T
         self._P_hf = 0.5 * (self._P_hf + self._P_hf.T)
         P6 = self._P[:6, :6] + self._P_hf
+        if self._R_vel is not None and self.cfg.inference.hf_velocity_floor:
+            P6 = velocity_floor(P6, self._R_vel)
         return StepEstimate(
             t_ns,
             self._x[:6].copy(),

@@ -61,6 +61,20 @@ def increment_covariance(std_inc: np.ndarray, anchor_theta: float) -> np.ndarray
     return (J * np.asarray(std_inc, dtype=np.float64) ** 2) @ J.T
 
 
+def velocity_floor(P6: np.ndarray, R_vel: np.ndarray) -> np.ndarray:
+    """``P6`` ``[6, 6]`` with its velocity block (rows/columns 3, 4: ẋ, ẏ) raised to at least
+    ``R_vel`` ``[2, 2]`` [m²/s²] in the PSD order: the positive part of ``R_vel − P6_vv`` is
+    added to that block, so the result stays symmetric PSD, equals ``P6`` where its velocity
+    block already covers ``R_vel``, and otherwise has ``P_vv ⪰ R_vel``."""
+    D = R_vel - P6[3:5, 3:5]
+    w, V = np.linalg.eigh(0.5 * (D + D.T))
+    if w[-1] <= 0.0:
+        return P6
+    out = P6.copy()
+    out[3:5, 3:5] += (V * np.maximum(w, 0.0)) @ V.T
+    return out
+
+
 def kalman_update(
     x: np.ndarray,
     P: np.ndarray,

@@ -62,6 +62,21 @@ def hide_imu(
     return out
 
 
+def hide_persistence(
+    b: dict[str, torch.Tensor], p: float, generator: torch.Generator
+) -> dict[str, torch.Tensor]:
+    """A copy of batch ``b`` whose ``residual_observed`` ``[B]`` is 0 for each row with
+    probability ``p`` (and where it already was): the persistence term ``β·ρ_k`` is left out
+    there, as served inside a recursion. Tensors of ``b`` are not modified."""
+    out = dict(b)
+    obs = b.get("residual_observed")
+    if obs is None:
+        obs = torch.ones(b["anchor"].shape[0], dtype=torch.float32)
+    keep = (torch.rand(obs.shape, generator=generator) >= p).to(obs.dtype)
+    out["residual_observed"] = obs * keep
+    return out
+
+
 class ReplayBuffer:
     """Fixed-capacity FIFO of samples, stored as tensors (:func:`to_tensors` layout)."""
 
@@ -388,6 +403,8 @@ class Trainer:
             b = hide_imu(b, self.cfg.imu_dropout, self.generator)
             if low is not None:
                 low = hide_imu(low, self.cfg.imu_dropout, self.generator)
+        if self.model_cfg.residual_persistence and self.cfg.persistence_dropout > 0:
+            b = hide_persistence(b, self.cfg.persistence_dropout, self.generator)
         it = self.counters["iteration"] + 1
         params = self.model.trainable()
         self.optimizer.zero_grad(set_to_none=True)
