@@ -32,9 +32,11 @@ from mfrpinp.core.sim import simulate
 
 REF = Path(__file__).parent / "fixtures" / "estimator_regression.npz"
 ATOL = {"central": 1e-9, "analytic": 1e-7}
+# hide_own_residuals (a science change made after the recording) off, as the recorded run.
 TINY = ModelConfig(
-    context_len=4, hidden=16, heads=2, latent_dim=4, embed_layers=1, decoder_layers=2
-)
+    context_len=4, hidden=16, heads=2, latent_dim=4, embed_layers=1, decoder_layers=2,
+    hide_own_residuals=False,
+)  # fmt: skip
 VARIANTS = {"imu": {}, "no_imu": {"imu_features": False}}
 FLOATS = ("mean", "std_raw", "prior", "cov", "hf_age_s", "gyro_bias", "drift_std")
 SIZES = {"mean": 6, "std_raw": 6, "prior": 6, "cov": 36, "drift_std": 3}

@@ -74,6 +74,11 @@ def test_cli_sim_stationary_end_to_end(tmp_path):
         assert m["step_latency_ms"]["p50"] is not None
     for name in ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci", "dkf", "g1", "g2"):
         assert math.isfinite(report["models"][name]["rmse_one_step"])
+    # The one-step figure as served in a recursion (persistence term out) differs from the
+    # HF-anchored one and is said in report.md.
+    unobs = report["models"]["mfrpinp"]["rmse_one_step_unobserved"]
+    assert math.isfinite(unobs) and unobs != report["models"]["mfrpinp"]["rmse_one_step"]
+    assert "served inside a recursion" in (out / "report.md").read_text()
     # The report's trajectory figure is the TUM files' APE (the exported trajectories are the
     # evaluated ones).
     seg = [s for s in report["segments"]]

@@ -617,3 +617,28 @@ def test_with_full_persistence_dropout_beta_gets_no_gradient(samples, stats):
         moved[p] = float(t.model.res.persist.detach().abs().max())
     assert moved[1.0] == 0.0
     assert moved[0.0] > 0.0
+
+
+@pytest.mark.parametrize("hide", [True, False])
+def test_own_residuals_are_hidden_inside_a_recursion(samples, stats, hide):
+    """With ``hide_own_residuals`` a row whose newest residual is not observed does not depend
+    on its residual context (it would be the model's own corrections), in the torch model and
+    in the numpy serving forward alike; an observed row does. Off, both depend on it."""
+    from mfrpinp.core.model.trainer import predict_states
+    from mfrpinp.core.serving import NumpyMFRPINP
+
+    cfg = TINY.model_copy(update={"hide_own_residuals": hide})
+    model = _model(stats, cfg)
+    model.eval()
+    s = samples.select(slice(0, 64))
+    noisy = dataclasses.replace(s, ctx_res=s.ctx_res + np.random.default_rng(0).normal(
+        0, 0.05, s.ctx_res.shape))  # fmt: skip
+    fwd = NumpyMFRPINP(cfg, {k: v.detach().numpy() for k, v in model.state_dict().items()})
+    for observed in (True, False):
+        obs = np.full(len(s), observed)
+        a = predict_states(model, s, residual_observed=obs)["mu"]
+        b = predict_states(model, noisy, residual_observed=obs)["mu"]
+        na, nb = fwd.predict(s, obs).mu, fwd.predict(noisy, obs).mu
+        independent = hide and not observed
+        assert np.array_equal(a, b) == independent
+        assert np.array_equal(na, nb) == independent

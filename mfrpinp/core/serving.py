@@ -304,6 +304,8 @@ class NumpyMFRPINP:
         )
         obs = s.residual_observed if residual_observed is None else residual_observed
         obs = np.asarray(obs, dtype=f32).reshape(-1)
+        if self.cfg.hide_own_residuals:  # as MFRPINP._inputs: no own corrections as context
+            ctx_res = ctx_res * obs[:, None, None]
         # Standardised inputs (MFRPINP._inputs).
         xc = (ctx_x - a["x_mean"]) / a["x_std"]
         xt = (tgt_x - a["x_mean"]) / a["x_std"]

@@ -143,6 +143,15 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
             f"{_f(v.get('coverage_joint'), '.3f')} | {_f(lat.get('p50'), '.3f')} / "
             f"{_f(lat.get('p99'), '.3f')} |"
         )
+    unobs = m["mfrpinp"].get("rmse_one_step_unobserved")
+    if unobs is not None:
+        g2 = m["g2"]["rmse_one_step"]
+        L += [
+            "",
+            f"MFR-PINP's one-step RMSE with the persistence term left out, as the step is "
+            f"served inside a recursion (no observed residual): {_f(unobs)}"
+            + (f" ({unobs / g2:.2f}x g2's {_f(g2)})." if g2 else "."),
+        ]
     L += [
         "",
         "## Coverage and interval width (one-step, test part)",

@@ -551,6 +551,10 @@ def run_eval(
             **iv,
             "rolling_coverage_min": float(rolling[name].min()) if rolling[name].size else None,
         }
+    # The same test steps with the persistence term left out, as the step is served inside a
+    # recursion (no observed residual): the one-step figure that a denial's accuracy follows.
+    pu = predict_states(mf.model, sp.test, residual_observed=np.zeros(len(sp.test), dtype=bool))
+    models["mfrpinp"]["rmse_one_step_unobserved"] = paper_rmse(state_error(pu["mu"], y))
     models["mfrpinp_sc"]["q_hat"] = q_sc
     models["mfrpinp_aci"]["q_hat_final"] = float(q_aci[-1])
     base = physics_baselines(cfg.robot, sp.test, sp.train)

@@ -317,12 +317,18 @@ class MFRPINP(nn.Module):
         xt = (b["tgt_x"] - self.x_mean) / self.x_std
         fc = (b["ctx_f"] - self.f_mean) / self.f_std
         ft = (b["tgt_f"] - self.f_mean) / self.f_std
+        ctx_res = b["ctx_res"]
+        if self.cfg.hide_own_residuals and "residual_observed" in b:
+            # Inside a recursion the residual context would be the model's own corrections
+            # (a feedback loop): it sees zeros there, in training (rows presented as in a
+            # recursion) and in serving alike.
+            ctx_res = ctx_res * b["residual_observed"][:, None, None]
         return {
             "xc": xc,
             "xt": xt,
             "lc": (b["ctx_lf"] - self.lf_mean) / self.lf_std,
             "prior": (b["prior_g1"] - self.lf_mean) / self.lf_std,
-            "hc": torch.cat([xc, fc, (b["ctx_res"] - self.res_mean) / self.res_std], dim=-1),
+            "hc": torch.cat([xc, fc, (ctx_res - self.res_mean) / self.res_std], dim=-1),
             "ht": torch.cat([xt, ft], dim=-1),
         }
 
