@@ -292,13 +292,14 @@ class ModelConfig(_Section):
         True, description="residual mean += beta * newest observed g2 residual (beta learned)"
     )
     hide_own_residuals: bool = Field(
-        True,
+        False,
         description="inside a recursion (the newest context residual not observed) the model "
         "sees its residual context as zeros, and trains so on the rows presented as in a "
         "recursion (train.persistence_dropout, recursion samples): there the residuals would "
-        "be its own previous corrections, a feedback loop (measured, sim-hf-denied: the "
-        "calibration-denial RMSE of successive checkpoints 0.56/2.59/0.79/1.14/0.52 m while "
-        "the one-step RMSE fell steadily). Off: it sees its own corrections",
+        "be its own previous corrections, a feedback loop. Measured (300 iterations, seeds "
+        "0/1): sim-hf-denied position RMSE 1.421/0.896 -> 1.048/0.814 m and checkpoint "
+        "selection stable (iteration 300/50 kept instead of 0/150), but the Warthog log "
+        "0.165/0.141 -> 0.284/0.267 m: off by default until it holds on a real log",
     )
     hf_max_age_s: float = Field(
         0.05, gt=0, le=10, description="oldest HF state (before a wheel stamp) used as its anchor"
