@@ -40,7 +40,10 @@ with a 7×7 covariance P. What is published is the first six and their 6×6 bloc
   yaw rate is the gyro's. Without HF (denied) it runs purely recursively and P grows.
 * **Published covariance** = P + P_hf: consecutive fused states are not independent
   measurements, so after many updates P understates the error the newest HF state itself
-  carries; P_hf is that state's R, propagated with F through a denial.
+  carries; P_hf is that state's R, propagated with F through a denial. Its velocity block is
+  kept at least at that R's (``inference.hf_velocity_floor``, :func:`kalman.velocity_floor`):
+  F takes the velocity from the wheels again each step and would propagate it away, but the
+  learned velocity is taught the fused velocities, whose own error stays.
 * **Drift** of the HF odometry itself (its error against the world, shared by every fused
   state and so invisible to P, P_hf and the calibrator) is published apart as ``drift_std``
   ``[x, y, θ]``: the configured drift rates times the distance travelled since the HF
