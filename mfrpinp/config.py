@@ -360,7 +360,7 @@ class TrainConfig(_Section):
         "features are hidden (zeros, flag 0), as online when an IMU sample is late or missing",
     )
     persistence_dropout: float = Field(
-        0.2,
+        0.0,
         ge=0,
         le=1,
         description="fraction of HF-anchored training samples whose residual persistence term "
@@ -368,7 +368,9 @@ class TrainConfig(_Section):
         "no residual is observed. Always on (0), beta goes to ~1 and the network leans on it: "
         "measured (300 s sim, 300 iterations, truth labels), held-out one-step RMSE 0.00142 "
         "with the residual observed but 0.00693 without, worse than g2's 0.00648; at 0.2: "
-        "0.00353 / 0.00524; at 0.5: 0.00511 / 0.00559",
+        "0.00353 / 0.00524; at 0.5: 0.00511 / 0.00559. Off by default: at 0.2 the online "
+        "system's guard rails refused 323 of ~2000 learned steps (19 at 0; "
+        "tests/test_system.py: learned estimates at 33 Hz instead of 50)",
     )
     recursion_rounds: int = Field(
         0,
