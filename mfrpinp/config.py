@@ -402,6 +402,27 @@ class TrainConfig(_Section):
     label_max_gap_s: float = Field(
         0.5, gt=0, description="a gap in the HF states longer than this splits the smoothing [s]"
     )
+    multistep_k: int = Field(
+        1,
+        ge=1,
+        le=200,
+        description="chains of this many consecutive HF-anchored steps whose position errors, "
+        "summed in the world frame, are scored as one Gaussian (mfrpinp.core.model.trainer."
+        "multistep_nll): what a recursion integrates. A per-step bias grows K-fold in the sum, "
+        "white error with sqrt(K), and the HF labels' own noise telescopes. 1: one-step only",
+    )
+    multistep_windows: int = Field(
+        128, ge=0, le=100_000, description="chains drawn per iteration for the multi-step loss"
+    )
+    multistep_weight: float = Field(
+        1.0, ge=0, le=1e3, description="weight of the multi-step loss against the ELBO"
+    )
+    multistep_as_recursion: bool = Field(
+        True,
+        description="the multi-step chains are presented as a recursion from their first "
+        "anchor: no observed residual past the first step (the persistence term off, the "
+        "residual context hidden with model.hide_own_residuals)",
+    )
     recursion_deny_s: float = Field(20.0, gt=0, description="... denial length [s]")
     recursion_warm_s: float = Field(10.0, ge=0, description="... HF warm-up before each [s]")
     seed: int = Field(0, ge=0)

@@ -68,6 +68,14 @@ def test_cli_sim_stationary_end_to_end(tmp_path):
     report = json.loads((out / "report.json").read_text())
     _validate(report)
     assert report["scenario"] == "sim-stationary" and report["seed"] == 1
+    # The model behind the figures is written as a checkpoint the robot can load.
+    from mfrpinp.io.checkpoint import load_checkpoint
+
+    ck = load_checkpoint(out / "model")
+    m = report["models"]["mfrpinp_sc"]
+    assert ck.meta["extra"]["selected_iteration"] == m["selected_iteration"]
+    assert ck.meta["extra"]["q_hat_by_horizon"] == pytest.approx(m["q_hat_by_horizon"])
+    assert ck.meta["extra"]["process_noise_scale"] == pytest.approx(m["process_noise_scale"])
     for name in ALL_MODELS:
         m = report["models"][name]
         assert m["trajectory_rmse_position"] is not None and m["trajectory_rmse_position"] >= 0

@@ -95,6 +95,7 @@ from mfrpinp.core.recursion_samples import denial_windows, recursion_samples
 from mfrpinp.core.units import NS
 from mfrpinp.errors import MfrpinpError
 from mfrpinp.evaluation.scenarios import Scenario
+from mfrpinp.io.checkpoint import save_checkpoint
 from mfrpinp.io.tum import position_ape, write_tum
 
 log = logging.getLogger(__name__)
@@ -635,6 +636,19 @@ def run_eval(
                 served_cfg[name] = cfg_s
         assert best_q is not None
         q_scale[name], q_traj[name], q_hor[name] = best_q[1], best_q[2], best_q[3]
+    # The model behind every MFR-PINP figure of this report, as the robot would load it
+    # (`service inference --checkpoint OUT/model`): selected weights, identified robot, and
+    # the process-noise scale and band chosen above (the served inference settings).
+    cfg_m = served_cfg.get("mfrpinp", cfg)
+    q_bins = {f"{e:g}": float(q) for e, q in zip(edges, q_hor["mfrpinp"], strict=True)}
+    save_checkpoint(
+        out / "model", mf.model, cfg_m,
+        extra={
+            "scenario": sc.name, "seed": int(seed), "selected_iteration": selected_iteration,
+            "process_noise_scale": cfg_m.inference.process_noise_scale,
+            "q_hat_by_horizon": q_bins,
+        },
+    )  # fmt: skip
 
     def sc_mult(age: np.ndarray, learned: np.ndarray) -> np.ndarray:
         """``[K, 1]`` MFR-PINP+SC's σ multiplier as inference applies it: the q̂ of each

@@ -43,6 +43,7 @@ from mfrpinp.core.features import (
 )
 from mfrpinp.core.model.networks import MFRPINP, LossParts, to_tensors
 from mfrpinp.core.physics import g1, g2
+from mfrpinp.core.units import NS
 
 
 def hide_imu(
@@ -77,14 +78,82 @@ def hide_persistence(
     return out
 
 
+# Buffer field: the next row holds this row's next wheel step (same stream, labelled, HF-anchored).
+CHAIN = "chain_next"
+
+
+def _chainable(s: Samples) -> np.ndarray:
+    """``[B]`` bool: labelled and HF-anchored (``residual_observed``), so chainable."""
+    return s.has_label & np.asarray(s.residual_observed, dtype=bool)
+
+
+def _follows(prev_stamp_ns: np.ndarray, s: Samples) -> np.ndarray:
+    """``[B]`` bool: sample ``i`` of ``s`` is the step right after a step whose target stamp
+    is ``prev_stamp_ns[i]`` (its anchor instant ``stamp − Δ`` is that stamp, to 1 µs)."""
+    start = s.stamp_ns - np.round(s.tgt_x[:, 2] * NS).astype(np.int64)
+    return np.abs(start - prev_stamp_ns) <= 1000
+
+
+def _chains_on(s: Samples) -> np.ndarray:
+    """``[B]`` bool: sample ``i+1`` of ``s`` is the next wheel step after sample ``i``, both
+    chainable (:func:`_chainable`): a pair the multi-step loss may chain."""
+    out = np.zeros(len(s), dtype=bool)
+    if len(s) > 1:
+        ok = _chainable(s)
+        nxt = s.select(slice(1, None))
+        out[:-1] = _follows(s.stamp_ns[:-1], nxt) & ok[:-1] & ok[1:]
+    return out
+
+
+def multistep_nll(
+    mu: torch.Tensor, sigma: torch.Tensor, label: torch.Tensor, anchor: torch.Tensor,
+    scale: torch.Tensor,
+) -> torch.Tensor:  # fmt: skip
+    """Gaussian NLL ``[W]`` of the position error summed over chains of K consecutive steps.
+
+    Args:
+        mu / sigma / label: ``[W, K, 6]`` the predicted body increments, their σ, and the HF
+            labels, each in the frame of its own (HF) anchor.
+        anchor: ``[W, K, 6]`` the anchors (their headings rotate each step into the world).
+        scale: ``[6]`` the model's output unit (``out_scale``), to keep the loss O(1).
+
+    The world-frame error ``e = Σ_j R(θ_j)(μ_j − y_j)[:2]`` is what the K steps' errors add to
+    inside a recursion: a per-step bias grows K-fold in it while white errors grow with √K, and
+    the HF labels' own noise telescopes (``Σ_j R_j y_j`` is the HF displacement over the chain).
+    Its covariance is ``Σ_j R_j diag(σ_j²) R_jᵀ`` (independent steps): the one-step σ learns to
+    cover what a recursion accumulates.
+    """
+    th = anchor[..., 2].to(mu.dtype)
+    c, s_ = torch.cos(th), torch.sin(th)
+    d = (mu - label)[..., :2]
+    ex = (c * d[..., 0] - s_ * d[..., 1]).sum(-1)
+    ey = (s_ * d[..., 0] + c * d[..., 1]).sum(-1)
+    vx, vy = sigma[..., 0] ** 2, sigma[..., 1] ** 2
+    sxx = (c * c * vx + s_ * s_ * vy).sum(-1)
+    syy = (s_ * s_ * vx + c * c * vy).sum(-1)
+    sxy = (c * s_ * (vx - vy)).sum(-1)
+    u = (0.5 * (scale[0] + scale[1])) ** 2 * mu.shape[-2]  # the chain's squared unit
+    ex, ey, sxx, syy, sxy = ex / u.sqrt(), ey / u.sqrt(), sxx / u, syy / u, sxy / u
+    det = (sxx * syy - sxy * sxy).clamp_min(1e-12)
+    maha = (syy * ex * ex - 2 * sxy * ex * ey + sxx * ey * ey) / det
+    return 0.5 * (maha + torch.log(det)) + math.log(2 * math.pi)
+
+
 class ReplayBuffer:
-    """Fixed-capacity FIFO of samples, stored as tensors (:func:`to_tensors` layout)."""
+    """Fixed-capacity FIFO of samples, stored as tensors (:func:`to_tensors` layout).
+
+    Each row also records whether the next row holds its next wheel step (``CHAIN``: set
+    within one :meth:`add`, cleared when the successor is overwritten), so that chains of
+    consecutive steps can be drawn for the multi-step loss (:meth:`sample_windows`)."""
 
     def __init__(self, capacity: int) -> None:
         self.capacity = int(capacity)
         self._data: dict[str, torch.Tensor] | None = None
         self._next = 0
         self._size = 0
+        self._starts: tuple[int, torch.Tensor] | None = None  # window_starts' cache
+        # (target stamp, chainable) of the newest row added, to chain the next add on to it.
+        self._last: tuple[int, bool] | None = None
 
     def __len__(self) -> int:
         return self._size
@@ -98,19 +167,33 @@ class ReplayBuffer:
             samples = samples.select(slice(len(samples) - self.capacity, None))
         t = to_tensors(samples)
         t["label"] = torch.nan_to_num(t["label"], nan=0.0)
+        t[CHAIN] = torch.as_tensor(_chains_on(samples))
         if self._data is None:
             self._data = {k: v.new_zeros((self.capacity, *v.shape[1:])) for k, v in t.items()}
         elif t["ctx_x"].shape[1:] != self._data["ctx_x"].shape[1:]:
             raise ValueError("samples have a different context length than the buffer")
         for k, v in t.items():
-            if k not in self._data:  # a buffer restored from before this field: observed
+            if k == CHAIN and k not in self._data:  # restored from before chains: none known
+                self._data[k] = v.new_zeros((self.capacity, *v.shape[1:]))
+            elif k not in self._data:  # a buffer restored from before this field: observed
                 self._data[k] = v.new_ones((self.capacity, *v.shape[1:]))
         n = len(samples)
         idx = (self._next + torch.arange(n)) % self.capacity
+        # The newest row before this batch chains on to its first sample when that is its
+        # next step (online samples arrive a few steps at a time).
+        before = (self._next - 1) % self.capacity
+        link = False
+        if self._size and self._last is not None and len(samples) <= self.capacity - 1:
+            first = samples.select(slice(0, 1))
+            link = bool(_follows(np.array([self._last[0]]), first)[0])
+            link &= self._last[1] and bool(_chainable(first)[0])
         for k, v in t.items():
             self._data[k][idx] = v
+        self._data[CHAIN][before] = link
+        self._last = (int(samples.stamp_ns[-1]), bool(_chainable(samples)[-1]))
         self._next = (self._next + n) % self.capacity
         self._size = min(self.capacity, self._size + n)
+        self._starts = None
 
     def rows(self) -> dict[str, torch.Tensor]:
         """The stored rows, oldest first: ``{field: [len(self), ...]}`` (copies, in the
@@ -142,6 +225,8 @@ class ReplayBuffer:
             full = v.new_zeros((buf.capacity, *v.shape[1:]))
             full[:keep] = v[n - keep :]
             data[k] = full
+        if CHAIN in data:  # the newest kept row's successor is not in the buffer
+            data[CHAIN][keep - 1 :] = False
         buf._data = data
         buf._size = keep
         buf._next = keep % buf.capacity
@@ -153,7 +238,34 @@ class ReplayBuffer:
             raise RuntimeError("the replay buffer is empty")
         n = min(batch_size, self._size)
         idx = torch.randint(0, self._size, (n,), generator=generator)
-        return {k: v[idx] for k, v in self._data.items()}
+        return {k: v[idx] for k, v in self._data.items() if k != CHAIN}
+
+    def window_starts(self, k: int) -> torch.Tensor:
+        """Buffer rows ``[S]`` that start a chain of ``k`` consecutive wheel steps (rows
+        r … r+k−1, positions modulo the capacity, each the next step of the one before)."""
+        if self._data is None or self._size == 0:
+            return torch.zeros(0, dtype=torch.long)
+        if self._starts is None or self._starts[0] != k:
+            link = self._data[CHAIN].clone()
+            link[self._size :] = False
+            ok = torch.ones_like(link)
+            for j in range(k - 1):
+                ok &= torch.roll(link, -j)
+            ok[self._size :] = False
+            self._starts = (k, torch.nonzero(ok).reshape(-1))
+        return self._starts[1]
+
+    def sample_windows(
+        self, k: int, n: int, generator: torch.Generator
+    ) -> dict[str, torch.Tensor] | None:
+        """``n`` chains of ``k`` consecutive steps, drawn uniformly (with replacement): each
+        field ``[n, k, ...]``; None when the buffer holds no such chain."""
+        starts = self.window_starts(k)
+        if starts.numel() == 0 or self._data is None:
+            return None
+        pick = starts[torch.randint(0, starts.numel(), (n,), generator=generator)]
+        rows = (pick[:, None] + torch.arange(k)[None, :]) % self.capacity
+        return {key: v[rows] for key, v in self._data.items() if key != CHAIN}
 
 
 @dataclass
@@ -168,6 +280,7 @@ class StepRecord:
     kl_res: float
     skipped: bool
     refreshed: bool
+    multistep: float = float("nan")  # the multi-step loss term (NaN: off or no chain)
 
 
 @dataclass
@@ -383,6 +496,34 @@ class Trainer:
     ) -> LossParts:
         return self.model.loss(batch, self.generator, low)
 
+    def _multistep(self) -> torch.Tensor | None:
+        """The multi-step loss (:func:`multistep_nll`, mean over ``train.multistep_windows``
+        chains of ``train.multistep_k`` steps, served as in inference: latent means from the
+        context, the same IMU dropout, and with ``train.multistep_as_recursion`` no observed
+        residual past each chain's first step, as inside a recursion that starts from its
+        anchor); None when off or the buffer holds no chain."""
+        k, n = self.cfg.multistep_k, self.cfg.multistep_windows
+        if k < 2 or n == 0 or self.cfg.multistep_weight == 0:
+            return None
+        w = self.buffer.sample_windows(k, n, self.generator)
+        if w is None:
+            return None
+        if self.cfg.multistep_as_recursion:
+            # Served so: past the chain's first step a recursion observes no residual.
+            obs = torch.zeros(n, k, dtype=w["residual_observed"].dtype)
+            obs[:, 0] = 1.0
+            w["residual_observed"] = w["residual_observed"] * obs
+        flat = {key: v.reshape(n * k, *v.shape[2:]) for key, v in w.items()}
+        if self.model_cfg.imu_features and self.cfg.imu_dropout > 0:
+            flat = hide_imu(flat, self.cfg.imu_dropout, self.generator)
+        p = self.model.predict(flat)
+        shape = (n, k, -1)
+        nll = multistep_nll(
+            p.mu.reshape(shape), p.sigma.reshape(shape), w["label"], w["anchor"],
+            self.model.out_scale,
+        )  # fmt: skip
+        return nll.mean()
+
     def step(self, batch: Samples | None = None) -> StepRecord:
         """One Adam step on a buffer batch (or on ``batch``: validated, never if non-finite)."""
         if batch is not None:
@@ -409,6 +550,9 @@ class Trainer:
         params = self.model.trainable()
         self.optimizer.zero_grad(set_to_none=True)
         parts = self._loss(b, low)
+        ms = self._multistep() if batch is None else None
+        if ms is not None:
+            parts.loss = parts.loss + self.cfg.multistep_weight * ms
         skipped = not bool(torch.isfinite(parts.loss))
         if not skipped:
             parts.loss.backward()
@@ -439,6 +583,7 @@ class Trainer:
             kl_low=nan if skipped else float(parts.kl_low.detach()),
             loglik_res=nan if skipped else float(parts.loglik_res.detach()),
             kl_res=nan if skipped else float(parts.kl_res.detach()),
+            multistep=nan if skipped or ms is None else float(ms.detach()),
             skipped=skipped,
             refreshed=refreshed,
         )
