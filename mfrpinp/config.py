@@ -403,25 +403,32 @@ class TrainConfig(_Section):
         0.5, gt=0, description="a gap in the HF states longer than this splits the smoothing [s]"
     )
     multistep_k: int = Field(
-        1,
+        16,
         ge=1,
         le=200,
         description="chains of this many consecutive HF-anchored steps whose position errors, "
         "summed in the world frame, are scored as one Gaussian (mfrpinp.core.model.trainer."
         "multistep_nll): what a recursion integrates. A per-step bias grows K-fold in the sum, "
-        "white error with sqrt(K), and the HF labels' own noise telescopes. 1: one-step only",
+        "white error with sqrt(K), and the HF labels' own noise telescopes. 1: one-step only. "
+        "Measured (Warthog log, 300 iterations, seeds 0/1, ICP reference): HF-denied position "
+        "RMSE 0.181/0.106 m at 1, 0.090/0.102 at 16 (seed 0 no longer keeps iteration 0)",
     )
     multistep_windows: int = Field(
-        128, ge=0, le=100_000, description="chains drawn per iteration for the multi-step loss"
+        0,
+        ge=0,
+        le=100_000,
+        description="chains drawn per iteration for the multi-step loss; 0: batch_size // K "
+        "(as many rows as the one-step batch, so a step costs about twice a one-step one)",
     )
     multistep_weight: float = Field(
         1.0, ge=0, le=1e3, description="weight of the multi-step loss against the ELBO"
     )
     multistep_as_recursion: bool = Field(
-        True,
+        False,
         description="the multi-step chains are presented as a recursion from their first "
         "anchor: no observed residual past the first step (the persistence term off, the "
-        "residual context hidden with model.hide_own_residuals)",
+        "residual context hidden with model.hide_own_residuals). Off by default: measured on "
+        "the Warthog log (K 16, seeds 0/1) 0.102/0.157 m with it, 0.090/0.102 without",
     )
     recursion_deny_s: float = Field(20.0, gt=0, description="... denial length [s]")
     recursion_warm_s: float = Field(10.0, ge=0, description="... HF warm-up before each [s]")

@@ -146,7 +146,8 @@ def _record() -> None:
         imu = F.log_imu_features(w.stamp_ns, train_log.imu, mc.imu_age)
         s = F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot,
                               mc.context_len, 0.05, imu=imu)  # fmt: skip
-        t = Trainer(mc, TrainConfig(batch_size=256, freeze_every=5, seed=1), F.FeatureStats.fit(s))
+        tc = TrainConfig(batch_size=256, freeze_every=5, seed=1, multistep_k=1)  # as recorded
+        t = Trainer(mc, tc, F.FeatureStats.fit(s))
         t.add(s)
         for _ in range(60):
             t.step()

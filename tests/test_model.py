@@ -610,7 +610,9 @@ def test_with_full_persistence_dropout_beta_gets_no_gradient(samples, stats):
     moved = {}
     for p in (1.0, 0.0):
         torch.manual_seed(0)
-        t = Trainer(TINY, SMALL_TRAIN.model_copy(update={"persistence_dropout": p}), stats)
+        # The multi-step chains (their own persistence setting) are off: this is the dropout's.
+        tc = SMALL_TRAIN.model_copy(update={"persistence_dropout": p, "multistep_k": 1})
+        t = Trainer(TINY, tc, stats)
         t.buffer.add(samples)
         for _ in range(5):
             t.step()

@@ -137,8 +137,10 @@ def test_chains_are_served_as_a_recursion_past_their_first_step(samples, monkeyp
     stats = F.FeatureStats.fit(samples)
     seen: list[torch.Tensor] = []
     for as_rec, want_first, want_rest in ((True, 1.0, 0.0), (False, 1.0, 1.0)):
+        # 8 chains: given, or by default batch_size // K (as many rows as the one-step batch).
+        windows = {"multistep_windows": 8} if as_rec else {"batch_size": 32}
         tc = Config(
-            train={"multistep_k": 4, "multistep_windows": 8, "multistep_as_recursion": as_rec}
+            train={"multistep_k": 4, "multistep_as_recursion": as_rec, **windows}
         ).train
         tr = Trainer(mc, tc, stats, seed=2)
         tr.add(samples)

@@ -503,8 +503,9 @@ class Trainer:
         residual past each chain's first step, as inside a recursion that starts from its
         anchor); None when off or the buffer holds no chain."""
         k, n = self.cfg.multistep_k, self.cfg.multistep_windows
-        if k < 2 or n == 0 or self.cfg.multistep_weight == 0:
+        if k < 2 or self.cfg.multistep_weight == 0:
             return None
+        n = n or max(1, self.cfg.batch_size // k)
         w = self.buffer.sample_windows(k, n, self.generator)
         if w is None:
             return None
