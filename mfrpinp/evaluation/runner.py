@@ -636,9 +636,9 @@ def run_eval(
                 served_cfg[name] = cfg_s
         assert best_q is not None
         q_scale[name], q_traj[name], q_hor[name] = best_q[1], best_q[2], best_q[3]
-    # The model behind every MFR-PINP figure of this report, as the robot would load it
-    # (`service inference --checkpoint OUT/model`): selected weights, identified robot, and
-    # the process-noise scale and band chosen above (the served inference settings).
+    # The model behind every MFR-PINP figure of this report, in the trainer's checkpoint format
+    # (mfrpinp.io.checkpoint.load_checkpoint), to inspect or replay it: the selected weights,
+    # the identified robot, and the process-noise scale and band chosen above.
     cfg_m = served_cfg.get("mfrpinp", cfg)
     q_bins = {f"{e:g}": float(q) for e, q in zip(edges, q_hor["mfrpinp"], strict=True)}
     save_checkpoint(

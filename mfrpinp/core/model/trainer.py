@@ -143,8 +143,9 @@ class ReplayBuffer:
     """Fixed-capacity FIFO of samples, stored as tensors (:func:`to_tensors` layout).
 
     Each row also records whether the next row holds its next wheel step (``CHAIN``: set
-    within one :meth:`add`, cleared when the successor is overwritten), so that chains of
-    consecutive steps can be drawn for the multi-step loss (:meth:`sample_windows`)."""
+    within an :meth:`add` and from the newest row on to the next add's first sample when that
+    is its next step; cleared when the successor is overwritten by another step), so that
+    chains of consecutive steps can be drawn for the multi-step loss (:meth:`sample_windows`)."""
 
     def __init__(self, capacity: int) -> None:
         self.capacity = int(capacity)
