@@ -403,7 +403,7 @@ class TrainConfig(_Section):
         0.5, gt=0, description="a gap in the HF states longer than this splits the smoothing [s]"
     )
     multistep_k: int = Field(
-        16,
+        1,
         ge=1,
         le=200,
         description="chains of this many consecutive HF-anchored steps whose position errors, "
@@ -411,7 +411,10 @@ class TrainConfig(_Section):
         "multistep_nll): what a recursion integrates. A per-step bias grows K-fold in the sum, "
         "white error with sqrt(K), and the HF labels' own noise telescopes. 1: one-step only. "
         "Measured (Warthog log, 300 iterations, seeds 0/1, ICP reference): HF-denied position "
-        "RMSE 0.181/0.106 m at 1, 0.090/0.102 at 16 (seed 0 no longer keeps iteration 0)",
+        "RMSE 0.181/0.106 m at 1, 0.090/0.102 at 16 (seed 0 no longer keeps iteration 0). "
+        "Off (1) by default: at 16 the online system test (tests/test_system.py) saw learned "
+        "estimates at 47.4 Hz, under its 47.5 floor, in a clean-clone CI run (an iteration "
+        "costs about 2.5x, so the model online is younger when the guard rails judge it)",
     )
     multistep_windows: int = Field(
         0,
