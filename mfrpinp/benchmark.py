@@ -188,11 +188,26 @@ def _jit_predictor(model: Any, sample: Any) -> Callable:
 
 def bench_forward(cfg: Any, model: Any, samples: Any, n: int = 2000) -> dict[str, Any]:
     """The network forward alone on one-row samples [ms], interleaved: eager torch, jit
-    trace+freeze, numpy (the shipped one). ``max_abs_diff_vs_eager``: over (μ, σ_inc)."""
+    trace+freeze, the numpy reference forward (``NumpyMFRPINP.predict``, torch's operations
+    one for one) and the shipped one (``numpy``: its fused one-row plan).
+    ``max_abs_diff_vs_eager``: over (μ, σ_inc)."""
     from mfrpinp.core.estimator import eager_predictor, mfrpinp_predictor
+    from mfrpinp.core.features import from_increment_one
+    from mfrpinp.core.serving import NumpyMFRPINP
+
+    ref = NumpyMFRPINP(model.cfg, {k: v.detach().numpy() for k, v in model.state_dict().items()})
+
+    def reference(s: Any, observed: bool) -> tuple[np.ndarray, np.ndarray]:
+        p = ref.predict(s, np.array([observed]))
+        mu = from_increment_one(p.mu[0].astype(np.float64).tolist(), s.anchor[0].tolist())
+        return np.array(mu), p.sigma[0].astype(np.float64)
 
     rows = [samples.select(slice(i, i + 1)) for i in range(min(n, len(samples)))]
-    preds: dict[str, Any] = {"eager": eager_predictor(model), "numpy": mfrpinp_predictor(model)}
+    preds: dict[str, Any] = {
+        "eager": eager_predictor(model),
+        "numpy_reference": reference,
+        "numpy": mfrpinp_predictor(model),
+    }
     out: dict[str, Any] = {}
     try:
         preds["jit_freeze"] = _jit_predictor(model, rows[0])

@@ -14,6 +14,9 @@ covariance predict's F by central differences (``inference.jacobian: central``, 
 With the analytic F (the default) F itself differs by the central differences' truncation
 error (<= ~4e-10 relative); propagated, that moves the covariance by <= ~3e-9 and, where it
 flips the last bit of a float32 model input, the learned mean by ~3e-8: held to 1e-7 there.
+The learned variants are held to 1e-7 with either F: the estimator's step runs the fused
+one-row forward (``mfrpinp.core.serving_fused``, its own parity test against torch), whose
+float32 rounding differs from the recorded reference forward's by <= ~3e-8 in the outputs.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from mfrpinp.core.sim import simulate
 
 REF = Path(__file__).parent / "fixtures" / "estimator_regression.npz"
 ATOL = {"central": 1e-9, "analytic": 1e-7}
+LEARNED_ATOL = 1e-7  # the fused forward's float32 rounding (module docstring)
 # hide_own_residuals (a science change made after the recording) off, as the recorded run.
 TINY = ModelConfig(
     context_len=4, hidden=16, heads=2, latent_dim=4, embed_layers=1, decoder_layers=2,
@@ -201,8 +205,9 @@ def test_on_wheels_outputs_equal_the_recorded_run(ref, drive, variant, jacobian)
     assert json.loads(str(got["counters"])) == want_counters
     for k in ("none", "stamp_ns", "from_stamp_ns", "mode"):
         np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    atol = ATOL[jacobian] if variant == "physics" else max(ATOL[jacobian], LEARNED_ATOL)
     for k in FLOATS:
-        np.testing.assert_allclose(got[k], want[k], rtol=0, atol=ATOL[jacobian], err_msg=k)
+        np.testing.assert_allclose(got[k], want[k], rtol=0, atol=atol, err_msg=k)
 
 
 if __name__ == "__main__":

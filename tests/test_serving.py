@@ -129,6 +129,44 @@ def test_the_predictor_matches_the_eager_predictor(trained):
             np.testing.assert_allclose(s2, s1, rtol=0, atol=ATOL)
 
 
+@pytest.mark.parametrize(
+    "update",
+    [
+        {},  # the tiny model (d = 8: the 1/√d folded into the query is not exact)
+        {"hide_own_residuals": True},
+        {"residual_skip": False, "residual_persistence": False, "imu_skip": False},
+        {"residual_attention": False, "imu_features": False, "embed_layers": 3},
+        # The served size (context 10, width 64, 4 heads, latent 32: the defaults).
+        {k: ModelConfig().model_dump()[k] for k in ("context_len", "hidden", "heads",
+         "latent_dim", "embed_layers", "decoder_layers")},
+    ],
+    ids=["tiny", "hidden_context", "no_skips", "no_res_attn_no_imu", "paper_size"],
+)  # fmt: skip
+def test_the_fused_one_row_step_matches_the_torch_model(log, update):
+    """The step the estimator runs (``predict_one``: first layers merged, key MLPs folded into
+    the attention, value/output projections per head) against torch's ``predict`` on trained
+    weights, observed and unobserved, every row: μ and σ within 1e-6."""
+    model, s = _trained(log, TINY.model_copy(update=update), iterations=30)
+    fwd = _numpy(model)
+    b = to_tensors(s)
+    for observed in (True, False):
+        b["residual_observed"] = torch.full((len(s),), float(observed))
+        with torch.no_grad():
+            ref = model.predict(b)
+        rows = range(0, len(s), max(1, len(s) // 40))
+        pairs = [fwd.predict_one(s.select(slice(i, i + 1)), observed) for i in rows]
+        mu, sigma = tuple(p[0] for p in pairs), tuple(p[1] for p in pairs)
+        assert all(m.dtype == np.float32 and m.shape == (6,) for m in mu + sigma)
+        idx = list(rows)
+        np.testing.assert_allclose(np.stack(mu), ref.mu.numpy()[idx], rtol=0, atol=ATOL)
+        np.testing.assert_allclose(np.stack(sigma), ref.sigma.numpy()[idx], rtol=0, atol=ATOL)
+        # Not equal by accident: the unobserved step differs (persistence off, context hidden).
+    assert model.cfg.residual_persistence is False or not np.allclose(
+        fwd.predict_one(s.select(slice(5, 6)), True)[0],
+        fwd.predict_one(s.select(slice(5, 6)), False)[0],
+    )
+
+
 def test_the_estimator_serves_the_same_recursion_as_the_eager_model(log, trained):
     model, _ = trained
     cfg = Config(model=model.cfg)

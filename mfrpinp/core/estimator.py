@@ -87,6 +87,7 @@ from mfrpinp.core.hf_drift import Odometer, drift_std
 from mfrpinp.core.kalman import (
     increment_covariance,
     kalman_update,
+    kalman_update_scalar,
     numeric_jacobian,
     sanitize,
     velocity_floor,
@@ -152,8 +153,9 @@ Predict = Callable[[object, bool], tuple[np.ndarray, np.ndarray]]
 
 N_STATE = 7  # [x, y, θ, ẋ, ẏ, θ̇, gyro bias]
 _H_HF = np.eye(6, N_STATE)
-_H_GYRO = np.array([[0.0, 0, 0, 0, 0, 1, 1]])
-_H_BIAS = np.array([[0.0, 0, 0, 0, 0, 0, 1]])
+_H_GYRO = np.array([0.0, 0, 0, 0, 0, 1, 1])  # yaw rate + bias
+_H_GYRO_NO_BIAS = np.array([0.0, 0, 0, 0, 0, 1, 0])
+_H_BIAS = np.array([0.0, 0, 0, 0, 0, 0, 1])
 
 # Every counter OnlineEstimator.counters holds, each from construction at 0: a health consumer
 # sees the same keys from the first message on (a count that never happened reads 0).
@@ -243,7 +245,7 @@ class OnlineEstimator:
         self._H_hf = _H_HF[self._hf_rows]
         imu = cfg.ukf.sensors.get("imu")
         gstd = 0.02 if imu is None else float(imu.noise_std[RL_COMPONENTS.index("vyaw")])
-        self._gyro_R = np.array([[gstd**2]])
+        self._gyro_var = float(gstd**2)
         # Stream time of the wheels (its newest is ``_t``) and of the IMU.
         self._wheel_clock = StreamClock.from_config(cfg)
         self._imu_clock = StreamClock.from_config(cfg)
@@ -360,8 +362,8 @@ class OnlineEstimator:
         if ts <= self._gyro_used or ts > self._t or too_old:
             return
         self._gyro_used = ts
-        H = _H_GYRO if ic.gyro_bias else _H_GYRO * np.array([1, 1, 1, 1, 1, 1, 0])
-        x, P, d2 = kalman_update(self._x, self._P, np.array([gz]), H, self._gyro_R)
+        h = _H_GYRO if ic.gyro_bias else _H_GYRO_NO_BIAS
+        x, P, d2 = kalman_update_scalar(self._x, self._P, gz, h, self._gyro_var)
         if d2 > ic.gyro_gate_d2 or not np.all(np.isfinite(x)):
             self.counters["gyro_gated"] += 1
             return
@@ -373,7 +375,7 @@ class OnlineEstimator:
         m = self._bias_win.add_hf(t_ns, theta, theta_var)
         if m is None:
             return
-        x, P, d2 = kalman_update(self._x, self._P, np.array([m[0]]), _H_BIAS, np.array([[m[1]]]))
+        x, P, d2 = kalman_update_scalar(self._x, self._P, m[0], _H_BIAS, m[1])
         if d2 > self.cfg.inference.gyro_gate_d2 or not np.all(np.isfinite(x)):
             self.counters["bias_gated"] += 1
             return

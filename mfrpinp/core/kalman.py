@@ -111,6 +111,26 @@ def kalman_update(
     return x_new, 0.5 * (P_new + P_new.T), d2
 
 
+def kalman_update_scalar(
+    x: np.ndarray, P: np.ndarray, z: float, h: np.ndarray, r: float
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """:func:`kalman_update` for one scalar measurement ``z = h·x`` + noise of variance ``r``
+    (``h`` ``[n]``): the same Joseph-form update with the innovation variance a float, so no
+    linear solves (the estimator fuses the gyro's yaw rate every step; two ``solve`` calls on
+    1x1 matrices cost more than the rest of the update). Returns ``(x⁺, P⁺, d²)``."""
+    y = float(z) - float(h @ x)
+    PHt = P @ h
+    S = float((h @ P) @ h) + float(r)  # as H P Hᵀ associates (same rounding)
+    inv = 1.0 / S  # as LAPACK's solve computes it (reciprocal of the pivot, then products)
+    K = PHt * inv
+    x_new = x + K * y
+    if x_new.shape[0] > THETA:
+        x_new[THETA] = wrap_angle(float(x_new[THETA]))
+    IKH = np.eye(P.shape[0]) - np.outer(K, h)
+    P_new = IKH @ P @ IKH.T + float(r) * np.outer(K, K)
+    return x_new, 0.5 * (P_new + P_new.T), y * (y * inv)
+
+
 def sanitize(P: np.ndarray, floor: float = 1e-12, ceil: float = 1e8) -> np.ndarray:
     """``P`` made symmetric with eigenvalues in ``[floor, ceil]`` (PSD and bounded).
 

@@ -35,6 +35,7 @@ from mfrpinp.core.features import (
     Samples,
     from_increment_one,
 )
+from mfrpinp.core.serving_fused import FusedOneRow
 
 # torch.nn.LayerNorm's default eps (the model's LayerNorm uses it) and torch's softplus
 # threshold (above it softplus(x) = x exactly): both must match for parity.
@@ -279,6 +280,14 @@ class NumpyMFRPINP:
         self._gain = a.get("res.gain")
         self._persist = a.get("res.persist")
         self._imu_gain = a.get("res.imu_gain")
+        self._one_row = FusedOneRow(cfg, a)
+
+    def predict_one(self, s: Samples, observed: bool) -> tuple[np.ndarray, np.ndarray]:
+        """The one-row step the estimator runs: ``(μ, σ)`` ``[6]`` float32 (body increment,
+        physical units) of the one-row sample ``s``, by the fused plan
+        (:mod:`mfrpinp.core.serving_fused`: the same function as :meth:`predict` with a third
+        of its numpy calls; they differ by float32 rounding only)."""
+        return self._one_row.predict(s, observed)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The float32 arrays it was built from (copies), by name."""
@@ -368,9 +377,9 @@ def numpy_predictor(
     the fused σ)."""
 
     def predict(sample: Samples, observed: bool) -> tuple[np.ndarray, np.ndarray]:
-        p = fwd.predict(sample, np.array([observed]))
+        mu_inc, sigma = fwd.predict_one(sample, observed)
         # One row: the float version of from_increment (the same operations, no arrays).
-        mu = from_increment_one(p.mu[0].astype(np.float64).tolist(), sample.anchor[0].tolist())
-        return np.array(mu), p.sigma[0].astype(np.float64)
+        mu = from_increment_one(mu_inc.astype(np.float64).tolist(), sample.anchor[0].tolist())
+        return np.array(mu), sigma.astype(np.float64)
 
     return predict
