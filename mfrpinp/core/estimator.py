@@ -367,7 +367,7 @@ class OnlineEstimator:
         if d2 > ic.gyro_gate_d2 or not np.all(np.isfinite(x)):
             self.counters["gyro_gated"] += 1
             return
-        self._set(x, P)
+        self._set(x, P, predict_follows=True)
 
     def _fuse_bias(self, t_ns: int, theta: float, theta_var: float) -> None:
         """Fuse the windowed bias measurement due at this HF state, if any (gated)."""
@@ -383,13 +383,23 @@ class OnlineEstimator:
         self._set(x, P)
         self._bias_measured = True
 
-    def _set(self, x: np.ndarray, P: np.ndarray) -> None:
-        """Adopt a new filter state if it is finite (else keep the last good one)."""
-        try:
-            P = sanitize(P)
-        except ValueError:
-            self.counters["nonfinite_cov"] += 1
-            return
+    def _set(self, x: np.ndarray, P: np.ndarray, predict_follows: bool = False) -> None:
+        """Adopt a new filter state if it is finite (else keep the last good one).
+
+        ``predict_follows``: the caller is the gyro update that every step runs just before
+        its predict, whose ``_set`` sanitizes P (PSD, bounded) before anything is published;
+        here P (symmetric, from the Joseph form) is only checked to be finite, which saves
+        the step one eigenvalue check."""
+        if predict_follows:
+            if not math.isfinite(float(P.sum())):
+                self.counters["nonfinite_cov"] += 1
+                return
+        else:
+            try:
+                P = sanitize(P)
+            except ValueError:
+                self.counters["nonfinite_cov"] += 1
+                return
         if not np.all(np.isfinite(x)):
             self.counters["nonfinite_step"] += 1
             return
