@@ -40,6 +40,21 @@ def test_imu_round_trip():
     assert back == m
 
 
+def test_an_imu_heading_is_written_as_its_orientation():
+    """The IMU's own heading (``Imu.yaw``, read from a bag's orientation) goes out as a level
+    orientation that rosbags reads back and our bag reader turns into the same yaw."""
+    m = Imu(stamp_ns=STAMP, seq=3, gyro=(0.1, -0.2, 0.3), accel=(1.0, -2.0, 9.81), yaw=2.9)
+    r = _ros(cdr.imu_to_cdr(m), cdr.IMU)
+    q = r.orientation
+    assert q.x == q.y == 0.0 and math.isclose(2 * math.atan2(q.z, q.w), 2.9, abs_tol=1e-12)
+    assert r.orientation_covariance[0] == r.orientation_covariance[4] == cdr.UNKNOWN_VARIANCE
+    back = cdr.imu_from_ros_mounted(r, seq=3, mount=None)
+    assert math.isclose(back.yaw, 2.9, abs_tol=1e-12) and back.gyro == m.gyro
+    none = cdr.imu_from_ros_mounted(_ros(cdr.imu_to_cdr(m.model_copy(update={"yaw": None})),
+                                         cdr.IMU), seq=3, mount=None)  # fmt: skip
+    assert none.yaw is None
+
+
 def test_odometry_round_trip_with_and_without_twist():
     pose_cov = np.array([[0.04, 0.01, 0.002], [0.01, 0.09, -0.003], [0.002, -0.003, 0.0025]])
     icp = Odometry(stamp_ns=STAMP, seq=1, source="icp", pose=(1.5, -2.0, 2.5), pose_cov=pose_cov)

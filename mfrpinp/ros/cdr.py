@@ -7,9 +7,12 @@ rmw_zenoh and in rosbag2 files.
 Mapping (units: m, rad, s, m/s, rad/s, m/s²; stamps ``header.stamp`` <-> ``stamp_ns``):
 
 - ``sensor_msgs/Imu`` <-> :class:`~mfrpinp.schemas.Imu`: ``angular_velocity`` = ``gyro``,
-  ``linear_acceleration`` = ``accel``. We have no orientation: we write the identity quaternion
-  with ``orientation_covariance[0] = -1`` (the ROS convention for "no orientation") and zero
-  (= unknown) covariances elsewhere; on input the orientation is ignored and ``mag`` is None.
+  ``linear_acceleration`` = ``accel``. The orientation is ``yaw`` (a level quaternion; roll
+  and pitch at ``UNKNOWN_VARIANCE``) when the message has one, else the identity quaternion with
+  ``orientation_covariance[0] = -1`` (the ROS convention for "no orientation"); zero
+  (= unknown) covariances elsewhere. On input the live bridge ignores the orientation
+  (:func:`imu_from_ros`), bags read it as ``yaw`` (:func:`imu_from_ros_mounted`); ``mag`` is
+  None.
 - ``nav_msgs/Odometry`` <-> :class:`~mfrpinp.schemas.Odometry` (ICP, VO or wheel odometry):
   the planar pose ``[x, y, θ]`` is ``position.x``, ``position.y`` and the yaw of the quaternion
   (z-axis rotation); the body twist ``[u, v, θ̇]`` is ``twist.linear.x``, ``twist.linear.y``,
@@ -172,14 +175,23 @@ def _header_ns(msg: Any) -> int:
 
 
 def imu_to_cdr(m: Imu, frame_id: str = "imu_link") -> bytes:
-    """A :class:`Imu` as ``sensor_msgs/Imu`` CDR (no orientation: covariance[0] = −1)."""
+    """A :class:`Imu` as ``sensor_msgs/Imu`` CDR. With a ``yaw`` the orientation is that
+    heading, level (roll and pitch at :data:`UNKNOWN_VARIANCE`, the yaw's variance 0 =
+    unknown, as REP 145 reads a zero); without one there is no orientation
+    (``orientation_covariance[0] = −1``, the ROS convention)."""
     ts = typestore().types
-    no_orientation = np.zeros(9)
-    no_orientation[0] = -1.0
+    orientation_cov = np.zeros(9)
+    if m.yaw is None:
+        quat = (0.0, 0.0, 0.0, 1.0)
+        orientation_cov[0] = -1.0
+    else:
+        quat = yaw_quaternion(float(m.yaw))
+        orientation_cov[0] = orientation_cov[4] = UNKNOWN_VARIANCE
+    qx, qy, qz, qw = quat
     msg = ts[IMU](
         header=_header(m.stamp_ns, frame_id),
-        orientation=ts["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
-        orientation_covariance=no_orientation,
+        orientation=ts["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
+        orientation_covariance=orientation_cov,
         angular_velocity=_vec3(*m.gyro),
         angular_velocity_covariance=np.zeros(9),
         linear_acceleration=_vec3(*m.accel),
