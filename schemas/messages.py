@@ -40,10 +40,18 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-SCHEMA_VERSION = 1
-"""The schema version this code writes; bumped on any incompatible change to a message."""
+SCHEMA_VERSION = 2
+"""The schema version this code writes; bumped on any incompatible change to a message.
 
-SUPPORTED_VERSIONS: frozenset[int] = frozenset({SCHEMA_VERSION})
+- 1: the first wire contract.
+- 2: optional fields added (a reader of version 1 refuses them as unknown fields, so a newer
+  writer must say so): ``Wheels.twist``/``twist_cov``, ``Imu.yaw``, ``FusedState.distance_m``,
+  ``Estimate.prior_mean``/``cov_raw``/``hf_age_s``/``drift_std``, ``Quantile.horizon_edges_s``
+  /``q_hat_by_horizon``, ``Weights.sig`` and ``Quantile.sig``. A version-1 message is read
+  as it was (every field it lacks is optional).
+"""
+
+SUPPORTED_VERSIONS: frozenset[int] = frozenset({1, SCHEMA_VERSION})
 """Schema versions this code can read."""
 
 INT64_MAX = 2**63 - 1

@@ -321,6 +321,19 @@ def test_non_finite_inside_weights_array() -> None:
 def test_unknown_version() -> None:
     assert _kind(_raw("Wheels", WHEELS, v=99)) == "unknown_version"
     assert _kind(_raw("Wheels", WHEELS, v=0)) == "unknown_version"
+    assert _kind(_raw("Wheels", WHEELS, v=SCHEMA_VERSION + 1)) == "unknown_version"
+
+
+def test_a_version_1_message_is_read_as_it_was() -> None:
+    """Version 2 added optional fields only (a version-1 reader refuses them as unknown, hence
+    the bump): a version-1 sender's messages, which lack them, still decode, to None there."""
+    assert SCHEMA_VERSION == 2
+    v1_wheels = {"stamp_ns": 5, "seq": 1, "omega": [1.0, 2.0]}
+    w = decode(_raw("Wheels", v1_wheels, v=1), Wheels)
+    assert w.v == 1 and w.twist is None and w.omega == (1.0, 2.0)
+    v1_imu = {"stamp_ns": 5, "seq": 2, "gyro": [0, 0, 0.1], "accel": [0, 0, 9.8], "mag": None}
+    assert decode(_raw("Imu", v1_imu, v=1)).yaw is None
+    assert msgpack.unpackb(encode(w.model_copy(update={"v": SCHEMA_VERSION})))["v"] == 2
 
 
 def test_oversize_is_checked_before_unpacking() -> None:
