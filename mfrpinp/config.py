@@ -357,7 +357,8 @@ class TrainConfig(_Section):
         ge=0,
         lt=1,
         description="fraction of training points (targets and context points) whose IMU "
-        "features are hidden (zeros, flag 0), as online when an IMU sample is late or missing",
+        "features are hidden (zeros, flag 0), as online when an IMU sample is late or missing; "
+        "both learned models (MFR-PINP and the DKF) train with it, in the one training loop",
     )
     persistence_dropout: float = Field(
         0.0,
@@ -407,7 +408,7 @@ class TrainConfig(_Section):
         ge=1,
         le=200,
         description="chains of this many consecutive HF-anchored steps whose position errors, "
-        "summed in the world frame, are scored as one Gaussian (mfrpinp.core.model.trainer."
+        "summed in the world frame, are scored as one Gaussian (mfrpinp.core.model.loop."
         "multistep_nll): what a recursion integrates. A per-step bias grows K-fold in the sum, "
         "white error with sqrt(K), and the HF labels' own noise telescopes. 1: one-step only. "
         "Measured (Warthog log, 300 iterations, seeds 0/1, ICP reference): HF-denied position "

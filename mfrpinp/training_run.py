@@ -149,7 +149,9 @@ def _plot(out: Path, evals: list[tuple[int, Any]], base: dict[str, dict[str, Any
     ):
         fig, ax = plt.subplots(figsize=(7, 4.2))
         ax.plot(its, [getattr(m, key) for _, m in evals], "o-", ms=3, label="MFR-PINP (fused)")
-        ax.plot(its, [getattr(m, f"{key}_low") for _, m in evals], "s--", ms=3, label="LF NP only")
+        ax.plot(
+            its, [getattr(m.heads["low"], key) for _, m in evals], "s--", ms=3, label="LF NP only"
+        )
         for name, style in (("g1", ":"), ("g2", "-.")):
             if key in base.get(name, {}):
                 ax.axhline(base[name][key], ls=style, c="grey", label=f"{name} dead reckoning")
@@ -208,8 +210,8 @@ def run_training(
             "iteration": "0",
             "heldout_rmse": _fmt(m0.rmse),
             "heldout_nll": _fmt(m0.nll),
-            "heldout_rmse_low": _fmt(m0.rmse_low),
-            "heldout_nll_low": _fmt(m0.nll_low),
+            "heldout_rmse_low": _fmt(m0.heads["low"].rmse),
+            "heldout_nll_low": _fmt(m0.heads["low"].nll),
         }
     )
     t0 = time.perf_counter()
@@ -220,10 +222,10 @@ def run_training(
             row = {
                 "iteration": str(r.iteration),
                 "loss": _fmt(r.loss),
-                "loglik_low": _fmt(r.loglik_low),
-                "kl_low": _fmt(r.kl_low),
-                "loglik_res": _fmt(r.loglik_res),
-                "kl_res": _fmt(r.kl_res),
+                "loglik_low": _fmt(r.terms["loglik_low"]),
+                "kl_low": _fmt(r.terms["kl_low"]),
+                "loglik_res": _fmt(r.terms["loglik_res"]),
+                "kl_res": _fmt(r.terms["kl_res"]),
                 "skipped": str(int(r.skipped)),
             }
             if r.iteration % cfg.train.eval_every == 0 or r.iteration == iterations:
@@ -231,8 +233,8 @@ def run_training(
                 row.update(
                     heldout_rmse=_fmt(m.rmse),
                     heldout_nll=_fmt(m.nll),
-                    heldout_rmse_low=_fmt(m.rmse_low),
-                    heldout_nll_low=_fmt(m.nll_low),
+                    heldout_rmse_low=_fmt(m.heads["low"].rmse),
+                    heldout_nll_low=_fmt(m.heads["low"].nll),
                 )
                 bar.set_postfix(rmse=f"{m.rmse:.4g}", nll=f"{m.nll:.3g}")
             rows.append(row)
@@ -249,8 +251,8 @@ def run_training(
         rows[-1].update(
             heldout_rmse=_fmt(m.rmse),
             heldout_nll=_fmt(m.nll),
-            heldout_rmse_low=_fmt(m.rmse_low),
-            heldout_nll_low=_fmt(m.nll_low),
+            heldout_rmse_low=_fmt(m.heads["low"].rmse),
+            heldout_nll_low=_fmt(m.heads["low"].nll),
         )
     final = trainer.evals[-1][1]
     with (out / "curves.csv").open("w", newline="") as fh:

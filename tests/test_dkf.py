@@ -8,8 +8,8 @@ import torch
 
 from mfrpinp.config import Config, DkfConfig, ModelConfig, TrainConfig
 from mfrpinp.core import features as F  # noqa: N812
-from mfrpinp.core.baselines import DeepKalmanFilter, DkfTrainer, dkf_evaluate, dkf_predict_states
-from mfrpinp.core.model import to_tensors
+from mfrpinp.core.baselines import DeepKalmanFilter, DkfTrainer
+from mfrpinp.core.model import evaluate, predict_states, to_tensors
 from mfrpinp.core.sim import simulate
 
 SMALL = DkfConfig(d_model=16, heads=2, layers=1, ff=32)
@@ -34,22 +34,22 @@ def _trainer(stats, seed: int = 5) -> DkfTrainer:
 
 def _heldout_loss(model: DeepKalmanFilter, held: F.Samples) -> float:
     with torch.no_grad():
-        return float(model.loss(to_tensors(held)))
+        return float(model.loss(to_tensors(held)).loss)
 
 
 def test_dkf_learns_heldout_loss_falls(split):
     train, held, stats = split
     t = _trainer(stats)
     t.add(train)
-    before, m0 = _heldout_loss(t.model, held), dkf_evaluate(t.model, held)
+    before, m0 = _heldout_loss(t.model, held), evaluate(t.model, held)
     for _ in range(60):
         rec = t.step()
         assert not rec.skipped
-    after, m1 = _heldout_loss(t.model, held), dkf_evaluate(t.model, held)
+    after, m1 = _heldout_loss(t.model, held), evaluate(t.model, held)
     # The held-out (never trained on) full-covariance NLL and the paper's RMSE both fall.
     assert after < before - 0.05 * abs(before), (before, after)
-    assert m1["rmse"] < m0["rmse"], (m0["rmse"], m1["rmse"])
-    assert np.isfinite(m1["nll"])
+    assert m1.rmse < m0.rmse, (m0.rmse, m1.rmse)
+    assert np.isfinite(m1.nll)
 
 
 def test_dkf_covariance_psd_and_shapes(split):
@@ -71,7 +71,7 @@ def test_dkf_covariance_psd_and_shapes(split):
     d_post = torch.diagonal(out.cov, dim1=1, dim2=2)
     d_prior = torch.diagonal(out.prior_cov, dim1=1, dim2=2)
     assert bool((d_post <= d_prior * (1 + 1e-4)).all())
-    p = dkf_predict_states(t.model, held.select(slice(0, 300)))
+    p = predict_states(t.model, held.select(slice(0, 300)))
     assert p["mu"].shape == (300, 6) and bool((p["sigma"] > 0).all())
 
 

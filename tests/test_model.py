@@ -241,27 +241,29 @@ def test_nonfinite_loss_or_gradient_skips_the_step(samples, stats, monkeypatch):
     t.step()
     before = [p.detach().clone() for p in t.model.trainable()]
     adam_before = {k: v.clone() for k, v in t.optimizer_arrays().items()}
-    real = t._loss
+    # Through the model interface: the loop trains on whatever ``model.loss`` returns.
+    real = t.model.loss
 
-    def inf_loss(batch, low=None):
-        p = real(batch, low)
+    def inf_loss(batch, generator=None, low=None):
+        p = real(batch, generator, low)
         return LossParts(p.loss * float("inf"), *_rest(p))
 
-    monkeypatch.setattr(t, "_loss", inf_loss)
+    monkeypatch.setattr(t.model, "loss", inf_loss)
     rec = t.step()
     assert rec.skipped and np.isnan(rec.loss) and t.counters["skipped"] == 1
+    assert all(np.isnan(v) for v in rec.terms.values()) and len(rec.terms) == 4
 
-    def nan_grad(batch, low=None):
-        p = real(batch, low)
+    def nan_grad(batch, generator=None, low=None):
+        p = real(batch, generator, low)
         w = t.model.res.decoder[0].weight
         return LossParts(p.loss + (w * float("nan")).sum() * 0.0, *_rest(p))
 
-    monkeypatch.setattr(t, "_loss", nan_grad)
+    monkeypatch.setattr(t.model, "loss", nan_grad)
     assert t.step().skipped and t.counters["skipped"] == 2
     assert all(torch.equal(a, b) for a, b in zip(before, t.model.trainable(), strict=True))
     after = t.optimizer_arrays()
     assert all(torch.equal(adam_before[k], after[k]) for k in adam_before)
-    monkeypatch.setattr(t, "_loss", real)
+    monkeypatch.setattr(t.model, "loss", real)
     rec = t.step()
     assert not rec.skipped and t.counters["iteration"] == 4
     assert not all(torch.equal(a, b) for a, b in zip(before, t.model.trainable(), strict=True))
@@ -573,7 +575,7 @@ def test_imu_dropout_hides_whole_points_and_nothing_else(samples):
 
     b = to_tensors(samples)
     before = {k: v.clone() for k, v in b.items()}
-    out = hide_imu(b, 0.3, torch.Generator().manual_seed(0))
+    out = hide_imu(b, 0.3, torch.Generator().manual_seed(0)).as_dict()
     assert all(torch.equal(b[k], before[k]) for k in b)  # the input batch is untouched
     imu = slice(F.X_DIM - F.IMU_DIM, None)
     for key in ("tgt_x", "ctx_x"):
@@ -584,7 +586,7 @@ def test_imu_dropout_hides_whole_points_and_nothing_else(samples):
         assert bool((hidden | kept).all())  # a point loses all of its IMU features or none
         frac = float(hidden.double().mean())
         assert 0.2 < frac < 0.4, (key, frac)
-    same = hide_imu(b, 0.0, torch.Generator().manual_seed(0))
+    same = hide_imu(b, 0.0, torch.Generator().manual_seed(0)).as_dict()
     assert all(torch.equal(same[k], before[k]) for k in b)
 
 
@@ -593,7 +595,7 @@ def test_persistence_dropout_hides_the_term_in_a_share_of_rows(samples):
 
     b = to_tensors(samples)
     before = {k: v.clone() for k, v in b.items()}
-    out = hide_persistence(b, 0.3, torch.Generator().manual_seed(0))
+    out = hide_persistence(b, 0.3, torch.Generator().manual_seed(0)).as_dict()
     assert all(torch.equal(b[k], before[k]) for k in b)  # the input batch is untouched
     assert all(torch.equal(out[k], b[k]) for k in b if k != "residual_observed")
     obs = out["residual_observed"]
@@ -601,7 +603,7 @@ def test_persistence_dropout_hides_the_term_in_a_share_of_rows(samples):
     assert 0.2 < float((obs == 0).double().mean()) < 0.4
     # A row already unobserved (a recursion sample) stays so.
     b["residual_observed"][:10] = 0
-    assert not bool(hide_persistence(b, 0.0, torch.Generator())["residual_observed"][:10].any())
+    assert not bool(hide_persistence(b, 0.0, torch.Generator()).residual_observed[:10].any())
 
 
 def test_with_full_persistence_dropout_beta_gets_no_gradient(samples, stats):

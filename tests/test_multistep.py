@@ -29,7 +29,7 @@ def _steps(buf: ReplayBuffer, k: int, n: int = 400) -> np.ndarray:
     """``[n, k]`` the wheel-step indices of drawn chains (decoded from the anchors' rows)."""
     w = buf.sample_windows(k, n, torch.Generator().manual_seed(0))
     assert w is not None
-    return w["anchor"][..., 0].numpy()
+    return w.anchor[..., 0].numpy()
 
 
 def test_chains_follow_consecutive_steps_across_adds_and_never_cross_a_gap(samples):
@@ -139,15 +139,13 @@ def test_chains_are_served_as_a_recursion_past_their_first_step(samples, monkeyp
     for as_rec, want_first, want_rest in ((True, 1.0, 0.0), (False, 1.0, 1.0)):
         # 8 chains: given, or by default batch_size // K (as many rows as the one-step batch).
         windows = {"multistep_windows": 8} if as_rec else {"batch_size": 32}
-        tc = Config(
-            train={"multistep_k": 4, "multistep_as_recursion": as_rec, **windows}
-        ).train
+        tc = Config(train={"multistep_k": 4, "multistep_as_recursion": as_rec, **windows}).train
         tr = Trainer(mc, tc, stats, seed=2)
         tr.add(samples)
         real = tr.model.predict
 
         def spy(b, generator=None, real=real):
-            seen.append(b["residual_observed"].reshape(8, 4).clone())
+            seen.append(b.residual_observed.reshape(8, 4).clone())
             return real(b, generator)
 
         monkeypatch.setattr(tr.model, "predict", spy)

@@ -50,7 +50,7 @@ def test_from_rows_rebuilds_the_same_buffer_and_keeps_the_newest(samples):
     # Same contents, same draws.
     a = buf.sample(16, torch.Generator().manual_seed(4))
     b = same.sample(16, torch.Generator().manual_seed(4))
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert all(torch.equal(v, getattr(b, k)) for k, v in a.as_dict().items())
     small = ReplayBuffer.from_rows(buf.rows(), 20)
     assert torch.equal(small.rows()["anchor"], _anchors(samples)[50:70])
     # It goes on as a FIFO: the next row lands after the newest, the oldest goes.

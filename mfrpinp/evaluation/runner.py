@@ -63,7 +63,7 @@ import numpy as np
 import torch
 
 from mfrpinp.config import Config
-from mfrpinp.core.baselines import DkfTrainer, dkf_predict_states, dkf_predictor
+from mfrpinp.core.baselines import DkfTrainer, dkf_predictor
 from mfrpinp.core.conformal import (
     ConformalCalibrator,
     horizon_bins,
@@ -423,7 +423,7 @@ def run_eval(
         pc = predict_states(mf.model, calib_eval)
         e = state_error(pc["mu"], y)
         q = split_conformal_quantile(joint_scores(y, pc["mu"], pc["sigma"]), alpha)
-        d = dkf_predict_states(dk.model, calib_eval)
+        d = predict_states(dk.model, calib_eval)
         ed = state_error(d["mu"], y)
         curves["iteration"].append(it)
         curves["mfrpinp_rmse"].append(paper_rmse(e))
@@ -532,7 +532,7 @@ def run_eval(
         aci.add(y[i], pm["mu"][i], pm["sigma"][i])
     sc_half = q_sc * pm["sigma"]
     aci_half = q_aci[:, None] * pm["sigma"]
-    d = dkf_predict_states(dk.model, sp.test)
+    d = predict_states(dk.model, sp.test)
     e_d = state_error(d["mu"], y)
     rolling: dict[str, np.ndarray] = {}
     stamps_test = sp.test.stamp_ns

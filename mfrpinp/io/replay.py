@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save
 
-from mfrpinp.core.model.trainer import ReplayBuffer
+from mfrpinp.core.model.buffer import ReplayBuffer
 from mfrpinp.io.atomic import atomic_write_bytes
 from mfrpinp.io.checkpoint import CheckpointError
 

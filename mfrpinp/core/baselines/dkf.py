@@ -45,29 +45,18 @@ use the diagonal of ``P⁺`` (the paper's per-state NLL, as for MFR-PINP).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional
 
 from mfrpinp.config import DkfConfig, ModelConfig, TrainConfig
-from mfrpinp.core.features import (
-    STATE_DIM,
-    X_DIM,
-    FeatureStats,
-    Samples,
-    from_increment,
-    gaussian_nll,
-    paper_rmse,
-    rmse_by_state,
-    state_error,
-    std_from_increment,
-)
-from mfrpinp.core.model.networks import to_tensors
-from mfrpinp.core.model.trainer import ReplayBuffer
+from mfrpinp.core.features import STATE_DIM, X_DIM, FeatureStats, Samples
+from mfrpinp.core.model.batch import Batch
+from mfrpinp.core.model.inference import predictor
+from mfrpinp.core.model.loop import TrainingLoop
 
 MEAS_DIM = 3  # z = g1's [vx_b, vy_b, θ̇] at u_k
 MEAS_IDX = (3, 4, 5)  # the increment components z measures (for H's initialisation)
@@ -136,6 +125,34 @@ class DkfOutput:
     H: torch.Tensor
     R: torch.Tensor
 
+    @property
+    def mu(self) -> torch.Tensor:
+        """``[B, 6]`` the filter's estimate x⁺ (:class:`~mfrpinp.core.model.interface.OneStep`)."""
+        return self.mean
+
+    @property
+    def sigma(self) -> torch.Tensor:
+        """``[B, 6]`` √diag P⁺ (the per-state σ of the filter's covariance)."""
+        return torch.sqrt(torch.diagonal(self.cov, dim1=-2, dim2=-1).clamp_min(0))
+
+    def heads(self) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+        """The process model alone, before the Kalman update: ``"prior"`` (x⁻, √diag P⁻)."""
+        sd = torch.sqrt(torch.diagonal(self.prior_cov, dim1=-2, dim2=-1).clamp_min(0))
+        return {"prior": (self.prior_mean, sd)}
+
+
+@dataclass
+class DkfLoss:
+    """One evaluation of the DKF's loss (:class:`~mfrpinp.core.model.interface.LossTerms`):
+    ``loss`` the mean NLL; ``mahalanobis`` and ``logdet`` its two data terms (batch means)."""
+
+    loss: torch.Tensor
+    mahalanobis: torch.Tensor
+    logdet: torch.Tensor
+
+    def terms(self) -> dict[str, torch.Tensor]:
+        return {"mahalanobis": self.mahalanobis, "logdet": self.logdet}
+
 
 class DeepKalmanFilter(nn.Module):
     """Process transformer + measurement transformer + Kalman update (module docstring).
@@ -175,25 +192,30 @@ class DeepKalmanFilter(nn.Module):
             {n: self._buffers[n].double().tolist() for n in FeatureStats.__dataclass_fields__}
         )
 
-    def tokens(self, b: dict[str, torch.Tensor]) -> torch.Tensor:
-        """``[B, N+1, TOKEN_DIM]`` standardised tokens (module docstring), :func:`to_tensors` in."""
-        xc = (b["ctx_x"] - self.x_mean) / self.x_std
-        lc = (b["ctx_lf"] - self.lf_mean) / self.lf_std
-        rc = (b["ctx_res"][..., :STATE_DIM] - self.res_mean[:STATE_DIM]) / self.res_std[:STATE_DIM]
+    def trainable(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def tokens(self, b: Batch | Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """``[B, N+1, TOKEN_DIM]`` standardised tokens (module docstring)."""
+        b = Batch.of(b)
+        xc = (b.ctx_x - self.x_mean) / self.x_std
+        lc = (b.ctx_lf - self.lf_mean) / self.lf_std
+        rc = (b.ctx_res[..., :STATE_DIM] - self.res_mean[:STATE_DIM]) / self.res_std[:STATE_DIM]
         ones = torch.ones_like(xc[..., :1])
         ctx = torch.cat([xc, lc, rc, ones], dim=-1)
-        xt = (b["tgt_x"] - self.x_mean) / self.x_std
-        lt = (b["prior_g1"] - self.lf_mean) / self.lf_std
+        xt = (b.tgt_x - self.x_mean) / self.x_std
+        lt = (b.prior_g1 - self.lf_mean) / self.lf_std
         tgt = torch.cat([xt, lt, torch.zeros_like(lt), torch.zeros_like(xt[..., :1])], dim=-1)
         return torch.cat([ctx, tgt.unsqueeze(1)], dim=1)
 
-    def forward(self, b: dict[str, torch.Tensor]) -> DkfOutput:
-        """One DKF step for every sample of ``b`` (:func:`to_tensors` dict; never reads label)."""
+    def forward(self, b: Batch | Mapping[str, torch.Tensor]) -> DkfOutput:
+        """One DKF step for every sample of ``b`` (never reads label)."""
+        b = Batch.of(b)
         tok = self.tokens(b)
         B, f = tok.shape[0], self.cfg.cov_floor
         s = self.out_scale  # [6]
         hp = self.process_head(self.process(tok)[:, -1])
-        x_prior = b["prior_g1"] / s + hp[:, :STATE_DIM]  # scaled units
+        x_prior = b.prior_g1 / s + hp[:, :STATE_DIM]  # scaled units
         Lq = _tril(hp[:, STATE_DIM:], STATE_DIM, f)
         P = Lq @ Lq.transpose(1, 2)
         hm = self.measure_head(self.measure(tok)[:, -1])
@@ -203,7 +225,7 @@ class DeepKalmanFilter(nn.Module):
         Lr = _tril(hm[:, n_h + MEAS_DIM :], MEAS_DIM, f)
         R = Lr @ Lr.transpose(1, 2)
         idx = list(MEAS_IDX)
-        z = b["prior_g1"][:, idx] / s[idx]
+        z = b.prior_g1[:, idx] / s[idx]
         S = H @ P @ H.transpose(1, 2) + R
         # K = P Hᵀ S⁻¹, via a solve with the symmetric S (Sᵀ = S): K = (S⁻¹ H P)ᵀ.
         K = torch.linalg.solve(S, H @ P).transpose(1, 2)
@@ -223,141 +245,87 @@ class DeepKalmanFilter(nn.Module):
             R=R,
         )
 
-    def loss(self, b: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Mean full-covariance Gaussian NLL of ``label`` under ``N(x⁺, P⁺)``, scaled units."""
+    def predict(self, b: Batch | Mapping[str, torch.Tensor]) -> DkfOutput:
+        """The served one-step prediction (:class:`~mfrpinp.core.model.interface.StateModel`):
+        the filter step, :meth:`forward`."""
+        return self.forward(b)
+
+    def loss(
+        self,
+        b: Batch | Mapping[str, torch.Tensor],
+        generator: torch.Generator | None = None,
+        b_low: Batch | Mapping[str, torch.Tensor] | None = None,
+    ) -> DkfLoss:
+        """Mean full-covariance Gaussian NLL of ``label`` under ``N(x⁺, P⁺)``, scaled units.
+
+        ``generator`` is unused (the DKF draws no noise); an LF batch is refused (the DKF has
+        no LF path)."""
+        if b_low is not None:
+            raise ValueError("the DKF takes no LF batch")
+        b = Batch.of(b)
         out = self.forward(b)
         s = self.out_scale
-        e = (b["label"] - out.mean) / s
+        e = (b.label - out.mean) / s
         P = out.cov / (s[:, None] * s[None, :])
         jitter = 1e-6 * torch.eye(STATE_DIM, dtype=P.dtype)
         L, _ = torch.linalg.cholesky_ex(P + jitter)
         sol = torch.linalg.solve_triangular(L, e.unsqueeze(-1), upper=False).squeeze(-1)
         logdet = 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
-        return 0.5 * (sol.pow(2).sum(-1) + logdet + STATE_DIM * LOG_2PI).mean()
+        maha = sol.pow(2).sum(-1)
+        loss = 0.5 * (maha + logdet + STATE_DIM * LOG_2PI).mean()
+        return DkfLoss(loss, maha.detach().mean(), logdet.detach().mean())
 
 
-@dataclass
-class DkfStep:
-    iteration: int
-    loss: float
-    skipped: bool
+class DkfTrainer(TrainingLoop):
+    """Trains a :class:`DeepKalmanFilter` in the one training loop MFR-PINP's
+    :class:`~mfrpinp.core.model.Trainer` runs (:class:`~mfrpinp.core.model.loop.TrainingLoop`):
+    the same replay buffer, batch size, Adam learning rate and weight decay, IMU dropout
+    (``train.imu_dropout``, when ``model.imu_features``: its tokens carry the IMU features),
+    gradient clipping, non-finite skip and restore, multi-step term, iteration budget and seed
+    handling (``train`` config section). Persistence dropout does not apply: the DKF never
+    reads ``residual_observed``. Only labelled samples are kept (the DKF has no LF path).
 
-
-class DkfTrainer:
-    """Trains a :class:`DeepKalmanFilter` exactly as :class:`~mfrpinp.core.model.Trainer`
-    trains MFR-PINP: same replay buffer class, batch size, Adam learning rate and weight decay,
-    iteration budget and seed handling (``train`` config section).
-
-    A non-finite loss or gradient skips the step (weights untouched), as in the MFR-PINP trainer.
+    Args:
+        dkf_cfg / model_cfg / train_cfg: the ``dkf``, ``model`` and ``train`` config sections.
+        stats: feature statistics (from the training split); ignored when ``model`` is given.
+        seed: overrides ``train_cfg.seed``; it fixes the initial weights and the batches.
+        model: an existing filter to continue training.
     """
+
+    model: DeepKalmanFilter
 
     def __init__(
         self,
         dkf_cfg: DkfConfig,
         model_cfg: ModelConfig,
         train_cfg: TrainConfig,
-        stats: FeatureStats,
+        stats: FeatureStats | None = None,
         seed: int | None = None,
+        model: DeepKalmanFilter | None = None,
     ) -> None:
-        self.cfg = train_cfg
-        self.seed = train_cfg.seed if seed is None else int(seed)
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(self.seed)
-            self.model = DeepKalmanFilter(dkf_cfg, model_cfg.context_len, stats)
-        self.model.train()
-        self.optimizer = torch.optim.Adam(
-            self.model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay
+        seed = train_cfg.seed if seed is None else int(seed)
+        if model is None:
+            if stats is None:
+                raise ValueError("give either feature statistics or a model")
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed)
+                model = DeepKalmanFilter(dkf_cfg, model_cfg.context_len, stats)
+        super().__init__(
+            model,
+            train_cfg,
+            seed,
+            [{"params": list(model.parameters())}],
+            context_len=model.context_len,
+            imu_inputs=model_cfg.imu_features,
+            persistence_inputs=False,
         )
-        self.generator = torch.Generator().manual_seed(self.seed)
-        self.buffer = ReplayBuffer(train_cfg.buffer_size)
-        self.counters = {"iteration": 0, "skipped": 0}
-        self.history: list[DkfStep] = []
 
     def add(self, samples: Samples) -> None:
-        if samples.context_len != self.model.context_len:
-            raise ValueError(
-                f"samples have context {samples.context_len}, the DKF expects "
-                f"{self.model.context_len}"
-            )
-        self.buffer.add(samples.select(samples.has_label))
-
-    def step(self) -> DkfStep:
-        """One Adam step on a uniformly drawn batch of ``train.batch_size`` labelled samples."""
-        b = self.buffer.sample(self.cfg.batch_size, self.generator)
-        it = self.counters["iteration"] + 1
-        self.optimizer.zero_grad(set_to_none=True)
-        loss = self.model.loss(b)
-        skipped = not bool(torch.isfinite(loss))
-        if not skipped:
-            loss.backward()
-            params = [p for p in self.model.parameters() if p.grad is not None]
-            skipped = not all(bool(torch.isfinite(p.grad).all()) for p in params)
-            if not skipped and self.cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
-        if not skipped:
-            self.optimizer.step()
-        self.optimizer.zero_grad(set_to_none=True)
-        self.counters["iteration"] = it
-        self.counters["skipped"] += int(skipped)
-        rec = DkfStep(it, float("nan") if skipped else float(loss.detach()), skipped)
-        self.history.append(rec)
-        return rec
+        """Put the labelled samples into the replay buffer (ValueError: other context length,
+        non-finite inputs)."""
+        super().add(samples.select(samples.has_label))
 
 
-@torch.no_grad()
-def dkf_predict_states(
-    model: DeepKalmanFilter, samples: Samples, chunk: int = 8192
-) -> dict[str, np.ndarray]:
-    """Inertial one-step predictions ``[B, 6]`` (float64): ``mu``, ``sigma`` (√diag P⁺, rotated
-    by :func:`std_from_increment`), ``mu_prior``, ``sigma_prior`` (process model alone), and the
-    increment-space ``cov [B, 6, 6]``."""
-    was = model.training
-    model.eval()
-    keys = ("mu", "sigma", "mu_prior", "sigma_prior", "cov")
-    out: dict[str, list[np.ndarray]] = {k: [] for k in keys}
-    try:
-        for i in range(0, len(samples), chunk):
-            part = samples.select(slice(i, i + chunk))
-            o = model(to_tensors(part))
-            a = part.anchor
-            sd = torch.sqrt(torch.diagonal(o.cov, dim1=-2, dim2=-1).clamp_min(0)).double().numpy()
-            sdp = torch.sqrt(torch.diagonal(o.prior_cov, dim1=-2, dim2=-1)).double().numpy()
-            out["mu"].append(from_increment(o.mean.double().numpy(), a))
-            out["sigma"].append(std_from_increment(sd, a))
-            out["mu_prior"].append(from_increment(o.prior_mean.double().numpy(), a))
-            out["sigma_prior"].append(std_from_increment(sdp, a))
-            out["cov"].append(o.cov.double().numpy())
-    finally:
-        model.train(was)
-    empty = {"cov": np.zeros((0, 6, 6))}
-    return {k: np.concatenate(v) if v else empty.get(k, np.zeros((0, 6))) for k, v in out.items()}
-
-
-def dkf_evaluate(model: DeepKalmanFilter, samples: Samples) -> dict[str, Any]:
-    """Held-out one-step metrics on labelled ``samples``: paper RMSE / NLL, per state."""
-    s = samples.select(samples.has_label)
-    if len(s) == 0:
-        raise ValueError("no labelled samples to evaluate on")
-    p = dkf_predict_states(model, s)
-    e = state_error(p["mu"], s.label_state())
-    v = p["sigma"] ** 2
-    nll_ps = np.mean(0.5 * (np.log(2 * math.pi * v) + e**2 / v), axis=0)
-    return {
-        "n": len(s),
-        "rmse": paper_rmse(e),
-        "nll": gaussian_nll(e, p["sigma"]),
-        "rmse_per_state": [float(x) for x in rmse_by_state(e)],
-        "nll_per_state": [float(x) for x in nll_ps],
-    }
-
-
-def dkf_predictor(model: DeepKalmanFilter):
-    """The online estimator's ``predict`` for the DKF (one-row samples → its mean ``[6]`` and
-    the σ of its own covariance in increment space ``[6]``), so the DKF runs inside the same
-    :class:`~mfrpinp.core.estimator.OnlineEstimator` as MFR-PINP."""
-
-    def predict(one: Samples, _observed: bool) -> tuple[np.ndarray, np.ndarray]:
-        p = dkf_predict_states(model, one)
-        return p["mu"][0], np.sqrt(np.maximum(np.diagonal(p["cov"][0]), 0.0))
-
-    return predict
+# The online estimator's ``predict`` for the DKF: the one for any model (its mean and the σ of
+# its own covariance in increment space), so the DKF runs inside the same OnlineEstimator.
+dkf_predictor = predictor

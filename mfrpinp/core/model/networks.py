@@ -68,6 +68,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
@@ -75,7 +76,18 @@ from torch import nn
 from torch.nn import functional
 
 from mfrpinp.config import ModelConfig
-from mfrpinp.core.features import F_DIM, RES_DIM, STATE_DIM, X_DIM, FeatureStats, Samples
+from mfrpinp.core.features import F_DIM, RES_DIM, STATE_DIM, X_DIM, FeatureStats
+from mfrpinp.core.model.batch import Batch, to_tensors
+
+__all__ = [
+    "MFRPINP",
+    "Gaussian",
+    "LossParts",
+    "LowFidelityNP",
+    "Prediction",
+    "ResidualNP",
+    "to_tensors",
+]
 
 LOG_2PI = math.log(2 * math.pi)
 
@@ -231,6 +243,10 @@ class Prediction:
     var: torch.Tensor
     sigma: torch.Tensor
 
+    def heads(self) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+        """The LF NP alone, ``"low"`` (:class:`~mfrpinp.core.model.interface.OneStep`)."""
+        return {"low": (self.mu_low, self.sigma_low)}
+
 
 @dataclass
 class LossParts:
@@ -242,23 +258,21 @@ class LossParts:
     loglik_res: torch.Tensor
     kl_res: torch.Tensor
 
-
-def to_tensors(s: Samples, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
-    """Samples → float32 tensors (anchor and label in float64 for exact state decoding)."""
-    out = {k: torch.as_tensor(getattr(s, k), dtype=torch.float32, device=device) for k in s.INPUTS}
-    out["label"] = torch.as_tensor(s.label, dtype=torch.float32, device=device)
-    out["has_label"] = torch.as_tensor(s.has_label, device=device)
-    out["anchor"] = torch.as_tensor(s.anchor, dtype=torch.float64, device=device)
-    out["residual_observed"] = torch.as_tensor(
-        s.residual_observed, dtype=torch.float32, device=device
-    )
-    return out
+    def terms(self) -> dict[str, torch.Tensor]:
+        """The ELBO parts by name (:class:`~mfrpinp.core.model.interface.LossTerms`)."""
+        return {
+            "loglik_low": self.loglik_low,
+            "kl_low": self.kl_low,
+            "loglik_res": self.loglik_res,
+            "kl_res": self.kl_res,
+        }
 
 
 class MFRPINP(nn.Module):
     """The whole model: LF NP, residual NP, frozen LF decoder copy and feature statistics.
 
-    Inputs are the dicts of :func:`to_tensors` (``ctx_* [B, N, ·]``, ``tgt_* / prior_* [B, ·]``,
+    Inputs are :class:`~mfrpinp.core.model.batch.Batch` es (or their :func:`to_tensors` dicts:
+    ``ctx_* [B, N, ·]``, ``tgt_* / prior_* [B, ·]``,
     ``label [B, 6]``). ``N ≥ 1`` may differ between calls (the NPs are set functions).
     """
 
@@ -305,41 +319,41 @@ class MFRPINP(nn.Module):
         f = self.cfg.sigma_floor
         return self.out_scale * (f + (1 - f) * functional.softplus(raw))
 
-    def standardised_inputs(self, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def standardised_inputs(self, b: Batch | Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """What the networks see of batch ``b`` (:func:`to_tensors` layout): its features
         standardised by the model's statistics — ``xc [B,N,X]``, ``xt``, ``lc [B,N,S]``,
         ``prior``, ``hc [B,N,X+F+12]``, ``ht`` (the scale each feature enters the network at)."""
-        return self._inputs(b)
+        return self._inputs(Batch.of(b))
 
-    def _inputs(self, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def _inputs(self, b: Batch) -> dict[str, torch.Tensor]:
         """Standardised inputs: ``xc [B,N,X]``, ``lc [B,N,S]``, ``hc [B,N,X+F+12]``, ``xt``..."""
-        xc = (b["ctx_x"] - self.x_mean) / self.x_std
-        xt = (b["tgt_x"] - self.x_mean) / self.x_std
-        fc = (b["ctx_f"] - self.f_mean) / self.f_std
-        ft = (b["tgt_f"] - self.f_mean) / self.f_std
-        ctx_res = b["ctx_res"]
-        if self.cfg.hide_own_residuals and "residual_observed" in b:
+        xc = (b.ctx_x - self.x_mean) / self.x_std
+        xt = (b.tgt_x - self.x_mean) / self.x_std
+        fc = (b.ctx_f - self.f_mean) / self.f_std
+        ft = (b.tgt_f - self.f_mean) / self.f_std
+        ctx_res = b.ctx_res
+        if self.cfg.hide_own_residuals:
             # Inside a recursion the residual context would be the model's own corrections
             # (a feedback loop): it sees zeros there, in training (rows presented as in a
             # recursion) and in serving alike.
-            ctx_res = ctx_res * b["residual_observed"][:, None, None]
+            ctx_res = ctx_res * b.residual_observed[:, None, None]
         return {
             "xc": xc,
             "xt": xt,
-            "lc": (b["ctx_lf"] - self.lf_mean) / self.lf_std,
-            "prior": (b["prior_g1"] - self.lf_mean) / self.lf_std,
+            "lc": (b.ctx_lf - self.lf_mean) / self.lf_std,
+            "prior": (b.prior_g1 - self.lf_mean) / self.lf_std,
             "hc": torch.cat([xc, fc, (ctx_res - self.res_mean) / self.res_std], dim=-1),
             "ht": torch.cat([xt, ft], dim=-1),
         }
 
-    def _res_target_point(self, b: dict[str, torch.Tensor], label: torch.Tensor) -> torch.Tensor:
+    def _res_target_point(self, b: Batch, label: torch.Tensor) -> torch.Tensor:
         """Observed-residual features of the target point ``[B, 12]`` (standardised)."""
-        r1, r2 = label - b["prior_g1"], label - b["prior_g2"]
+        r1, r2 = label - b.prior_g1, label - b.prior_g2
         return (torch.cat([r1, r2], dim=-1) - self.res_mean) / self.res_std
 
     def _residual(
         self,
-        b: dict[str, torch.Tensor],
+        b: Batch,
         n: dict[str, torch.Tensor],
         z_high: torch.Tensor,
         attn: torch.Tensor,
@@ -347,7 +361,7 @@ class MFRPINP(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``μ_R, σ_R`` ``[B, 6]`` given ``z_high``, the residual attention output and the LF
         mean ``base`` used in ``r̂``."""
-        r_hat = b["prior_g2"] - base
+        r_hat = b.prior_g2 - base
         r_hat_n = (r_hat - self.rhat_mean) / self.rhat_std
         out = self.res.decoder(torch.cat([n["ht"], z_high, attn, r_hat_n], dim=-1))
         mu = self.out_scale * out[..., :STATE_DIM]
@@ -355,15 +369,15 @@ class MFRPINP(nn.Module):
             mu = mu + self.res.gain * r_hat
         if self.res.persist is not None:
             # Newest observed g2 residual (transition k−1 → k), rescaled to this step's Δk.
-            last = b["ctx_res"][:, -1, STATE_DIM:]
-            ratio = b["tgt_x"][:, 2:3] / b["ctx_x"][:, -1, 2:3]
-            if "residual_observed" in b:  # inside a recursion: our own correction, not data
-                ratio = ratio * b["residual_observed"][:, None]
+            last = b.ctx_res[:, -1, STATE_DIM:]
+            ratio = b.tgt_x[:, 2:3] / b.ctx_x[:, -1, 2:3]
+            # Inside a recursion (residual_observed 0) ρ_k is our own correction, not data.
+            ratio = ratio * b.residual_observed[:, None]
             mu = mu + self.res.persist * ratio * last
         if self.res.imu_gain is not None:
             # The gyro's yaw step and rate vs g2's, where the IMU sample is fresh (flag).
-            dk, gz, ok = b["tgt_x"][:, 2], b["tgt_x"][:, 4], b["tgt_x"][:, X_DIM - 1]
-            g2p = b["prior_g2"]
+            dk, gz, ok = b.tgt_x[:, 2], b.tgt_x[:, 4], b.tgt_x[:, X_DIM - 1]
+            g2p = b.prior_g2
             d_theta = ok * (gz * dk - g2p[:, 2])
             d_rate = ok * (gz - g2p[:, 5])
             zeros = torch.zeros_like(d_theta)
@@ -372,18 +386,18 @@ class MFRPINP(nn.Module):
             mu = mu + torch.cat([z2, g[:1], z2, g[1:]]) * d_imu
         return mu, self._sigma(out[..., STATE_DIM:])
 
-    def _low_mean(self, delta: torch.Tensor, b: dict[str, torch.Tensor]) -> torch.Tensor:
-        return b["prior_g1"] + self.out_scale * delta
+    def _low_mean(self, delta: torch.Tensor, b: Batch) -> torch.Tensor:
+        return b.prior_g1 + self.out_scale * delta
 
     # -- training --------------------------------------------------------------------------
 
     def _low_elbo(
-        self, b: dict[str, torch.Tensor], generator: torch.Generator | None
+        self, b: Batch, generator: torch.Generator | None
     ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """LF NP on batch ``b``: ``(inputs, z_low [B,Z], attention [B,W], loglik [B], kl [B])``."""
         n = self._inputs(b)
         # LF NP. Its label: the g1 step (paper) or the HF state.
-        y_low = b["prior_g1"] if self.cfg.lf_target == "g1" else b["label"]
+        y_low = b.prior_g1 if self.cfg.lf_target == "g1" else b.label
         ctx_pts = torch.cat([n["xc"], n["lc"]], dim=-1)
         tgt_pt = torch.cat([n["xt"], (y_low - self.lf_mean) / self.lf_std], dim=-1)
         rep_c = self.low.represent(ctx_pts)
@@ -399,9 +413,9 @@ class MFRPINP(nn.Module):
 
     def loss(
         self,
-        b: dict[str, torch.Tensor],
+        b: Batch | Mapping[str, torch.Tensor],
         generator: torch.Generator | None = None,
-        b_low: dict[str, torch.Tensor] | None = None,
+        b_low: Batch | Mapping[str, torch.Tensor] | None = None,
     ) -> LossParts:
         """Negative joint ELBO ``−(L_low + L_R)`` (see module docstring).
 
@@ -413,7 +427,9 @@ class MFRPINP(nn.Module):
                 still runs the LF NP for ``z_low``, the attention and the frozen ``μ_low^(F)``
                 its residual labels need.
         """
-        label = b["label"]
+        b = Batch.of(b)
+        b_low = None if b_low is None else Batch.of(b_low)
+        label = b.label
         if b_low is not None and self.cfg.lf_target != "g1":
             raise ValueError("an LF batch needs lf_target='g1' (it has no HF labels)")
         n, z_low, attn, ll_low, kl_low = self._low_elbo(b, generator)
@@ -446,7 +462,7 @@ class MFRPINP(nn.Module):
     # -- inference -------------------------------------------------------------------------
 
     def predict(
-        self, b: dict[str, torch.Tensor], generator: torch.Generator | None = None
+        self, b: Batch | Mapping[str, torch.Tensor], generator: torch.Generator | None = None
     ) -> Prediction:
         """The estimator's one-step prediction (Algorithm 1, inference phase).
 
@@ -456,6 +472,7 @@ class MFRPINP(nn.Module):
         The robot serves this forward in numpy (:mod:`mfrpinp.core.serving`, latent means): a
         change here must be made there too — ``tests/test_serving.py`` holds them together.
         """
+        b = Batch.of(b)
         n = self._inputs(b)
         rep_c = self.low.represent(torch.cat([n["xc"], n["lc"]], dim=-1))
         q_c = self.low.q(rep_c)
