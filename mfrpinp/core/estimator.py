@@ -194,16 +194,12 @@ def mfrpinp_predictor(model) -> Predict:
 
 def eager_predictor(model) -> Predict:
     """The :data:`Predict` of a torch MFR-PINP model through its eager torch forward (the
-    training path; the benchmark's and the parity tests' reference). Reads the live model."""
-    from mfrpinp.core.model.trainer import predict_states
+    training path; the benchmark's and the parity tests' reference). Reads the live model.
+    The one torch predictor (:func:`mfrpinp.core.model.inference.predictor`), imported here
+    lazily: the robot side never imports torch."""
+    from mfrpinp.core.model.inference import predictor
 
-    model.eval()
-
-    def predict(sample, observed: bool) -> tuple[np.ndarray, np.ndarray]:
-        p = predict_states(model, sample, residual_observed=np.array([observed]))
-        return p["mu"][0], p["sigma_inc"][0]
-
-    return predict
+    return predictor(model)
 
 
 class OnlineEstimator:
