@@ -56,7 +56,7 @@ from mfrpinp.config import DkfConfig, ModelConfig, TrainConfig
 from mfrpinp.core.features import STATE_DIM, X_DIM, FeatureStats, Samples
 from mfrpinp.core.model.batch import Batch
 from mfrpinp.core.model.inference import predictor
-from mfrpinp.core.model.loop import TrainingLoop
+from mfrpinp.core.model.loop import TrainingLoop, seeded_model
 
 MEAS_DIM = 3  # z = g1's [vx_b, vy_b, θ̇] at u_k
 MEAS_IDX = (3, 4, 5)  # the increment components z measures (for H's initialisation)
@@ -304,12 +304,9 @@ class DkfTrainer(TrainingLoop):
         model: DeepKalmanFilter | None = None,
     ) -> None:
         seed = train_cfg.seed if seed is None else int(seed)
-        if model is None:
-            if stats is None:
-                raise ValueError("give either feature statistics or a model")
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(seed)
-                model = DeepKalmanFilter(dkf_cfg, model_cfg.context_len, stats)
+        model = seeded_model(
+            model, stats, seed, lambda st: DeepKalmanFilter(dkf_cfg, model_cfg.context_len, st)
+        )
         super().__init__(
             model,
             train_cfg,

@@ -27,17 +27,39 @@ never trained on).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 
 from mfrpinp.config import TrainConfig
-from mfrpinp.core.features import IMU_DIM, X_DIM, Samples
+from mfrpinp.core.features import IMU_DIM, X_DIM, FeatureStats, Samples
 from mfrpinp.core.model.batch import Batch
 from mfrpinp.core.model.buffer import ReplayBuffer
 from mfrpinp.core.model.inference import Metrics, evaluate
 from mfrpinp.core.model.interface import StateModel
+
+M = TypeVar("M")
+
+
+def seeded_model(
+    model: M | None, stats: FeatureStats | None, seed: int, build: Callable[[FeatureStats], M]
+) -> M:
+    """``model`` when given (e.g. loaded from a checkpoint), else ``build(stats)`` with torch's
+    global generator seeded by ``seed`` inside a forked RNG state: the initial weights follow
+    the seed and the caller's random state is left as it was.
+
+    Raises:
+        ValueError: neither a model nor feature statistics.
+    """
+    if model is not None:
+        return model
+    if stats is None:
+        raise ValueError("give either feature statistics or a model")
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return build(stats)
 
 
 def hide_imu(b: Batch, p: float, generator: torch.Generator) -> Batch:

@@ -22,7 +22,6 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-import torch
 
 from mfrpinp.config import ModelConfig, TrainConfig
 from mfrpinp.core.features import FeatureStats, Samples
@@ -40,6 +39,7 @@ from mfrpinp.core.model.loop import (
     hide_imu,
     hide_persistence,
     multistep_nll,
+    seeded_model,
 )
 from mfrpinp.core.model.networks import MFRPINP
 
@@ -82,12 +82,7 @@ class Trainer(TrainingLoop):
     ) -> None:
         self.model_cfg = model_cfg
         seed = train_cfg.seed if seed is None else int(seed)
-        if model is None:
-            if stats is None:
-                raise ValueError("give either feature statistics or a model")
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(seed)
-                model = MFRPINP(model_cfg, stats)
+        model = seeded_model(model, stats, seed, lambda st: MFRPINP(model_cfg, st))
         gains = {id(p) for p in model.gain_parameters()}
         rest = [p for p in model.trainable() if id(p) not in gains]
         groups: list[dict[str, Any]] = [{"params": rest}]
