@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import contextlib
+import functools
+import inspect
 import json
 import logging
 import os
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, NoReturn
 
 import numpy as np
 import typer
@@ -21,8 +23,16 @@ from mfrpinp.config import Config, load_config
 from mfrpinp.errors import MfrpinpError
 
 
+def _fail(message: str) -> NoReturn:
+    """Bad input: ``error: MESSAGE`` on stderr and exit code 2 (the only place that maps an
+    error to an exit code; click's own usage errors also exit 2)."""
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(2)
+
+
 class _Commands(TyperGroup):
-    """Every command runs inside :meth:`invoke`: the one place bad input becomes exit code 2."""
+    """Every command runs inside :meth:`invoke`: any :class:`MfrpinpError` becomes
+    :func:`_fail`'s one line."""
 
     def invoke(self, ctx: typer.Context) -> object:
         try:
@@ -32,9 +42,7 @@ class _Commands(TyperGroup):
             # bury it.
             lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
             head = lines[0] if lines else type(exc).__name__
-            one_line = " ".join([head, "; ".join(lines[1:])]) if len(lines) > 1 else head
-            typer.echo(f"error: {one_line}", err=True)
-            raise typer.Exit(2) from None
+            _fail(" ".join([head, "; ".join(lines[1:])]) if len(lines) > 1 else head)
 
 
 app = typer.Typer(
@@ -106,6 +114,64 @@ def _setup(config: Path | None, sets: list[str] | None, log_level: str, name: st
     return load_config(config, sets or ())
 
 
+def _configured(
+    name: str,
+    *,
+    log_level: str = "info",
+    log_option: bool = True,
+    extra_sets: Callable[[dict[str, Any]], list[str]] | None = None,
+) -> Callable[[Callable[..., None]], Callable[..., None]]:
+    """The shared options of a command that runs with a config: ``--config``, ``--set`` and
+    (``log_option``) ``--log-level`` (default ``log_level``; without the option, logging runs
+    at ``log_level``), appended after the command's own options.
+
+    The decorated function's first parameter is ``cfg: Config``: the loaded config (defaults +
+    file + env + ``--set``, then ``extra_sets(options)`` — the ``--set`` lines a command's own
+    options stand for); its other parameters are its typer options, passed on by name.
+    Logging is set up first, with ``name`` in every line (:func:`_setup`).
+    """
+    kw = inspect.Parameter.KEYWORD_ONLY
+    common = [
+        inspect.Parameter("config", kw, default=None, annotation=ConfigOpt),
+        inspect.Parameter("set_", kw, default=None, annotation=SetOpt),
+    ]
+    if log_option:
+        common.append(inspect.Parameter("log_level", kw, default=log_level, annotation=LogLevelOpt))
+
+    def decorate(fn: Callable[..., None]) -> Callable[..., None]:
+        own = list(inspect.signature(fn, eval_str=True).parameters.values())
+        assert own and own[0].name == "cfg", f"{fn.__name__}: first parameter must be cfg"
+
+        @functools.wraps(fn)
+        def command(**options: Any) -> None:
+            config, sets = options.pop("config"), list(options.pop("set_") or [])
+            level = options.pop("log_level", log_level)
+            if extra_sets is not None:
+                sets += extra_sets(options)
+            fn(_setup(config, sets, level, name), **options)
+
+        params = [p.replace(kind=kw) for p in own[1:]] + common
+        command.__signature__ = inspect.Signature(params, return_annotation=None)  # type: ignore[attr-defined]
+        command.__annotations__ = {p.name: p.annotation for p in params} | {"return": None}
+        return command
+
+    return decorate
+
+
+# Options that stand for --set lines (``extra_sets`` of :func:`_configured`), from a command's
+# options by name.
+def _lf_only(options: dict[str, Any]) -> list[str]:
+    return ["groundtruth.sources=[wheels, imu]"] if options["lf_only"] else []
+
+
+def _calibrator_mode(options: dict[str, Any]) -> list[str]:
+    return [f"calibrator.mode={options['mode']}"] if options["mode"] else []
+
+
+def _foxglove_url(options: dict[str, Any]) -> list[str]:
+    return [f"foxglove.url={options['url']}"] if options["url"] is not None else []
+
+
 def _version(value: bool) -> None:
     if value:
         typer.echo(f"mfrpinp {__version__}")
@@ -122,20 +188,18 @@ def _main(
 
 
 @app.command()
+@_configured("sim")
 def sim(
+    cfg: Config,
     out: Annotated[Path, typer.Option("--out", "-o", help="Log file to write (.npz).")],
     duration: Annotated[float, typer.Option(help="Simulated seconds.", min=0.1)] = 60.0,
     seed: Annotated[int | None, typer.Option(help="Random seed (default: sim.seed).")] = None,
-    config: ConfigOpt = None,
-    set_: SetOpt = None,
-    log_level: LogLevelOpt = "info",
 ) -> None:
     """Simulate the robot faster than real time and write a log (truth + all sensor streams).
 
     The format is documented in docs/log-formats.md; replay it with
     `mfrpinp service sensors --source FILE`.
     """
-    cfg = _setup(config, set_, log_level, "sim")
     from mfrpinp.core.sim import simulate
     from mfrpinp.io.simlog import save_log
 
@@ -149,7 +213,9 @@ def sim(
 
 
 @service_app.command("sensors")
+@_configured("sensors")
 def service_sensors(
+    cfg: Config,
     source: Annotated[
         str,
         typer.Option(
@@ -182,35 +248,28 @@ def service_sensors(
     ] = None,
     record: RecordOpt = None,
     record_ros2: RecordRos2Opt = None,
-    config: ConfigOpt = None,
-    set_: SetOpt = None,
-    log_level: LogLevelOpt = "info",
 ) -> None:
     """Publish wheels, IMU, ICP and VO streams (simulated or replayed) on the bus."""
-    cfg = _setup(config, set_, log_level, "sensors")
     from mfrpinp.services.sensors.service import run
 
     if source not in ("sim", "ros") and not Path(source).exists():  # a bag may be a folder
-        typer.echo(f"error: --source {source!r}: no such file (use 'sim' or a log path)", err=True)
-        raise typer.Exit(2)
+        _fail(f"--source {source!r}: no such file (use 'sim' or a log path)")
     with _recording(cfg, record, record_ros2):
         code = run(cfg, source, speed, duration, seed, loop, restamp, lossless)
     raise typer.Exit(code)
 
 
 @service_app.command("groundtruth")
+@_configured("groundtruth", extra_sets=_lf_only)
 def service_groundtruth(
+    cfg: Config,
     lf_only: Annotated[
         bool, typer.Option("--lf-only", help="Fuse encoders + IMU only (groundtruth.sources).")
     ] = False,
     record: RecordOpt = None,
     record_ros2: RecordRos2Opt = None,
-    config: ConfigOpt = None,
-    set_: SetOpt = None,
-    log_level: LogLevelOpt = "info",
 ) -> None:
     """Fuse the sensor streams with the UKF and publish state/groundtruth at a fixed rate."""
-    cfg = _setup(config, [*(set_ or []), *_lf_only(lf_only)], log_level, "groundtruth")
     from mfrpinp.services.groundtruth.service import run
 
     with _recording(cfg, record, record_ros2):
@@ -218,19 +277,16 @@ def service_groundtruth(
 
 
 @service_app.command("calibrator")
+@_configured("calibrator", extra_sets=_calibrator_mode)
 def service_calibrator(
+    cfg: Config,
     mode: Annotated[
         str | None, typer.Option(help="'split' or 'aci' (default: calibrator.mode).")
     ] = None,
     record: RecordOpt = None,
     record_ros2: RecordRos2Opt = None,
-    config: ConfigOpt = None,
-    set_: SetOpt = None,
-    log_level: LogLevelOpt = "info",
 ) -> None:
     """Calibrate the estimate's σ with conformal prediction; publish model/quantile."""
-    extra = [f"calibrator.mode={mode}"] if mode else []
-    cfg = _setup(config, [*(set_ or []), *extra], log_level, "calibrator")
     from mfrpinp.services.calibrator.service import run
 
     with _recording(cfg, record, record_ros2):
@@ -238,7 +294,9 @@ def service_calibrator(
 
 
 @service_app.command("trainer")
+@_configured("trainer")
 def service_trainer(
+    cfg: Config,
     state_dir: Annotated[
         Path | None,
         typer.Option(help="Checkpoint folder: resume from it, save to it (none: no persistence)."),
@@ -252,12 +310,8 @@ def service_trainer(
     ] = None,
     record: RecordOpt = None,
     record_ros2: RecordRos2Opt = None,
-    config: ConfigOpt = None,
-    set_: SetOpt = None,
-    log_level: LogLevelOpt = "info",
 ) -> None:
     """Learn online from wheels + state/groundtruth; publish model/weights."""
-    cfg = _setup(config, set_, log_level, "trainer")
     # Before torch is imported (its thread pools inherit this thread's niceness and affinity).
     from mfrpinp.priority import lower_priority
 
@@ -268,22 +322,19 @@ def service_trainer(
     try:
         seeds = load_seed_logs(seed_log or [], cfg)
     except LogFormatError as exc:
-        typer.echo(f"error: --seed-log: {exc}", err=True)
-        raise typer.Exit(2) from None
+        _fail(f"--seed-log: {exc}")
     with _recording(cfg, record, record_ros2):
         raise typer.Exit(run(cfg, state_dir, seed_logs=seeds))
 
 
 @service_app.command("inference")
+@_configured("inference")
 def service_inference(
+    cfg: Config,
     record: RecordOpt = None,
     record_ros2: RecordRos2Opt = None,
-    config: ConfigOpt = None,
-    set_: SetOpt = None,
-    log_level: LogLevelOpt = "info",
 ) -> None:
     """Publish state/estimate on every wheel sample (physics until weights arrive)."""
-    cfg = _setup(config, set_, log_level, "inference")
     from mfrpinp.services.inference.service import run
 
     with _recording(cfg, record, record_ros2):
@@ -291,9 +342,7 @@ def service_inference(
 
 
 @contextlib.contextmanager
-def _recording(
-    cfg: Config, record: Path | None, record_ros2: Path | None = None
-) -> Iterator[None]:
+def _recording(cfg: Config, record: Path | None, record_ros2: Path | None = None) -> Iterator[None]:
     """Record every message on this robot's keys to ``record`` (MCAP), and the ROS form of the
     streams to ``record_ros2`` (ros2-profile MCAP), while the body runs."""
     from mfrpinp.io.mcap_record import Recorder
@@ -307,10 +356,6 @@ def _recording(
             rec.close()  # logs "recorded N messages" (once)
 
 
-def _lf_only(flag: bool) -> list[str]:
-    return ["groundtruth.sources=[wheels, imu]"] if flag else []
-
-
 LOG_HELP = (
     "A log: sim .npz, Warthog CSV, rosbag2 (.db3, .mcap or bag folder) or ROS 1 .bag (topics "
     "from ros.bag_topics; docs/log-formats.md)."
@@ -318,25 +363,22 @@ LOG_HELP = (
 
 
 @app.command()
+@_configured("groundtruth", extra_sets=_lf_only)
 def groundtruth(
+    cfg: Config,
     log: Annotated[Path, typer.Option("--log", help=LOG_HELP)],
     out: Annotated[Path, typer.Option("--out", "-o", help="Fused trajectory (.npz or .csv).")],
     lf_only: Annotated[
         bool, typer.Option("--lf-only", help="Fuse encoders + IMU only (the GPS-denied baseline).")
     ] = False,
-    config: ConfigOpt = None,
-    set_: SetOpt = None,
-    log_level: LogLevelOpt = "info",
 ) -> None:
     """Run the ground-truth UKF offline over a log and write the fused trajectory."""
-    cfg = _setup(config, [*(set_ or []), *_lf_only(lf_only)], log_level, "groundtruth")
     from mfrpinp.core.groundtruth import fuse_log
     from mfrpinp.io.fused import save_fused
     from mfrpinp.io.logs import open_log
 
     if out.suffix.lower() not in (".npz", ".csv"):
-        typer.echo(f"error: --out {out}: must end in .npz or .csv", err=True)
-        raise typer.Exit(2)
+        _fail(f"--out {out}: must end in .npz or .csv")
     data = open_log(log, cfg)
     t0 = time.perf_counter()
     fused = fuse_log(data, cfg)
@@ -357,7 +399,9 @@ def groundtruth(
 
 
 @app.command()
+@_configured("router")
 def router(
+    cfg: Config,
     listen: Annotated[
         list[str] | None,
         typer.Option(
@@ -369,15 +413,11 @@ def router(
         list[str] | None,
         typer.Option(help="Other router(s) to join, e.g. the workstation's (split deployment)."),
     ] = None,
-    config: ConfigOpt = None,
-    set_: SetOpt = None,
-    log_level: LogLevelOpt = "info",
 ) -> None:
     """Run a Zenoh router in this process (zenohd does the same job in production).
 
     TLS, user/password and access control come from the zenoh section (docs/deployment.md).
     """
-    cfg = _setup(config, set_, log_level, "router")
     from mfrpinp.bus.router import run_router
 
     listen = listen or list(cfg.zenoh.listen) or list(cfg.zenoh.connect)
@@ -385,7 +425,9 @@ def router(
 
 
 @app.command()
+@_configured("topics", log_level="warning")
 def topics(
+    cfg: Config,
     duration: Annotated[
         float, typer.Option(help="Stop after this many seconds (0: until Ctrl-C).", min=0)
     ] = 0.0,
@@ -393,12 +435,8 @@ def topics(
     as_json: Annotated[
         bool, typer.Option("--json", help="Print one JSON summary at the end instead of a table.")
     ] = False,
-    config: ConfigOpt = None,
-    set_: SetOpt = None,
-    log_level: LogLevelOpt = "warning",
 ) -> None:
     """Show the keys being published, their rates and the services alive (like `ros2 topic hz`)."""
-    cfg = _setup(config, set_, log_level, "topics")
     from mfrpinp.monitor import TopicMonitor, render_table
 
     mon = TopicMonitor(cfg.zenoh, cfg.key_prefix, window)
@@ -434,7 +472,9 @@ def topics(
 
 
 @app.command("foxglove")
+@_configured("foxglove", extra_sets=_foxglove_url)
 def foxglove_(
+    cfg: Config,
     url: Annotated[
         str | None,
         typer.Option(
@@ -450,9 +490,6 @@ def foxglove_(
             show_default=False,
         ),
     ] = None,
-    config: ConfigOpt = None,
-    set_: SetOpt = None,
-    log_level: LogLevelOpt = "info",
 ) -> None:
     """Serve the robot live to Foxglove: estimate pose and covariance, ground truth, (sim) true
     pose, trajectories with the calibrated position ellipse, q-hat, coverage, weights version.
@@ -460,19 +497,15 @@ def foxglove_(
     In Foxglove: Open connection -> Foxglove WebSocket -> the URL (default ws://127.0.0.1:8765);
     docs/foxglove-layout.json is a ready layout. Needs the `viz` extra (foxglove-sdk).
     """
-    sets = [*(set_ or []), *([f"foxglove.url={url}"] if url is not None else [])]
-    cfg = _setup(config, sets, log_level, "foxglove")
     from mfrpinp.liveview import layout_json, run_foxglove
 
     if layout is not None:
         try:
             layout.write_text(layout_json(cfg))
         except ImportError:
-            typer.echo("error: the layout needs foxglove-sdk: pip install 'mfrpinp[viz]'", err=True)
-            raise typer.Exit(2) from None
+            _fail("the layout needs foxglove-sdk: pip install 'mfrpinp[viz]'")
         except OSError as exc:
-            typer.echo(f"error: cannot write {layout}: {exc.strerror}", err=True)
-            raise typer.Exit(2) from None
+            _fail(f"cannot write {layout}: {exc.strerror}")
         typer.echo(f"wrote {layout} (Foxglove: Layouts -> Import from file)")
         raise typer.Exit(0)
     raise typer.Exit(run_foxglove(cfg, typer.echo))
@@ -542,23 +575,31 @@ def up(
         run_dir = Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     raise typer.Exit(
         run_up(
-            cfg, config, set_ or [], speed, duration, router_, log_level, run_dir, record,
-            foxglove, record_ros2,
+            cfg,
+            config,
+            set_ or [],
+            speed,
+            duration,
+            router_,
+            log_level,
+            run_dir,
+            record,
+            foxglove,
+            record_ros2,
         )  # fmt: skip
     )
 
 
 @app.command()
+@_configured("health", log_level="warning", log_option=False)
 def health(
+    cfg: Config,
     services: Annotated[
         list[str] | None, typer.Argument(help="Services that must be alive (default: any one).")
     ] = None,
     timeout: Annotated[float, typer.Option(help="Seconds to wait for answers.", min=0.1)] = 3.0,
-    config: ConfigOpt = None,
-    set_: SetOpt = None,
 ) -> None:
     """Exit 0 when the named services hold their liveliness token (a container healthcheck)."""
-    cfg = _setup(config, set_, "warning", "health")
     from mfrpinp.bus.session import open_session
     from mfrpinp.schemas import Keys
 
@@ -603,28 +644,27 @@ def keys(
             for p in (priv, pub):
                 os.chown(p, owner, -1)  # the key stays mode 600, readable by that uid only
     except OSError as exc:  # cannot write or chown (a KeyFileError is mapped like any other)
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        _fail(str(exc))
     typer.echo(f"wrote {priv} (private, mode 600) and {pub} (key id {key_id_of_file(pub)})")
     typer.echo(f"trainer, calibrator: --set security.signing_key={priv}")
     typer.echo(f"inference:           --set 'security.trusted_keys=[\"{pub}\"]'")
 
 
 @app.command("config")
-def show_config(config: ConfigOpt = None, set_: SetOpt = None) -> None:
+@_configured("config", log_level="warning", log_option=False)
+def show_config(cfg: Config) -> None:
     """Print the effective configuration (defaults + file + env + --set) as YAML."""
     import yaml
 
-    cfg = _setup(config, set_, "warning", "config")
     typer.echo(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
     typer.echo(f"# fingerprint: {cfg.fingerprint()}")
 
 
 @app.command()
+@_configured("train")
 def train(
-    log: Annotated[
-        list[Path], typer.Option("--log", help=LOG_HELP + " Repeatable.")
-    ],
+    cfg: Config,
+    log: Annotated[list[Path], typer.Option("--log", help=LOG_HELP + " Repeatable.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output directory.")],
     iterations: Annotated[
         int | None, typer.Option(help="Training iterations (default: train.iterations).", min=0)
@@ -640,12 +680,8 @@ def train(
     progress: Annotated[
         bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")
     ] = True,
-    config: ConfigOpt = None,
-    set_: SetOpt = None,
-    log_level: LogLevelOpt = "info",
 ) -> None:
     """Train the MFR-PINP model offline on logs; write a checkpoint, curves.csv and PNG plots."""
-    cfg = _setup(config, set_, log_level, "train")
     if hf not in ("auto", "ukf", "truth"):
         raise typer.BadParameter("use auto, ukf or truth", param_hint="--hf")
     from mfrpinp.training_run import run_training
@@ -660,7 +696,9 @@ def train(
 
 
 @app.command()
+@_configured("identify")
 def identify(
+    cfg: Config,
     log: Annotated[Path, typer.Option("--log", help=LOG_HELP)],
     out: Annotated[
         Path | None,
@@ -671,13 +709,9 @@ def identify(
         typer.Option(help="Fused states to fit: auto (ground-truth UKF), ukf, or truth (sim)."),
     ] = "auto",
     horizon: Annotated[float, typer.Option(help="g2 rollout window [s].", min=0.01)] = 1.0,
-    config: ConfigOpt = None,
-    set_: SetOpt = None,
-    log_level: LogLevelOpt = "info",
 ) -> None:
     """Fit g1/g2's robot parameters (r_w, L, C_t, C_alpha, I_z; mass given) to a log's fused
     states by least squares; print them with 1-sigma and write a config snippet."""
-    cfg = _setup(config, set_, log_level, "identify")
     if hf not in ("auto", "ukf", "truth"):
         raise typer.BadParameter("use auto, ukf or truth", param_hint="--hf")
     from mfrpinp.core.identify import PARAMS
@@ -716,7 +750,9 @@ def identify(
 
 
 @app.command()
+@_configured("record")
 def record(
+    cfg: Config,
     out: Annotated[Path, typer.Argument(help="MCAP file to write (opens in Foxglove).")],
     duration: Annotated[
         float, typer.Option(help="Stop after this many seconds (0: until Ctrl-C).", min=0)
@@ -729,12 +765,8 @@ def record(
             "(ros2 bag play, rosbags, `--source FILE`); without it, JSON channels (Foxglove).",
         ),
     ] = False,
-    config: ConfigOpt = None,
-    set_: SetOpt = None,
-    log_level: LogLevelOpt = "info",
 ) -> None:
     """Record every message on this robot's keys to MCAP until Ctrl-C (or --duration)."""
-    cfg = _setup(config, set_, log_level, "record")
     from mfrpinp.bus.service import ServiceRuntime
     from mfrpinp.io.mcap_record import Recorder
 
@@ -748,7 +780,9 @@ def record(
 
 
 @app.command()
+@_configured("replay")
 def replay(
+    cfg: Config,
     recording: Annotated[Path, typer.Argument(help="MCAP recording (from --record).")],
     speed: Annotated[float, typer.Option(help="Playback speed (1 = real time).", min=0.01)] = 1.0,
     topic: Annotated[
@@ -763,24 +797,21 @@ def replay(
     all_: Annotated[
         bool, typer.Option("--all", help="Play every recorded key except health/*.")
     ] = False,
-    config: ConfigOpt = None,
-    set_: SetOpt = None,
-    log_level: LogLevelOpt = "info",
 ) -> None:
     """Play an MCAP recording back into the system, paced as recorded, stamps kept."""
-    cfg = _setup(config, set_, log_level, "replay")
     from mfrpinp.io.mcap_record import DEFAULT_REPLAY
     from mfrpinp.io.mcap_record import replay as play
 
     patterns = ["sensors/*", "sim/*", "state/*", "model/*"] if all_ else topic or DEFAULT_REPLAY
     if not recording.is_file():
-        typer.echo(f"error: {recording}: no such file", err=True)
-        raise typer.Exit(2)
+        _fail(f"{recording}: no such file")
     raise typer.Exit(play(cfg, recording, speed, patterns))
 
 
 @app.command()
+@_configured("plot", log_level="warning", log_option=False)
 def plot(
+    cfg: Config,
     run: Annotated[
         Path,
         typer.Argument(
@@ -791,12 +822,9 @@ def plot(
     out: Annotated[
         Path | None, typer.Option("--out", "-o", help="Folder for the PNGs (default: next to it).")
     ] = None,
-    config: ConfigOpt = None,
-    set_: SetOpt = None,
 ) -> None:
     """A run: trajectory with uncertainty band, per-state error and coverage over time. A sensor
     log: its streams (wheel speeds, IMU yaw rate, ICP/VO/truth paths), one line each. To PNG."""
-    cfg = _setup(config, set_, "warning", "plot")
     from mfrpinp.plot import PlotInputError, describe_log, is_run, plot_log, plot_run
 
     if not run.exists():
@@ -916,7 +944,6 @@ def bench(
     bad = [s for s in (only or []) if s not in SECTIONS]
     if bad:
         known = ", ".join(SECTIONS)
-        typer.echo(f"error: unknown section(s) {', '.join(bad)}; use {known}", err=True)
-        raise typer.Exit(2)
+        _fail(f"unknown section(s) {', '.join(bad)}; use {known}")
     run_bench(out, tuple(only or ()), seconds, typer.echo)
     typer.echo(f"wrote {out}")
