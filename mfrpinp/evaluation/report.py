@@ -1,4 +1,5 @@
-"""report.md (the paper's three tables for our run, and more) and the PNG plots of ``eval``."""
+"""report.md of ``eval``: the paper's three tables for our run, and more (the PNGs:
+:mod:`mfrpinp.evaluation.plots`)."""
 
 from __future__ import annotations
 
@@ -102,6 +103,17 @@ def _change_sentence(r: dict[str, Any]) -> str:
 
 
 def write_markdown(out: Path, r: dict[str, Any]) -> Path:
+    """report.md from the report dict ``r``: the paper's tables for this run, every comparator,
+    one-step coverage, per-state errors, the denial band, the goals, identified parameters and
+    notes. Returns its path."""
+    L = _md_intro(r) + _md_coverage(r) + _md_per_state(r) + _md_band(r) + _md_closing(r)
+    p = out / "report.md"
+    p.write_text("\n".join(L))
+    return p
+
+
+def _md_intro(r: dict[str, Any]) -> list[str]:
+    """The run's description, the paper's tables and the table of all comparators."""
     m = r["models"]
     L = [
         f"# Evaluation: {r['scenario']} (seed {r['seed']})",
@@ -113,7 +125,7 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
         f"trajectory reference: {r['reference']}; one-step labels: {r['labels']} "
         f"({r.get('label_operator', 'fused')}); "
         f"{r['iterations']} iterations at batch {r['batch_size']} for both learned models; "
-        f"α = {r['alpha']}. Run time {r['seconds']:.0f} s. \"vs HF odometry\": position RMSE "
+        f'α = {r["alpha"]}. Run time {r["seconds"]:.0f} s. "vs HF odometry": position RMSE '
         "against the un-denied fused states at the same steps — the error the denial adds, "
         "without the HF odometry's own drift against the world that every estimator fed by it "
         "carries into the denial.",
@@ -152,7 +164,13 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
             f"served inside a recursion (no observed residual): {_f(unobs)}"
             + (f" ({unobs / g2:.2f}x g2's {_f(g2)})." if g2 else "."),
         ]
-    L += [
+    return L
+
+
+def _md_coverage(r: dict[str, Any]) -> list[str]:
+    """One-step coverage and interval width of the learned models on the test part."""
+    m = r["models"]
+    L = [
         "",
         "## Coverage and interval width (one-step, test part)",
         "",
@@ -178,7 +196,13 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
             + " | ".join(_f(c, ".3g") for c in v["mean_interval_width"])
             + " |"
         )
-    L += [
+    return L
+
+
+def _md_per_state(r: dict[str, Any]) -> list[str]:
+    """One-step and trajectory RMSE per state of every comparator."""
+    m = r["models"]
+    L = [
         "",
         "## Per-state errors",
         "",
@@ -204,6 +228,12 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
             + " | ".join(_f(c, ".3g") for c in tr)
             + " |"
         )
+    return L
+
+
+def _md_band(r: dict[str, Any]) -> list[str]:
+    """Coverage of the published band through the test denials, by horizon."""
+    m = r["models"]
     ref = {
         "truth": "the simulator's true states; the band adds the HF odometry's drift "
         "(drift_std, from the configured drift rates and the distance travelled), which the "
@@ -216,7 +246,7 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
         r["reference"],
         "the full-sensor UKF (encoders, IMU, ICP) — it fuses the same wheels and gyro",
     )
-    L += [
+    L = [
         "",
         "## The published band through an HF denial (trajectory segments)",
         "",
@@ -247,7 +277,12 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
             + " | ".join(_f(by.get(h), ".3f") for h in ("1", "5", "10", "30", "60"))
             + f" | {_f(v.get('selected_iteration'))} |"
         )
-    L += ["", "## Goals (issue #13)", "", "| goal | value | met |", "|---|---|---|"]
+    return L
+
+
+def _md_closing(r: dict[str, Any]) -> list[str]:
+    """The goals, the identified robot parameters, the notes and the list of plots."""
+    L = ["", "## Goals (issue #13)", "", "| goal | value | met |", "|---|---|---|"]
     for g in r["goals"]:
         L.append(f"| {g['goal']} | {_f(g['value'], '.3g')} | {_f(g['met'])} |")
     if r.get("identified"):
@@ -269,131 +304,7 @@ def write_markdown(out: Path, r: dict[str, Any]) -> Path:
         "`rolling_coverage.png`; TUM files of every trajectory in `tum/`.",
         "",
     ]
-    p = out / "report.md"
-    p.write_text("\n".join(L))
-    return p
-
-
-def write_plots(
-    out: Path,
-    curves: dict[str, list],
-    traj: dict[str, np.ndarray],
-    ref: np.ndarray | None,
-    sigma: np.ndarray | None,
-    rolling: dict[str, np.ndarray],
-    rolling_t: np.ndarray,
-    alpha: float,
-    change_s: float | None,
-) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
-    it = curves["iteration"]
-    fig, ax = plt.subplots(figsize=(7, 4.2))
-    ax.plot(it, curves["mfrpinp_rmse"], "o-", ms=3, label="MFR-PINP (SC has the same mean)")
-    ax.plot(it, curves["dkf_rmse"], "s-", ms=3, c="tab:red", label="DKF")
-    ax.set_yscale("log")
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("held-out one-step RMSE (6 states)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "convergence_rmse.png", dpi=110)
-    plt.close(fig)
-
-    fig, ax = plt.subplots(figsize=(7, 4.2))
-    ax.plot(it, curves["mfrpinp_sc_nll"], "o-", ms=3, c="tab:green", label="MFR-PINP+SC")
-    ax.plot(it, curves["mfrpinp_nll"], "o-", ms=3, c="tab:blue", label="MFR-PINP (uncalibrated)")
-    ax.plot(it, curves["dkf_nll"], "s-", ms=3, c="tab:red", label="DKF")
-    allv = np.concatenate([curves[k] for k in ("mfrpinp_sc_nll", "mfrpinp_nll", "dkf_nll")])
-    allv = allv[np.isfinite(allv)]
-    if allv.size:
-        lo, hi = float(allv.min()), float(np.percentile(allv, 80))
-        pad = 0.1 * (hi - lo) + 1e-9
-        ax.set_ylim(lo - pad, hi + pad)
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("held-out Gaussian NLL")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "convergence_nll.png", dpi=110)
-    plt.close(fig)
-
-    if ref is not None and "mfrpinp" in traj:
-        fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 5))
-        a1.plot(ref[:, 0], ref[:, 1], c="tab:green", lw=2, label="reference")
-        m = traj["mfrpinp"]
-        a1.plot(m[:, 0], m[:, 1], c="tab:blue", label="MFR-PINP")
-        r = None
-        if sigma is not None and sigma.shape[0] == m.shape[0]:
-            # The published band: q̂ × the filter's propagated σ (a radius over x and y).
-            r = np.nan_to_num(np.hypot(sigma[:, 0], sigma[:, 1]))
-            d = np.gradient(m[:, :2], axis=0)
-            nrm = np.linalg.norm(d, axis=1, keepdims=True)
-            n = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.where(nrm > 1e-12, nrm, 1.0)
-            up, dn = m[:, :2] + n * r[:, None], m[:, :2] - n * r[:, None]
-            poly = np.concatenate([up, dn[::-1]])
-            a1.fill(
-                poly[:, 0],
-                poly[:, 1],
-                color="tab:blue",
-                alpha=0.15,
-                lw=0,
-                label="MFR-PINP+SC published band (q̂·σ of the filter's P)",
-            )
-        for k, c in (("dkf", "tab:red"), ("ukf_lf", "tab:orange"), ("g2", "grey")):
-            if k in traj:
-                a1.plot(traj[k][:, 0], traj[k][:, 1], c=c, lw=1, label=LABELS[k])
-        a1.set_aspect("equal", adjustable="datalim")
-        a1.set_xlabel("x [m]")
-        a1.set_ylabel("y [m]")
-        a1.legend(fontsize=7)
-        a1.grid(alpha=0.3)
-        t = np.arange(ref.shape[0])
-        for k, c in (
-            ("mfrpinp", "tab:blue"),
-            ("dkf", "tab:red"),
-            ("ukf_lf", "tab:orange"),
-            ("g2", "grey"),
-        ):
-            if k in traj:
-                e = np.linalg.norm(traj[k][:, :2] - ref[:, :2], axis=1)
-                a2.plot(t, e, c=c, label=LABELS[k])
-        if r is not None:
-            a2.fill_between(t, 0, r, color="tab:blue", alpha=0.15, label="published band (radius)")
-        a2.set_xlabel("step in the first test segment")
-        a2.set_ylabel("position error [m]")
-        a2.legend(fontsize=7)
-        a2.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(out / "trajectory.png", dpi=110)
-        plt.close(fig)
-
-    fig, ax = plt.subplots(figsize=(8, 4.2))
-    for k, c in (
-        ("mfrpinp_aci", "tab:purple"),
-        ("mfrpinp_sc", "tab:green"),
-        ("mfrpinp", "tab:blue"),
-        ("dkf", "tab:red"),
-    ):
-        v = rolling.get(k)
-        if v is not None and v.size:
-            tt = rolling_t[: v.size] if rolling_t.size >= v.size else np.arange(v.size)
-            ax.plot(tt, v, c=c, lw=1, label=LABELS[k])
-    ax.axhline(1 - alpha, c="k", ls="--", lw=1, label=f"target {1 - alpha:.2f}")
-    ax.axhline(0.85, c="k", ls=":", lw=1, label="0.85")
-    if change_s is not None:
-        ax.axvline(change_s, c="brown", lw=1, label="terrain change")
-    ax.set_ylim(0, 1.02)
-    ax.set_xlabel("log time [s] (end of the 200-step window)")
-    ax.set_ylabel("rolling joint coverage")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower left")
-    fig.tight_layout()
-    fig.savefig(out / "rolling_coverage.png", dpi=110)
-    plt.close(fig)
+    return L
 
 
 def seed_summary(reports: list[dict[str, Any]]) -> dict[str, Any]:

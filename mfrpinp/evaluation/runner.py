@@ -130,7 +130,7 @@ def run_eval(
     Raises:
         EvalInputError: the log is too short for a part, a segment or the band.
     """
-    from mfrpinp.evaluation.report import write_markdown  # matplotlib: loaded when needed
+    from mfrpinp.evaluation.report import write_markdown
 
     torch.set_num_threads(1)  # comparable per-step latencies, and a fair share of the CPU
     torch.manual_seed(seed)
@@ -261,7 +261,7 @@ def _plots(
 ) -> None:
     """Plots: convergence, the first segment's trajectories with MFR-PINP+SC's band, and the
     rolling one-step coverage against the test samples' log time [s]."""
-    from mfrpinp.evaluation.report import write_plots
+    from mfrpinp.evaluation.plots import write_plots
 
     sig_first = None
     if runs.std["mfrpinp"]:
