@@ -454,6 +454,15 @@ class DkfConfig(_Section):
     cov_floor: float = Field(
         0.02, gt=0, lt=1, description="Q, R diagonal std floor in units of out_scale"
     )
+    imu_dropout: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="the comparator's own IMU dropout in the one training loop (MFR-PINP's is "
+        "train.imu_dropout). 0 by default, to compare against the strongest DKF: measured on "
+        "the Warthog log (300 iterations, seeds 0/1), HF-denied position RMSE 0.221/0.305 m "
+        "at 0, 0.526/0.416 m at train.imu_dropout's 0.05",
+    )
 
     @model_validator(mode="after")
     def _heads_divide_width(self) -> DkfConfig:

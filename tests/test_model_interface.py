@@ -133,7 +133,9 @@ def test_the_dkf_trains_with_imu_dropout_at_the_configured_rate(data, rate, imu_
     assert float(train.tgt_x[:, -1].mean()) > 0.99  # the IMU is fresh at almost every step
     spy = _spy(stats)
     mc = TINY.model_copy(update={"imu_features": imu_features})
-    t = DkfTrainer(SMALL_DKF, mc, TRAIN.model_copy(update={"imu_dropout": rate}), model=spy)
+    # Its own rate (dkf.imu_dropout), whatever MFR-PINP's train.imu_dropout is.
+    dc = SMALL_DKF.model_copy(update={"imu_dropout": rate})
+    t = DkfTrainer(dc, mc, TRAIN.model_copy(update={"imu_dropout": 0.5 - rate}), model=spy)
     t.add(train)
     for _ in range(8):
         assert not t.step().skipped

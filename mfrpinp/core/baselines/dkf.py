@@ -280,9 +280,10 @@ class DkfTrainer(TrainingLoop):
     """Trains a :class:`DeepKalmanFilter` in the one training loop MFR-PINP's
     :class:`~mfrpinp.core.model.Trainer` runs (:class:`~mfrpinp.core.model.loop.TrainingLoop`):
     the same replay buffer, batch size, Adam learning rate and weight decay, IMU dropout
-    (``train.imu_dropout``, when ``model.imu_features``: its tokens carry the IMU features),
-    gradient clipping, non-finite skip and restore, multi-step term, iteration budget and seed
-    handling (``train`` config section). Persistence dropout does not apply: the DKF never
+    (at its own rate, ``dkf.imu_dropout``, 0 by default — see that field — when
+    ``model.imu_features``: its tokens carry the IMU features), gradient clipping,
+    non-finite skip and restore, multi-step term, iteration budget and seed handling
+    (``train`` config section). Persistence dropout does not apply: the DKF never
     reads ``residual_observed``. Only labelled samples are kept (the DKF has no LF path).
 
     Args:
@@ -315,6 +316,7 @@ class DkfTrainer(TrainingLoop):
             context_len=model.context_len,
             imu_inputs=model_cfg.imu_features,
             persistence_inputs=False,
+            imu_dropout=dkf_cfg.imu_dropout,
         )
 
     def add(self, samples: Samples) -> None:

@@ -149,7 +149,9 @@ class TrainingLoop:
         param_groups: Adam's parameter groups (``lr`` / ``weight_decay`` default to
             ``train_cfg``'s).
         context_len: the context length samples must have.
-        imu_inputs: whether the model's features carry the IMU (then ``train.imu_dropout``
+        imu_dropout: overrides ``train.imu_dropout`` for this model (None: the train
+            section's; the DKF comparator takes its own, ``dkf.imu_dropout``).
+        imu_inputs: whether the model's features carry the IMU (then the IMU dropout
             applies).
         persistence_inputs: whether the model reads ``residual_observed`` (then
             ``train.persistence_dropout`` applies; a model that does not would only have its
@@ -165,6 +167,7 @@ class TrainingLoop:
         context_len: int,
         imu_inputs: bool,
         persistence_inputs: bool,
+        imu_dropout: float | None = None,
     ) -> None:
         self.cfg, self.seed, self.context_len = train_cfg, int(seed), int(context_len)
         self.model = model
@@ -175,7 +178,8 @@ class TrainingLoop:
         self.generator = torch.Generator().manual_seed(self.seed)
         self.buffer = ReplayBuffer(train_cfg.buffer_size)  # HF samples
         self.lf_buffer = ReplayBuffer(train_cfg.buffer_size)  # LF samples (no label needed)
-        self.imu_dropout = train_cfg.imu_dropout if imu_inputs else 0.0
+        rate = train_cfg.imu_dropout if imu_dropout is None else float(imu_dropout)
+        self.imu_dropout = rate if imu_inputs else 0.0
         self.persistence_dropout = train_cfg.persistence_dropout if persistence_inputs else 0.0
         self.counters = {
             "iteration": 0,
