@@ -158,6 +158,7 @@ def _jit_predictor(model: Any, sample: Any) -> Callable:
 
     from mfrpinp.core.features import Samples, from_increment
     from mfrpinp.core.model import to_tensors
+    from mfrpinp.core.model.batch import Batch
 
     class Forward(torch.nn.Module):
         def __init__(self) -> None:
@@ -166,8 +167,12 @@ def _jit_predictor(model: Any, sample: Any) -> Callable:
 
         def forward(self, *xs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             b = dict(zip(Samples.INPUTS, xs[:-1], strict=True))
+            B = xs[-1].shape[0]
+            # The batch's label fields, which predict never reads (placeholders for the trace).
+            b |= {"label": torch.zeros(B, 6), "has_label": torch.zeros(B, dtype=torch.bool),
+                  "anchor": torch.zeros(B, 6, dtype=torch.float64)}  # fmt: skip
             b["residual_observed"] = xs[-1]
-            p = self.m.predict(b)
+            p = self.m.predict(Batch.of(b))
             return p.mu, p.sigma
 
     def args(s, observed: bool) -> list:
