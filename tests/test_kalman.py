@@ -34,3 +34,12 @@ def test_the_scalar_update_is_the_general_update_of_one_measurement():
     # It informs: the measured direction's variance shrinks, the others' do not grow.
     assert Ps[np.abs(h) > 0][:, np.abs(h) > 0].trace() < P[np.abs(h) > 0][:, np.abs(h) > 0].trace()
     assert np.all(np.diag(Ps) <= np.diag(P) + 1e-12)
+
+
+def test_a_measurement_without_innovation_variance_is_refused_not_divided_by():
+    P = np.diag([1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0])  # yaw rate and bias exactly known
+    h = np.array([0.0, 0, 0, 0, 0, 1, 1])
+    x = np.zeros(7)
+    xs, Ps, d2 = kalman_update_scalar(x, P, 0.3, h, 0.0)
+    assert d2 == np.inf and np.array_equal(xs, x) and np.array_equal(Ps, P)
+    assert kalman_update_scalar(x, P, 0.3, h, float("nan"))[2] == np.inf

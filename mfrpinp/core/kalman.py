@@ -16,6 +16,7 @@ followed by extra filter states (the gyro bias). θ differences are always wrapp
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -117,10 +118,14 @@ def kalman_update_scalar(
     """:func:`kalman_update` for one scalar measurement ``z = h·x`` + noise of variance ``r``
     (``h`` ``[n]``): the same Joseph-form update with the innovation variance a float, so no
     linear solves (the estimator fuses the gyro's yaw rate every step; two ``solve`` calls on
-    1x1 matrices cost more than the rest of the update). Returns ``(x⁺, P⁺, d²)``."""
+    1x1 matrices cost more than the rest of the update). Returns ``(x⁺, P⁺, d²)``; where the
+    innovation variance is not positive (or not finite) nothing is learned: ``(x, P, inf)``,
+    which every caller's gate refuses."""
     y = float(z) - float(h @ x)
     PHt = P @ h
     S = float((h @ P) @ h) + float(r)  # as H P Hᵀ associates (same rounding)
+    if not S > 0.0:  # a zero-noise measurement of an unobserved direction, or non-finite
+        return x.copy(), P.copy(), math.inf
     inv = 1.0 / S  # as LAPACK's solve computes it (reciprocal of the pivot, then products)
     K = PHt * inv
     x_new = x + K * y
