@@ -28,7 +28,7 @@ from conftest import Collected, free_port, mfrpinp_cmd, wait_for
 from mfrpinp.bus.bus import Bus
 from mfrpinp.config import ZenohConfig
 from mfrpinp.launcher import wait_port
-from mfrpinp.schemas import Health, Keys, Weights, encode
+from mfrpinp.schemas import SUPPORTED_VERSIONS, Health, Keys, Weights, encode
 
 pytestmark = pytest.mark.slow
 
@@ -268,7 +268,9 @@ def malformed(template: bytes, n: int, seed: int) -> Iterator[bytes]:
             if kind == 2:
                 e["t"] = other if rng.random() < 0.5 else "NoSuchMessage"
             elif kind == 3:
-                e["v"] = int(rng.integers(2, 1000))
+                # A version this code does not read (0, or past the newest it writes).
+                bad = [0, *range(max(SUPPORTED_VERSIONS) + 1, 1000)]
+                e["v"] = int(bad[int(rng.integers(0, len(bad)))])
             elif kind == 4 and fpath is not None:
                 _set(e["d"], fpath, [math.nan, math.inf, -math.inf][i % 3])
             elif kind == 5:
