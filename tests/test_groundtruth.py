@@ -192,9 +192,12 @@ def test_service_fuses_live_streams_and_survives_garbage(router, spawn, collecto
     assert np.all(np.diff(t) > 0)
     stamp_hz = (len(t) - 1) / ((t[-1] - t[0]) * 1e-9)
     assert abs(stamp_hz - 50.0) < 1.0, stamp_hz
-    span = got.arrivals[keys.groundtruth][-1] - got.arrivals[keys.groundtruth][100]
-    wall_hz = (len(states) - 101) / span
-    assert abs(wall_hz / 5 - 50.0) < 2.0 * 2, wall_hz  # at --speed 5
+    # Paced at --speed 5: stream seconds per wall second, the slope of a line through every
+    # (arrival, stamp) pair past the first 100 — a catch-up burst after a stall on a loaded
+    # machine moves it little (two points' span did: 273 Hz in a loaded CI run).
+    arr = np.asarray(got.arrivals[keys.groundtruth][100 : len(states)])
+    speed = np.polyfit(arr - arr[0], (t[100 : 100 + len(arr)] - t[100]) * 1e-9, 1)[0]
+    assert abs(speed - 5.0) < 0.4, speed
     h = got.msgs[keys.health("groundtruth")][-1]
     assert h.counters["ukf.accepted"] > 0 and h.counters["ukf.icp.accepted"] > 0
 
