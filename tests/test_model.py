@@ -646,3 +646,35 @@ def test_own_residuals_are_hidden_inside_a_recursion(samples, stats, hide):
         independent = hide and not observed
         assert np.array_equal(a, b) == independent
         assert np.array_equal(na, nb) == independent
+
+
+@pytest.mark.parametrize("self_attention", [True, False])
+def test_batch_first_attention_is_torchs_multihead_attention(self_attention):
+    """The model's :class:`Attention` (a faster batch-first forward) holds the same parameters
+    under the same names as ``nn.MultiheadAttention(batch_first=True)`` — checkpoints, wire
+    weights and the numpy serving forward read them by name — and computes the same outputs
+    and gradients, for self-attention (one packed projection) and cross-attention."""
+    from mfrpinp.core.model.networks import Attention
+
+    torch.manual_seed(3)
+    ref = torch.nn.MultiheadAttention(32, 4, batch_first=True)
+    mine = Attention(32, 4)
+    assert list(mine.state_dict()) == list(ref.state_dict())
+    mine.load_state_dict(ref.state_dict())
+    kv = torch.randn(7, 9, 32, requires_grad=True)
+    q = kv if self_attention else torch.randn(7, 1, 32, requires_grad=True)
+    grads = []
+    for m in (ref, mine):
+        m.zero_grad()
+        out, _ = m(q, kv, kv, need_weights=False)
+        (out.square().sum()).backward()
+        grads.append([p.grad.clone() for p in m.parameters()])
+        assert out.shape == q.shape
+    want, _ = ref(q, kv, kv, need_weights=False)
+    got, none = mine(q, kv, kv)
+    assert none is None
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+    for g_ref, g_mine in zip(*grads, strict=True):
+        torch.testing.assert_close(g_mine, g_ref, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="no attention weights"):
+        mine(q, kv, kv, need_weights=True)

@@ -103,6 +103,41 @@ def mlp(n_in: int, width: int, n_hidden: int, n_out: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+class Attention(nn.MultiheadAttention):
+    """``nn.MultiheadAttention(W, heads, batch_first=True)`` — same parameters, same state-dict
+    names (``in_proj_weight``, ``in_proj_bias``, ``out_proj``), same outputs bit for bit — with
+    a forward that stays batch-first: torch's own forward transposes every input to
+    sequence-first and back (a copy each way and in the backward), ~10 % of a training
+    iteration at batch 2000. No masks, no dropout, no attention weights.
+
+    ``query [B, Lq, W]``, ``key``/``value [B, Lk, W]`` → ``([B, Lq, W], None)``."""
+
+    def __init__(self, width: int, heads: int) -> None:
+        super().__init__(width, heads, batch_first=True)
+
+    def forward(  # type: ignore[override]
+        self, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
+        need_weights: bool = False,
+    ) -> tuple[torch.Tensor, None]:  # fmt: skip
+        if need_weights:
+            raise ValueError("Attention returns no attention weights")
+        B, Lq, W = query.shape
+        H = self.num_heads
+        D = W // H
+        if query is key and key is value:  # self-attention: one packed projection
+            qkv = functional.linear(query, self.in_proj_weight, self.in_proj_bias)
+            q, k, v = qkv.view(B, Lq, 3, H, D).permute(2, 0, 3, 1, 4).unbind(0)
+        else:
+            wq, wk, wv = self.in_proj_weight.chunk(3)
+            bq, bk, bv = self.in_proj_bias.chunk(3)
+            Lk = key.shape[1]
+            q = functional.linear(query, wq, bq).view(B, Lq, H, D).transpose(1, 2)
+            k = functional.linear(key, wk, bk).view(B, Lk, H, D).transpose(1, 2)
+            v = functional.linear(value, wv, bv).view(B, Lk, H, D).transpose(1, 2)
+        o = functional.scaled_dot_product_attention(q, k, v)  # [B, H, Lq, D]
+        return self.out_proj(o.transpose(1, 2).reshape(B, Lq, W)), None
+
+
 @dataclass
 class Gaussian:
     """Diagonal Gaussian; ``mean``/``std`` ``[B, D]``."""
@@ -153,10 +188,10 @@ class LowFidelityNP(nn.Module):
         super().__init__()
         W, Z = cfg.hidden, cfg.latent_dim
         self.embed = mlp(X_DIM + STATE_DIM, W, cfg.embed_layers, W)
-        self.self_attn = nn.MultiheadAttention(W, cfg.heads, batch_first=True)
+        self.self_attn = Attention(W, cfg.heads)
         self.norm = nn.LayerNorm(W)
         self.key = mlp(X_DIM, W, 1, W)  # shared by keys (x_C) and queries (x_T)
-        self.cross_attn = nn.MultiheadAttention(W, cfg.heads, batch_first=True)
+        self.cross_attn = Attention(W, cfg.heads)
         self.latent = _LatentHead(W, W, Z, cfg.latent_sigma_floor)
         self.decoder = mlp(X_DIM + Z + W + STATE_DIM, W, cfg.decoder_layers, 2 * STATE_DIM)
 
@@ -206,7 +241,7 @@ class ResidualNP(nn.Module):
         A = W if cfg.residual_attention else 0
         if cfg.residual_attention:
             self.key = mlp(X_DIM + F_DIM, W, 1, W)
-            self.cross_attn = nn.MultiheadAttention(W, cfg.heads, batch_first=True)
+            self.cross_attn = Attention(W, cfg.heads)
         self.decoder = mlp(X_DIM + F_DIM + Z + A + STATE_DIM, W, cfg.decoder_layers, 2 * STATE_DIM)
         self.gain = nn.Parameter(torch.ones(STATE_DIM)) if cfg.residual_skip else None
         self.persist = nn.Parameter(torch.zeros(STATE_DIM)) if cfg.residual_persistence else None
