@@ -105,3 +105,57 @@ def test_drop_wait_reaches_zenoh_in_microseconds():
     assert json.loads(zenoh_config(ZenohConfig(drop_wait_ms=0)).get_json(key)) == 0
     with pytest.raises(ValueError):
         ZenohConfig(drop_wait_ms=-1)
+
+
+def test_token_appearances_reach_a_worker_whose_requery_takes_the_published_path(router):
+    """``on_liveliness`` reports a token each time it appears (again after it vanished, as a
+    partitioned peer's comes back), on a worker that is not the dispatcher; ``requery`` from
+    there hands the replies to the subscription's handler on the dispatcher, validated as a
+    published sample is (an invalid reply is rejected and counted, never handled)."""
+    zc = router.zenoh()
+    token = "mfrpinp/test/alive/holder"
+    appeared: list[tuple[str, str, int]] = []  # (token key, thread, replies handed on)
+    handled: list[tuple[int, str]] = []  # (seq, thread)
+    with Bus(zc, name="sub") as sub:
+        sub.subscribe(
+            KEY, Wheels, lambda m, _k: handled.append((m.seq, threading.current_thread().name))
+        )
+
+        def on_appear(key: str) -> None:
+            appeared.append((key, threading.current_thread().name, sub.requery(KEY, 2.0)))
+
+        sub.on_liveliness("mfrpinp/test/alive/*", on_appear)
+        for seq in (5, 6):  # appears, vanishes with its session, appears again
+            with Bus(zc, name="holder") as holder:
+                # The queryable first, so the token's appearance finds something to ask.
+                holder.serve_latest(KEY, lambda seq=seq: _wheels(seq))
+                holder.liveliness_token(token)
+                wait_for(lambda seq=seq: (seq, "sub-dispatch") in handled, 10, f"reply {seq}")
+        assert [a[:2] for a in appeared] == [(token, "sub-liveliness")] * 2  # vanishing: none
+        assert [a[2] for a in appeared] == [1, 1]
+        assert handled == [(5, "sub-dispatch"), (6, "sub-dispatch")]  # never published
+        assert sub.counters.get(f"rx:{KEY}") == 2
+
+        with Bus(zc, name="bad") as bad:
+            bad.session.declare_queryable(KEY, lambda q: q.reply(KEY, b"not a message"))
+            bad.liveliness_token(token)
+            wait_for(lambda: sub.counters.get(f"rejected:{KEY}") == 1, 10, "the bad reply")
+        wait_for(lambda: len(appeared) == 3, 10, "the third appearance's requery")
+        assert appeared[2][2] == 1 and len(handled) == 2  # handed on, rejected by validation
+
+        # Not on the dispatcher: a query waited on there would hold up every handler.
+        errors: list[BaseException] = []
+
+        def requery_on_dispatcher(_m: Wheels, _k: str) -> None:
+            try:
+                sub.requery(KEY, 0.1)
+            except RuntimeError as exc:
+                errors.append(exc)
+
+        other = "mfrpinp/test/sensors/other"
+        sub.subscribe(other, Wheels, requery_on_dispatcher)
+        with Bus(zc, name="pub") as pub:
+            p = pub.publisher(other, SENSOR_LOSSLESS)
+            wait_for(lambda: p.put(_wheels(0)) or errors, 10, "the refused requery")
+        with pytest.raises(ValueError):
+            sub.requery("mfrpinp/test/nobody/subscribes", 0.1)

@@ -132,6 +132,13 @@ def test_partition_inference_keeps_going_and_recovers(split, seen):
     n_ws_before = ws.count(KEYS.estimate)
     v_before, q_before = _versions(robot.msgs[KEYS.estimate][-20:])
 
+    def requeries() -> tuple[int, int]:
+        """Inference's re-queries so far (its last health): weights, quantile."""
+        with robot.lock:
+            h = robot.msgs[KEYS.health("inference")][-1]
+        return h.counters.get("weights_requeries", 0), h.counters.get("quantile_requeries", 0)
+
+    rq_before = requeries()
     t_down = time.monotonic()
     pair.set_link(False)
     wait_for(lambda: time.monotonic() - t_down >= PARTITION_S, PARTITION_S + 1, "the partition")
@@ -204,6 +211,15 @@ def test_partition_inference_keeps_going_and_recovers(split, seen):
         budget + 10,
         "new weights and quantile on the robot after the link returns",
     )
+    # The trainer's and calibrator's tokens vanished on the robot after the lease and came
+    # back with the link: inference asked each of them again (issue #16), not only waited for
+    # their next publication (health at 1 Hz: wait for the one that counts it).
+    wait_for(
+        lambda: all(a > b for a, b in zip(requeries(), rq_before, strict=True)),
+        10,
+        "inference's health to count a re-query of the weights and of the quantile",
+    )
+    rq = tuple(a - b for a, b in zip(requeries(), rq_before, strict=True))
     t_w = first_after(robot, KEYS.estimate, t_up, new_w)
     t_q = first_after(robot, KEYS.estimate, t_up, new_q)
     t_ws = first_after(ws, KEYS.estimate, t_up)
@@ -216,7 +232,8 @@ def test_partition_inference_keeps_going_and_recovers(split, seen):
         f"{t_up - t_down:+.3f}; first estimate at the workstation {t_ws:+.3f}; first estimate "
         f"with new weights v{v_new} {t_w:+.3f} ({t_w - (t_up - t_down):.2f} s after link up); "
         f"first with a new quantile {t_q:+.3f} ({t_q - (t_up - t_down):.2f} s after link up); "
-        f"estimates at the workstation before the cut {n_ws_before}; issue #16's lease + 2 = "
+        f"estimates at the workstation before the cut {n_ws_before}; re-queries by inference "
+        f"after the link returned: weights {rq[0]}, quantile {rq[1]}; issue #16's lease + 2 = "
         f"{spec:.0f} s {'met' if max(t_w, t_q) - (t_up - t_down) <= spec else 'NOT met'} "
         f"(fails beyond {budget:.0f} s)"
     )

@@ -5,6 +5,10 @@ session. Our callbacks therefore only copy the payload into a bounded per-subscr
 one :class:`~mfrpinp.bus.inbox.Inbox` (oldest dropped when full — latest wins) whose one
 dispatcher thread decodes, validates and calls the user's handler. A malformed payload is
 rejected, counted and logged (rate-limited); the service keeps running.
+
+Liveliness (:meth:`Bus.on_liveliness`) has an inbox of its own: what a service does when a
+peer appears is typically to ask it for something (:meth:`Bus.requery`), and a query waited on
+there must not hold up the samples the dispatcher hands to the service's handlers.
 """
 
 from __future__ import annotations
@@ -51,6 +55,13 @@ class TypedPublisher(Generic[M]):
 
 
 @dataclass
+class _LivelinessSubscription:
+    key: str
+    lane: Lane[str]  # the key of each token that appeared
+    zsub: Any = None
+
+
+@dataclass
 class _Subscription:
     key: str
     lane: Lane[tuple[str, bytes]]  # (key, payload)
@@ -78,6 +89,10 @@ class Bus:
         # "Undeclared publisher", then SIGABRT at exit). A service that stops loses at most one
         # queue of samples it would have acted on after deciding to stop.
         self._inbox = Inbox(f"{name}-dispatch", on_close="discard")
+        # A second worker for liveliness handlers, which may block on a query (see the module);
+        # its thread starts with the first on_liveliness.
+        self._live_inbox = Inbox(f"{name}-liveliness", on_close="discard")
+        self._live_subs: list[_LivelinessSubscription] = []
         self._rlog = RateLimitedLog(log)
 
     @property
@@ -172,6 +187,64 @@ class Bus:
     def liveliness_token(self, key: str) -> None:
         self._tokens.append(self._session.liveliness().declare_token(key))
 
+    def on_liveliness(
+        self,
+        key: str,
+        on_appear: Callable[[str], None],
+        history: bool = False,
+        queue_depth: int = 16,
+    ) -> None:
+        """Call ``on_appear(token_key)`` on the bus's liveliness worker each time a liveliness
+        token matching ``key`` appears — including when one that was lost comes back: a peer
+        cut off past the session lease is seen to vanish, and to appear again once the link
+        returns.
+
+        The worker is not the dispatcher, so ``on_appear`` may block (a :meth:`requery`) while
+        samples keep reaching the subscriptions' handlers. ``history=True`` also reports the
+        tokens present at declaration. Tokens vanishing are not reported: nothing here acts on
+        them.
+        """
+
+        def appear(token: str) -> None:
+            try:
+                on_appear(token)
+            except Exception:  # noqa: BLE001 - one failing handler must not stop the worker
+                self.counters.inc(f"handler_errors:{key}")
+                log.exception("liveliness handler for %s failed", token)
+
+        lane: Lane[str] = self._live_inbox.lane(key, appear, queue_depth, "drop_oldest", 0)
+
+        def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread: copy, enqueue, return.
+            if sample.kind == zenoh.SampleKind.PUT:
+                lane.put(str(sample.key_expr))
+
+        sub = _LivelinessSubscription(key, lane)
+        sub.zsub = self._session.liveliness().declare_subscriber(key, on_sample, history=history)
+        self._live_subs.append(sub)
+
+    def requery(self, key: str, timeout_s: float = 2.0) -> int:
+        """Query ``key`` and hand each reply to this bus's subscriptions on ``key`` exactly as a
+        published sample (their lanes, so the same decoding, validation, counters and handler,
+        on the dispatcher). Returns the number of replies handed on.
+
+        Blocks up to ``timeout_s``: call it from a liveliness handler (or any thread of the
+        caller's), never from a Zenoh callback or the dispatcher.
+        """
+        if self._inbox.on_worker():
+            raise RuntimeError(f"requery({key!r}) on the dispatcher would stall every handler")
+        lanes = [s.lane for s in self._subs if s.key == key]
+        if not lanes:
+            raise ValueError(f"requery({key!r}): this bus has no subscription on that key")
+        n = 0
+        for reply in self._session.get(key, timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            item = (str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+            for lane in lanes:
+                lane.put(item)
+            n += 1
+        return n
+
     # -- dispatcher ----------------------------------------------------------------------
     def _answer(self, key: str, provide: Callable[[], Any | None], query: Any) -> None:
         try:
@@ -216,8 +289,12 @@ class Bus:
         session. Idempotent."""
         if self._inbox.closed:
             return
+        # The liveliness worker first: a requery in hand ends (its get times out) while the
+        # session is still open, and anything it hands on after is refused by the closed lanes.
+        self._live_inbox.close()
         self._inbox.close()
-        for obj in [*self._tokens, *(s.zsub for s in self._subs), *self._servers]:
+        live = (s.zsub for s in self._live_subs)
+        for obj in [*self._tokens, *live, *(s.zsub for s in self._subs), *self._servers]:
             try:
                 obj.undeclare()
             except Exception:  # noqa: BLE001 - best effort; the session close below frees all

@@ -207,6 +207,10 @@ class Inbox:
         with self._lock:
             return self._closing
 
+    def on_worker(self) -> bool:
+        """Whether the calling thread is this inbox's worker (in one of its handlers)."""
+        return self._thread is not None and threading.current_thread() is self._thread
+
     def pending(self) -> int:
         """Items queued and not yet taken by the worker."""
         with self._lock:

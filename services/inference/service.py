@@ -7,7 +7,13 @@ finite values — and a bad set is counted, logged and ignored (the old weights 
 is served through the numpy forward (:mod:`mfrpinp.core.serving`), built from the message's
 named arrays before the swap, outside the estimator's lock: no torch on the robot side. The
 service never waits for the trainer or the calibrator: at start it asks for their latest
-weights and quantile once (late joiner), then only reacts to what arrives.
+weights and quantile once (late joiner), then reacts to what arrives — and asks again each time
+the trainer's (calibrator's) liveliness token appears: a holder that (re)starts, or whose link
+returns after a partition longer than the session lease, is asked at once rather than waited
+for until its next publication. Those replies take the published messages' path (the same
+subscription lane, checks, version rule and swap, on the dispatcher); the query itself runs on
+the bus's liveliness worker, never on the step path. Counted: ``weights_requeries``,
+``weights_requery_replies`` (and ``quantile_``); one info line each.
 
 Weights and quantiles must carry an Ed25519 signature by one of ``security.trusted_keys``
 (:mod:`mfrpinp.core.signing`): an unsigned, badly signed or untrusted message is refused,
@@ -22,6 +28,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -145,6 +152,29 @@ def run(cfg: Config, install_signals: bool = True) -> int:
                 )
                 lat_us.clear()
 
+        def requery_on_appear(what: str, key: str) -> Callable[[str], None]:
+            """The liveliness handler (on the bus's liveliness worker) that asks ``key``'s
+            holder again when its token appears; the replies are handled on the dispatcher by
+            on_weights / on_quantile, which alone touch the model state."""
+
+            def on_appear(token: str) -> None:
+                rt.bus.counters.inc(f"{what}_requeries")
+                n, attempt = 0, 1
+                # The token can reach us a moment before the holder's queryable is routed to
+                # us (both are re-declared when a link returns): a query that gets no reply is
+                # asked again, twice, shortly after. A holder with nothing yet also answers
+                # nothing; it publishes when it has something.
+                while True:
+                    n = rt.bus.requery(key, timeout_s=1.0)
+                    if n or attempt == 3 or rt.stop.wait(0.5 * attempt):
+                        break
+                    attempt += 1
+                rt.bus.counters.inc(f"{what}_requery_replies", n)
+                log.info("%s appeared: asked %s again (%d attempt(s)), %d reply(ies) handed on",
+                         token, key, attempt, n)  # fmt: skip
+
+            return on_appear
+
         def counters() -> dict[str, int]:
             with lock:
                 return {f"estimator.{k}": int(v) for k, v in est.counters.items()}
@@ -165,6 +195,15 @@ def run(cfg: Config, install_signals: bool = True) -> int:
             on_quantile(qm, rt.keys.quantile)
         rt.bus.subscribe(rt.keys.weights, Weights, on_weights, BULK)
         rt.bus.subscribe(rt.keys.quantile, Quantile, on_quantile, BULK)
+        # Re-ask a holder whose token appears (after the subscriptions: replies go to their
+        # lanes). No history: the tokens present now are those of the holders just asked (one
+        # that appears between that question and this declaration waits for its publication).
+        rt.bus.on_liveliness(
+            rt.keys.liveliness("trainer"), requery_on_appear("weights", rt.keys.weights)
+        )
+        rt.bus.on_liveliness(
+            rt.keys.liveliness("calibrator"), requery_on_appear("quantile", rt.keys.quantile)
+        )
         rt.extra_counters.append(counters)
         rt.info["signatures"] = "required" if models.required else "optional"
         rt.info["trusted_key_ids"] = ",".join(models.keys.ids) or "none"
