@@ -7,7 +7,8 @@ an Ed25519 signature by one of ``security.trusted_keys`` (:mod:`mfrpinp.core.sig
 (hash, config fingerprint, architecture, finite values; :func:`forward_from_weights`). A
 refusal is counted (``weights_unsigned``, ``_bad_signature``, ``_untrusted_key``,
 ``_bad_hash``, ``_stale``, ``_rejected``, and the same with ``quantile_``) and logged
-rate-limited; what is in use stays.
+rate-limited; what is in use stays. The message in use arriving again (a holder asked after a
+reconnect that has not published since) is counted as ``_in_use``, not as stale.
 """
 
 from __future__ import annotations
@@ -77,6 +78,9 @@ class TrustedModels:
         then moves to it), else None. The forward is built here, outside any estimator step."""
         if not self.trusted(m, "weights"):
             return None
+        if self.weights_gate.is_current(m):  # asked again after a reconnect: nothing new
+            self._inc("weights_in_use")
+            return None
         if not self.weights_gate.is_newer(m):
             self._inc("weights_stale")
             return None
@@ -94,6 +98,9 @@ class TrustedModels:
         """True for a quantile that passes the signature check and the version rule (the gate
         then moves to it)."""
         if not self.trusted(m, "quantile"):
+            return False
+        if self.quantile_gate.is_current(m):  # asked again after a reconnect: nothing new
+            self._inc("quantile_in_use")
             return False
         if not self.quantile_gate.is_newer(m):
             self._inc("quantile_stale")

@@ -112,10 +112,19 @@ def test_inference_asks_a_trainer_whose_token_appears_and_the_version_never_goes
 
     # The trainer's token vanished with its session; a trainer that comes back (a restart, a
     # link that returns) holding v2 is asked again.
-    with _holder(router, "trainer", KEYS.weights, _weights(signer, CFG, 2)):
+    w2 = _weights(signer, CFG, 2)
+    with _holder(router, "trainer", KEYS.weights, w2):
         wait_for(lambda: _info(seen, "model_version") == "2", WITHIN_S,
                  "inference to take v2 when the token appears again")  # fmt: skip
     assert _counter(seen, "weights_requeries") >= 2
+
+    # One that comes back still holding the set in use (it has not published since) is asked,
+    # and its answer counted as in use — not as a stale replay.
+    stale0, in_use0 = _counter(seen, "weights_stale"), _counter(seen, "weights_in_use")
+    with _holder(router, "trainer", KEYS.weights, w2):
+        wait_for(lambda: _counter(seen, "weights_in_use") > in_use0, WITHIN_S,
+                 "the set in use, asked again, to be counted as in use")  # fmt: skip
+    assert _counter(seen, "weights_stale") == stale0
 
     # One that comes back with an older version is asked too, and refused as stale.
     stale0 = _counter(seen, "weights_stale")
@@ -127,7 +136,7 @@ def test_inference_asks_a_trainer_whose_token_appears_and_the_version_never_goes
 
     stop_process(proc, signal.SIGTERM, 5)
     log = proc.stderr.read().decode() + proc.stdout.read().decode()
-    assert log.count(f"{KEYS.liveliness('trainer')} appeared: asked {KEYS.weights}") >= 3, log
+    assert log.count(f"{KEYS.liveliness('trainer')} appeared: asked {KEYS.weights}") >= 4, log
 
 
 def test_inference_asks_a_calibrator_whose_token_appears(router, inference):

@@ -157,7 +157,9 @@ def test_gate_orders_versions_within_a_run_and_stamps_across_runs(key):
     gate.accept(v5)
     v4 = first.sign(_weights(4, stamp_ns=4_000))
     assert not gate.is_newer(v4)  # a replay of this run's older weights
-    assert not gate.is_newer(v5)  # the same message again
+    assert not gate.is_newer(v5)  # the same message again ...
+    assert gate.is_current(v5) and not gate.is_current(v4)  # ... told apart from a replay
+    assert not gate.is_current(first.sign(_weights(5, stamp_ns=5_001)))
     assert gate.is_newer(first.sign(_weights(6, stamp_ns=6_000)))
     # Same run, a later stamp but not a higher version: still stale (versions rule in a run).
     assert not gate.is_newer(first.sign(_weights(5, stamp_ns=9_000)))
@@ -183,6 +185,7 @@ def test_gate_without_signatures_keeps_the_old_rule():
     gate.accept(_weights(5, stamp_ns=5_000))
     assert gate.is_newer(_weights(2, stamp_ns=6_000)) and gate.is_newer(_weights(6, stamp_ns=1))
     assert not gate.is_newer(_weights(5, stamp_ns=5_000))
+    assert gate.is_current(_weights(5, stamp_ns=5_000))
 
 
 # -- key files ------------------------------------------------------------------------------

@@ -133,6 +133,17 @@ class ModelGate:
             return msg.version > self.version
         return msg.stamp_ns > self.stamp_ns
 
+    def is_current(self, msg: Weights | Quantile) -> bool:
+        """Whether ``msg`` is the message in use again (same run, version and stamp): what a
+        holder answers when asked after a reconnect without having published since — not a
+        replay of an older message, so it is told apart from a stale one."""
+        s = msg.sig
+        run = (s.key_id, s.run_id) if s is not None else (None, None)
+        return run == (self.key_id, self.run_id) and (msg.version, msg.stamp_ns) == (
+            self.version,
+            self.stamp_ns,
+        )
+
     def accept(self, msg: Weights | Quantile) -> None:
         """Make ``msg`` the message in use."""
         s = msg.sig
