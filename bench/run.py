@@ -137,8 +137,8 @@ def bench_bus(args: argparse.Namespace) -> None:
 
 def bench_groundtruth(_: argparse.Namespace) -> None:
     from mfrpinp.config import load_config
+    from mfrpinp.core.geometry import wrap_angle
     from mfrpinp.core.groundtruth import GroundTruthFuser, fuse_log
-    from mfrpinp.core.physics import wrap_angle
     from mfrpinp.core.sim import simulate
     from mfrpinp.io.logs import open_log
 

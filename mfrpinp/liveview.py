@@ -46,6 +46,7 @@ import numpy as np
 from mfrpinp.bus.bus import Bus
 from mfrpinp.config import Config
 from mfrpinp.core.conformal import sidak_z
+from mfrpinp.core.geometry import yaw_to_quaternion
 from mfrpinp.core.hf_drift import world_std
 from mfrpinp.core.signing import TrustedKeys, Verdict
 from mfrpinp.core.units import NS
@@ -277,7 +278,7 @@ class LiveView:
     def _on_truth(self, m: FusedState, _key: str) -> None:
         from foxglove.messages import Pose, PoseInFrame, Quaternion, Vector3
 
-        qx, qy, qz, qw = self._cdr.yaw_quaternion(float(m.mean[2]))
+        qx, qy, qz, qw = (float(v) for v in yaw_to_quaternion(m.mean[2]))
         self._ch["truth_pose"].log(
             PoseInFrame(
                 timestamp=_timestamp(m.stamp_ns),

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mfrpinp.core.geometry import wrap_angle
 from mfrpinp.core.streams import SensorLog
 from mfrpinp.errors import MfrpinpError
 
@@ -56,10 +57,6 @@ class RunData:
     ref: np.ndarray
     ref_name: str
     learned: np.ndarray  # [N] bool
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return np.arctan2(np.sin(a), np.cos(a))
 
 
 def is_run(path: str | Path) -> bool:
@@ -203,7 +200,7 @@ def plot_run(
         return written
 
     err = d.mean - d.ref
-    err[:, 2] = _wrap(err[:, 2])
+    err[:, 2] = wrap_angle(err[:, 2])
     fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True)
     for j, ax in enumerate(axes.T.reshape(-1)):
         ax.fill_between(d.t_s, -d.std[:, j], d.std[:, j], color="tab:blue", alpha=0.2, lw=0)
@@ -337,7 +334,7 @@ def plot_log(data: SensorLog, out_dir: str | Path) -> list[Path]:
 def coverage(d: RunData) -> float:
     """Joint coverage of ``μ ± σ`` over the steps that have a reference (NaN if none)."""
     err = d.mean - d.ref
-    err[:, 2] = _wrap(err[:, 2])
+    err[:, 2] = wrap_angle(err[:, 2])
     ok = np.isfinite(err).all(axis=1)
     return float(np.mean((np.abs(err[ok]) <= d.std[ok]).all(axis=1))) if ok.any() else math.nan
 

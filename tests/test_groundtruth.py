@@ -14,8 +14,8 @@ import pytest
 from conftest import WARTHOG_HEAD, mfrpinp_cmd, wait_for
 from mfrpinp.bus.bus import Bus
 from mfrpinp.config import load_config
+from mfrpinp.core.geometry import wrap_angle
 from mfrpinp.core.groundtruth import GroundTruthFuser, fuse_log, mag_heading
-from mfrpinp.core.physics import wrap_angle
 from mfrpinp.core.sim import simulate
 from mfrpinp.io.fused import load_fused
 from mfrpinp.io.logs import open_log

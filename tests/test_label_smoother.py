@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from mfrpinp.core.geometry import wrap_angle
 from mfrpinp.core.label_smoother import smooth_states
-from mfrpinp.core.physics import wrap_angle
 from mfrpinp.core.units import NS
 
 DT_NS = 20_000_000  # 50 Hz

@@ -2,17 +2,17 @@
 
 import csv
 import json
-import math
 
 import numpy as np
 import pytest
 
 from conftest import WARTHOG_HEAD
 from mfrpinp.config import Config
+from mfrpinp.core.geometry import quaternion_to_yaw
 from mfrpinp.core.sim import simulate
 from mfrpinp.io.logs import open_log
 from mfrpinp.io.simlog import load_log, save_log
-from mfrpinp.io.warthog import LogFormatError, read_warthog_csv, yaw_from_quaternion
+from mfrpinp.io.warthog import LogFormatError, read_warthog_csv
 
 
 def test_sim_log_round_trip(tmp_path):
@@ -69,16 +69,9 @@ def test_warthog_dedup_matches_rows():
     first_icp = next(r for r in rows if float(r["icp_index"]) != 0)
     assert int(log.icp.stamp_ns[0]) == int(first_icp["stamp_ns"])
     assert log.icp.pose[0, 2] == pytest.approx(
-        yaw_from_quaternion(*(float(first_icp[f"icp_quat_{a}"]) for a in "xyzw"))
+        quaternion_to_yaw(*(float(first_icp[f"icp_quat_{a}"]) for a in "xyzw"))
     )
     assert log.meta["format"] == "warthog-csv"
-
-
-def test_quaternion_yaw():
-    h = math.sqrt(0.5)
-    assert yaw_from_quaternion(0.0, 0.0, h, h) == pytest.approx(math.pi / 2)
-    assert yaw_from_quaternion(0.0, 0.0, 0.0, 1.0) == pytest.approx(0.0)
-    assert yaw_from_quaternion(0.0, 0.0, 1.0, 0.0) == pytest.approx(math.pi)
 
 
 def _set_field(line: str, column: str, header: str, value: str) -> str:

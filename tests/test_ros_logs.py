@@ -22,9 +22,9 @@ from rosbag_writer import T0_NS, BagData, from_sim, write
 
 from conftest import _child_env, mfrpinp_cmd
 from mfrpinp.config import Config, load_config
+from mfrpinp.core.geometry import wrap_angle
 from mfrpinp.core.groundtruth import fuse_log
 from mfrpinp.core.imu_mount import ImuToBase, quat_matrix, rpy_matrix
-from mfrpinp.core.physics import wrap_angle
 from mfrpinp.core.sim import simulate
 from mfrpinp.core.streams import SensorLog
 from mfrpinp.io.logs import ABSENT, open_log

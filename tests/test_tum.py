@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from mfrpinp.config import Config
+from mfrpinp.core.geometry import quaternion_to_yaw
 from mfrpinp.core.physics import g2
 from mfrpinp.core.sim import simulate
 from mfrpinp.io.tum import (
     associate,
     position_ape,
-    quaternion_to_yaw,
     read_tum,
     tum_position_ape,
     write_tum,
@@ -40,7 +40,7 @@ def test_roundtrip_and_yaw(tmp_path, trajectories):
     assert np.allclose(ts, t * 1e-9, atol=1e-9, rtol=0)
     assert np.allclose(xyz[:, :2], x[:, :2], atol=1e-8) and np.all(xyz[:, 2] == 0)
     assert np.allclose(np.linalg.norm(q, axis=1), 1, atol=1e-8)
-    d = np.angle(np.exp(1j * (quaternion_to_yaw(q) - x[:, 2])))
+    d = np.angle(np.exp(1j * (quaternion_to_yaw(*q.T) - x[:, 2])))
     assert np.max(np.abs(d)) < 1e-8
     first = p.read_text().splitlines()[1].split()
     assert len(first) == 8

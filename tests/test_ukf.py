@@ -10,7 +10,7 @@ from filterpy.kalman import MerweScaledSigmaPoints as FpPoints
 from filterpy.kalman import UnscentedKalmanFilter as FpUKF
 from pydantic import ValidationError
 
-from mfrpinp.core.physics import wrap_angle
+from mfrpinp.core.geometry import wrap_angle
 from mfrpinp.core.ukf import (
     REJECT_REASONS,
     CovarianceError,

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mfrpinp.core.physics import wrap_angle
+from mfrpinp.core.geometry import wrap_angle
 
 THETA = 2  # index of θ in the 6-state
 # DtACI's grid of ACI step sizes: from the slow default to one that can hold a 200-step target.

@@ -67,7 +67,9 @@ from typing import Any
 import numpy as np
 
 from mfrpinp.config import RobotParams
-from mfrpinp.core.physics import g1, g1_one, g2, g2_forces, g2_forces_one, g2_one, wrap_angle
+from mfrpinp.core.backend import backend
+from mfrpinp.core.geometry import wrap_angle
+from mfrpinp.core.physics import g1, g1_one, g2, g2_forces, g2_forces_one, g2_one
 from mfrpinp.core.streams import ImuStream
 from mfrpinp.core.units import NS
 
@@ -79,14 +81,6 @@ RES_DIM = 12  # residuals w.r.t. g1 and g2
 INCREMENT_NAMES = ("dx_b", "dy_b", "dtheta", "vx_b", "vy_b", "theta_dot")
 
 Array = Any  # numpy.ndarray or torch.Tensor
-
-
-def _xp(a: Array) -> Any:
-    if type(a).__module__.startswith("torch"):
-        import torch
-
-        return torch
-    return np
 
 
 def _increment_parts(state: Any, anchor: Any, cos: Any, sin: Any) -> list[Any]:
@@ -124,8 +118,8 @@ def to_increment(state: Array, anchor: Array) -> Array:
     ``[Rᵀ(p − p_a), wrap(θ − θ_a), Rᵀ[ẋ, ẏ], θ̇]`` with ``R`` the rotation by the anchor's θ.
     Works on numpy arrays and torch tensors.
     """
-    xp = _xp(state)
-    return xp.stack(_increment_parts(_Columns(state), _Columns(anchor), xp.cos, xp.sin), -1)
+    b = backend(state)
+    return b.stack(_increment_parts(_Columns(state), _Columns(anchor), b.cos, b.sin))
 
 
 def to_increment_one(state: Sequence[float], anchor: Sequence[float]) -> list[float]:
@@ -148,8 +142,8 @@ def _from_increment_parts(inc: Any, anchor: Any, cos: Any, sin: Any) -> list[Any
 
 def from_increment(inc: Array, anchor: Array) -> Array:
     """Inverse of :func:`to_increment`: inertial state ``[..., 6]``, θ wrapped."""
-    xp = _xp(inc)
-    return xp.stack(_from_increment_parts(_Columns(inc), _Columns(anchor), xp.cos, xp.sin), -1)
+    b = backend(inc)
+    return b.stack(_from_increment_parts(_Columns(inc), _Columns(anchor), b.cos, b.sin))
 
 
 def from_increment_one(inc: Sequence[float], anchor: Sequence[float]) -> list[float]:
@@ -166,8 +160,8 @@ def std_from_increment(std_inc: Array, anchor: Array) -> Array:
     cross-covariance the rotation creates is not representable per state and is dropped).
     Linear in the variances, so ``σ²_high = σ²_low + σ²_R`` holds in both spaces.
     """
-    xp = _xp(std_inc)
-    c2, s2 = xp.cos(anchor[..., 2]) ** 2, xp.sin(anchor[..., 2]) ** 2
+    b = backend(std_inc)
+    c2, s2 = b.cos(anchor[..., 2]) ** 2, b.sin(anchor[..., 2]) ** 2
     v = std_inc**2
     parts = [
         c2 * v[..., 0] + s2 * v[..., 1],
@@ -177,8 +171,7 @@ def std_from_increment(std_inc: Array, anchor: Array) -> Array:
         s2 * v[..., 3] + c2 * v[..., 4],
         v[..., 5],
     ]
-    out = xp.stack(parts, -1)
-    return xp.sqrt(out)
+    return b.sqrt(b.stack(parts))
 
 
 # -- alignment -------------------------------------------------------------------------------

@@ -36,7 +36,8 @@ import numpy as np
 
 from mfrpinp.config import RobotParams
 from mfrpinp.core.features import NS, align_states
-from mfrpinp.core.physics import body_velocity, g2, wrap_angle
+from mfrpinp.core.geometry import wrap_angle
+from mfrpinp.core.physics import body_velocity, g2
 from mfrpinp.errors import MfrpinpError
 
 PARAMS = ("r_w", "L", "C_t", "C_alpha", "I_z")

@@ -21,7 +21,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from mfrpinp.core.physics import wrap_angle
+from mfrpinp.core.geometry import wrap_angle
 
 THETA = 2  # index of the heading in the planar state
 

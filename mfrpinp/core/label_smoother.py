@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from mfrpinp.config import Config
-from mfrpinp.core.physics import wrap_angle
+from mfrpinp.core.geometry import wrap_angle
 from mfrpinp.core.units import NS
 
 MIN_STATES = 3

@@ -34,83 +34,25 @@ per-call overhead on arrays of six numbers is most of the cost. :func:`g1_one`, 
 once for every backend) on Python floats: the same IEEE operations in the same order, so the
 results are bit for bit those of the batch functions (``tests/test_physics.py`` checks it on
 simulated states; ``sin``/``cos`` are ``math``'s, which equal numpy's float64 ones, ``atan2``
-numpy's, which ``math.atan2`` does not always equal in the last bit).
+numpy's, which ``math.atan2`` does not always equal in the last bit). The backend of each call
+comes from :func:`mfrpinp.core.backend.backend`; θ is wrapped by
+:func:`mfrpinp.core.geometry.wrap_angle` (still importable from here, as older callers do).
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from mfrpinp.core.backend import FLOAT, Backend, backend
+from mfrpinp.core.geometry import wrap_angle
+
 if TYPE_CHECKING:  # annotation only: mfrpinp.config imports core modules' settings
     from mfrpinp.config import RobotParams
 
-Array = Any  # numpy.ndarray or torch.Tensor
-
-
-class _Ops:
-    """The handful of array operations the priors need, for one backend: numpy arrays, torch
-    tensors, or Python floats (one state; ``stack`` gives a tuple)."""
-
-    def __init__(self, kind: str) -> None:
-        self.kind = kind
-        self.is_torch = kind == "torch"
-        if kind == "torch":
-            import torch  # imported lazily: the core must not need torch for numpy users
-
-            self.sin, self.cos, self.atan2 = torch.sin, torch.cos, torch.atan2
-            self.stack = lambda xs: torch.stack(xs, dim=-1)
-            self.as_array = lambda v, like: torch.as_tensor(v, dtype=like.dtype, device=like.device)
-        elif kind == "numpy":
-            self.sin, self.cos, self.atan2 = np.sin, np.cos, np.arctan2
-            self.stack = lambda xs: np.stack(xs, axis=-1)
-            self.as_array = lambda v, like: np.asarray(v, dtype=np.result_type(like, np.float64))
-        else:
-            self.sin, self.cos, self.atan2 = math.sin, math.cos, _atan2
-            self.stack = tuple
-            self.as_array = lambda v, like: float(v)
-
-
-def _atan2(y: float, x: float) -> float:
-    # numpy's atan2 on floats: bit-equal to its array loop (math.atan2 differs in ~1 of 13).
-    return float(np.arctan2(y, x))
-
-
-_NUMPY, _FLOAT = _Ops("numpy"), _Ops("float")
-_TORCH: list[_Ops] = []  # built on first use (imports torch)
-
-
-def _ops(a: Array) -> _Ops:
-    if type(a) is float:
-        return _FLOAT
-    if type(a).__module__.startswith("torch"):
-        if not _TORCH:
-            _TORCH.append(_Ops("torch"))
-        return _TORCH[0]
-    return _NUMPY
-
-
-def _wrap_float(a: float) -> float:
-    """:func:`wrap_angle` of one Python float (the same operations, no arrays)."""
-    w = _atan2(math.sin(a), math.cos(a))
-    return w + 2 * math.pi if w <= -math.pi else w
-
-
-def wrap_angle(a: Array) -> Array:
-    """Wrap angles to (−π, π] (numpy or torch, any shape; a Python float gives a float)."""
-    if type(a) is float:
-        return _wrap_float(a)
-    ops = _ops(a)
-    w = ops.atan2(ops.sin(a), ops.cos(a))
-    # atan2 returns −π for the exact branch point; map it to +π so the interval is (−π, π].
-    if ops.is_torch:
-        import torch
-
-        return torch.where(w <= -math.pi, w + 2 * math.pi, w)
-    return np.where(w <= -math.pi, w + 2 * math.pi, w)
+Array = Any  # numpy.ndarray or torch.Tensor (or, on the one-state paths, a Python float)
 
 
 def _wheel_twist(w_l: Array, w_r: Array, p: RobotParams) -> tuple[Array, Array]:
@@ -123,12 +65,12 @@ def wheel_twist(u: Array, p: RobotParams) -> tuple[Array, Array]:
 
 
 def _g1_parts(
-    px: Array, py: Array, th: Array, w_l: Array, w_r: Array, dt: Array, p: RobotParams, ops: _Ops
+    px: Array, py: Array, th: Array, w_l: Array, w_r: Array, dt: Array, p: RobotParams, ops: Backend
 ) -> tuple[Array, ...]:
     v, w = _wheel_twist(w_l, w_r, p)
     th_mid = th + 0.5 * w * dt
     th_new = th + w * dt
-    th_new = _wrap_float(th_new) if ops.kind == "float" else wrap_angle(th_new)
+    th_new = wrap_angle(th_new, ops)
     return (
         px + v * ops.cos(th_mid) * dt,
         py + v * ops.sin(th_mid) * dt,
@@ -146,7 +88,7 @@ def g1(x: Array, u: Array, dt: Array, p: RobotParams) -> Array:
     to second order); the velocity part of the output is the wheel twist rotated by the new θ.
     The velocity entries of the input state are not used (g1 is first order).
     """
-    ops = _ops(x)
+    ops = backend(x)
     dt = ops.as_array(dt, x)
     return ops.stack(
         list(_g1_parts(x[..., 0], x[..., 1], x[..., 2], u[..., 0], u[..., 1], dt, p, ops))
@@ -157,18 +99,18 @@ def g1_one(x: Sequence[float], u: Sequence[float], dt: float, p: RobotParams) ->
     """:func:`g1` of one state ``x`` (6 floats) under ``u`` (2 floats): the next state as a
     6-tuple of floats, bit for bit what :func:`g1` gives for that row."""
     return _g1_parts(
-        float(x[0]), float(x[1]), float(x[2]), float(u[0]), float(u[1]), float(dt), p, _FLOAT
+        float(x[0]), float(x[1]), float(x[2]), float(u[0]), float(u[1]), float(dt), p, FLOAT
     )
 
 
-def _body_velocity(th: Array, xd: Array, yd: Array, ops: _Ops) -> tuple[Array, Array]:
+def _body_velocity(th: Array, xd: Array, yd: Array, ops: Backend) -> tuple[Array, Array]:
     c, s = ops.cos(th), ops.sin(th)
     return c * xd + s * yd, -s * xd + c * yd
 
 
 def body_velocity(x: Array) -> tuple[Array, Array]:
     """Body-frame (u forward, v left) velocity [m/s] of inertial states ``x`` [..., 6]."""
-    return _body_velocity(x[..., 2], x[..., 3], x[..., 4], _ops(x))
+    return _body_velocity(x[..., 2], x[..., 3], x[..., 4], backend(x))
 
 
 def g2_forces(x: Array, u: Array, p: RobotParams) -> Array:
@@ -176,14 +118,14 @@ def g2_forces(x: Array, u: Array, p: RobotParams) -> Array:
 
     These are the residual NP's high-fidelity context features (DESIGN §2).
     """
-    ops = _ops(x)
+    ops = backend(x)
     ub, vb = body_velocity(x)
     return ops.stack(list(_forces(ub, vb, x[..., 5], u[..., 0], u[..., 1], p)))
 
 
 def g2_forces_one(x: Sequence[float], u: Sequence[float], p: RobotParams) -> tuple[float, ...]:
     """:func:`g2_forces` of one state (6 floats) under ``u`` (2 floats), as a 3-tuple."""
-    ub, vb = _body_velocity(float(x[2]), float(x[3]), float(x[4]), _FLOAT)
+    ub, vb = _body_velocity(float(x[2]), float(x[3]), float(x[4]), FLOAT)
     return _forces(ub, vb, float(x[5]), float(u[0]), float(u[1]), p)
 
 
@@ -202,7 +144,7 @@ def _g2_parts(
     w_r: Array,
     dt: Array,
     p: RobotParams,
-    ops: _Ops,
+    ops: Backend,
     jac: list[np.ndarray] | None = None,
 ) -> tuple[Array, ...]:
     """g2 on the state's components ``x = (x, y, θ, ẋ, ẏ, θ̇)``. ``jac`` (one float state only):
@@ -261,7 +203,7 @@ def _g2_parts(
         px = px + h * (ub * cm - vb * sm)
         py = py + h * (ub * sm + vb * cm)
         th = th + h * r
-    th = _wrap_float(th) if ops.kind == "float" else wrap_angle(th)
+    th = wrap_angle(th, ops)
     c, s = ops.cos(th), ops.sin(th)
     out = (px, py, th, c * ub - s * vb, s * ub + c * vb, r)
     if jac is not None:
@@ -286,7 +228,7 @@ def _g2_parts(
 
 def g2(x: Array, u: Array, dt: Array, p: RobotParams) -> Array:
     """Newton–Euler skid-steer prior with linear slip: next state ``[..., 6]`` after ``dt`` s."""
-    ops = _ops(x)
+    ops = backend(x)
     dt = ops.as_array(dt, x)
     parts = _g2_parts([x[..., i] for i in range(6)], u[..., 0], u[..., 1], dt, p, ops)
     return ops.stack(list(parts))
@@ -295,7 +237,7 @@ def g2(x: Array, u: Array, dt: Array, p: RobotParams) -> Array:
 def g2_one(x: Sequence[float], u: Sequence[float], dt: float, p: RobotParams) -> tuple[float, ...]:
     """:func:`g2` of one state (6 floats) under ``u`` (2 floats) for ``dt`` [s]: the next state
     as a 6-tuple, bit for bit what :func:`g2` gives for that row."""
-    return _g2_parts([float(v) for v in x[:6]], float(u[0]), float(u[1]), float(dt), p, _FLOAT)
+    return _g2_parts([float(v) for v in x[:6]], float(u[0]), float(u[1]), float(dt), p, FLOAT)
 
 
 def g2_jacobian(
@@ -305,5 +247,5 @@ def g2_jacobian(
     through the semi-implicit sub-steps; ``u`` and ``dt`` held). The θ row is the derivative
     of the unwrapped heading (wrapping is locally the identity)."""
     jac: list[np.ndarray] = []
-    out = _g2_parts([float(v) for v in x[:6]], float(u[0]), float(u[1]), float(dt), p, _FLOAT, jac)
+    out = _g2_parts([float(v) for v in x[:6]], float(u[0]), float(u[1]), float(dt), p, FLOAT, jac)
     return out, jac[0]

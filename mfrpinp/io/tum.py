@@ -18,20 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mfrpinp.core.geometry import yaw_to_quaternion
 from mfrpinp.core.units import NS
-
-
-def yaw_to_quaternion(theta: np.ndarray) -> np.ndarray:
-    """``[N, 4]`` quaternions ``(qx, qy, qz, qw)`` of rotations by ``theta`` [N] about +z."""
-    h = 0.5 * np.asarray(theta, dtype=np.float64)
-    z = np.zeros_like(h)
-    return np.stack([z, z, np.sin(h), np.cos(h)], axis=-1)
-
-
-def quaternion_to_yaw(q: np.ndarray) -> np.ndarray:
-    """Yaw [rad] of ``[N, 4]`` quaternions ``(qx, qy, qz, qw)`` (any rotation; planar part)."""
-    qx, qy, qz, qw = (q[:, i] for i in range(4))
-    return np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
 
 
 def write_tum(path: str | Path, stamp_ns: np.ndarray, state: np.ndarray) -> Path:

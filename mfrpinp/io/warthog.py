@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from mfrpinp.config import ReplayConfig
-from mfrpinp.core.physics import wrap_angle
+from mfrpinp.core.geometry import quaternion_to_yaw
 from mfrpinp.core.streams import ImuStream, OdomStream, SensorLog, WheelStream
 from mfrpinp.errors import MfrpinpError
 
@@ -67,11 +67,6 @@ def _changed(a: np.ndarray) -> np.ndarray:
     out = np.ones(a.shape[0], dtype=bool)
     out[1:] = np.any(a[1:] != a[:-1], axis=1)
     return out
-
-
-def yaw_from_quaternion(qx: np.ndarray, qy: np.ndarray, qz: np.ndarray, qw: np.ndarray):
-    """Yaw [rad] (rotation about z, ZYX convention) of unit quaternions, wrapped to (−π, π]."""
-    return wrap_angle(np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)))
 
 
 def read_warthog_csv(path: str | Path, replay: ReplayConfig | None = None) -> SensorLog:
@@ -140,7 +135,7 @@ def read_warthog_csv(path: str | Path, replay: ReplayConfig | None = None) -> Se
     idx = f["icp_index"]
     c_new = _changed(idx[:, None]) & (idx != 0)
 
-    yaw = yaw_from_quaternion(f["icp_quat_x"], f["icp_quat_y"], f["icp_quat_z"], f["icp_quat_w"])
+    yaw = quaternion_to_yaw(f["icp_quat_x"], f["icp_quat_y"], f["icp_quat_z"], f["icp_quat_w"])
     pose = np.stack([f["icp_pos_x"], f["icp_pos_y"], yaw], axis=1)[c_new]
     cov = np.diag([replay.icp_pos_std_m**2, replay.icp_pos_std_m**2, replay.icp_yaw_std_rad**2])
     icp = OdomStream(

@@ -50,6 +50,7 @@ from typing import Any
 import numpy as np
 
 from mfrpinp.config import RobotParams
+from mfrpinp.core.geometry import quaternion_to_yaw, yaw_to_quaternion
 from mfrpinp.core.imu_mount import ImuToBase, matrix_yaw, quat_matrix
 from mfrpinp.core.units import NS
 from mfrpinp.errors import MfrpinpError
@@ -113,19 +114,12 @@ def _vec3(x: float, y: float, z: float) -> Any:
     return typestore().types["geometry_msgs/msg/Vector3"](x=float(x), y=float(y), z=float(z))
 
 
-def yaw_quaternion(theta: float) -> tuple[float, float, float, float]:
-    """``(x, y, z, w)`` of a rotation by ``theta`` [rad] about z."""
-    return (0.0, 0.0, math.sin(theta / 2.0), math.cos(theta / 2.0))
-
-
 def quaternion_yaw(x: float, y: float, z: float, w: float) -> float:
-    """Yaw [rad] in (−π, π] of a quaternion (z-y-x convention); refuses a zero quaternion."""
-    n = x * x + y * y + z * z + w * w
-    if not n > 1e-12:
+    """Yaw [rad] in (−π, π] of a message's orientation quaternion; refuses a zero quaternion
+    (:func:`mfrpinp.core.geometry.quaternion_to_yaw`, which is norm-invariant, does the rest)."""
+    if not x * x + y * y + z * z + w * w > 1e-12:
         raise CdrError("bad_field", "orientation quaternion has zero norm")
-    # This form is invariant to the quaternion's norm (ROS publishers rarely normalise exactly).
-    yaw = math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
-    return math.pi if yaw <= -math.pi else yaw
+    return quaternion_to_yaw(x, y, z, w)
 
 
 def embed_cov(cov3: np.ndarray | None, unknown_variance: float = UNKNOWN_VARIANCE) -> np.ndarray:
@@ -185,7 +179,7 @@ def imu_to_cdr(m: Imu, frame_id: str = "imu_link") -> bytes:
         quat = (0.0, 0.0, 0.0, 1.0)
         orientation_cov[0] = -1.0
     else:
-        quat = yaw_quaternion(float(m.yaw))
+        quat = tuple(float(v) for v in yaw_to_quaternion(m.yaw))
         orientation_cov[0] = orientation_cov[4] = UNKNOWN_VARIANCE
     qx, qy, qz, qw = quat
     msg = ts[IMU](
@@ -254,7 +248,7 @@ def imu_orientation(msg: Any) -> tuple[float, float, float, float] | None:
 def _pose_with_covariance(pose: Sequence[float], pose_cov36: np.ndarray) -> Any:
     """``geometry_msgs/PoseWithCovariance`` of a planar pose ``[x, y, θ]`` (z = 0)."""
     ts = typestore().types
-    qx, qy, qz, qw = yaw_quaternion(float(pose[2]))
+    qx, qy, qz, qw = (float(v) for v in yaw_to_quaternion(pose[2]))
     return ts["geometry_msgs/msg/PoseWithCovariance"](
         pose=ts["geometry_msgs/msg/Pose"](
             position=ts["geometry_msgs/msg/Point"](x=float(pose[0]), y=float(pose[1]), z=0.0),
@@ -572,5 +566,4 @@ __all__ = [
     "wheels_from_odometry_ros",
     "wheels_to_joint_state_cdr",
     "wheels_to_odometry_cdr",
-    "yaw_quaternion",
 ]

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mfrpinp.config import PlantConfig, RobotParams, TerrainSegment
-from mfrpinp.core.physics import wrap_angle
+from mfrpinp.core.geometry import wrap_angle
 
 
 @dataclass(frozen=True)

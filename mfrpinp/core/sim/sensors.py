@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mfrpinp.config import SensorNoiseConfig
-from mfrpinp.core.physics import wrap_angle
+from mfrpinp.core.geometry import wrap_angle
 from mfrpinp.core.sim.plant import PlantTrajectory
 
 STANDARD_GRAVITY_M_S2 = 9.81  # what an accelerometer at rest on flat ground reads on z

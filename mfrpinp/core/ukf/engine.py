@@ -36,7 +36,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from mfrpinp.core.physics import wrap_angle
+from mfrpinp.core.geometry import wrap_angle
 
 MeanFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 ResidualFn = Callable[[np.ndarray, np.ndarray], np.ndarray]

@@ -31,7 +31,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from mfrpinp.core.physics import wrap_angle
+from mfrpinp.core.geometry import wrap_angle
 from mfrpinp.core.ukf.engine import (
     CovarianceError,
     UnscentedKalmanFilter,
