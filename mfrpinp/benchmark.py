@@ -53,17 +53,15 @@ from typing import Any
 
 import numpy as np
 
+from mfrpinp.core.stats import latency_percentiles
+
 SECTIONS = ("inference", "max_rate", "train", "system")
 
 
-def _pct(ms: list[float] | np.ndarray) -> dict[str, float | int]:
+def _pct(ms: list[float] | np.ndarray) -> dict[str, float | int | None]:
+    """The report's latency figures [ms]: the shared p50/p99 plus the mean and the count."""
     a = np.asarray(ms, dtype=float)
-    return {
-        "p50": float(np.percentile(a, 50)),
-        "p99": float(np.percentile(a, 99)),
-        "mean": float(a.mean()),
-        "n": int(a.size),
-    }
+    return {**latency_percentiles(a), "mean": float(a.mean()), "n": int(a.size)}
 
 
 def _setup(seconds: float):

@@ -21,6 +21,7 @@ from mfrpinp.config import Config
 from mfrpinp.core.conformal import residuals, sidak_z
 from mfrpinp.core.hf_drift import world_std
 from mfrpinp.core.signing import TrustedKeys, Verdict
+from mfrpinp.core.stats import latency_percentiles, paper_rmse
 from mfrpinp.monitor import TopicMonitor, render_table
 from mfrpinp.schemas import Estimate, FusedState, Health, Keys, Quantile
 
@@ -125,14 +126,15 @@ class SystemMonitor:
     def figures(self) -> dict[str, Any]:
         with self._lock:
             rows = self._rows[-WINDOW:]
-            lat = np.asarray(self._lat) if self._lat else np.zeros(0)
+            lat_us = list(self._lat)
             learned = [r for r in rows if r[1] == "learned"]
             physics = [r for r in self._rows if r[1] == "physics"][-WINDOW:]
+        lat = latency_percentiles(lat_us)  # [µs]
         out: dict[str, Any] = {
             "elapsed_s": time.monotonic() - self._t0,
             "estimates_matched": len(self._rows),
-            "latency_p50_ms": float(np.percentile(lat, 50)) / 1e3 if lat.size else None,
-            "latency_p99_ms": float(np.percentile(lat, 99)) / 1e3 if lat.size else None,
+            "latency_p50_ms": None if lat["p50"] is None else lat["p50"] / 1e3,
+            "latency_p99_ms": None if lat["p99"] is None else lat["p99"] / 1e3,
             "weights_version": self.model_version,
             "first_learned_estimate_s": self.first_learned_s,
             "q_hat": self.quantile.q_hat if self.quantile else None,
@@ -144,8 +146,7 @@ class SystemMonitor:
         def pos_rmse(rs, idx) -> float | None:
             if not rs:
                 return None
-            e = np.array([np.hypot(*(r[idx][:2] - r[6][:2])) for r in rs])
-            return float(np.sqrt(np.mean(e**2)))
+            return paper_rmse(np.array([r[idx][:2] - r[6][:2] for r in rs]))
 
         out["rmse_pos_learned_m"] = pos_rmse(learned, 3)
         out["rmse_pos_g2_same_steps_m"] = pos_rmse(learned, 5)
@@ -272,9 +273,7 @@ def denial_figures(
 
     def rmse(est: np.ndarray, truth: np.ndarray) -> float | None:
         ok = np.all(np.isfinite(est[:, :2]), axis=1)
-        if not ok.any():
-            return None
-        return float(np.sqrt(np.mean(np.sum((est[ok, :2] - truth[ok, :2]) ** 2, axis=1))))
+        return paper_rmse(est[ok, :2] - truth[ok, :2]) if ok.any() else None
 
     y = np.array([r[6] for r in last])
     lf_est = np.full((len(last), 6), np.nan)

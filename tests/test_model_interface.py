@@ -26,6 +26,7 @@ from mfrpinp.core.model import (
     to_tensors,
 )
 from mfrpinp.core.sim import simulate
+from mfrpinp.core.stats import paper_rmse
 
 CTX = 4
 TINY = ModelConfig(
@@ -97,7 +98,7 @@ def test_predict_states_and_evaluate_give_the_same_types_for_both_models(data):
         assert set(m.heads) == {head} and np.isfinite(m.heads[head].rmse), name
         # The metrics are those of predict_states' mean (one path for both models).
         e = F.state_error(p["mu"], held.label_state())
-        assert m.rmse == pytest.approx(F.paper_rmse(e), rel=1e-12), name
+        assert m.rmse == pytest.approx(paper_rmse(e), rel=1e-12), name
         d = m.as_dict()
         assert d[f"rmse_{head}"] == m.heads[head].rmse and d["rmse"] == m.rmse, name
         got[name] = m

@@ -18,8 +18,9 @@ import pytest
 from conftest import wait_for
 from mfrpinp.bus.bus import Bus
 from mfrpinp.config import load_config
-from mfrpinp.core.features import paper_rmse, state_error
+from mfrpinp.core.features import state_error
 from mfrpinp.core.sim import simulate
+from mfrpinp.core.stats import paper_rmse
 from mfrpinp.io.simlog import save_log
 from mfrpinp.schemas import Estimate, FusedState, Health, Keys, Quantile
 
@@ -136,8 +137,7 @@ def test_online_system(router, spawn, collector, tmp_path, model_keys):
         assert m.q_hat == pytest.approx(qm.q_hat_at(m.hf_age_s), rel=1e-9)
         deep += qm.q_hat_by_horizon is not None and m.hf_age_s >= 1.0
     assert deep > 100, deep
-    rmse_l = float(np.sqrt(np.mean(np.sum(e_l[:, :2] ** 2, axis=1))))
-    rmse_p = float(np.sqrt(np.mean(np.sum(e_p[:, :2] ** 2, axis=1))))
+    rmse_l, rmse_p = paper_rmse(e_l[:, :2]), paper_rmse(e_p[:, :2])
     six_l, six_p = paper_rmse(e_l), paper_rmse(e_p)
     print(
         f"HF denied 16 s: position RMSE learned {rmse_l:.3f} m, physics fallback {rmse_p:.3f} m;"

@@ -70,6 +70,10 @@ from mfrpinp.config import RobotParams
 from mfrpinp.core.backend import backend
 from mfrpinp.core.geometry import wrap_angle
 from mfrpinp.core.physics import g1, g1_one, g2, g2_forces, g2_forces_one, g2_one
+
+# paper_rmse and gaussian_nll are defined in mfrpinp.core.stats; still importable from here
+# because mfrpinp/evaluation/pipeline.py imports them from this module.
+from mfrpinp.core.stats import gaussian_nll, paper_rmse, rmse_by_state  # noqa: F401
 from mfrpinp.core.streams import ImuStream
 from mfrpinp.core.units import NS
 
@@ -787,7 +791,7 @@ class FeatureStats:
         hm, hs = ms(s.prior_g2 - s.prior_g1)
         e2 = s.label[lab] - s.prior_g2[lab]
         e2[:, 2] = wrap_angle(e2[:, 2])
-        scale = np.maximum(np.sqrt(np.mean(e2**2, axis=0)), 1e-6)
+        scale = np.maximum(rmse_by_state(e2), 1e-6)
         return FeatureStats(xm, xs, fm, fs, lm, ls, rm, rs, hm, hs, scale)
 
     def to_dict(self) -> dict[str, list[float]]:
@@ -810,27 +814,11 @@ class FeatureStats:
         return FeatureStats(**out)
 
 
-def rmse_by_state(err: np.ndarray) -> np.ndarray:
-    """Per-state RMSE ``[6]`` of errors ``[B, 6]``."""
-    return np.sqrt(np.mean(err**2, axis=0))
-
-
 def state_error(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """``pred − truth`` ``[B, 6]`` with the θ column wrapped."""
     e = np.asarray(pred, dtype=np.float64) - np.asarray(truth, dtype=np.float64)
     e[..., 2] = wrap_angle(e[..., 2])
     return e
-
-
-def paper_rmse(err: np.ndarray) -> float:
-    """The paper's RMSE: ``sqrt(mean_i Σ_j e_ij²)`` over the six states."""
-    return float(math.sqrt(np.mean(np.sum(err**2, axis=1)))) if err.size else float("nan")
-
-
-def gaussian_nll(err: np.ndarray, std: np.ndarray) -> float:
-    """The paper's NLL: ``(1/2N) Σ_i Σ_j [log(2π σ²) + e²/σ²]``."""
-    v = np.asarray(std, dtype=np.float64) ** 2
-    return float(np.mean(np.sum(np.log(2 * math.pi * v) + err**2 / v, axis=1)) / 2)
 
 
 def split_heldout(samples: Samples, fraction: float) -> tuple[Samples, Samples]:

@@ -202,6 +202,8 @@ def identify(
 
     theta = np.log([initial[k] for k in PARAMS])
     r = residuals(theta)
+    # RMS over every scaled residual entry (the fit cost's scale), not an error-norm RMSE
+    # (mfrpinp.core.stats.paper_rmse): the residuals are [samples × horizon × channel], flattened.
     rms_before = float(np.sqrt(np.mean(r**2)))
     lam, it = 1e-2, 0
     cost = float(r @ r)

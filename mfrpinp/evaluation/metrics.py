@@ -20,9 +20,10 @@ from mfrpinp.core.conformal import (
     sidak_z,
     split_conformal_quantile,
 )
-from mfrpinp.core.features import gaussian_nll, paper_rmse, rmse_by_state, state_error
+from mfrpinp.core.features import state_error
 from mfrpinp.core.hf_drift import world_std
 from mfrpinp.core.model import physics_baselines, predict_states
+from mfrpinp.core.stats import gaussian_nll, latency_percentiles, paper_rmse, rmse_by_state
 from mfrpinp.evaluation.splits import Split
 from mfrpinp.io.tum import position_ape
 
@@ -34,14 +35,6 @@ LEARNED = ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci", "dkf")
 ALL_MODELS = ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci", "dkf", "ukf_lf", "g1", "g2")
 ROLLING_WINDOW = 200  # steps of the rolling one-step coverage (the ACI target's window)
 HORIZONS_S = (1, 5, 10, 30, 60)  # bins of coverage_by_horizon_s [s into the denial]
-
-
-def percentiles(ms: list[float]) -> dict[str, float | None]:
-    """p50 and p99 of per-step latencies [ms] (None when there are none)."""
-    if not ms:
-        return {"p50": None, "p99": None}
-    a = np.asarray(ms)
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
 
 
 def interval_metrics(y: np.ndarray, mu: np.ndarray, half: np.ndarray) -> dict[str, Any]:
@@ -259,7 +252,7 @@ def trajectory_models(
             continue
         figures, good, e = trajectory_errors(np.concatenate(runs.states[src]), R, HF)
         models[name].update(figures)
-        models[name]["step_latency_ms"] = percentiles(runs.latency_ms.get(src, []))
+        models[name]["step_latency_ms"] = latency_percentiles(runs.latency_ms.get(src, []))
         if src in runs.std and name != "mfrpinp_aci":
             S = np.concatenate(runs.std[src])[good]
             if name == "mfrpinp_sc":

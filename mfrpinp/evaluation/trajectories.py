@@ -23,6 +23,7 @@ from mfrpinp.core.estimator import Predict
 from mfrpinp.core.estimator_replay import EstimatorRun, replay_estimator
 from mfrpinp.core.features import align_states
 from mfrpinp.core.physics import g1, g2
+from mfrpinp.core.stats import paper_rmse
 from mfrpinp.core.streams import FusedStream, OdomStream, SensorLog
 from mfrpinp.core.units import NS
 from mfrpinp.evaluation.prepare import EvalData
@@ -79,7 +80,7 @@ class DenialReplay:
         if model is not None:
             model.train()
         e = np.concatenate(errs)
-        return float(np.sqrt(np.mean(np.sum(e**2, axis=1)))) if e.size else math.nan
+        return paper_rmse(e)  # the position RMSE [m] (NaN without steps)
 
 
 @dataclass

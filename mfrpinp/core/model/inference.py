@@ -20,15 +20,13 @@ from mfrpinp.config import RobotParams
 from mfrpinp.core.features import (
     Samples,
     from_increment,
-    gaussian_nll,
-    paper_rmse,
-    rmse_by_state,
     state_error,
     std_from_increment,
 )
 from mfrpinp.core.model.batch import Batch
 from mfrpinp.core.model.interface import StateModel
 from mfrpinp.core.physics import g1, g2
+from mfrpinp.core.stats import gaussian_nll, paper_rmse, rmse_by_state
 
 
 @torch.inference_mode()
