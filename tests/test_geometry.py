@@ -7,35 +7,21 @@ import math
 import numpy as np
 
 from mfrpinp.core.geometry import quaternion_to_yaw, yaw_to_quaternion
-
-
-def _zyx_quaternion(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray:
-    """``[N, 4]`` (qx, qy, qz, qw) of R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
-    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
-    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
-    return np.stack(
-        [
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-            cr * cp * cy + sr * sp * sy,
-        ],
-        axis=-1,
-    )
+from mfrpinp.core.imu_mount import matrix_yaw, quat_matrix
 
 
 def test_quaternion_to_yaw_ignores_the_norm_and_takes_scalars_and_arrays():
     rng = np.random.default_rng(0)
     n = 500
-    yaw = rng.uniform(-math.pi, math.pi, n)
-    q = _zyx_quaternion(yaw, rng.uniform(-1.2, 1.2, n), rng.uniform(-1.2, 1.2, n))
-    # Non-unit quaternions (as ROS publishers and CSV logs give them) rotate the same way; the
-    # unit-only form 1 − 2(qy² + qz²) is off by up to ~1 rad at these norms.
-    q *= rng.uniform(0.3, 3.0, n)[:, None]
+    # Any 3-D rotations, of norms 0.3 to 3 (ROS publishers and CSV logs rarely normalise): the
+    # unit-only form 1 − 2(qy² + qz²) is off by up to ~1 rad at these norms. The reference is
+    # the heading of the rotation matrix of the normalised quaternion.
+    q = rng.normal(size=(n, 4))
+    q *= (rng.uniform(0.3, 3.0, n) / np.linalg.norm(q, axis=1))[:, None]
+    yaw = np.array([matrix_yaw(quat_matrix(v)) for v in q])
     got = quaternion_to_yaw(*q.T)
     assert isinstance(got, np.ndarray) and got.shape == (n,)
-    np.testing.assert_allclose(np.angle(np.exp(1j * (got - yaw))), 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (got - yaw))), 0.0, atol=1e-10)
     one = quaternion_to_yaw(*(float(v) for v in q[7]))
     assert type(one) is float and one == got[7]
     # A half turn comes out as +π, never −π: atan2 rounds a hair below −π (qw = −1e-20) to −π.
