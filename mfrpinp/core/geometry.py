@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from mfrpinp.core.backend import Backend, backend
+from mfrpinp.core.backend import FLOAT, Backend, backend, float_atan2
 
 Array = Any  # numpy.ndarray, torch.Tensor or Python float (see mfrpinp.core.backend)
 
@@ -23,6 +23,12 @@ def wrap_angle(a: Array, b: Backend | None = None) -> Array:
     ``b``: the backend to compute with when the caller knows it (the priors' one-state path,
     whose arguments may be numpy scalars but must stay Python floats); default: ``a``'s.
     """
+    if b is FLOAT or type(a) is float:
+        # The online estimator's per-step path (several calls per wheel sample), written out
+        # as it was before the backend existed: the dispatch below adds a lookup and a lambda
+        # call. The same operations as FLOAT's, so the result is the same.
+        w = float_atan2(math.sin(a), math.cos(a))
+        return w + 2 * math.pi if w <= -math.pi else w
     b = b or backend(a)
     w = b.atan2(b.sin(a), b.cos(a))
     # atan2 returns −π for the exact branch point; map it to +π so the interval is (−π, π].
