@@ -67,7 +67,13 @@ from typing import Any
 import numpy as np
 
 from mfrpinp.config import RobotParams
-from mfrpinp.core.physics import g1, g1_one, g2, g2_forces, g2_forces_one, g2_one, wrap_angle
+from mfrpinp.core.backend import backend
+from mfrpinp.core.geometry import wrap_angle
+from mfrpinp.core.physics import g1, g1_one, g2, g2_forces, g2_forces_one, g2_one
+
+# paper_rmse and gaussian_nll are defined in mfrpinp.core.stats; still importable from here
+# because mfrpinp/evaluation/pipeline.py imports them from this module.
+from mfrpinp.core.stats import gaussian_nll, paper_rmse, rmse_by_state  # noqa: F401
 from mfrpinp.core.streams import ImuStream
 from mfrpinp.core.units import NS
 
@@ -79,14 +85,6 @@ RES_DIM = 12  # residuals w.r.t. g1 and g2
 INCREMENT_NAMES = ("dx_b", "dy_b", "dtheta", "vx_b", "vy_b", "theta_dot")
 
 Array = Any  # numpy.ndarray or torch.Tensor
-
-
-def _xp(a: Array) -> Any:
-    if type(a).__module__.startswith("torch"):
-        import torch
-
-        return torch
-    return np
 
 
 def _increment_parts(state: Any, anchor: Any, cos: Any, sin: Any) -> list[Any]:
@@ -124,8 +122,8 @@ def to_increment(state: Array, anchor: Array) -> Array:
     ``[Rᵀ(p − p_a), wrap(θ − θ_a), Rᵀ[ẋ, ẏ], θ̇]`` with ``R`` the rotation by the anchor's θ.
     Works on numpy arrays and torch tensors.
     """
-    xp = _xp(state)
-    return xp.stack(_increment_parts(_Columns(state), _Columns(anchor), xp.cos, xp.sin), -1)
+    b = backend(state)
+    return b.stack(_increment_parts(_Columns(state), _Columns(anchor), b.cos, b.sin))
 
 
 def to_increment_one(state: Sequence[float], anchor: Sequence[float]) -> list[float]:
@@ -148,8 +146,8 @@ def _from_increment_parts(inc: Any, anchor: Any, cos: Any, sin: Any) -> list[Any
 
 def from_increment(inc: Array, anchor: Array) -> Array:
     """Inverse of :func:`to_increment`: inertial state ``[..., 6]``, θ wrapped."""
-    xp = _xp(inc)
-    return xp.stack(_from_increment_parts(_Columns(inc), _Columns(anchor), xp.cos, xp.sin), -1)
+    b = backend(inc)
+    return b.stack(_from_increment_parts(_Columns(inc), _Columns(anchor), b.cos, b.sin))
 
 
 def from_increment_one(inc: Sequence[float], anchor: Sequence[float]) -> list[float]:
@@ -166,8 +164,8 @@ def std_from_increment(std_inc: Array, anchor: Array) -> Array:
     cross-covariance the rotation creates is not representable per state and is dropped).
     Linear in the variances, so ``σ²_high = σ²_low + σ²_R`` holds in both spaces.
     """
-    xp = _xp(std_inc)
-    c2, s2 = xp.cos(anchor[..., 2]) ** 2, xp.sin(anchor[..., 2]) ** 2
+    b = backend(std_inc)
+    c2, s2 = b.cos(anchor[..., 2]) ** 2, b.sin(anchor[..., 2]) ** 2
     v = std_inc**2
     parts = [
         c2 * v[..., 0] + s2 * v[..., 1],
@@ -177,8 +175,7 @@ def std_from_increment(std_inc: Array, anchor: Array) -> Array:
         s2 * v[..., 3] + c2 * v[..., 4],
         v[..., 5],
     ]
-    out = xp.stack(parts, -1)
-    return xp.sqrt(out)
+    return b.sqrt(b.stack(parts))
 
 
 # -- alignment -------------------------------------------------------------------------------
@@ -794,7 +791,7 @@ class FeatureStats:
         hm, hs = ms(s.prior_g2 - s.prior_g1)
         e2 = s.label[lab] - s.prior_g2[lab]
         e2[:, 2] = wrap_angle(e2[:, 2])
-        scale = np.maximum(np.sqrt(np.mean(e2**2, axis=0)), 1e-6)
+        scale = np.maximum(rmse_by_state(e2), 1e-6)
         return FeatureStats(xm, xs, fm, fs, lm, ls, rm, rs, hm, hs, scale)
 
     def to_dict(self) -> dict[str, list[float]]:
@@ -817,27 +814,11 @@ class FeatureStats:
         return FeatureStats(**out)
 
 
-def rmse_by_state(err: np.ndarray) -> np.ndarray:
-    """Per-state RMSE ``[6]`` of errors ``[B, 6]``."""
-    return np.sqrt(np.mean(err**2, axis=0))
-
-
 def state_error(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """``pred − truth`` ``[B, 6]`` with the θ column wrapped."""
     e = np.asarray(pred, dtype=np.float64) - np.asarray(truth, dtype=np.float64)
     e[..., 2] = wrap_angle(e[..., 2])
     return e
-
-
-def paper_rmse(err: np.ndarray) -> float:
-    """The paper's RMSE: ``sqrt(mean_i Σ_j e_ij²)`` over the six states."""
-    return float(math.sqrt(np.mean(np.sum(err**2, axis=1)))) if err.size else float("nan")
-
-
-def gaussian_nll(err: np.ndarray, std: np.ndarray) -> float:
-    """The paper's NLL: ``(1/2N) Σ_i Σ_j [log(2π σ²) + e²/σ²]``."""
-    v = np.asarray(std, dtype=np.float64) ** 2
-    return float(np.mean(np.sum(np.log(2 * math.pi * v) + err**2 / v, axis=1)) / 2)
 
 
 def split_heldout(samples: Samples, fraction: float) -> tuple[Samples, Samples]:

@@ -36,7 +36,8 @@ import numpy as np
 
 from mfrpinp.config import RobotParams
 from mfrpinp.core.features import NS, align_states
-from mfrpinp.core.physics import body_velocity, g2, wrap_angle
+from mfrpinp.core.geometry import wrap_angle
+from mfrpinp.core.physics import body_velocity, g2
 from mfrpinp.errors import MfrpinpError
 
 PARAMS = ("r_w", "L", "C_t", "C_alpha", "I_z")
@@ -201,6 +202,8 @@ def identify(
 
     theta = np.log([initial[k] for k in PARAMS])
     r = residuals(theta)
+    # RMS over every scaled residual entry (the fit cost's scale), not an error-norm RMSE
+    # (mfrpinp.core.stats.paper_rmse): the residuals are [samples × horizon × channel], flattened.
     rms_before = float(np.sqrt(np.mean(r**2)))
     lam, it = 1e-2, 0
     cost = float(r @ r)
