@@ -28,9 +28,10 @@ from mfrpinp.core.conformal import (
     split_conformal_quantile,
 )
 from mfrpinp.core.denial_calibration import denial_scores
-from mfrpinp.core.features import FeatureStats, gaussian_nll, paper_rmse, state_error
+from mfrpinp.core.features import FeatureStats, state_error
 from mfrpinp.core.model import Trainer, predict_states
 from mfrpinp.core.recursion_samples import denial_windows, recursion_samples
+from mfrpinp.core.stats import gaussian_nll, paper_rmse
 from mfrpinp.core.units import NS
 from mfrpinp.evaluation.prepare import EvalData, EvalInputError
 from mfrpinp.evaluation.scenarios import Scenario
