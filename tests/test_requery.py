@@ -15,16 +15,13 @@ import time
 from collections.abc import Callable, Iterator
 
 import pytest
-import torch
 from deployment import KEYS, SMALL
+from model_messages import random_weights
 
 from conftest import Collected, Endpoint, stop_process, wait_for
 from mfrpinp.bus.bus import Bus
 from mfrpinp.config import Config, load_config
-from mfrpinp.core.features import F_DIM, RES_DIM, STATE_DIM, X_DIM, FeatureStats
-from mfrpinp.core.model.networks import MFRPINP
 from mfrpinp.core.signing import Signer
-from mfrpinp.io.checkpoint import model_to_weights
 from mfrpinp.io.keys import load_private_key
 from mfrpinp.schemas import Health, Quantile, Weights
 
@@ -35,16 +32,8 @@ WITHIN_S = 5.0
 
 
 def _weights(signer: Signer, cfg: Config, version: int) -> Weights:
-    """A valid signed weights message for ``cfg`` (random model, neutral feature stats)."""
-    torch.manual_seed(version)
-    dims = {"x": X_DIM, "f": F_DIM, "lf": STATE_DIM, "res": RES_DIM, "rhat": STATE_DIM}
-    stats = {}
-    for prefix, n in dims.items():
-        stats[f"{prefix}_mean"] = [0.0] * n
-        stats[f"{prefix}_std"] = [1.0] * n
-    stats["out_scale"] = [0.1] * STATE_DIM
-    model = MFRPINP(cfg.model, FeatureStats.from_dict(stats))
-    return signer.sign(model_to_weights(model, cfg, version, stamp_ns=time.time_ns()))
+    """A valid signed weights message for ``cfg`` (random model seeded by ``version``)."""
+    return signer.sign(random_weights(cfg, version, seed=version))
 
 
 def _quantile(signer: Signer, version: int, q_hat: float) -> Quantile:

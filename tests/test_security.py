@@ -17,18 +17,15 @@ from collections.abc import Iterator
 import msgpack
 import numpy as np
 import pytest
-import torch
 import zenoh
 from deployment import KEYS, SMALL, Deployment, Side, gen_certs
+from model_messages import random_weights
 
 from conftest import Collected, free_port, wait_for
 from mfrpinp.bus.bus import BULK, Bus
 from mfrpinp.bus.session import zenoh_config
 from mfrpinp.config import Config, ConfigError, ZenohConfig, load_config
-from mfrpinp.core.features import F_DIM, RES_DIM, STATE_DIM, X_DIM, FeatureStats
-from mfrpinp.core.model.networks import MFRPINP
 from mfrpinp.core.signing import Signer
-from mfrpinp.io.checkpoint import model_to_weights
 from mfrpinp.io.keys import load_private_key
 from mfrpinp.schemas import FusedState, Health, Quantile, Weights, Wheels, encode
 from mfrpinp.schemas.messages import NamedArray, weights_sha256
@@ -50,15 +47,7 @@ _SIGNER: list[Signer] = []
 
 def _weights(cfg: Config, version: int, seed: int = 0) -> Weights:
     """A valid weights message for ``cfg`` (random model, neutral feature statistics)."""
-    torch.manual_seed(seed)
-    dims = {"x": X_DIM, "f": F_DIM, "lf": STATE_DIM, "res": RES_DIM, "rhat": STATE_DIM}
-    stats = {}
-    for prefix, n in dims.items():
-        stats[f"{prefix}_mean"] = [0.0] * n
-        stats[f"{prefix}_std"] = [1.0] * n
-    stats["out_scale"] = [0.1] * STATE_DIM
-    model = MFRPINP(cfg.model, FeatureStats.from_dict(stats))
-    return _SIGNER[0].sign(model_to_weights(model, cfg, version, stamp_ns=time.time_ns()))
+    return _SIGNER[0].sign(random_weights(cfg, version, seed))
 
 
 def _quantile(version: int, q_hat: float) -> Quantile:
