@@ -35,7 +35,7 @@ from mfrpinp.core.stats import gaussian_nll, paper_rmse
 from mfrpinp.core.units import NS
 from mfrpinp.evaluation.prepare import EvalData, EvalInputError
 from mfrpinp.evaluation.scenarios import Scenario
-from mfrpinp.evaluation.splits import BAND_STARTS, CALIB_STARTS, calib_segments, even
+from mfrpinp.evaluation.splits import CALIB_STARTS, calib_segments, even
 from mfrpinp.evaluation.trajectories import DenialReplay
 from mfrpinp.io.checkpoint import save_checkpoint
 
@@ -292,7 +292,7 @@ def calibrate_band(sc: Scenario, data: EvalData, replay: DenialReplay) -> Band:
     Raises:
         EvalInputError: too few calibration steps for the band.
     """
-    segs = calib_segments(sc.log.wheels.stamp_ns, sc, data.cuts, BAND_STARTS)
+    segs = calib_segments(sc.log.wheels.stamp_ns, sc, data.cuts, sc.band_starts)
     band = Band({}, {}, {}, data.cfg.calibrator.horizon_edges_s)
     for name in LEARNED_ESTIMATORS:
         best: tuple[float, float, float, tuple[float, ...], Config] | None = None

@@ -83,7 +83,7 @@ from mfrpinp.evaluation.pipeline import (
 )
 from mfrpinp.evaluation.prepare import EvalData, EvalInputError, prepare
 from mfrpinp.evaluation.scenarios import Scenario
-from mfrpinp.evaluation.splits import BAND_STARTS, CALIB_STARTS, Split, split_times
+from mfrpinp.evaluation.splits import CALIB_STARTS, Split, split_times
 from mfrpinp.evaluation.trajectories import (
     ESTIMATORS,
     SegmentRuns,
@@ -95,7 +95,6 @@ from mfrpinp.evaluation.trajectories import (
 # The names other code and tests import from here; the work is done in the modules above.
 __all__ = [
     "ALL_MODELS",
-    "BAND_STARTS",
     "CALIB_STARTS",
     "ESTIMATORS",
     "HORIZONS_S",

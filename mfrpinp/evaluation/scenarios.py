@@ -64,6 +64,9 @@ class Scenario:
     # Identify the robot's parameters (r_w, L, ...) on the training part's fused states and
     # evaluate with them (a real robot's config holds nominal values).
     identify: bool = False
+    # Staggered calibration denials for the trajectory band (why 16: splits.CALIB_STARTS); a quick
+    # scenario (tests) uses fewer: its figures are not results, and each start is a replay.
+    band_starts: int = 16
 
 
 def _sim(cfg: Config, duration: float, seed: int) -> SensorLog:
@@ -114,6 +117,7 @@ def build_scenario(
     sc = builders[name](seed, quick, log, overrides, config, duration)
     if quick:
         sc.warmup_s = 5.0  # short logs: a short HF-fed run-in before each denial
+        sc.band_starts = 4
     return sc
 
 

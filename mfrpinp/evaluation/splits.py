@@ -19,9 +19,9 @@ from mfrpinp.evaluation.scenarios import Scenario
 # follows, so a q̂ per horizon bin from 4 denials is set by 4 draws; 16 (measured on saved
 # models, same weights, 4 → 16 starts: joint coverage of the reference 0.77 → 0.88 and
 # 0.84 → 0.93 on the Warthog, 0.73 → 0.80 and 0.978 → 0.974 on sim-hf-denied, seeds 0 / 1)
-# cost ~2.5× the band's replays. Selection keeps 4: it replays every checkpoint.
+# cost ~2.5× the band's replays (a scenario's ``band_starts``; quick test scenarios keep 4).
+# Selection keeps 4: it replays every checkpoint.
 CALIB_STARTS = 4
-BAND_STARTS = 16
 
 
 @dataclass
