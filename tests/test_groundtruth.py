@@ -161,7 +161,7 @@ def test_groundtruth_cli_writes_trajectory(tmp_path):
 @pytest.mark.slow
 def test_service_fuses_live_streams_and_survives_garbage(router, spawn, collector):
     keys = Keys("mfrpinp", "sim0")
-    got = collector([keys.groundtruth, keys.health("groundtruth")])
+    got = collector([keys.groundtruth, keys.health("groundtruth"), keys.imu])
     gt = spawn("service", "groundtruth", *router.overrides())
     wait_for(lambda: got.count(keys.health("groundtruth")) >= 1, 30, "groundtruth health")
     sensors = spawn("service", "sensors", "--speed", "5", "--duration", "60", *router.overrides())
@@ -197,7 +197,14 @@ def test_service_fuses_live_streams_and_survives_garbage(router, spawn, collecto
     # machine moves it little (two points' span did: 273 Hz in a loaded CI run).
     arr = np.asarray(got.arrivals[keys.groundtruth][100 : len(states)])
     speed = np.polyfit(arr - arr[0], (t[100 : 100 + len(arr)] - t[100]) * 1e-9, 1)[0]
-    assert abs(speed - 5.0) < 0.4, speed
+    # The service keeps the pace of its input: the sensors' own pace (IMU arrivals, same fit),
+    # which a loaded machine can slow below the --speed asked for (seen: 4.04 in a CI run).
+    imu = got.msgs[keys.imu]
+    ti = np.array([m.stamp_ns for m in imu], dtype=np.int64)
+    ai = np.asarray(got.arrivals[keys.imu][: len(imu)])
+    sent = np.polyfit(ai[100:] - ai[100], (ti[100:] - ti[100]) * 1e-9, 1)[0]
+    assert 2.5 < sent < 5.4, sent  # the sender ran at roughly the pace asked for
+    assert abs(speed - sent) < 0.4, (speed, sent)
     h = got.msgs[keys.health("groundtruth")][-1]
     assert h.counters["ukf.accepted"] > 0 and h.counters["ukf.icp.accepted"] > 0
 
