@@ -21,7 +21,7 @@ from mfrpinp.config import Config
 from mfrpinp.core.conformal import residuals, sidak_z
 from mfrpinp.core.hf_drift import world_std
 from mfrpinp.core.signing import TrustedKeys, Verdict
-from mfrpinp.core.stats import latency_percentiles, paper_rmse
+from mfrpinp.core.stats import box_coverage, latency_percentiles, paper_rmse
 from mfrpinp.monitor import TopicMonitor, render_table
 from mfrpinp.schemas import Estimate, FusedState, Health, Keys, Quantile
 
@@ -152,8 +152,7 @@ class SystemMonitor:
         out["rmse_pos_g2_same_steps_m"] = pos_rmse(learned, 5)
         out["rmse_pos_physics_mode_m"] = pos_rmse(physics, 3)
         if learned:
-            cov = [bool(np.all(np.abs(residuals(r[6], r[3])) <= r[4])) for r in learned]
-            out["coverage_vs_truth"] = float(np.mean(cov))
+            out["coverage_vs_truth"] = truth_coverage(learned)
         with self._lock:
             all_rows = list(self._rows)
             lf = list(self._lf)
@@ -247,6 +246,13 @@ class SystemMonitor:
         self.topics.close()
 
 
+def truth_coverage(rows: list[tuple]) -> float:
+    """Share of the matched rows ``(t, mode, model_v, mean, std, prior, truth, ...)`` whose
+    truth lies in the published box mean ± std on all six states (``rows``: at least one)."""
+    err = residuals(np.array([r[6] for r in rows]), np.array([r[3] for r in rows]))
+    return box_coverage(err, np.array([r[4] for r in rows]))
+
+
 def denial_figures(
     rows: list[tuple], lf: list[tuple[int, np.ndarray]], fresh_s: float
 ) -> dict[str, Any]:
@@ -269,7 +275,6 @@ def denial_figures(
     t = np.array([r[0] for r in den], dtype=np.int64)
     starts = np.concatenate([[0], np.nonzero(np.diff(t) > 10**9)[0] + 1])
     last = den[starts[-1] :]
-    inside = [bool(np.all(np.abs(residuals(r[6], r[3])) <= r[4])) for r in den]
 
     def rmse(est: np.ndarray, truth: np.ndarray) -> float | None:
         ok = np.all(np.isfinite(est[:, :2]), axis=1)
@@ -288,7 +293,7 @@ def denial_figures(
         )
     out.update(
         denials=int(starts.size),
-        denial_coverage=float(np.mean(inside)),
+        denial_coverage=truth_coverage(den),
         last_denial_s=(last[-1][0] - last[0][0]) * 1e-9,
         last_denial_rmse_learned_m=rmse(np.array([r[3] for r in last]), y),
         last_denial_rmse_physics_m=rmse(np.array([r[5] for r in last]), y),

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from mfrpinp.core.geometry import wrap_angle
+from mfrpinp.core.stats import box_coverage, covered_rows
 from mfrpinp.core.streams import SensorLog
 from mfrpinp.errors import MfrpinpError
 
@@ -199,8 +200,7 @@ def plot_run(
     if not has_ref:
         return written
 
-    err = d.mean - d.ref
-    err[:, 2] = wrap_angle(err[:, 2])
+    err = _error(d)
     fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True)
     for j, ax in enumerate(axes.T.reshape(-1)):
         ax.fill_between(d.t_s, -d.std[:, j], d.std[:, j], color="tab:blue", alpha=0.2, lw=0)
@@ -215,8 +215,8 @@ def plot_run(
     fig.savefig(written[-1], dpi=110)
     plt.close(fig)
 
-    ok = np.isfinite(err).all(axis=1)
-    inside = np.abs(err[ok]) <= d.std[ok]
+    ok = np.isfinite(err).all(axis=1)  # the steps with a reference, as coverage() keeps
+    e, s = err[ok], d.std[ok]
     w = max(1, min(window, int(ok.sum())))
 
     def rolling(x: np.ndarray) -> np.ndarray:
@@ -229,8 +229,8 @@ def plot_run(
     tt = d.t_s[ok]
     fig, ax = plt.subplots(figsize=(10, 4.5))
     for j in range(6):
-        ax.plot(tt, rolling(inside[:, j]), lw=0.8, label=STATES[j])
-    joint = inside.all(axis=1)
+        ax.plot(tt, rolling(covered_rows(e[:, [j]], s[:, [j]])), lw=0.8, label=STATES[j])
+    joint = covered_rows(e, s)
     ax.plot(tt, rolling(joint), "k", lw=1.6, label=f"joint ({joint.mean():.2f} overall)")
     ax.axhline(1 - alpha, color="k", ls=":", lw=1, label=f"target 1−α = {1 - alpha:.2f}")
     ax.set_ylim(-0.02, 1.02)
@@ -333,10 +333,14 @@ def plot_log(data: SensorLog, out_dir: str | Path) -> list[Path]:
 
 def coverage(d: RunData) -> float:
     """Joint coverage of ``μ ± σ`` over the steps that have a reference (NaN if none)."""
+    return box_coverage(_error(d), d.std, drop_nonfinite=True)
+
+
+def _error(d: RunData) -> np.ndarray:
+    """``[T, 6]`` estimate − reference, θ wrapped; NaN rows where there is no reference."""
     err = d.mean - d.ref
     err[:, 2] = wrap_angle(err[:, 2])
-    ok = np.isfinite(err).all(axis=1)
-    return float(np.mean((np.abs(err[ok]) <= d.std[ok]).all(axis=1))) if ok.any() else math.nan
+    return err
 
 
 __all__ = [

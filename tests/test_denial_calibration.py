@@ -15,7 +15,7 @@ from mfrpinp.core.conformal import (
     split_conformal_quantile,
 )
 from mfrpinp.core.denial_calibration import denial_scores, online_denial_scores
-from mfrpinp.core.estimator_replay import replay_estimator
+from mfrpinp.core.estimator_replay import ReplayStreams, replay_estimator
 from mfrpinp.core.features import align_states
 from mfrpinp.core.label_smoother import hf_label_states
 from mfrpinp.core.recursion_samples import RecentStreams
@@ -102,7 +102,8 @@ def test_denial_scores_are_the_propagated_band_against_the_hf_states(log):
     hc = np.tile(np.eye(6) * 1e-4, (len(tr.stamp_ns), 1, 1))
     t0 = int(w.stamp_ns[0]) + 4 * NS
     t1 = t0 + 8 * NS
-    ds = denial_scores(CFG, w.stamp_ns, w.omega, log.imu, tr.stamp_ns, tr.state, hc, t0, t1, 2.0)
+    streams = ReplayStreams(w.stamp_ns, w.omega, log.imu, tr.stamp_ns, tr.state, hc)
+    ds = denial_scores(CFG, streams, t0, t1, 2.0)
     assert ds.scores.size > 300 and np.all(np.isfinite(ds.scores))
     # Every scored step is inside the denial, at its horizon since the last HF state.
     t = w.stamp_ns[ds.index]
@@ -110,10 +111,7 @@ def test_denial_scores_are_the_propagated_band_against_the_hf_states(log):
     assert np.all(ds.horizon_s >= (t - t0) / NS - 1e-9)
     assert np.all(ds.horizon_s <= (t - t0) / NS + 0.2)
     # The same numbers by hand from the replay: joint-box score on its raw propagated σ.
-    r = replay_estimator(
-        CFG, w.stamp_ns, w.omega, log.imu, tr.stamp_ns, tr.state, hc, t0 - 2 * NS, t1,
-        deny_from=t0,
-    )  # fmt: skip
+    r = replay_estimator(CFG, streams, t0 - 2 * NS, t1, deny_from=t0)
     # The reference: the HF states through the training label operator (smoothed).
     lab = hf_label_states(CFG, tr.stamp_ns, tr.state)
     ref, ok = align_states(w.stamp_ns, tr.stamp_ns, lab, CFG.model.hf_max_age_s)
@@ -142,8 +140,7 @@ def test_the_online_denial_is_the_offline_one_over_the_same_window(log):
     assert on.scores.size > 200
     lo, hi = recent.window(CFG.calibrator.denial_s, CFG.calibrator.denial_warm_s)
     assert end == hi
-    wn, om, im, hn, hs, hc = recent.arrays()
-    off = denial_scores(CFG, wn, om, im, hn, hs, hc, lo, hi, CFG.calibrator.denial_warm_s)
+    off = denial_scores(CFG, recent.streams(), lo, hi, CFG.calibrator.denial_warm_s)
     np.testing.assert_array_equal(on.scores, off.scores)
     np.testing.assert_array_equal(on.horizon_s, off.horizon_s)
     # No HF state since (a real denial): the same window is not scored twice.

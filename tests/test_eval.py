@@ -193,7 +193,7 @@ def test_trajectories_run_the_shipped_estimator_with_hf_withheld_in_the_denial()
     states arrive, and the propagated σ grows through the denial."""
     import numpy as np
 
-    from mfrpinp.core.estimator_replay import replay_estimator
+    from mfrpinp.core.estimator_replay import ReplayStreams, replay_estimator
 
     sc = build_scenario("sim-stationary", quick=True, duration=30)
     cfg, sl = sc.cfg, sc.log
@@ -207,7 +207,7 @@ def test_trajectories_run_the_shipped_estimator_with_hf_withheld_in_the_denial()
     ns = 1_000_000_000
     t_deny = int(w.stamp_ns[0]) + 10 * ns
     r = replay_estimator(
-        cfg, w.stamp_ns, w.omega, sl.imu, tr.stamp_ns, tr.state, None,
+        cfg, ReplayStreams(w.stamp_ns, w.omega, sl.imu, tr.stamp_ns, tr.state, None),
         int(w.stamp_ns[0]), t_deny + 5 * ns, deny_from=t_deny, model=object(), predict=pred,
     )  # fmt: skip
     inside = np.isfinite(r.denied_s)

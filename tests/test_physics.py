@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from mfrpinp.config import RobotParams
-from mfrpinp.core.physics import body_velocity, g1, g2, g2_forces, wrap_angle
+from mfrpinp.core.geometry import wrap_angle
+from mfrpinp.core.physics import body_velocity, g1, g2, g2_forces
 
 P = RobotParams()
 

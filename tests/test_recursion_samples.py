@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from mfrpinp.config import load_config
+from mfrpinp.core.estimator_replay import ReplayStreams
 from mfrpinp.core.features import align_states, to_increment
 from mfrpinp.core.label_smoother import hf_label_states
 from mfrpinp.core.recursion_samples import (
@@ -51,7 +52,8 @@ def test_samples_are_anchored_on_the_recursion_and_labelled_with_the_hf_motion(l
     hn, hs, hc = _hf(log)
     wins = denial_windows(int(w.stamp_ns[0]), int(w.stamp_ns[-1]), 4.0, 2.0)
     assert len(wins) == 2 and wins[0][0] == int(w.stamp_ns[0]) + 2 * NS
-    s = recursion_samples(CFG, w.stamp_ns, w.omega, log.imu, hn, hs, hc, wins, 2.0)
+    streams = ReplayStreams(w.stamp_ns, w.omega, log.imu, hn, hs, hc)
+    s = recursion_samples(CFG, streams, wins, 2.0)
     assert len(s) > 200
     assert not s.residual_observed.any() and s.has_label.all()
     # Labels: the HF motion read through the label operator (smoothed by default); the
@@ -60,9 +62,7 @@ def test_samples_are_anchored_on_the_recursion_and_labelled_with_the_hf_motion(l
     assert np.abs(lab[:, 3:5] - hs[:, 3:5]).max() > 1e-4
     hf, _ = align_states(w.stamp_ns, hn, lab, CFG.model.hf_max_age_s)
     np.testing.assert_allclose(s.label, to_increment(hf[s.index + 1], hf[s.index]), atol=1e-12)
-    raw = recursion_samples(
-        CFG, w.stamp_ns, w.omega, log.imu, hn, hs, hc, wins, 2.0, label_state=hs
-    )
+    raw = recursion_samples(CFG, streams, wins, 2.0, label_state=hs)
     np.testing.assert_allclose(raw.anchor, s.anchor, atol=1e-12)  # same recursion
     hf_raw, _ = align_states(w.stamp_ns, hn, hs, CFG.model.hf_max_age_s)
     np.testing.assert_allclose(
@@ -99,7 +99,7 @@ def test_the_online_streams_give_the_offline_samples_of_the_same_window(log):
     win = recent.window(4.0, 2.0)
     assert win is not None and win[1] - win[0] == 4 * NS
     # Only the last keep_s is kept.
-    wn, *_ = recent.arrays()
+    wn = recent.streams().wheel_ns
     assert wn[-1] - wn[0] <= recent.keep_ns and wn[0] > w.stamp_ns[0]
     on = online_recursion_samples(CFG, recent)
     # A replayed log (the clock far back) clears what is kept instead of refusing it forever.
@@ -107,7 +107,7 @@ def test_the_online_streams_give_the_offline_samples_of_the_same_window(log):
     again.add_wheels(int(w.stamp_ns[0]), w.omega[0])
     assert again.restarts == 1 and len(again.wheels) == 1 and not again.hf
     assert len(recent.wheels) > 1  # the snapshot is a copy
-    off = recursion_samples(CFG, *recent.arrays(), [win], 2.0)
+    off = recursion_samples(CFG, recent.streams(), [win], 2.0)
     assert on is not None and len(on) == len(off) > 100
     np.testing.assert_array_equal(on.anchor, off.anchor)
     np.testing.assert_array_equal(on.label, off.label)
@@ -168,8 +168,7 @@ def test_recent_streams_restart_at_the_configured_clock_reset(log):
     fresh = RecentStreams(keep, reset_ns(CFG))
     _feed_recent(fresh, log)
     assert recent.window(4.0, 2.0) == fresh.window(4.0, 2.0) is not None
-    for a, b in zip(recent.arrays(), fresh.arrays(), strict=True):
-        if isinstance(a, np.ndarray):
-            np.testing.assert_array_equal(a, b)
-        else:
-            np.testing.assert_array_equal(a.stamp_ns, b.stamp_ns)
+    a, b = recent.streams(), fresh.streams()
+    for name in ("wheel_ns", "omega", "hf_ns", "hf_state", "hf_cov"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    np.testing.assert_array_equal(a.imu.stamp_ns, b.imu.stamp_ns)

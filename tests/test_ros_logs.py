@@ -97,7 +97,7 @@ def test_the_model_runs_with_its_imu_features_masked_on_a_log_without_imu(tmp_pa
     sees imu_valid = 0, exactly as with no IMU stream at all, and the recursion stays sane."""
     from mfrpinp.config import ModelConfig, TrainConfig
     from mfrpinp.core import features as F  # noqa: N812
-    from mfrpinp.core.estimator_replay import replay_estimator
+    from mfrpinp.core.estimator_replay import ReplayStreams, replay_estimator
     from mfrpinp.core.model import Trainer
 
     mc = ModelConfig(context_len=4, hidden=16, heads=2, latent_dim=4, embed_layers=1,
@@ -121,17 +121,17 @@ def test_the_model_runs_with_its_imu_features_masked_on_a_log_without_imu(tmp_pa
     bw = bag.wheels
     truth_ns = tr.stamp_ns + T0_NS
     t0, t1, deny = int(bw.stamp_ns[50]), int(bw.stamp_ns[700]), int(bw.stamp_ns[400])
-    args = (cfg, bw.stamp_ns, bw.omega)
-    rest = (truth_ns, tr.state, None, t0, t1, deny)
-    got = replay_estimator(*args, bag.imu, *rest, model=model)
-    none = replay_estimator(*args, None, *rest, model=model)
+    with_imu = ReplayStreams(bw.stamp_ns, bw.omega, bag.imu, truth_ns, tr.state, None)
+    no_imu = ReplayStreams(bw.stamp_ns, bw.omega, None, truth_ns, tr.state, None)
+    got = replay_estimator(cfg, with_imu, t0, t1, deny, model=model)
+    none = replay_estimator(cfg, no_imu, t0, t1, deny, model=model)
     assert got.learned.sum() > 100 and np.all(np.isfinite(got.mean))
     np.testing.assert_array_equal(got.mean, none.mean)
     # 6 s of pure recursion without IMU: no worse than the physics filter on the same wheels
     # (measured: learned 2.28 m, physics 2.35 m at the end; 0.16 m with the IMU). Without a
     # gyro the heading drifts on skid-steer wheels alone, so neither is good; the point is that
     # masking does not make the model worse than its physics prior.
-    phys = replay_estimator(*args, bag.imu, *rest)
+    phys = replay_estimator(cfg, with_imu, t0, t1, deny)
     j = np.searchsorted(truth_ns, bw.stamp_ns[got.index]).clip(0, len(truth_ns) - 1)
     denied = bw.stamp_ns[got.index] > deny
     assert np.array_equal(got.index, phys.index) and denied.sum() > 200

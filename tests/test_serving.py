@@ -20,7 +20,7 @@ import torch
 from mfrpinp.config import Config, ModelConfig, TrainConfig
 from mfrpinp.core import features as F  # noqa: N812
 from mfrpinp.core.estimator import eager_predictor, mfrpinp_predictor
-from mfrpinp.core.estimator_replay import replay_estimator
+from mfrpinp.core.estimator_replay import ReplayStreams, replay_estimator
 from mfrpinp.core.model import MFRPINP, Trainer, to_tensors
 from mfrpinp.core.model.networks import Prediction
 from mfrpinp.core.serving import NumpyMFRPINP, architecture, numpy_predictor
@@ -173,7 +173,8 @@ def test_the_estimator_serves_the_same_recursion_as_the_eager_model(log, trained
     w, tr = log.wheels, log.truth
     t0, t1 = int(w.stamp_ns[50]), int(w.stamp_ns[700])
     deny = int(w.stamp_ns[400])  # the last 6 s purely recursive: differences would compound
-    args = (cfg, w.stamp_ns, w.omega, log.imu, tr.stamp_ns, tr.state, None, t0, t1, deny)
+    streams = ReplayStreams(w.stamp_ns, w.omega, log.imu, tr.stamp_ns, tr.state, None)
+    args = (cfg, streams, t0, t1, deny)
     ref = replay_estimator(*args, model=model, predict=eager_predictor(model))
     got = replay_estimator(*args, model=model)  # default: the numpy serving forward
     assert ref.learned.sum() > 100 and np.array_equal(ref.learned, got.learned)

@@ -66,14 +66,15 @@ def groundtruth(
     span = (fused.stamp_ns[-1] - fused.stamp_ns[0]) * 1e-9
     msg = f"wrote {out}: {len(fused.stamp_ns)} states over {span:.1f} s"
     if data.truth is not None:
-        from mfrpinp.core.physics import wrap_angle
+        from mfrpinp.core.geometry import wrap_angle
+        from mfrpinp.core.stats import paper_rmse
 
         idx = np.searchsorted(data.truth.stamp_ns, fused.stamp_ns).clip(
             0, len(data.truth.stamp_ns) - 1
         )
         ref = data.truth.state[idx]
-        pos = float(np.sqrt(np.mean(np.sum((fused.state[:, :2] - ref[:, :2]) ** 2, axis=1))))
-        yaw = float(np.sqrt(np.mean(wrap_angle(fused.state[:, 2] - ref[:, 2]) ** 2)))
+        pos = paper_rmse(fused.state[:, :2] - ref[:, :2])
+        yaw = paper_rmse(wrap_angle(fused.state[:, 2:3] - ref[:, 2:3]))
         msg += f"; vs truth: position RMSE {pos:.3f} m, yaw RMSE {yaw:.3f} rad"
     typer.echo(msg + f" ({time.perf_counter() - t0:.1f} s)")
 

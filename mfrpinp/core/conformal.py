@@ -162,6 +162,8 @@ class ConformalCalibrator:
             raise ValueError("pair must be finite with sigma > 0")
         score = float(np.max(r / sigma))
         if self._q is not None:
+            # Not stats.covered_rows: pairs come one at a time, each judged against the q̂ in
+            # force when it arrived and by its score, the same test ACI's update makes.
             covered = score <= self._q
             self._covered.append(covered)
             self._covered_dims.append(r <= self._q * sigma)

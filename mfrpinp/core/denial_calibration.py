@@ -23,11 +23,10 @@ import numpy as np
 from mfrpinp.config import Config
 from mfrpinp.core.conformal import residuals
 from mfrpinp.core.estimator import Predict
-from mfrpinp.core.estimator_replay import EstimatorRun, replay_estimator
+from mfrpinp.core.estimator_replay import EstimatorRun, ReplayStreams, replay_estimator
 from mfrpinp.core.features import align_states
 from mfrpinp.core.label_smoother import hf_label_states
 from mfrpinp.core.recursion_samples import RecentStreams
-from mfrpinp.core.streams import ImuStream
 from mfrpinp.core.units import NS
 
 
@@ -48,18 +47,12 @@ class DenialScores:
 
 def denial_scores(
     cfg: Config,
-    wheel_ns: np.ndarray,
-    omega: np.ndarray,
-    imu: ImuStream | None,
-    hf_ns: np.ndarray,
-    hf_state: np.ndarray,
-    hf_cov: np.ndarray | None,
+    streams: ReplayStreams,
     deny_from: int,
     deny_to: int,
     warm_s: float,
     model=None,
     predict: Predict | None = None,
-    hf_distance: np.ndarray | None = None,
     ref_state: np.ndarray | None = None,
 ) -> DenialScores:
     """Run the estimator over ``[deny_from − warm_s, deny_to]`` [ns] with the HF states after
@@ -67,18 +60,18 @@ def denial_scores(
     (read through :func:`~mfrpinp.core.label_smoother.hf_label_states`).
 
     With a model, only its learned steps are scored (a physics step's σ is not the model's and
-    is published without q̂). Arrays as :func:`replay_estimator`'s; ``ref_state`` ``[M, 6]``:
-    the reference at ``hf_ns`` when already computed (default: ``hf_label_states``)."""
+    is published without q̂). ``ref_state`` ``[M, 6]``: the reference at ``streams.hf_ns``
+    when already computed (default: ``hf_label_states``)."""
     r = replay_estimator(
-        cfg, wheel_ns, omega, imu, hf_ns, hf_state, hf_cov,
-        deny_from - int(warm_s * NS), deny_to, deny_from=deny_from, model=model,
-        predict=predict, hf_distance=hf_distance,
+        cfg, streams, deny_from - int(warm_s * NS), deny_to, deny_from=deny_from, model=model,
+        predict=predict,
     )  # fmt: skip
     # The reference through the training label operator (the estimator was fed the fused
     # states): the band is calibrated on what the model is taught to predict.
+    hf_ns = streams.hf_ns
     if ref_state is None:
-        ref_state = hf_label_states(cfg, hf_ns, hf_state)
-    ref, ok = align_states(wheel_ns, hf_ns, ref_state, cfg.model.hf_max_age_s)
+        ref_state = hf_label_states(cfg, hf_ns, streams.hf_state)
+    ref, ok = align_states(streams.wheel_ns, hf_ns, ref_state, cfg.model.hf_max_age_s)
     m = np.isfinite(r.denied_s) & ok[r.index] & np.isfinite(r.hf_age_s)
     if model is not None:
         m &= r.learned
@@ -107,8 +100,5 @@ def online_denial_scores(
     win = recent.window(cc.denial_s, cc.denial_warm_s)
     if win is None or (after_ns is not None and win[1] <= after_ns):
         return None
-    wn, om, imu, hn, hs, hc = recent.arrays()
-    ds = denial_scores(
-        cfg, wn, om, imu, hn, hs, hc, win[0], win[1], cc.denial_warm_s, model, predict
-    )
+    ds = denial_scores(cfg, recent.streams(), win[0], win[1], cc.denial_warm_s, model, predict)
     return ds, win[1]

@@ -21,6 +21,27 @@ from mfrpinp.core.streams import ImuStream
 _IMU, _WHEELS, _HF = 0, 1, 2
 
 
+@dataclass(frozen=True)
+class ReplayStreams:
+    """The recorded streams an estimator replay reads (:func:`replay_estimator`, and through it
+    the denial scores and recursion samples), named once here instead of passed as a list.
+
+    ``wheel_ns`` ``[K]`` int64 and ``omega`` ``[K, 2]`` wheel speeds [rad/s]; ``imu`` the IMU
+    stream (None: none); ``hf_ns`` ``[M]`` int64, ``hf_state`` ``[M, 6]`` and ``hf_cov``
+    ``[M, 6, 6]`` (None: the estimator's default R) the HF (fused) states; ``hf_distance``
+    ``[M]`` the HF odometry's distance travelled at each [m]
+    (:func:`mfrpinp.core.hf_drift.travelled_m`; None: the estimator's own odometer).
+    """
+
+    wheel_ns: np.ndarray
+    omega: np.ndarray
+    imu: ImuStream | None
+    hf_ns: np.ndarray
+    hf_state: np.ndarray
+    hf_cov: np.ndarray | None
+    hf_distance: np.ndarray | None = None
+
+
 @dataclass
 class EstimatorRun:
     """Estimates at wheel rows ``index`` (wheel-stream rows, increasing).
@@ -50,32 +71,26 @@ class EstimatorRun:
 
 def replay_estimator(
     cfg: Config,
-    wheel_ns: np.ndarray,
-    omega: np.ndarray,
-    imu: ImuStream | None,
-    hf_ns: np.ndarray,
-    hf_state: np.ndarray,
-    hf_cov: np.ndarray | None,
+    streams: ReplayStreams,
     t_from: int,
     t_to: int,
     deny_from: int | None = None,
     model=None,
     predict: Predict | None = None,
-    hf_distance: np.ndarray | None = None,
 ) -> EstimatorRun:
     """Run a fresh estimator over ``[t_from, t_to]`` (ns) of a log.
 
     Args:
-        wheel_ns / omega: ``[K]`` int64 stamps and ``[K, 2]`` wheel speeds [rad/s].
-        imu: the IMU stream (None: none), fed when ``fuse_gyro`` or IMU features want it.
-        hf_ns / hf_state / hf_cov: ``[M]``, ``[M, 6]``, ``[M, 6, 6]`` (None: default R) HF states.
+        streams: the log's wheels, IMU (fed when ``fuse_gyro`` or IMU features want it), HF
+            states and their distance travelled.
         deny_from: HF states stamped after this are withheld (None: never).
         model / predict: the learned model and how to run it (None: the physics filter).
-        hf_distance: ``[M]`` the HF odometry's distance travelled at each HF state [m]
-            (:func:`mfrpinp.core.hf_drift.travelled_m`; None: the estimator's own odometer).
     """
     import time
 
+    wheel_ns, omega, imu = streams.wheel_ns, streams.omega, streams.imu
+    hf_ns, hf_state, hf_cov = streams.hf_ns, streams.hf_state, streams.hf_cov
+    hf_distance = streams.hf_distance
     est = OnlineEstimator(cfg)
     if model is not None:
         est.set_model(model, 1, predict)

@@ -70,10 +70,7 @@ from mfrpinp.config import RobotParams
 from mfrpinp.core.backend import backend
 from mfrpinp.core.geometry import wrap_angle
 from mfrpinp.core.physics import g1, g1_one, g2, g2_forces, g2_forces_one, g2_one
-
-# paper_rmse and gaussian_nll are defined in mfrpinp.core.stats; still importable from here
-# because mfrpinp/evaluation/pipeline.py imports them from this module.
-from mfrpinp.core.stats import gaussian_nll, paper_rmse, rmse_by_state  # noqa: F401
+from mfrpinp.core.stats import rmse_by_state
 from mfrpinp.core.streams import ImuStream
 from mfrpinp.core.units import NS
 

@@ -36,7 +36,7 @@ results are bit for bit those of the batch functions (``tests/test_physics.py`` 
 simulated states; ``sin``/``cos`` are ``math``'s, which equal numpy's float64 ones, ``atan2``
 numpy's, which ``math.atan2`` does not always equal in the last bit). The backend of each call
 comes from :func:`mfrpinp.core.backend.backend`; θ is wrapped by
-:func:`mfrpinp.core.geometry.wrap_angle` (still importable from here, as older callers do).
+:func:`mfrpinp.core.geometry.wrap_angle`.
 """
 
 from __future__ import annotations

@@ -29,7 +29,7 @@ import numpy as np
 
 from mfrpinp.config import Config
 from mfrpinp.core.estimator import Predict
-from mfrpinp.core.estimator_replay import replay_estimator
+from mfrpinp.core.estimator_replay import ReplayStreams, replay_estimator
 from mfrpinp.core.features import (
     Samples,
     align_states,
@@ -56,12 +56,7 @@ def denial_windows(t_from: int, t_to: int, deny_s: float, warm_s: float) -> list
 
 def recursion_samples(
     cfg: Config,
-    wheel_ns: np.ndarray,
-    omega: np.ndarray,
-    imu: ImuStream | None,
-    hf_ns: np.ndarray,
-    hf_state: np.ndarray,
-    hf_cov: np.ndarray | None,
+    streams: ReplayStreams,
     windows: list[tuple[int, int]],
     warm_s: float,
     model=None,
@@ -71,28 +66,28 @@ def recursion_samples(
     """Labelled samples anchored on the estimator's recursion over each denial window.
 
     Args:
-        wheel_ns / omega / imu: the (training) log's wheel stream ``[K]``, ``[K, 2]`` and IMU.
-        hf_ns / hf_state / hf_cov: its fused HF states ``[M]``, ``[M, 6]``, ``[M, 6, 6]``.
+        streams: the (training) log's wheels, IMU and fused HF states (an HF distance only
+            sets the replay's drift_std, which the samples do not read).
         windows: ``(deny_from, deny_to)`` [ns]; each run starts ``warm_s`` before with HF.
         model / predict: the model whose recursion anchors the samples (None: g2's filter).
-        label_state: ``[M, 6]`` the states the labels are read from, at ``hf_ns`` (default:
-            :func:`~mfrpinp.core.label_smoother.hf_label_states` of ``hf_state``).
+        label_state: ``[M, 6]`` the states the labels are read from, at ``streams.hf_ns``
+            (default: :func:`~mfrpinp.core.label_smoother.hf_label_states` of its states).
 
     Returns:
         Samples with ``residual_observed`` False and HF one-step labels (see module docstring);
         empty when no window yields a full context.
     """
     mc = cfg.model
+    wheel_ns, omega, hf_ns = streams.wheel_ns, streams.omega, streams.hf_ns
     if label_state is None:
-        label_state = hf_label_states(cfg, hf_ns, hf_state)
+        label_state = hf_label_states(cfg, hf_ns, streams.hf_state)
     hf, hf_ok = align_states(wheel_ns, hf_ns, label_state, mc.hf_max_age_s)
-    feats = log_imu_features(wheel_ns, imu, mc.imu_age)
+    feats = log_imu_features(wheel_ns, streams.imu, mc.imu_age)
     parts: list[Samples] = []
     for t0, t1 in windows:
         r = replay_estimator(
-            cfg, wheel_ns, omega, imu, hf_ns, hf_state, hf_cov,
-            t0 - int(warm_s * NS), t1, deny_from=t0, model=model, predict=predict,
-        )  # fmt: skip
+            cfg, streams, t0 - int(warm_s * NS), t1, deny_from=t0, model=model, predict=predict
+        )
         inside = r.index[np.isfinite(r.denied_s)]
         if inside.size < mc.context_len + 2:
             continue
@@ -205,9 +200,10 @@ class RecentStreams:
             return None
         return deny_from, deny_to
 
-    def arrays(self) -> tuple[np.ndarray, np.ndarray, ImuStream | None, np.ndarray, np.ndarray,
-                              np.ndarray]:  # fmt: skip
-        """``wheel_ns [K], omega [K, 2], imu, hf_ns [M], hf_state [M, 6], hf_cov [M, 6, 6]``."""
+    def streams(self) -> ReplayStreams:
+        """What is kept, as arrays: ``wheel_ns [K]``, ``omega [K, 2]``, ``imu`` (None when no
+        IMU sample is kept), ``hf_ns [M]``, ``hf_state [M, 6]``, ``hf_cov [M, 6, 6]``; no HF
+        distance (the estimator counts its own)."""
         wn = np.array([t for t, _ in self.wheels], dtype=np.int64)
         om = np.array([u for _, u in self.wheels]).reshape(-1, 2)
         imu = None
@@ -220,7 +216,7 @@ class RecentStreams:
         hn = np.array([t for t, _, _ in self.hf], dtype=np.int64)
         hs = np.stack([s for _, s, _ in self.hf]).reshape(-1, 6)
         hc = np.stack([c for _, _, c in self.hf]).reshape(-1, 6, 6)
-        return wn, om, imu, hn, hs, hc
+        return ReplayStreams(wn, om, imu, hn, hs, hc)
 
 
 def online_recursion_samples(
@@ -232,7 +228,4 @@ def online_recursion_samples(
     win = recent.window(tc.recursion_deny_s, tc.recursion_warm_s)
     if win is None:
         return None
-    wn, om, imu, hn, hs, hc = recent.arrays()
-    return recursion_samples(
-        cfg, wn, om, imu, hn, hs, hc, [win], tc.recursion_warm_s, model, predict
-    )
+    return recursion_samples(cfg, recent.streams(), [win], tc.recursion_warm_s, model, predict)

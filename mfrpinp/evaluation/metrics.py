@@ -23,7 +23,14 @@ from mfrpinp.core.conformal import (
 from mfrpinp.core.features import state_error
 from mfrpinp.core.hf_drift import world_std
 from mfrpinp.core.model import physics_baselines, predict_states
-from mfrpinp.core.stats import gaussian_nll, latency_percentiles, paper_rmse, rmse_by_state
+from mfrpinp.core.stats import (
+    box_coverage,
+    covered_rows,
+    gaussian_nll,
+    latency_percentiles,
+    paper_rmse,
+    rmse_by_state,
+)
 from mfrpinp.evaluation.splits import Split
 from mfrpinp.io.tum import position_ape
 
@@ -40,13 +47,19 @@ HORIZONS_S = (1, 5, 10, 30, 60)  # bins of coverage_by_horizon_s [s into the den
 def interval_metrics(y: np.ndarray, mu: np.ndarray, half: np.ndarray) -> dict[str, Any]:
     """Coverage of the boxes ``μ ± half`` (``[B, 6]``) and their mean width per state;
     ``covered`` ``[B]`` bool: each box holds all six states (the caller pops it)."""
-    inside = np.abs(residuals(y, mu)) <= half
+    e = residuals(y, mu)
     return {
-        "coverage_joint": float(np.mean(np.all(inside, axis=1))),
-        "coverage_per_state": [float(v) for v in np.mean(inside, axis=0)],
+        "coverage_joint": box_coverage(e, half),
+        "coverage_per_state": _per_state_coverage(e, half),
         "mean_interval_width": [float(v) for v in np.mean(2 * half, axis=0)],
-        "covered": np.all(inside, axis=1),
+        "covered": covered_rows(e, half),
     }
+
+
+def _per_state_coverage(err: np.ndarray, half: np.ndarray) -> list[float]:
+    """Each state's own coverage ``[6]``: the share of rows of ``err`` ``[B, 6]`` whose state
+    lies inside ``±half`` ``[B, 6]`` (NaN each when there are no rows)."""
+    return [box_coverage(err[:, [j]], half[:, [j]]) for j in range(err.shape[1])]
 
 
 def rolling(flags: np.ndarray, w: int) -> np.ndarray:
@@ -66,8 +79,7 @@ def trajectory_coverage(err: np.ndarray, half: np.ndarray, into_s: np.ndarray) -
     ``coverage_by_horizon_s["h"]`` covers the steps with ``into_s`` in ``(previous h, h]``
     (a bin left out when no step falls in it).
     """
-    inside = np.abs(err) <= half
-    joint = np.all(inside, axis=1)
+    joint = covered_rows(err, half)
     by: dict[str, float] = {}
     lo = -np.inf
     for h in HORIZONS_S:
@@ -77,10 +89,10 @@ def trajectory_coverage(err: np.ndarray, half: np.ndarray, into_s: np.ndarray) -
         lo = h
     return {
         "trajectory_coverage_joint": float(np.mean(joint)) if joint.size else None,
-        "trajectory_coverage_position": float(np.mean(inside[:, 0] & inside[:, 1]))
+        "trajectory_coverage_position": box_coverage(err[:, :2], half[:, :2])
         if joint.size
         else None,
-        "trajectory_coverage_per_state": [float(v) for v in np.mean(inside, axis=0)],
+        "trajectory_coverage_per_state": _per_state_coverage(err, half),
         "trajectory_mean_band_width": [float(v) for v in np.mean(2 * half, axis=0)],
         "coverage_by_horizon_s": by,
     }

@@ -28,9 +28,10 @@ from mfrpinp.core.conformal import (
     split_conformal_quantile,
 )
 from mfrpinp.core.denial_calibration import denial_scores
-from mfrpinp.core.features import FeatureStats, gaussian_nll, paper_rmse, state_error
+from mfrpinp.core.features import FeatureStats, state_error
 from mfrpinp.core.model import Trainer, predict_states
 from mfrpinp.core.recursion_samples import denial_windows, recursion_samples
+from mfrpinp.core.stats import gaussian_nll, paper_rmse
 from mfrpinp.core.units import NS
 from mfrpinp.evaluation.prepare import EvalData, EvalInputError
 from mfrpinp.evaluation.scenarios import Scenario
@@ -165,14 +166,13 @@ class _RecursionRounds:
         return it in self.rounds and bool(self.windows)
 
     def add(self) -> None:
-        d, sl = self.data, self.sc.log
+        d = self.data
         mf, dk = self.tr
         for name, trainer, pred in (("mfrpinp", mf, None), ("dkf", dk, dkf_predictor(dk.model))):
             trainer.model.eval()
             rs = recursion_samples(
-                d.cfg, sl.wheels.stamp_ns, sl.wheels.omega, sl.imu, d.fused.stamp_ns,
-                d.fused.state, d.fused.cov, self.windows, d.cfg.train.recursion_warm_s,
-                trainer.model, pred, d.rec_labels,
+                d.cfg, d.streams, self.windows, d.cfg.train.recursion_warm_s, trainer.model,
+                pred, d.rec_labels,
             )  # fmt: skip
             trainer.model.train()
             if len(rs):
@@ -331,15 +331,14 @@ def _band_quantiles(
     """The pooled q̂ and the q̂ per horizon bin of estimator ``name`` served with ``cfg_s``
     over the calibration denials ``segs``."""
     model, pred = replay.estimators[name]
-    sl, d = sc.log, data
-    w, alpha = sl.wheels, d.cfg.calibrator.alpha
+    d = data
+    w, alpha = sc.log.wheels, d.cfg.calibrator.alpha
     parts = []
     for i0, i1 in segs:
         t0, t1 = int(w.stamp_ns[i0]), int(w.stamp_ns[i1])
         part = denial_scores(
-            cfg_s, w.stamp_ns, w.omega, sl.imu, d.fused.stamp_ns, d.fused.state, d.fused.cov,
-            t0, t1, sc.warmup_s, model, pred, d.fused_dist, d.rec_labels,
-        )  # fmt: skip
+            cfg_s, d.streams, t0, t1, sc.warmup_s, model, pred, ref_state=d.rec_labels
+        )
         parts.append(part)
     scores = np.concatenate([p.scores for p in parts]) if parts else np.zeros(0)
     hor = np.concatenate([p.horizon_s for p in parts]) if parts else np.zeros(0)

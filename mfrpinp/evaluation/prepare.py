@@ -10,6 +10,7 @@ import numpy as np
 
 from mfrpinp.config import Config
 from mfrpinp.core.conformal import ConformalCalibrator
+from mfrpinp.core.estimator_replay import ReplayStreams
 from mfrpinp.core.features import Samples, align_states, log_imu_features, samples_from_hf
 from mfrpinp.core.groundtruth import fuse_log
 from mfrpinp.core.hf_drift import travelled_m
@@ -33,8 +34,9 @@ class EvalData:
     HF streams withheld on test segment ``segs[i]`` (wheel rows ``(i0, i1)``).
     ``rec_labels [M, 6]``: the fused states read with the training label operator;
     ``cref [K, 6]`` / ``cref_ok [K]``: those at the wheel rows (the calibration reference, what
-    a robot has — never the simulator's truth). ``fused_dist [M]``: the HF odometry's distance
-    travelled at each fused state [m]. ``notes``: the report's notes so far, in order.
+    a robot has — never the simulator's truth). ``streams``: what the estimator replays read,
+    the log's wheels and IMU with the fused states and the HF odometry's distance travelled at
+    each [m]. ``notes``: the report's notes so far, in order.
     """
 
     cfg: Config
@@ -47,7 +49,7 @@ class EvalData:
     rec_labels: np.ndarray
     cref: np.ndarray
     cref_ok: np.ndarray
-    fused_dist: np.ndarray
+    streams: ReplayStreams
     notes: list[str]
 
 
@@ -106,6 +108,12 @@ def prepare(sc: Scenario, labels: str, progress: bool) -> EvalData:
     # the training label operator (hf_label_states, align_states), never the simulator's truth.
     rec_labels = hf_label_states(cfg, fused.stamp_ns, fused.state)
     cref, cref_ok = align_states(w.stamp_ns, fused.stamp_ns, rec_labels, cfg.model.hf_max_age_s)
+    # The HF odometry's drift, which no onboard reference can see, grows with the distance
+    # travelled (published apart as drift_std, mfrpinp.core.hf_drift).
+    dist = travelled_m(fused.stamp_ns, fused.state)
+    streams = ReplayStreams(
+        w.stamp_ns, w.omega, sl.imu, fused.stamp_ns, fused.state, fused.cov, dist
+    )
     return EvalData(
         cfg=cfg,
         fused=fused,
@@ -117,9 +125,7 @@ def prepare(sc: Scenario, labels: str, progress: bool) -> EvalData:
         rec_labels=rec_labels,
         cref=cref,
         cref_ok=cref_ok,
-        # The HF odometry's drift, which no onboard reference can see, grows with the
-        # distance travelled (published apart as drift_std, mfrpinp.core.hf_drift).
-        fused_dist=travelled_m(fused.stamp_ns, fused.state),
+        streams=streams,
         notes=notes,
     )
 

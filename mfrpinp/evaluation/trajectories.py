@@ -54,10 +54,8 @@ class DenialReplay:
         d, w = self.data, self.sc.log.wheels
         t0, t1 = int(w.stamp_ns[i0]), int(w.stamp_ns[i1])
         return replay_estimator(
-            self.served_cfg.get(name, d.cfg), w.stamp_ns, w.omega, self.sc.log.imu,
-            d.fused.stamp_ns, d.fused.state, d.fused.cov,
-            t0 - int(self.sc.warmup_s * NS), t1, deny_from=t0, model=model, predict=pred,
-            hf_distance=d.fused_dist,
+            self.served_cfg.get(name, d.cfg), d.streams, t0 - int(self.sc.warmup_s * NS), t1,
+            deny_from=t0, model=model, predict=pred,
         )  # fmt: skip
 
     def calib_rmse(

@@ -36,6 +36,7 @@ from mfrpinp.bus.qos import BULK, SENSOR
 from mfrpinp.bus.service import ServiceRuntime
 from mfrpinp.config import Config
 from mfrpinp.core.estimator import OnlineEstimator
+from mfrpinp.core.stats import latency_percentiles
 from mfrpinp.io.keys import KeyFileError
 from mfrpinp.schemas import Estimate, FusedState, Imu, Quantile, Weights, Wheels
 from mfrpinp.services.trusted_models import TrustedModels, trusted_keys
@@ -143,13 +144,8 @@ def run(cfg: Config, install_signals: bool = True) -> int:
             seq += 1
             lat_us.append(msg.latency_us)
             if len(lat_us) >= 250:
-                a = np.asarray(lat_us)
-                rt.gauges.update(
-                    {
-                        "latency_p50_us": float(np.percentile(a, 50)),
-                        "latency_p99_us": float(np.percentile(a, 99)),
-                    }
-                )
+                pct = latency_percentiles(lat_us)
+                rt.gauges.update({"latency_p50_us": pct["p50"], "latency_p99_us": pct["p99"]})
                 lat_us.clear()
 
         def requery_on_appear(what: str, key: str) -> Callable[[str], None]:
