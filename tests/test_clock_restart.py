@@ -47,6 +47,15 @@ def _counters(got, service: str) -> dict[str, int]:
     return h.counters
 
 
+def _info(got, service: str, name: str) -> str | None:
+    msgs = got.msgs.get(KEYS.health(service))
+    return msgs[-1].info.get(name) if msgs else None
+
+
+def _all_counters(got) -> dict[str, dict[str, int]]:
+    return {s: _counters(got, s) for s in SERVICES}
+
+
 def _after(got, key: str, t_wall: float) -> list:
     """Messages on ``key`` that arrived after ``t_wall`` (monotonic)."""
     with got.lock:
@@ -68,24 +77,42 @@ def test_a_restarted_sensor_clock_and_everything_recovers(
         extra = ["--state-dir", str(tmp_path / "trainer"), "--seed-log", str(seed_log)]
         spawn("service", s, *(extra if s == "trainer" else []), *ov)
     wait_for(lambda: all(_counters(got, s) for s in SERVICES), 60, "all four services' health")
+    # The drive lasts 45 s: it starts once inference holds weights, else a trainer slowed by
+    # the machine's load (torch import, the seed log's fusion) can publish its first weights
+    # after the drive ended, and no estimate of the first run is learned (seen in CI: 4499
+    # physics steps, then 153 weights sets accepted with no wheel sample left to step).
+    wait_for(lambda: _info(got, "inference", "model_version") is not None, 180,
+             "the first weights at inference")  # fmt: skip
 
     # First run of the log: until learned estimates are paired and the trainer builds samples.
     run1 = spawn("service", "sensors", "--source", str(drive), "--keep-stamps", "--speed", "2",
                  *router.overrides())  # fmt: skip
 
+    def span_s() -> float:
+        with got.lock:
+            s = [m.stamp_ns for m in got.msgs.get(KEYS.groundtruth, [])]
+        return (max(s) - min(s)) / 1e9 if s else 0.0
+
     def flowing() -> bool:
+        # The first run must also cover 20 s of log time: the second run's messages are told
+        # apart by stamps more than `back` behind the first run's newest, so the first run's
+        # span less `back` is the room the second run has to show its 200 fused states.
         return (
-            _counters(got, "calibrator").get("pairs.paired", 0) >= 50
+            span_s() >= 20.0
+            and _counters(got, "calibrator").get("pairs.paired", 0) >= 50
             and _counters(got, "trainer").get("samples.hf_samples", 0) >= 50
         )
 
-    wait_for(flowing, 180, "learned estimates paired and trainer samples on the first run")
+    try:
+        wait_for(flowing, 180, "learned estimates paired and trainer samples on the first run")
+    except AssertionError as e:  # say where it stuck: why inference stepped with physics
+        raise AssertionError(f"{e}; counters now: {_all_counters(got)}") from None
     run1.send_signal(signal.SIGTERM)
     assert run1.wait(10) == 0
     # What is still in flight of the first run is told apart by its stamp (new_line below).
     t_old = max(m.stamp_ns for m in got.msgs[KEYS.groundtruth])
     t0 = min(m.stamp_ns for m in got.msgs[KEYS.groundtruth])
-    assert t_old - t0 > 2 * back, "the first run must have gone far past the reset distance"
+    assert t_old - t0 > 5 * back, "the first run must have gone far past the reset distance"
     base = {s: dict(_counters(got, s)) for s in SERVICES}
     t_restart = time.monotonic()
 
@@ -107,8 +134,15 @@ def test_a_restarted_sensor_clock_and_everything_recovers(
         60,
         "learned estimates after it",
     )
-    wait_for(lambda: grew("trainer", "samples.hf_samples", 100), 60, "trainer samples after it")
-    wait_for(lambda: grew("calibrator", "pairs.paired", 100), 60, "calibrator pairs after it")
+    # Counted from the moment each saw the restart: before it, a busy trainer may still be
+    # working through the first run's backlog (its samples would grow on the old time line).
+    for service, reset, made in (
+        ("trainer", "samples.clock_resets", "samples.hf_samples"),
+        ("calibrator", "pairs.clock_resets", "pairs.paired"),
+    ):
+        wait_for(lambda s=service, r=reset: grew(s, r, 1), 60, f"the {service} to see the restart")
+        base[service][made] = _counters(got, service)[made]
+        wait_for(lambda s=service, m=made: grew(s, m, 100), 60, f"{service}'s {made} after it")
 
     # Each consumer saw a restarted source, and says so in its health.
     wait_for(lambda: _counters(got, "groundtruth").get("ukf.clock_resets", 0) >= 1, 10, "gt")

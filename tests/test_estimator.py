@@ -343,3 +343,36 @@ def test_a_denial_publishes_at_least_the_fused_velocity_covariance(log):
         mins[floor] = min(low)
     assert mins[True] >= -1e-12
     assert mins[False] < -1e-4
+
+
+def test_every_physics_step_says_why(log):
+    """A step taken by the physics fallback is counted under its reason: no model yet, the
+    context ring still filling after a (re)start, a step longer than model.max_step_s, or the
+    guard rails (model_rejected); the reasons add up to the physics steps."""
+    from mfrpinp.core.features import FeatureStats
+    from mfrpinp.core.model.networks import MFRPINP
+    from mfrpinp.training_run import log_samples
+
+    cfg = load_config(overrides=["model.context_len=4", "inference.max_gap_s=2"], env={})
+    bare = OnlineEstimator(cfg)
+    _drive(bare, log, until_s=1.0)
+    assert bare.counters["physics_no_model"] == bare.counters["steps"] > 0
+
+    est = OnlineEstimator(cfg)
+    samples, _ = log_samples(log, cfg, "truth")
+    est.set_model(MFRPINP(cfg.model, FeatureStats.fit(samples)), 1)
+    outs = _drive(est, log, until_s=1.0)
+    N = cfg.model.context_len
+    c = est.counters
+    assert c["physics_no_model"] == 0 and c["physics_long_step"] == 0
+    assert c["physics_filling"] == N  # steps 2 .. N+1 see a ring of 1 .. N steps
+    assert c["learned"] + c["model_rejected"] == c["steps"] - N
+    t = int(log.wheels.stamp_ns[len(outs) - 1])
+    est.on_wheels(t + NS, np.array([5.0, 5.0]))  # 1 s: longer than max_step_s, not a restart
+    assert est.counters["physics_long_step"] == 1 and est.counters["restarts"] == 0
+    for k in range(1, N + 3):  # the long step restarted the ring: it fills again
+        est.on_wheels(t + NS + k * NS // 50, np.array([5.0, 5.0]))
+    c = est.counters
+    assert c["physics_filling"] == 2 * N
+    reasons = ("physics_no_model", "physics_filling", "physics_long_step", "model_rejected")
+    assert c["physics"] == sum(c[r] for r in reasons)

@@ -162,7 +162,10 @@ _H_BIAS = np.array([0.0, 0, 0, 0, 0, 0, 1])
 COUNTERS: tuple[str, ...] = (
     "steps",  # wheel steps predicted
     "learned",  # ... by the model
-    "physics",  # ... by the physics fallback (g2)
+    "physics",  # ... by the physics fallback (g2), for one of the reasons below or a guard
+    "physics_no_model",  # ... because no model has been set yet
+    "physics_filling",  # ... because the context ring is not full yet (after a (re)start)
+    "physics_long_step",  # ... because the step is longer than model.max_step_s
     "reanchors",  # HF states fused
     "restarts",  # recursions restarted after a wheel gap > max_gap_s
     "clock_resets",  # wheel source restarts (stamps jumped back)
@@ -540,7 +543,15 @@ class OnlineEstimator:
         if np.all(np.isfinite(shadow)):
             self._x_phys = shadow
         mean, q6, mode = None, None, "physics"
-        if self._predict is not None and self.stream.ready and dt <= self.cfg.model.max_step_s:
+        # Why a step is not the model's is counted: a health consumer can tell "no weights yet"
+        # from "the ring keeps restarting" from "the wheel samples are too far apart".
+        if self._predict is None:
+            self.counters["physics_no_model"] += 1
+        elif not self.stream.ready:
+            self.counters["physics_filling"] += 1
+        elif dt > self.cfg.model.max_step_s:
+            self.counters["physics_long_step"] += 1
+        else:
             sample = self.stream.sample(t_ns)
             if self.cfg.model.imu_features and sample.tgt_x[0, -1] == 0:
                 # No IMU sample fresh enough: the model sees zeros and the flag (counted).
