@@ -30,10 +30,12 @@ Publisher GID (as rmw_zenoh's ``liveliness_utils.cpp``): the XXH3-128 hash of th
 whole liveliness key expression, its low 64 bits then its high 64 bits, each little-endian, so
 the GID in attachments is the one ``ros2 topic info -v`` shows.
 
-Attachments on input: the 33-byte layout above, or the one of rmw_zenoh before 0.2.4 (77 bytes,
-zenoh's serializer: ``"sequence_number"`` + int64, ``"source_timestamp"`` + int64,
-``"source_gid"`` + 16 bytes, each string and buffer prefixed by its LEB128 length). On output
-we write the 33-byte layout.
+Attachments on input: the 33-byte layout above, or the legacy one (77 bytes, zenoh's serializer:
+``"sequence_number"`` + int64, ``"source_timestamp"`` + int64, ``"source_gid"`` + 16 bytes, each
+string and buffer prefixed by its LEB128 length) that rmw_zenoh_cpp Humble 0.1.0-0.1.1, Jazzy
+0.2.0-0.2.3 and Rolling 0.3.0-0.5.0 write (Kilted never did). On output we write the 33-byte
+layout, which those early releases do not read. Release by release, as read in their sources:
+tests/fixtures/rmw_zenoh_distros.json.
 
 zenoh-bridge-ros2dds instead routes each topic on the plain key ``<topic without the leading
 />`` (its own ``namespace`` option prefixes it) with a CDR payload and no attachment.
