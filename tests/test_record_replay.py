@@ -351,3 +351,65 @@ def test_ros2_profile_recording_opens_in_rosbags_and_replays(router, spawn, coll
             cov = np.asarray(o.pose.covariance).reshape(6, 6)
             assert np.all(np.isfinite(cov)) and cov[0, 0] > 0
             assert o.header.stamp.sec * 1_000_000_000 + o.header.stamp.nanosec in stamps
+
+
+def test_ros2_profile_file_has_ros_types_schemas_and_the_propagated_covariance(tmp_path, router):
+    """An in-process ``Recorder(ros2=True)`` (what ``record --ros2`` runs): the file's profile is
+    ``ros2``; every channel is CDR with a ``ros2msg`` schema that rosbags parses back to the
+    type it names; the estimate is nav_msgs/Odometry carrying the propagated covariance
+    (``cov_raw`` · q̂², pose block in the pose slots), deserialised by rosbags; a ground-truth
+    state (no ROS form) is not written."""
+    from mcap.reader import make_reader
+    from rosbags.typesys import get_types_from_msg
+
+    from mfrpinp.bus.bus import Bus
+    from mfrpinp.bus.qos import SENSOR_LOSSLESS
+    from mfrpinp.ros import cdr
+    from mfrpinp.schemas import Imu, Wheels
+
+    cfg = load_config(env={}, overrides=[f'zenoh.connect=["{router.endpoint}"]'])
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(6, 6))
+    cov_raw = a @ a.T * 1e-3  # full, correlated: the estimator's propagated covariance
+    est = Estimate(stamp_ns=2_000_000_000, seq=1, target_stamp_ns=1_990_000_000,
+                   mean=(1.0, 2.0, 0.3, 0.5, 0.1, 0.05), std_raw=tuple(np.sqrt(np.diag(cov_raw))),
+                   std=tuple(1.5 * np.sqrt(np.diag(cov_raw))), q_hat=1.5, mode="physics",
+                   cov_raw=cov_raw)  # fmt: skip
+    imu = Imu(stamp_ns=1_000_000_000, seq=0, gyro=(0.0, 0.0, 0.2), accel=(0.1, 0.0, 9.8))
+    wheels = Wheels(stamp_ns=1_000_000_000, seq=0, omega=(3.0, 3.5))
+    path = tmp_path / "ros2.mcap"
+    with Bus(cfg.zenoh, name="test-pub") as bus, Recorder(cfg, path, ros2=True) as rec:
+        pubs = {k: bus.publisher(k, SENSOR_LOSSLESS)
+                for k in (KEYS.imu, KEYS.wheels, KEYS.estimate, KEYS.groundtruth)}  # fmt: skip
+        wait_for(lambda: pubs[KEYS.imu].put(imu) or rec.snapshot(), 10, "the recorder")
+        pubs[KEYS.wheels].put(wheels)
+        pubs[KEYS.estimate].put(est)
+        pubs[KEYS.groundtruth].put(FusedState(stamp_ns=1, seq=0, mean=(0,) * 6, cov=np.eye(6)))
+        t = cfg.ros.topics
+        wait_for(lambda: rec.snapshot().get(t.estimate, 0) == 1 and rec.not_ros >= 1, 10,
+                 "the estimate and the ground truth")  # fmt: skip
+    with path.open("rb") as fh:
+        reader = make_reader(fh)
+        assert reader.get_header().profile == "ros2"
+        summary = reader.get_summary()
+        chans = {c.topic: c for c in summary.channels.values()}
+        assert set(chans) == {t.imu, t.wheels, t.estimate}
+        for c in chans.values():
+            schema = summary.schemas[c.schema_id]
+            assert (c.message_encoding, schema.encoding) == ("cdr", "ros2msg")
+            # The schema text is a ROS 2 .msg definition of the type it names.
+            main = schema.data.decode().split("\n====", 1)[0]
+            assert schema.name in get_types_from_msg(main, schema.name)
+        names = {summary.schemas[c.schema_id].name for c in chans.values()}
+        assert names == {"sensor_msgs/msg/Imu", "nav_msgs/msg/Odometry"}
+        msgs = {ch.topic: m for _s, ch, m in reader.iter_messages()}
+    o = cdr.typestore().deserialize_cdr(msgs[t.estimate].data, "nav_msgs/msg/Odometry")
+    assert o.header.stamp.sec * 1_000_000_000 + o.header.stamp.nanosec == est.target_stamp_ns
+    assert msgs[t.estimate].log_time == est.target_stamp_ns
+    pose = np.asarray(o.pose.covariance).reshape(6, 6)
+    want = cov_raw[:3, :3] * 1.5**2
+    ix = [0, 1, 5]  # x, y, rot z
+    np.testing.assert_allclose(pose[np.ix_(ix, ix)], want, rtol=1e-12)
+    assert (o.pose.pose.position.x, o.pose.pose.position.y) == (1.0, 2.0)
+    i = cdr.typestore().deserialize_cdr(msgs[t.imu].data, "sensor_msgs/msg/Imu")
+    assert i.angular_velocity.z == 0.2
