@@ -35,6 +35,10 @@ SMALL = [
     "--set", "trainer.warmup_samples=400", "--set", "trainer.batch_size=256",
     "--set", "trainer.publish_every_iterations=10", "--set", "calibrator.publish_every=10",
     "--set", "calibrator.window=200", "--set", "calibrator.denial_every_s=0",
+    # At its default niceness (10) the trainer yields to everything else on the machine; on a
+    # loaded CI machine (the compose images build beside pytest) its dispatcher then fell
+    # minutes behind, dropping ~40 % of its inputs, and this test is about stream time.
+    "--set", "trainer.nice=0",
 ]  # fmt: skip
 
 
@@ -56,6 +60,18 @@ def _all_counters(got) -> dict[str, dict[str, int]]:
     return {s: _counters(got, s) for s in SERVICES}
 
 
+def _waiter(got):
+    """``wait_for`` that says, on a timeout, where every service stood (its counters)."""
+
+    def wait(pred, timeout_s: float, what: str) -> None:
+        try:
+            wait_for(pred, timeout_s, what)
+        except AssertionError as e:
+            raise AssertionError(f"{e}; counters now: {_all_counters(got)}") from None
+
+    return wait
+
+
 def _after(got, key: str, t_wall: float) -> list:
     """Messages on ``key`` that arrived after ``t_wall`` (monotonic)."""
     with got.lock:
@@ -70,18 +86,19 @@ def test_a_restarted_sensor_clock_and_everything_recovers(
     back = reset_ns(cfg)
     ov = [*router.overrides(), *SMALL, *model_keys]
     got = collector([KEYS.estimate, KEYS.groundtruth, *(KEYS.health(s) for s in SERVICES)])
+    wait = _waiter(got)
     seed_log, drive = tmp_path / "seed.npz", tmp_path / "drive.npz"
     save_log(simulate(cfg, 60.0, seed=11), seed_log)  # starts the trainer at once
     save_log(simulate(cfg, 90.0, seed=3), drive)
     for s in SERVICES:
         extra = ["--state-dir", str(tmp_path / "trainer"), "--seed-log", str(seed_log)]
         spawn("service", s, *(extra if s == "trainer" else []), *ov)
-    wait_for(lambda: all(_counters(got, s) for s in SERVICES), 60, "all four services' health")
+    wait(lambda: all(_counters(got, s) for s in SERVICES), 60, "all four services' health")
     # The drive lasts 45 s: it starts once inference holds weights, else a trainer slowed by
     # the machine's load (torch import, the seed log's fusion) can publish its first weights
     # after the drive ended, and no estimate of the first run is learned (seen in CI: 4499
     # physics steps, then 153 weights sets accepted with no wheel sample left to step).
-    wait_for(lambda: _info(got, "inference", "model_version") is not None, 180,
+    wait(lambda: _info(got, "inference", "model_version") is not None, 180,
              "the first weights at inference")  # fmt: skip
 
     # First run of the log: until learned estimates are paired and the trainer builds samples.
@@ -103,10 +120,7 @@ def test_a_restarted_sensor_clock_and_everything_recovers(
             and _counters(got, "trainer").get("samples.hf_samples", 0) >= 50
         )
 
-    try:
-        wait_for(flowing, 180, "learned estimates paired and trainer samples on the first run")
-    except AssertionError as e:  # say where it stuck: why inference stepped with physics
-        raise AssertionError(f"{e}; counters now: {_all_counters(got)}") from None
+    wait(flowing, 180, "learned estimates paired and trainer samples on the first run")
     run1.send_signal(signal.SIGTERM)
     assert run1.wait(10) == 0
     # What is still in flight of the first run is told apart by its stamp (new_line below).
@@ -128,8 +142,8 @@ def test_a_restarted_sensor_clock_and_everything_recovers(
     def grew(service: str, key: str, n: int) -> bool:
         return _counters(got, service).get(key, 0) >= base[service].get(key, 0) + n
 
-    wait_for(lambda: len(new_line(KEYS.groundtruth)) >= 200, 60, "fused states after it")
-    wait_for(
+    wait(lambda: len(new_line(KEYS.groundtruth)) >= 200, 60, "fused states after it")
+    wait(
         lambda: sum(m.mode == "learned" for m in new_line(KEYS.estimate)) >= 200,
         60,
         "learned estimates after it",
@@ -140,12 +154,12 @@ def test_a_restarted_sensor_clock_and_everything_recovers(
         ("trainer", "samples.clock_resets", "samples.hf_samples"),
         ("calibrator", "pairs.clock_resets", "pairs.paired"),
     ):
-        wait_for(lambda s=service, r=reset: grew(s, r, 1), 60, f"the {service} to see the restart")
+        wait(lambda s=service, r=reset: grew(s, r, 1), 60, f"the {service} to see the restart")
         base[service][made] = _counters(got, service)[made]
-        wait_for(lambda s=service, m=made: grew(s, m, 100), 60, f"{service}'s {made} after it")
+        wait(lambda s=service, m=made: grew(s, m, 100), 120, f"{service}'s {made} after it")
 
     # Each consumer saw a restarted source, and says so in its health.
-    wait_for(lambda: _counters(got, "groundtruth").get("ukf.clock_resets", 0) >= 1, 10, "gt")
+    wait(lambda: _counters(got, "groundtruth").get("ukf.clock_resets", 0) >= 1, 10, "gt")
     gt = _counters(got, "groundtruth")
     assert gt["reorder.restarts"] >= 1, gt
     assert _counters(got, "inference").get("estimator.clock_resets", 0) >= 1
