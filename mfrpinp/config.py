@@ -797,7 +797,10 @@ class RosTopics(_Section):
     (``nav_msgs/Odometry`` poses of the LiDAR ICP and visual odometry) may be absent.
     ``tf_static`` (``tf2_msgs/TFMessage``) gives the IMU's mounting when a bag has it
     (``ros.imu_mount``). ``estimate`` is where the inference service publishes its estimate as
-    ``nav_msgs/Odometry``.
+    ``nav_msgs/Odometry``. ``groundtruth`` is where ``record --ros2`` writes the ground-truth
+    UKF's fused states (``state/groundtruth``) as ``nav_msgs/Odometry``, with their covariance;
+    the live bridge does not publish it, and no bag is read from it (``--source`` replays the
+    sensors and the groundtruth service fuses them again), so its ``bag_topics`` entry is unused.
     """
 
     imu: RosTopic | Literal[""] = "/imu/data"
@@ -806,6 +809,7 @@ class RosTopics(_Section):
     vo: RosTopic | Literal[""] = "/vo/odom"
     tf_static: RosTopic | Literal[""] = "/tf_static"
     estimate: RosTopic | Literal[""] = "/mfrpinp/odom"
+    groundtruth: RosTopic | Literal[""] = "/mfrpinp/groundtruth"
 
 
 class ImuMountConfig(_Section):

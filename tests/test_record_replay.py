@@ -358,14 +358,19 @@ def test_ros2_profile_file_has_ros_types_schemas_and_the_propagated_covariance(t
     ``ros2``; every channel is CDR with a ``ros2msg`` schema that rosbags parses back to the
     type it names; the estimate is nav_msgs/Odometry carrying the propagated covariance
     (``cov_raw`` · q̂², pose block in the pose slots), deserialised by rosbags; a ground-truth
-    state (no ROS form) is not written."""
+    state is nav_msgs/Odometry on ``ros.topics.groundtruth`` with its mean (yaw wrapped, as a
+    z quaternion) and covariance, read back by rosbags' AnyReader. Not written, and counted: the
+    simulator's truth (no ROS form), a fused state whose covariance overflows to inf in the
+    body-frame rotation, and a NaN payload (rejected before anything is written)."""
     from mcap.reader import make_reader
+    from rosbags.highlevel import AnyReader
     from rosbags.typesys import get_types_from_msg
 
     from mfrpinp.bus.bus import Bus
     from mfrpinp.bus.qos import SENSOR_LOSSLESS
+    from mfrpinp.core.geometry import quaternion_to_yaw
     from mfrpinp.ros import cdr
-    from mfrpinp.schemas import Imu, Wheels
+    from mfrpinp.schemas import Imu, Wheels, encode
 
     cfg = load_config(env={}, overrides=[f'zenoh.connect=["{router.endpoint}"]'])
     rng = np.random.default_rng(3)
@@ -375,25 +380,45 @@ def test_ros2_profile_file_has_ros_types_schemas_and_the_propagated_covariance(t
                    mean=(1.0, 2.0, 0.3, 0.5, 0.1, 0.05), std_raw=tuple(np.sqrt(np.diag(cov_raw))),
                    std=tuple(1.5 * np.sqrt(np.diag(cov_raw))), q_hat=1.5, mode="physics",
                    cov_raw=cov_raw)  # fmt: skip
+    b = rng.normal(size=(6, 6))
+    gt_cov = b @ b.T * 1e-2
+    gt = FusedState(stamp_ns=1_500_000_000, seq=4, mean=(3.0, -1.0, 3.5, 0.8, -0.6, 0.2),
+                    cov=gt_cov, source="ukf", distance_m=12.0)  # fmt: skip
+    big = np.eye(6)
+    big[3:5, 3:5] = 1.7e308  # finite and symmetric; R(θ)ᵀ C R(θ) overflows at θ = π/4
+    overflow = FusedState(stamp_ns=1_600_000_000, seq=5, mean=(0, 0, np.pi / 4, 0, 0, 0), cov=big)
+    nan_gt = encode(FusedState.model_construct(
+        stamp_ns=1_700_000_000, seq=6, v=gt.v, mean=(np.nan,) * 6, cov=gt.cov, source="ukf",
+        distance_m=None))  # fmt: skip
     imu = Imu(stamp_ns=1_000_000_000, seq=0, gyro=(0.0, 0.0, 0.2), accel=(0.1, 0.0, 9.8))
     wheels = Wheels(stamp_ns=1_000_000_000, seq=0, omega=(3.0, 3.5))
     path = tmp_path / "ros2.mcap"
+    t = cfg.ros.topics
+    assert t.groundtruth == "/mfrpinp/groundtruth"  # not a sensor topic: --source skips it
     with Bus(cfg.zenoh, name="test-pub") as bus, Recorder(cfg, path, ros2=True) as rec:
         pubs = {k: bus.publisher(k, SENSOR_LOSSLESS)
-                for k in (KEYS.imu, KEYS.wheels, KEYS.estimate, KEYS.groundtruth)}  # fmt: skip
+                for k in (KEYS.imu, KEYS.wheels, KEYS.estimate, KEYS.groundtruth,
+                          KEYS.sim_truth)}  # fmt: skip
         wait_for(lambda: pubs[KEYS.imu].put(imu) or rec.snapshot(), 10, "the recorder")
         pubs[KEYS.wheels].put(wheels)
         pubs[KEYS.estimate].put(est)
-        pubs[KEYS.groundtruth].put(FusedState(stamp_ns=1, seq=0, mean=(0,) * 6, cov=np.eye(6)))
-        t = cfg.ros.topics
-        wait_for(lambda: rec.snapshot().get(t.estimate, 0) == 1 and rec.not_ros >= 1, 10,
-                 "the estimate and the ground truth")  # fmt: skip
+        pubs[KEYS.sim_truth].put(gt.model_copy(update={"source": "sim-truth"}))
+        pubs[KEYS.groundtruth].put(overflow)
+        bus.session.put(KEYS.groundtruth, nan_gt)
+        pubs[KEYS.groundtruth].put(gt)
+        wait_for(lambda: rec.snapshot().get(t.estimate, 0) == 1
+                 and rec.snapshot().get(t.groundtruth, 0) == 1 and rec.not_ros >= 1
+                 and rec.non_finite == 1 and rec.counters.get(f"rejected:{KEYS.all()}") == 1,
+                 10, "the estimate, the ground truth and the refusals")  # fmt: skip
+    assert rec.counters.get("record_non_finite") == 1
+    assert rec.snapshot()[t.groundtruth] == 1  # neither the overflow nor the NaN state
     with path.open("rb") as fh:
         reader = make_reader(fh)
         assert reader.get_header().profile == "ros2"
         summary = reader.get_summary()
         chans = {c.topic: c for c in summary.channels.values()}
-        assert set(chans) == {t.imu, t.wheels, t.estimate}
+        assert set(chans) == {t.imu, t.wheels, t.estimate, t.groundtruth}
+        assert chans[t.groundtruth].metadata == {"derived_from": KEYS.groundtruth}
         for c in chans.values():
             schema = summary.schemas[c.schema_id]
             assert (c.message_encoding, schema.encoding) == ("cdr", "ros2msg")
@@ -413,3 +438,38 @@ def test_ros2_profile_file_has_ros_types_schemas_and_the_propagated_covariance(t
     assert (o.pose.pose.position.x, o.pose.pose.position.y) == (1.0, 2.0)
     i = cdr.typestore().deserialize_cdr(msgs[t.imu].data, "sensor_msgs/msg/Imu")
     assert i.angular_velocity.z == 0.2
+
+    # The fused state, through rosbags' own reader and deserialiser (the file's definitions).
+    assert msgs[t.groundtruth].log_time == gt.stamp_ns
+    with AnyReader([path]) as r:
+        conns = [c for c in r.connections if c.topic == t.groundtruth]
+        assert [(c.msgtype, c.msgcount) for c in conns] == [("nav_msgs/msg/Odometry", 1)]
+        [(conn, _t, raw)] = list(r.messages(connections=conns))
+        g = r.deserialize(raw, conn.msgtype)
+    assert g.header.stamp.sec * 1_000_000_000 + g.header.stamp.nanosec == gt.stamp_ns
+    assert (g.header.frame_id, g.child_frame_id) == (cfg.ros.frame_id, cfg.ros.child_frame_id)
+    p, q = g.pose.pose.position, g.pose.pose.orientation
+    assert (p.x, p.y, p.z) == (3.0, -1.0, 0.0)
+    yaw = 3.5 - 2 * np.pi  # wrapped to (−π, π]
+    np.testing.assert_allclose((q.x, q.y, q.z, q.w), (0, 0, np.sin(yaw / 2), np.cos(yaw / 2)),
+                               atol=1e-15)  # fmt: skip
+    assert q.w >= 0 and quaternion_to_yaw(q.x, q.y, q.z, q.w) == pytest.approx(yaw, abs=1e-12)
+    c, sn = np.cos(3.5), np.sin(3.5)
+    R = np.array([[c, -sn], [sn, c]])  # body -> world
+    u, v = R.T @ np.array([0.8, -0.6])
+    tw = g.twist.twist
+    np.testing.assert_allclose((tw.linear.x, tw.linear.y, tw.angular.z), (u, v, 0.2), rtol=1e-12)
+    assert (tw.linear.z, tw.angular.x, tw.angular.y) == (0.0, 0.0, 0.0)
+    uv = cfg.ros.unknown_variance
+    pc = np.asarray(g.pose.covariance).reshape(6, 6)
+    np.testing.assert_allclose(pc[np.ix_(ix, ix)], gt_cov[:3, :3], rtol=1e-12)
+    tc = np.asarray(g.twist.covariance).reshape(6, 6)
+    np.testing.assert_allclose(tc[:2, :2], R.T @ gt_cov[3:5, 3:5] @ R, rtol=1e-12)
+    assert tc[5, 5] == gt_cov[5, 5]
+    for full in (pc, tc):
+        assert [full[k, k] for k in (2, 3, 4)] == [uv, uv, uv]  # z, roll, pitch: unknown
+        others = np.ones((6, 6), dtype=bool)
+        others[np.ix_(ix, ix)] = False
+        np.fill_diagonal(others, False)
+        assert not full[others].any()
+    assert tc[0, 5] == tc[1, 5] == 0.0  # as the estimate's: no (u, v)–θ̇ cross terms

@@ -12,7 +12,7 @@ import pytest
 from mfrpinp.config import RobotParams
 from mfrpinp.ros import cdr
 from mfrpinp.ros.cdr import CdrError
-from mfrpinp.schemas import Estimate, Imu, Odometry, Wheels
+from mfrpinp.schemas import Estimate, FusedState, Imu, Odometry, Wheels
 
 TS = cdr.typestore()
 STAMP = 1_700_000_123_456_789_012  # ns: sec and nanosec both non-trivial
@@ -203,6 +203,43 @@ def test_estimate_as_odometry_uses_calibrated_std_in_the_right_slots():
     assert np.allclose(tc, tc.T)
     q = r.pose.pose.orientation
     assert math.isclose(math.atan2(2 * q.w * q.z, 1 - 2 * q.z**2), theta)
+
+
+def test_a_fused_state_and_an_estimate_share_one_odometry_mapping():
+    """A fused state is written exactly as an estimate of the same mean and (calibrated)
+    covariance: byte-identical nav_msgs/Odometry; the yaw is wrapped (a quaternion with
+    w >= 0), and an overflowing covariance is refused as non-finite for both."""
+    rng = np.random.default_rng(7)
+    a = rng.normal(size=(6, 6))
+    cov_raw = a @ a.T * 1e-3
+    mean = (4.0, -2.0, -3.9, 0.7, 0.2, -0.1)  # θ < −π: written as −3.9 + 2π
+    e = Estimate(stamp_ns=STAMP - 1, seq=0, target_stamp_ns=STAMP, mean=mean,
+                 std_raw=np.sqrt(np.diag(cov_raw)), std=2.0 * np.sqrt(np.diag(cov_raw)),
+                 q_hat=2.0, mode="physics", cov_raw=cov_raw)  # fmt: skip
+    f = FusedState(stamp_ns=STAMP, seq=0, mean=mean, cov=cov_raw * 4.0)
+    data = cdr.fused_state_to_cdr(f, "odom", "base_link")
+    assert data == cdr.estimate_to_cdr(e, "odom", "base_link")
+    assert data == cdr.state_to_cdr(STAMP, mean, cov_raw * 4.0, "odom", "base_link")
+    r = _ros(data, cdr.ODOMETRY)
+    q = r.pose.pose.orientation
+    yaw = -3.9 + 2 * math.pi
+    assert q.w >= 0 and math.isclose(cdr.quaternion_yaw(q.x, q.y, q.z, q.w), yaw)
+    pose_cov, twist_cov = cdr.estimate_covariances(e)
+    np.testing.assert_array_equal(r.pose.covariance, pose_cov)
+    np.testing.assert_array_equal(r.twist.covariance, twist_cov)
+    big = np.eye(6)
+    big[3:5, 3:5] = 1.7e308  # finite, but R(θ)ᵀ C R(θ) overflows at θ = π/4
+    with pytest.raises(CdrError) as exc:
+        cdr.fused_state_to_cdr(FusedState(stamp_ns=1, seq=0, mean=(0, 0, math.pi / 4, 0, 0, 0),
+                                          cov=big))  # fmt: skip
+    assert exc.value.kind == "non_finite"
+    huge = np.eye(6) * 1e300
+    s = np.sqrt(np.diag(huge))
+    overflowing = Estimate(stamp_ns=1, seq=0, target_stamp_ns=1, mean=(0,) * 6, std_raw=s,
+                           std=s * 1e10, q_hat=1e10, mode="physics", cov_raw=huge)  # fmt: skip
+    with pytest.raises(CdrError) as exc:  # cov_raw · q̂² = 1e320: inf
+        cdr.estimate_to_cdr(overflowing)
+    assert exc.value.kind == "non_finite"
 
 
 @pytest.mark.parametrize("msgtype", [cdr.IMU, cdr.ODOMETRY, cdr.JOINT_STATE])

@@ -17,10 +17,15 @@ With ``ros2=True`` (``record --ros2``, ``--record-ros2``) the file is a **ros2-p
 instead, for rosbag2 tools (``ros2 bag play``, rosbags) and ``sensors --source``: only ROS
 channels, each a topic of ``ros.topics`` with its ROS type in CDR and a ``ros2msg`` schema —
 wheels (``nav_msgs/Odometry`` wheel odometry, or ``sensor_msgs/JointState`` with
-``ros.wheels_type``), ``sensor_msgs/Imu``, ICP and VO (``nav_msgs/Odometry``) and the estimate
-(``nav_msgs/Odometry`` with its published covariance, stamped with its target step). Other
-messages (health, model, fused states) have no ROS form there and are counted, not written.
-``log_time`` is the message's stamp, as rosbag2 records.
+``ros.wheels_type``), ``sensor_msgs/Imu``, ICP and VO (``nav_msgs/Odometry``), the estimate
+(``nav_msgs/Odometry`` with its published covariance, stamped with its target step) and the
+ground-truth UKF's fused states (``state/groundtruth`` on ``ros.topics.groundtruth``,
+``nav_msgs/Odometry`` by the estimate's mapping: pose, body twist, the state covariance in the
+ROS 6×6 slots). ``sensors --source`` reads only the sensor topics back (the groundtruth service
+fuses them again). Other messages (health, model, the simulator's ``sim/truth``) have no ROS
+form there and are counted (``not_ros``), not written. ``log_time`` is the message's stamp, as
+rosbag2 records. A ROS form whose covariance is not finite (overflows on the way) is not
+written either, in both modes, and counted (``non_finite``, ``record_non_finite``).
 
 Only valid schema messages are recorded: every payload is decoded and validated first; malformed
 ones are rejected and counted. Replay validates every message again (nothing is
@@ -52,6 +57,7 @@ from mfrpinp.schemas import (
     MESSAGE_TYPES,
     DecodeError,
     Estimate,
+    FusedState,
     Imu,
     Keys,
     Message,
@@ -124,6 +130,7 @@ class Recorder:
         self._robot = cfg.robot
         self.ros2 = ros2
         self.not_ros = 0  # ros2 mode: messages with no ROS form, not written
+        self.non_finite = 0  # ROS forms not written: a covariance that overflows to inf
         self._max_bytes = cfg.zenoh.max_payload_bytes
         self.counters = counters if counters is not None else Counters()
         self._own_session = session is None
@@ -232,10 +239,28 @@ class Recorder:
         if isinstance(msg, Estimate) and t.estimate:
             data = cdr.estimate_to_cdr(msg, r.frame_id, r.child_frame_id, r.unknown_variance)
             return t.estimate, cdr.ODOMETRY, data, msg.target_stamp_ns
+        if isinstance(msg, FusedState) and key == self.keys.groundtruth and t.groundtruth:
+            data = cdr.fused_state_to_cdr(msg, r.frame_id, r.child_frame_id, r.unknown_variance)
+            return t.groundtruth, cdr.ODOMETRY, data, msg.stamp_ns
         return None
 
+    def _non_finite(self, key: str, exc: Exception) -> None:
+        """A ROS form refused as non-finite (:class:`~mfrpinp.ros.cdr.CdrError`): counted
+        (``record_non_finite``), logged rate-limited, not written."""
+        self.non_finite += 1
+        self.counters.inc("record_non_finite")
+        self._rlog.warning(f"nonfinite:{key}", "not recorded as ROS, %s: %s", key, exc)
+
     def _write_ros2(self, key: str, msg: Message) -> None:
-        form = self._ros_form(key, msg)
+        from mfrpinp.ros.cdr import CdrError
+
+        try:
+            form = self._ros_form(key, msg)
+        except CdrError as exc:
+            if exc.kind != "non_finite":
+                raise
+            self._non_finite(key, exc)
+            return
         if form is None:
             self.not_ros += 1
             return
@@ -273,7 +298,13 @@ class Recorder:
             from mfrpinp.ros import cdr
 
             r = self._ros
-            data = cdr.estimate_to_cdr(msg, r.frame_id, r.child_frame_id, r.unknown_variance)
+            try:
+                data = cdr.estimate_to_cdr(msg, r.frame_id, r.child_frame_id, r.unknown_variance)
+            except cdr.CdrError as exc:
+                if exc.kind != "non_finite":
+                    raise
+                self._non_finite(key, exc)
+                return
             self._writer.add_message(self._ros_channel, now, data, msg.target_stamp_ns, 0)
             with self._lock:
                 self.counts[r.topics.estimate] += 1
@@ -305,6 +336,9 @@ class Recorder:
         if self.not_ros:
             log.info("recorder: %d messages without a ROS form not written (ros2 profile)",
                      self.not_ros)  # fmt: skip
+        if self.non_finite:
+            log.warning("recorder: %d ROS messages not written (non-finite covariance)",
+                        self.non_finite)  # fmt: skip
         log.info("recorded %d messages to %s", sum(self.counts.values()), self.path)
 
     def __enter__(self) -> Recorder:

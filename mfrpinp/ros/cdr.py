@@ -30,14 +30,20 @@ Mapping (units: m, rad, s, m/s, rad/s, m/s²; stamps ``header.stamp`` <-> ``stam
 - ``sensor_msgs/JointState`` <-> :class:`~mfrpinp.schemas.Wheels`: ``velocity`` of the named
   left/right wheel joints (averaged when a side has several, e.g. skid-steer) [rad/s].
 - :class:`~mfrpinp.schemas.Estimate` -> ``nav_msgs/Odometry`` (the estimate out): stamp =
-  ``target_stamp_ns``; pose from ``mean[0:3]``; the inertial velocity ``(ẋ, ẏ)`` is rotated into
-  the body frame, ``θ̇`` is ``twist.angular.z``. The covariances use the *calibrated*
-  ``std = q̂ · σ_raw``: pose ``[0] = σ_x²``, ``[7] = σ_y²``, ``[35] = σ_θ²``; twist ``R(θ)ᵀ
-  diag(σ_ẋ², σ_ẏ²) R(θ)`` in the ``(0, 1)`` block and ``[35] = σ_θ̇²``; z, roll, pitch (and
-  their rates) get ``unknown_variance``.
+  ``target_stamp_ns``; pose from ``mean[0:3]`` (θ wrapped to (−π, π]); the inertial velocity
+  ``(ẋ, ẏ)`` is rotated into the body frame, ``θ̇`` is ``twist.angular.z``. The covariances
+  are *calibrated*: ``cov_raw · q̂²`` (or ``diag(std²)``, ``std = q̂ · σ_raw``, without
+  ``cov_raw``); pose: its (x, y, θ) block in the ``(0, 1, 5)`` slots (``[0] = σ_x²``,
+  ``[7] = σ_y²``, ``[35] = σ_θ²``) plus ``drift_std²`` on the diagonal; twist: ``R(θ)ᵀ C_vv
+  R(θ)`` in the ``(0, 1)`` block and ``[35] = σ_θ̇²``; z, roll, pitch (and their rates) get
+  ``unknown_variance``.
+- :class:`~mfrpinp.schemas.FusedState` -> ``nav_msgs/Odometry`` (the ground-truth UKF's states
+  in a ``record --ros2`` file): the same mapping (:func:`state_to_cdr`) of ``mean`` and ``cov``,
+  stamped ``stamp_ns``.
 
 Decoding errors raise :class:`CdrError` (``kind``: ``oversize``, ``malformed``, ``non_finite``,
-``bad_stamp``, ``bad_field``); nothing non-finite leaves this module.
+``bad_stamp``, ``bad_field``); nothing non-finite leaves this module (a state whose covariance
+overflows on the way out raises ``non_finite``).
 """
 
 from __future__ import annotations
@@ -50,11 +56,11 @@ from typing import Any
 import numpy as np
 
 from mfrpinp.config import RobotParams
-from mfrpinp.core.geometry import quaternion_to_yaw, yaw_to_quaternion
+from mfrpinp.core.geometry import quaternion_to_yaw, wrap_angle, yaw_to_quaternion
 from mfrpinp.core.imu_mount import ImuToBase, matrix_yaw, quat_matrix
 from mfrpinp.core.units import NS
 from mfrpinp.errors import MfrpinpError
-from mfrpinp.schemas import Estimate, Imu, Odometry, Wheels
+from mfrpinp.schemas import Estimate, FusedState, Imu, Odometry, Wheels
 
 IMU = "sensor_msgs/msg/Imu"
 ODOMETRY = "nav_msgs/msg/Odometry"
@@ -481,7 +487,83 @@ def wheels_from_joint_state_cdr(
     return wheels_from_joint_state_ros(deserialize(data, JOINT_STATE, max_bytes), seq, left, right)
 
 
-# -- Estimate out ----------------------------------------------------------------------------
+# -- states out (the estimate, fused states) ------------------------------------------------
+
+
+def state_covariances(
+    mean: Sequence[float],
+    cov6: np.ndarray,
+    unknown_variance: float = UNKNOWN_VARIANCE,
+    pose_add_var: Sequence[float] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Flat (36,) ROS pose and twist covariances of a planar state ``mean = [x, y, θ, ẋ, ẏ,
+    θ̇]`` with the (6, 6) covariance ``cov6``: the full (x, y, θ) block in the pose slots, the
+    inertial velocity block rotated into the body frame, ``R(θ)ᵀ C_vv R(θ)``, and ``θ̇``'s
+    variance in the twist slots; z, roll, pitch (and their rates) at ``unknown_variance``.
+    ``pose_add_var``: (3,) variances added to the pose diagonal. Raises :class:`CdrError`
+    (``non_finite``) when a covariance is not finite (e.g. overflows on the way)."""
+    C = np.asarray(cov6, dtype=float)
+    theta = float(mean[2])
+    c, sn = math.cos(theta), math.sin(theta)
+    R = np.array([[c, -sn], [sn, c]])  # body -> inertial
+    pose3 = C[:3, :3].copy()
+    if pose_add_var is not None:
+        pose3 = pose3 + np.diag(np.asarray(pose_add_var, dtype=float))
+    twist3 = np.zeros((3, 3))
+    with np.errstate(over="ignore", invalid="ignore"):
+        twist3[:2, :2] = R.T @ C[3:5, 3:5] @ R
+    twist3[2, 2] = C[5, 5]
+    _finite("state covariance", pose3, twist3)
+    return embed_cov(pose3, unknown_variance), embed_cov(twist3, unknown_variance)
+
+
+def state_body_twist(mean: Sequence[float]) -> tuple[float, float, float]:
+    """``(u, v, θ̇)``: a state's inertial velocity ``(ẋ, ẏ)`` rotated into the body frame."""
+    x_dot, y_dot, theta, r = float(mean[3]), float(mean[4]), float(mean[2]), float(mean[5])
+    c, s = math.cos(theta), math.sin(theta)
+    return (c * x_dot + s * y_dot, -s * x_dot + c * y_dot, r)
+
+
+def state_to_cdr(
+    stamp_ns: int,
+    mean: Sequence[float],
+    cov6: np.ndarray,
+    frame_id: str = "odom",
+    child_frame_id: str = "base_link",
+    unknown_variance: float = UNKNOWN_VARIANCE,
+    pose_add_var: Sequence[float] | None = None,
+) -> bytes:
+    """A planar state ``[x, y, θ, ẋ, ẏ, θ̇]`` with its (6, 6) covariance as ``nav_msgs/Odometry``
+    CDR: the pose ``[x, y, θ]`` (θ wrapped to (−π, π] and written as a z-axis quaternion, so
+    ``w >= 0``), the body twist (:func:`state_body_twist`) in ``child_frame_id``, the
+    covariances of :func:`state_covariances`. The one mapping of the estimate and of fused
+    states."""
+    _finite("state mean", mean)
+    pose_cov, twist_cov = state_covariances(mean, cov6, unknown_variance, pose_add_var)
+    pose = (float(mean[0]), float(mean[1]), float(wrap_angle(float(mean[2]))))
+    msg = _odometry_msg(
+        stamp_ns,
+        pose,
+        pose_cov,
+        state_body_twist(mean),
+        twist_cov,
+        frame_id,
+        child_frame_id,
+    )
+    return _serialize(msg, ODOMETRY)
+
+
+def _estimate_state_cov(e: Estimate) -> np.ndarray:
+    """The estimate's calibrated (6, 6) covariance: ``cov_raw · q̂²`` (the estimator's
+    propagated covariance), or ``diag(std²)`` from older producers without it."""
+    if e.cov_raw is not None:
+        with np.errstate(over="ignore", invalid="ignore"):
+            return np.asarray(e.cov_raw, dtype=float) * np.square(np.float64(e.q_hat))
+    return np.diag(np.asarray(e.std, dtype=float) ** 2)
+
+
+def _drift_var(e: Estimate) -> np.ndarray | None:
+    return None if e.drift_std is None else np.asarray(e.drift_std, dtype=float) ** 2
 
 
 def estimate_covariances(
@@ -492,31 +574,14 @@ def estimate_covariances(
     With the estimator's propagated covariance (``cov_raw``) the full (x, y, θ) pose block and
     the velocity block are used, scaled by ``q_hat²``; without it, the per-state σ. The HF
     odometry's drift (``drift_std``) is added to the pose diagonal: the pose is in the frame
-    that odometry started in, and its drift is an error against it."""
-    theta = float(e.mean[2])
-    c, sn = math.cos(theta), math.sin(theta)
-    R = np.array([[c, -sn], [sn, c]])  # body -> inertial
-    twist3 = np.zeros((3, 3))
-    if e.cov_raw is not None:
-        C = np.asarray(e.cov_raw, dtype=float) * e.q_hat**2
-        pose3 = C[:3, :3].copy()
-        twist3[:2, :2] = R.T @ C[3:5, 3:5] @ R
-        twist3[2, 2] = C[5, 5]
-    else:
-        s = np.asarray(e.std, dtype=float)
-        pose3 = np.diag([s[0] ** 2, s[1] ** 2, s[2] ** 2])
-        twist3[:2, :2] = R.T @ np.diag([s[3] ** 2, s[4] ** 2]) @ R
-        twist3[2, 2] = s[5] ** 2
-    if e.drift_std is not None:
-        pose3 = pose3 + np.diag(np.asarray(e.drift_std, dtype=float) ** 2)
-    return embed_cov(pose3, unknown_variance), embed_cov(twist3, unknown_variance)
+    that odometry started in, and its drift is an error against it. (:func:`state_covariances`
+    of the estimate's covariance.)"""
+    return state_covariances(e.mean, _estimate_state_cov(e), unknown_variance, _drift_var(e))
 
 
 def estimate_body_twist(e: Estimate) -> tuple[float, float, float]:
     """``(u, v, θ̇)``: the estimate's inertial velocity rotated into the body frame."""
-    x_dot, y_dot, theta, r = float(e.mean[3]), float(e.mean[4]), float(e.mean[2]), float(e.mean[5])
-    c, s = math.cos(theta), math.sin(theta)
-    return (c * x_dot + s * y_dot, -s * x_dot + c * y_dot, r)
+    return state_body_twist(e.mean)
 
 
 def estimate_to_cdr(
@@ -526,17 +591,26 @@ def estimate_to_cdr(
     unknown_variance: float = UNKNOWN_VARIANCE,
 ) -> bytes:
     """The estimate as ``nav_msgs/Odometry`` CDR, stamped ``target_stamp_ns`` (see module doc)."""
-    pose_cov, twist_cov = estimate_covariances(e, unknown_variance)
-    msg = _odometry_msg(
+    return state_to_cdr(
         e.target_stamp_ns,
-        e.mean[:3],
-        pose_cov,
-        estimate_body_twist(e),
-        twist_cov,
+        e.mean,
+        _estimate_state_cov(e),
         frame_id,
         child_frame_id,
+        unknown_variance,
+        _drift_var(e),
     )
-    return _serialize(msg, ODOMETRY)
+
+
+def fused_state_to_cdr(
+    f: FusedState,
+    frame_id: str = "odom",
+    child_frame_id: str = "base_link",
+    unknown_variance: float = UNKNOWN_VARIANCE,
+) -> bytes:
+    """A fused (ground-truth UKF) state as ``nav_msgs/Odometry`` CDR, stamped ``stamp_ns``:
+    the estimate's mapping (:func:`state_to_cdr`) of ``mean`` with its covariance ``cov``."""
+    return state_to_cdr(f.stamp_ns, f.mean, f.cov, frame_id, child_frame_id, unknown_variance)
 
 
 __all__ = [
@@ -551,6 +625,7 @@ __all__ = [
     "embed_cov",
     "estimate_covariances",
     "estimate_to_cdr",
+    "fused_state_to_cdr",
     "imu_from_cdr",
     "imu_from_ros_mounted",
     "imu_orientation",
@@ -561,6 +636,9 @@ __all__ = [
     "pose_with_covariance_to_cdr",
     "ros2msg_definition",
     "quaternion_yaw",
+    "state_body_twist",
+    "state_covariances",
+    "state_to_cdr",
     "typestore",
     "wheels_from_joint_state_cdr",
     "wheels_from_odometry_ros",
