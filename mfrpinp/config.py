@@ -861,10 +861,11 @@ class RosConfig(_Section):
     enabled: bool = False
     domain_id: int = Field(0, ge=0, le=232, description="ROS_DOMAIN_ID")
     bridge_mode: Literal["rmw_zenoh", "ros2dds"] = "rmw_zenoh"
-    distro: Literal["humble", "jazzy", "kilted", "rolling"] = Field(
+    distro: Literal["humble", "jazzy", "kilted", "lyrical", "rolling"] = Field(
         "jazzy",
         description="ROS 2 distribution of the rmw_zenoh peers: humble writes the literal "
-        "TypeHashNotSupported where the others write RIHS01 type hashes (keys and tokens)",
+        "TypeHashNotSupported where the others write RIHS01 type hashes (keys and tokens); "
+        "lyrical (rmw_zenoh 0.10.x) has rolling's layout",
     )
     namespace: RosTopic | Literal[""] = Field(
         "", description="ROS namespace, e.g. /robot1 (robot1 is taken as /robot1, / as none)"

@@ -101,13 +101,19 @@ def test_attachment_layout_is_the_documented_33_bytes():
 
 DX = json.loads((FIXTURES / "rmw_zenoh_distros.json").read_text())
 CASE = DX["case"]
-LAYOUTS = [(d, k) for d in rz.DISTROS for k in sorted(DX["distros"][d]["attachments"])]
+NO_FIXTURE = ("lyrical",)
+"""ros.distro values without a case of their own in the fixture: Lyrical is only noted there
+(rmw_zenoh_cpp 0.10.3-0.10.5, Rolling 0.10.x's layout), and is written as Rolling."""
+FIXTURE_DISTROS = [d for d in rz.DISTROS if d not in NO_FIXTURE]
+LAYOUTS = [(d, k) for d in FIXTURE_DISTROS for k in sorted(DX["distros"][d]["attachments"])]
 
 
 def test_every_distro_has_a_fixture_from_named_upstream_releases():
     """Each ros.distro's fixture names the rmw_zenoh releases (tag and commit) it was laid out
-    from, and the attachment layout each release writes."""
-    assert sorted(DX["distros"]) == sorted(rz.DISTROS)
+    from, and the attachment layout each release writes (Lyrical: only noted, see
+    NO_FIXTURE)."""
+    assert sorted(DX["distros"]) == sorted(FIXTURE_DISTROS)
+    assert "lyrical 0.10.3-0.10.5 (same layout as rolling 0.10.x)" in DX["not_available"]
     for d, fx in DX["distros"].items():
         assert fx["checked"], d
         for rel in fx["checked"]:
@@ -116,7 +122,7 @@ def test_every_distro_has_a_fixture_from_named_upstream_releases():
             assert rel["version"] in fx["attachments"][rel["attachment"]]["versions"]
 
 
-@pytest.mark.parametrize("distro", rz.DISTROS)
+@pytest.mark.parametrize("distro", FIXTURE_DISTROS)
 def test_keys_tokens_and_gid_match_each_distros_upstream_layout(distro):
     fx = DX["distros"][distro]
     c = CASE
@@ -223,6 +229,16 @@ def test_namespace_is_made_absolute_or_refused():
         rz.normalize_namespace("a b")
     with pytest.raises(ConfigError, match="distro"):
         load_config(env={}, overrides=["ros.distro=iron"])
+
+
+def test_lyrical_is_accepted_and_hashed_as_rolling():
+    """``ros.distro=lyrical`` (rmw_zenoh_cpp 0.10.x): accepted, with Rolling's RIHS01 hashes in
+    keys and tokens (the fixture has no Lyrical case of its own to compare with)."""
+    from mfrpinp.config import load_config
+
+    assert load_config(env={}, overrides=["ros.distro=lyrical"]).ros.distro == "lyrical"
+    odom = "nav_msgs/msg/Odometry"
+    assert rz.type_hash(odom, "lyrical") == rz.type_hash(odom, "rolling") != rz.HUMBLE_TYPE_HASH
 
 
 @pytest.mark.parametrize("distro", ["humble", "jazzy"])

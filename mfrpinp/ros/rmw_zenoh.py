@@ -22,9 +22,11 @@ From rmw_zenoh's ``docs/design.md`` (ros2/rmw_zenoh, Jazzy and later):
   ``<reliability>:<durability>:<history>,<depth>:<deadline s>,<ns>:<lifespan s>,<ns>:
   <liveliness>,<lease s>,<ns>`` (e.g. ``::,10:,:,:,,`` for reliable, volatile, keep-last 10).
 
-Distributions (``ros.distro``): Jazzy, Kilted and Rolling put the RIHS01 hash in keys and
-tokens; Humble's rmw_zenoh puts the literal ``TypeHashNotSupported`` there (Humble has no type
-hashes), so a Humble node matches only that key.
+Distributions (``ros.distro``): Jazzy, Kilted, Lyrical and Rolling put the RIHS01 hash in keys
+and tokens (Lyrical's rmw_zenoh_cpp 0.10.x has Rolling 0.10.x's layout, as the fixture's notes
+say; no Lyrical release was read for the fixture itself); Humble's rmw_zenoh puts the literal
+``TypeHashNotSupported`` there (Humble has no type hashes), so a Humble node matches only that
+key.
 
 Publisher GID (as rmw_zenoh's ``liveliness_utils.cpp``): the XXH3-128 hash of the entity's
 whole liveliness key expression, its low 64 bits then its high 64 bits, each little-endian, so
@@ -55,7 +57,7 @@ ATTACHMENT_SIZE = 8 + 8 + 1 + GID_SIZE  # = 33
 _ATTACHMENT = struct.Struct(f"<qqB{GID_SIZE}s")
 _TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _TYPE = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)/(msg|srv|action)/([A-Za-z_][A-Za-z0-9_]*)")
-DISTROS = ("humble", "jazzy", "kilted", "rolling")
+DISTROS = ("humble", "jazzy", "kilted", "lyrical", "rolling")
 HUMBLE_TYPE_HASH = "TypeHashNotSupported"
 LEGACY_ATTACHMENT_SIZE = 77
 _LEGACY_KEYS = (b"sequence_number", b"source_timestamp", b"source_gid")
