@@ -112,8 +112,11 @@ class Project:
             check=check,
         )
 
-    def cid(self, service: str) -> str:
-        out = self.compose("ps", "-q", service, timeout=30).stdout.split()
+    def cid(self, service: str, stopped: bool = False) -> str:
+        """The service's container; ``stopped``: one that has exited too (v2's ``ps`` lists
+        running containers only unless ``-a``; v1 lists all, and takes ``-a`` as well)."""
+        args = ("ps", "-a", "-q", service) if stopped else ("ps", "-q", service)
+        out = self.compose(*args, timeout=30).stdout.split()
         if not out:
             raise StepError(f"{self.name}: no container for service {service}")
         return out[0]
@@ -125,7 +128,7 @@ class Project:
     def wait_healthy(self, services: tuple[str, ...], timeout_s: float) -> float:
         """Wait for every service's healthcheck to pass; returns the seconds it took."""
         t0 = time.monotonic()
-        cids = {s: self.cid(s) for s in services}
+        cids = {s: self.cid(s, stopped=True) for s in services}
         state: dict[str, str] = {}
 
         def all_healthy() -> bool:
@@ -150,7 +153,7 @@ class Project:
             bad = [s for s, v in state.items() if v != "running healthy"]
             raise StepError(
                 f"{self.name}: never healthy in {timeout_s:.0f} s: "
-                + ", ".join(f"{s} ({state[s]})" for s in bad)
+                + ", ".join(f"{s} ({state[s]}{why_not_healthy(cids[s])})" for s in bad)
                 + self.logs(bad)
             ) from None
         return time.monotonic() - t0
@@ -208,6 +211,25 @@ class Project:
         if self.started:
             self.compose("down", "-v", "--remove-orphans", "-t", "5", timeout=600, check=False)
             self.started = False
+
+
+def why_not_healthy(cid: str) -> str:
+    """``; exit code N`` for a container that has exited, ``; last check: ...`` for one whose
+    healthcheck has run (its exit code and the end of its output)."""
+    r = sh(["docker", "inspect", "-f", "{{json .State}}", cid], 30, "docker inspect", check=False)
+    try:
+        st = json.loads(r.stdout)
+    except json.JSONDecodeError:
+        return ""
+    out = ""
+    if st.get("Status") in ("exited", "dead"):
+        out += f"; exit code {st.get('ExitCode')}"
+    checks = (st.get("Health") or {}).get("Log") or []
+    if checks:
+        last = checks[-1]
+        text = " ".join(str(last.get("Output", "")).split())[-200:]
+        out += f"; last check exited {last.get('ExitCode')}: {text!r}"
+    return out
 
 
 class Probe:
@@ -608,6 +630,86 @@ def split(work: Path, tag: str, projects: list[Project], networks: list[str]) ->
     return {"hz_cut": hz_cut, "weights_after_s": took}
 
 
+# -- faults ------------------------------------------------------------------------------------
+
+FAULT_COMPOSE = """\
+# compose-test faults: a service whose healthcheck always fails and one that exits at once.
+services:
+  sick:
+    image: IMAGE
+    init: true
+    entrypoint:
+      - python
+      - -c
+      - "import time; print('sick: up; my healthcheck always fails', flush=True); time.sleep(3600)"
+    healthcheck:
+      test: ["CMD", "python", "-c", "raise SystemExit('sick: check failed')"]
+      interval: 1s
+      timeout: 5s
+      retries: 2
+    volumes: [scratch:/scratch]
+  dead:
+    image: IMAGE
+    init: true
+    restart: "no"
+    entrypoint:
+      - python
+      - -c
+      - "print('dead: exiting with code 3', flush=True); raise SystemExit(3)"
+    healthcheck:
+      test: ["CMD", "true"]
+      interval: 1s
+volumes:
+  scratch: {}
+"""
+FAULT_TIMEOUT_S = 15.0
+
+
+def faults(work: Path, tag: str, projects: list[Project], image: str) -> str:
+    """A project that never turns healthy, through :meth:`Project.wait_healthy` as the run uses
+    it: it must fail within its time-out, naming both services (unhealthy; exited) with their
+    last log lines. What is left behind is checked by :func:`main`'s cleanup, as for the run."""
+    d = work / "fault"
+    d.mkdir()
+    (d / "compose.yaml").write_text(FAULT_COMPOSE.replace("IMAGE", image))
+    p = Project(f"mfrpinp-ct-fault-{tag}", d, ["compose.yaml"], {})
+    projects.append(p)
+    p.up()
+    t0 = time.monotonic()
+    try:
+        p.wait_healthy(("sick", "dead"), FAULT_TIMEOUT_S)
+    except StepError as exc:
+        msg, took = str(exc), time.monotonic() - t0
+    else:
+        raise StepError("faults: a service whose healthcheck always fails was reported healthy")
+    if took > FAULT_TIMEOUT_S + 30:
+        raise StepError(f"faults: never-healthy took {took:.0f} s, time-out {FAULT_TIMEOUT_S} s")
+    # What the cleanup must remove, seen by the same check that then finds nothing.
+    seen = leftovers(tag)
+    kinds = {k: sum(x.startswith(k + " ") for x in seen) for k in ("ps", "network", "volume")}
+    if kinds["ps"] < 2 or not kinds["network"] or not kinds["volume"]:
+        raise StepError(f"faults: before down the leftover check saw only {seen}")
+    first = msg.splitlines()[0]
+    want = [
+        f"{p.name}: never healthy in {FAULT_TIMEOUT_S:.0f} s",
+        "sick (running unhealthy; last check exited 1: 'sick: check failed')",
+        "dead (exited",
+        "; exit code 3",
+        f"--- last log lines of {p.name}/sick ---",
+        "sick: up; my healthcheck always fails",
+        f"--- last log lines of {p.name}/dead ---",
+        "dead: exiting with code 3",
+    ]
+    missing = [w for w in want if w not in msg]
+    if missing:
+        raise StepError(f"faults: the never-healthy report lacks {missing}; it said:\n{msg}")
+    return (
+        f"never-healthy detected in {took:.0f} s (time-out {FAULT_TIMEOUT_S:.0f} s): "
+        f"{first.split(': ', 1)[1]}, with both services' last log lines; before down "
+        f"{kinds['ps']} containers, {kinds['network']} network, {kinds['volume']} volume"
+    )
+
+
 def leftovers(tag: str) -> list[str]:
     found = []
     for kind in ("ps -a", "network ls", "volume ls"):
@@ -624,10 +726,15 @@ def leftovers(tag: str) -> list[str]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--image", required=True)
-    ap.add_argument("--robot-image", required=True)
+    ap.add_argument("--robot-image")
+    ap.add_argument(
+        "--faults", action="store_true", help="the fault checks (from --image) instead of the run"
+    )
     ap.add_argument("--no-split", action="store_true", help="the laptop deployment only")
     ap.add_argument("--no-laptop", action="store_true", help="the split deployment only")
     a = ap.parse_args()
+    if not a.faults and not a.robot_image:
+        ap.error("--robot-image is needed for the run")
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # run the cleanup below
     tag = f"{os.getpid()}"
     work = Path(tempfile.mkdtemp(prefix="mfrpinp-compose-"))
@@ -635,11 +742,15 @@ def main() -> int:
     networks: list[str] = []
     code = 1
     fig = None
+    fault = ""
     try:
-        prepare(work, a.image, a.robot_image)
-        fig = None if a.no_laptop else laptop(work, tag, projects)
-        if not a.no_split:
-            split(work, tag, projects, networks)
+        if a.faults:
+            fault = faults(work, tag, projects, a.image)
+        else:
+            prepare(work, a.image, a.robot_image)
+            fig = None if a.no_laptop else laptop(work, tag, projects)
+            if not a.no_split:
+                split(work, tag, projects, networks)
         code = 0
     except StepError as exc:
         print(f"compose-test: FAILED: {exc}", file=sys.stderr)
@@ -665,7 +776,9 @@ def main() -> int:
         if left:
             print(f"compose-test: FAILED: left behind: {left}", file=sys.stderr)
             code = 1
-    if code == 0 and fig is None:
+    if code == 0 and a.faults:
+        print(f"compose-test: faults: {fault}; down: nothing left behind")
+    elif code == 0 and fig is None:
         print("compose: split only (--no-laptop); laptop not run")
     elif code == 0:
         print(

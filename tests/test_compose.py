@@ -262,3 +262,47 @@ def test_compose_test_fails_loudly_when_the_engine_does_not_start(tmp_path):
     pidfile = tmp_path / "cache" / "docker.pid"
     if pidfile.exists() and pidfile.read_text().strip():
         assert not Path(f"/proc/{pidfile.read_text().strip()}").exists()
+
+
+def test_compose_test_fails_at_once_when_no_engine_is_reachable(tmp_path):
+    """MFRPINP_DOCKER_NO_START=1 with DOCKER_HOST at a socket nobody serves (no file there; a
+    socket bound but not listening; one that accepts and never answers): the script says the
+    engine is not reachable, shows what `docker info` said, exits 1 within a bounded time (the
+    silent one: its 10 s time-out) and installs or starts nothing."""
+    import socket
+    import time
+
+    bound = socket.socket(socket.AF_UNIX)
+    bound.bind(str(tmp_path / "bound.sock"))  # connect: refused
+    silent = socket.socket(socket.AF_UNIX)
+    silent.bind(str(tmp_path / "silent.sock"))
+    silent.listen(8)  # connect: accepted by the kernel; nothing ever reads or answers
+    try:
+        for name, says, most_s in (
+            ("none.sock", "", 8),
+            ("bound.sock", "", 8),
+            ("silent.sock", "(docker info: no answer in 10 s)", 25),
+        ):
+            host = f"unix://{tmp_path}/{name}"
+            t0 = time.monotonic()
+            r = _compose_test(
+                tmp_path, "--build-only", DOCKER_HOST=host, MFRPINP_DOCKER_NO_START="1"
+            )
+            took = time.monotonic() - t0
+            assert r.returncode == 1, (name, r.stdout, r.stderr)
+            assert (
+                f"compose-test: FAILED at engine: the Docker engine is not reachable at {host} "
+                "(MFRPINP_DOCKER_NO_START=1: nothing is installed or started)"
+            ) in r.stderr, r.stderr
+            assert f"--- last lines of {tmp_path}/cache/engine.log ---" in r.stderr
+            assert says in r.stderr
+            if shutil.which("docker") and not says:  # docker's own words, whatever they are
+                tail = r.stderr.split("engine.log ---\n", 1)[1]
+                assert "connect" in tail.lower() or "docker" in tail.lower(), tail
+            assert took < most_s, (name, took)
+            assert "installing" not in r.stdout and "started dockerd" not in r.stdout
+            cache = tmp_path / "cache"
+            assert not (cache / "dockerd.log").exists() and not (cache / "apt.log").exists()
+    finally:
+        bound.close()
+        silent.close()
