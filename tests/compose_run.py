@@ -51,6 +51,10 @@ class StepError(Exception):
     """A step failed; the message says which."""
 
 
+class TimeoutStepError(StepError):
+    """:func:`wait_until` ran out of time."""
+
+
 def sh(
     cmd: list[str],
     timeout: float,
@@ -79,7 +83,7 @@ def wait_until(pred: Callable[[], object], timeout_s: float, what: str, poll_s: 
         if v:
             return v
         if time.monotonic() > deadline:
-            raise StepError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+            raise TimeoutStepError(f"timed out after {timeout_s:.0f} s waiting for {what}")
         time.sleep(poll_s)
 
 
@@ -149,7 +153,7 @@ class Project:
 
         try:
             wait_until(all_healthy, timeout_s, f"{self.name}: all services healthy", poll_s=1.0)
-        except StepError:
+        except TimeoutStepError:  # not a `docker inspect` that failed: that one says so itself
             bad = [s for s, v in state.items() if v != "running healthy"]
             raise StepError(
                 f"{self.name}: never healthy in {timeout_s:.0f} s: "
@@ -685,7 +689,7 @@ def faults(work: Path, tag: str, projects: list[Project], image: str) -> str:
     if took > FAULT_TIMEOUT_S + 30:
         raise StepError(f"faults: never-healthy took {took:.0f} s, time-out {FAULT_TIMEOUT_S} s")
     # What the cleanup must remove, seen by the same check that then finds nothing.
-    seen = leftovers(tag)
+    seen = leftovers(tag, project=p.name)
     kinds = {k: sum(x.startswith(k + " ") for x in seen) for k in ("ps", "network", "volume")}
     if kinds["ps"] < 2 or not kinds["network"] or not kinds["volume"]:
         raise StepError(f"faults: before down the leftover check saw only {seen}")
@@ -704,21 +708,31 @@ def faults(work: Path, tag: str, projects: list[Project], image: str) -> str:
     if missing:
         raise StepError(f"faults: the never-healthy report lacks {missing}; it said:\n{msg}")
     return (
-        f"never-healthy detected in {took:.0f} s (time-out {FAULT_TIMEOUT_S:.0f} s): "
-        f"{first.split(': ', 1)[1]}, with both services' last log lines; before down "
+        f'never-healthy detected in {took:.0f} s: "{first.split(": ", 1)[1]}", with both '
+        "services' last log lines (the time-out's 15 s, then compose ps/logs); before down "
         f"{kinds['ps']} containers, {kinds['network']} network, {kinds['volume']} volume"
     )
 
 
-def leftovers(tag: str) -> list[str]:
+def leftovers(tag: str, project: str = "") -> list[str]:
+    """Containers, networks and volumes named ``mfrpinp-ct-*`` (any run's), or those of one
+    compose ``project`` (its label); a listing that fails is reported as one entry."""
+    flt = f"label=com.docker.compose.project={project}" if project else "name=mfrpinp-ct-"
     found = []
-    for kind in ("ps -a", "network ls", "volume ls"):
+    for kind, fmt in (
+        ("ps -a", "{{.Names}}"),
+        ("network ls", "{{.Name}}"),
+        ("volume ls", "{{.Name}}"),
+    ):
         r = sh(
-            ["docker", *kind.split(), "-q", "--filter", "name=mfrpinp-ct-"],
+            ["docker", *kind.split(), "--filter", flt, "--format", fmt],
             30,
             f"docker {kind}",
             check=False,
         )
+        if r.returncode != 0:  # no answer is no proof that nothing is left
+            said = " ".join((r.stdout + r.stderr).split())[-300:]
+            found.append(f"{kind.split()[0]} ? (docker {kind} exited {r.returncode}: {said})")
         found += [f"{kind.split()[0]} {x}" for x in r.stdout.split()]
     return found
 
