@@ -3,7 +3,7 @@
 For each log: high-fidelity states (the ground-truth UKF over the whole log,
 :func:`mfrpinp.core.groundtruth.fuse_log`; with ``hf="truth"`` the log's truth stream), then
 samples by
-:func:`mfrpinp.core.features.samples_from_hf`, split in time (the final
+:func:`mfrpinp.core.log_samples.log_samples`, split in time (the final
 ``train.heldout_fraction`` of every log is held out). Normalisation is fitted on the
 training split only. Writes ``OUT/checkpoint/`` (safetensors + JSON), ``OUT/curves.csv``,
 ``OUT/rmse.png``, ``OUT/nll.png`` and ``OUT/summary.json``.
@@ -19,26 +19,17 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
 from mfrpinp.config import Config
-from mfrpinp.core.features import (
-    FeatureStats,
-    Samples,
-    log_imu_features,
-    samples_from_hf,
-    split_heldout,
-)
-from mfrpinp.core.groundtruth import fuse_log
-from mfrpinp.core.label_smoother import hf_label_states
+from mfrpinp.core.features import FeatureStats, Samples, split_heldout
+from mfrpinp.core.log_samples import HfMode, TrainingInputError, log_samples
 from mfrpinp.core.streams import SensorLog
-from mfrpinp.errors import MfrpinpError
 
 log = logging.getLogger(__name__)
 
-HfMode = Literal["auto", "truth", "ukf"]
 CURVE_FIELDS = (
     "iteration",
     "loss",
@@ -54,58 +45,12 @@ CURVE_FIELDS = (
 )
 
 
-class TrainingInputError(MfrpinpError):
-    """The logs cannot be turned into training data (no HF source, too short …)."""
-
-
 @dataclass
 class LogData:
     name: str
     hf_source: str
     train: Samples
     heldout: Samples
-
-
-def hf_states(
-    sensor_log: SensorLog, cfg: Config, mode: HfMode = "auto", name: str = "log"
-) -> tuple[np.ndarray, np.ndarray, str]:
-    """High-fidelity ``(stamp_ns [M], state [M, 6], source)`` for one log.
-
-    ``auto`` and ``ukf``: the offline ground-truth filter over the log's own sensors (``ukf``
-    is kept as a name for scripts); ``truth``: the log's truth stream (a simulator's).
-    """
-    if mode in ("auto", "ukf"):
-        try:
-            fused = fuse_log(sensor_log, cfg)
-        except ValueError as exc:
-            raise TrainingInputError(f"{name}: the ground-truth filter failed: {exc}") from None
-        return fused.stamp_ns, fused.state, "ukf"
-    if sensor_log.truth is not None:
-        return sensor_log.truth.stamp_ns, sensor_log.truth.state, "truth"
-    raise TrainingInputError(f"{name}: no high-fidelity states: the log has no truth stream")
-
-
-def log_samples(
-    sensor_log: SensorLog, cfg: Config, hf: HfMode = "auto", name: str = "log"
-) -> tuple[Samples, str]:
-    """Every labelled sample of one log and the HF source used (offline training, seed logs).
-    Fused states are read through the label operator (``train.labels``: smoothed by default);
-    a simulator's truth as it is."""
-    stamp, state, source = hf_states(sensor_log, cfg, hf, name)
-    if source == "ukf":
-        state = hf_label_states(cfg, stamp, state)
-    s = samples_from_hf(
-        sensor_log.wheels.stamp_ns,
-        sensor_log.wheels.omega,
-        stamp,
-        state,
-        cfg.robot,
-        cfg.model.context_len,
-        cfg.model.hf_max_age_s,
-        cfg.model.max_step_s,
-        imu=log_imu_features(sensor_log.wheels.stamp_ns, sensor_log.imu, cfg.model.imu_age),
-    )
-    return s.select(s.has_label), source
 
 
 def prepare(logs: Sequence[tuple[str, SensorLog]], cfg: Config, hf: HfMode) -> list[LogData]:

@@ -166,8 +166,8 @@ def test_every_counter_exists_from_construction_and_no_key_appears_later(log):
     at 0, and driving the estimator through what it counts adds no key."""
     from mfrpinp.core.estimator import COUNTERS
     from mfrpinp.core.features import FeatureStats
+    from mfrpinp.core.log_samples import log_samples
     from mfrpinp.core.model.networks import MFRPINP
-    from mfrpinp.training_run import log_samples
 
     assert len(set(COUNTERS)) == len(COUNTERS)
     est = OnlineEstimator(CFG)
@@ -282,8 +282,8 @@ def test_guard_rails_refuse_a_velocity_correction_far_beyond_the_training_scale(
 
 def test_the_estimator_takes_the_correction_scale_from_the_model(log):
     from mfrpinp.core.features import FeatureStats
+    from mfrpinp.core.log_samples import log_samples
     from mfrpinp.core.model.networks import MFRPINP
-    from mfrpinp.training_run import log_samples
 
     samples, _ = log_samples(log, CFG, "truth")
     model = MFRPINP(CFG.model, FeatureStats.fit(samples))

@@ -443,16 +443,16 @@ def test_train_cli_without_hf_states_fails_clearly(tmp_path):
 
 
 def test_hf_source_is_the_ground_truth_filter_unless_truth_is_asked_for():
-    from mfrpinp import training_run
+    from mfrpinp.core import log_samples
     from mfrpinp.core.groundtruth import fuse_log
 
     sl = simulate(Config(), 3.0, seed=4)
-    stamp, state, src = training_run.hf_states(sl, Config(), "auto")
+    stamp, state, src = log_samples.hf_states(sl, Config(), "auto")
     fused = fuse_log(sl, Config())
     assert src == "ukf" and np.array_equal(state, fused.state)
     assert np.array_equal(stamp, fused.stamp_ns)
-    assert training_run.hf_states(sl, Config(), "ukf")[2] == "ukf"
-    stamp, state, src = training_run.hf_states(sl, Config(), "truth")
+    assert log_samples.hf_states(sl, Config(), "ukf")[2] == "ukf"
+    stamp, state, src = log_samples.hf_states(sl, Config(), "truth")
     assert src == "truth" and np.array_equal(state, sl.truth.state)
 
 

@@ -133,8 +133,8 @@ def identify(
         raise typer.BadParameter("use auto, ukf or truth", param_hint="--hf")
     from mfrpinp.core.identify import PARAMS
     from mfrpinp.core.identify import identify as fit
+    from mfrpinp.core.log_samples import hf_states
     from mfrpinp.io.logs import open_log
-    from mfrpinp.training_run import hf_states
 
     data = open_log(log, cfg)
     stamp, state, source = hf_states(data, cfg, hf, str(log))  # type: ignore[arg-type]

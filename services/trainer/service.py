@@ -38,6 +38,7 @@ from mfrpinp.bus.qos import BULK, SENSOR
 from mfrpinp.bus.service import ServiceRuntime
 from mfrpinp.config import Config
 from mfrpinp.core.features import FeatureStats, Samples
+from mfrpinp.core.log_samples import TrainingInputError, log_samples
 from mfrpinp.core.model.trainer import Trainer
 from mfrpinp.core.online_samples import OnlineSampleBuilder
 from mfrpinp.core.recursion_samples import RecentStreams, online_recursion_samples
@@ -54,7 +55,6 @@ from mfrpinp.io.checkpoint import (
 from mfrpinp.io.keys import KeyFileError, signer_from_config
 from mfrpinp.io.replay import load_replay, save_replay
 from mfrpinp.schemas import Estimate, FusedState, Imu, Weights, Wheels
-from mfrpinp.training_run import TrainingInputError, log_samples
 
 log = logging.getLogger(__name__)
 
