@@ -90,9 +90,9 @@ def bench_codec(_: argparse.Namespace) -> None:
 
 
 def bench_bus(args: argparse.Namespace) -> None:
+    from mfrpinp.apps.launcher import wait_port
     from mfrpinp.bus.bus import Bus
     from mfrpinp.config import load_config
-    from mfrpinp.launcher import wait_port
     from mfrpinp.schemas import Wheels
 
     with socket.socket() as s:
@@ -290,8 +290,8 @@ def bench_inference(_: argparse.Namespace) -> None:
 
 
 def bench_suite(args: argparse.Namespace) -> None:
-    """The issue-#6 figures (`mfrpinp bench --out`): one source, mfrpinp/benchmark.py."""
-    from mfrpinp.benchmark import run_bench
+    """The issue-#6 figures (`mfrpinp bench --out`): one source, mfrpinp/apps/benchmark.py."""
+    from mfrpinp.apps.benchmark import run_bench
 
     run_bench("bench.json", (), max(args.seconds, 10.0))
     print("suite: wrote bench.json")

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 
+from mfrpinp.apps.launcher import wait_port
 from mfrpinp.bus.bus import Bus
 from mfrpinp.config import Config, ZenohConfig, load_config
-from mfrpinp.launcher import wait_port
 
 FIXTURES = Path(__file__).parent / "fixtures"
 WARTHOG_HEAD = FIXTURES / "warthog-grass-a-head.csv"

@@ -8,11 +8,11 @@ import threading
 import pytest
 
 from conftest import wait_for
+from mfrpinp.apps.monitor import TopicMonitor
 from mfrpinp.bus.bus import Bus
 from mfrpinp.bus.qos import SENSOR_LOSSLESS
 from mfrpinp.bus.session import zenoh_config
 from mfrpinp.config import ZenohConfig
-from mfrpinp.monitor import TopicMonitor
 from mfrpinp.schemas import Wheels, encode
 
 KEY = "mfrpinp/test/sensors/wheels"

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+from mfrpinp.apps.launcher import SERVICES, process_specs
 from mfrpinp.config import load_config
-from mfrpinp.launcher import SERVICES, process_specs
 
 ROOT = Path(__file__).resolve().parent.parent
 COMPOSE = ROOT / "compose.yaml"

@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from mfrpinp.apps.dashboard import denial_figures
 from mfrpinp.config import ConfigError, load_config
 from mfrpinp.core.groundtruth import GroundTruthFuser
 from mfrpinp.core.sim import simulate
 from mfrpinp.core.streams import merged_events
 from mfrpinp.core.units import NS
-from mfrpinp.dashboard import denial_figures
 
 
 def test_the_denial_schedule_withholds_the_end_of_every_period():

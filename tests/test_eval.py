@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from mfrpinp.apps.evaluation import report_schema
+from mfrpinp.apps.evaluation.runner import ALL_MODELS, run_eval
+from mfrpinp.apps.evaluation.scenarios import REPO, ScenarioError, build_scenario
 from mfrpinp.cli import app
-from mfrpinp.evaluation import report_schema
-from mfrpinp.evaluation.runner import ALL_MODELS, run_eval
-from mfrpinp.evaluation.scenarios import REPO, ScenarioError, build_scenario
 from mfrpinp.io.tum import tum_position_ape
 
 FIXTURE = Path(__file__).parent / "fixtures" / "warthog-grass-a-head.csv"
@@ -225,7 +225,7 @@ def test_trajectories_run_the_shipped_estimator_with_hf_withheld_in_the_denial()
 
 
 def test_splits_are_cut_by_usable_samples_not_by_time():
-    from mfrpinp.evaluation.runner import split_times
+    from mfrpinp.apps.evaluation.runner import split_times
 
     sc = build_scenario("sim-stationary", seed=0, quick=True, overrides=TINY, duration=40)
     w = sc.log.wheels.stamp_ns
@@ -252,8 +252,8 @@ class _FakeSamples:
 
 
 def test_the_icp_reference_puts_raw_icp_poses_at_the_nearest_wheel_rows():
+    from mfrpinp.apps.evaluation.runner import icp_reference
     from mfrpinp.core.groundtruth import fuse_log
-    from mfrpinp.evaluation.runner import icp_reference
 
     sc = build_scenario("sim-stationary", seed=0, quick=True, overrides=TINY, duration=30)
     sl = sc.log

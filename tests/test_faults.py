@@ -25,9 +25,9 @@ import zenoh
 from deployment import SMALL
 
 from conftest import Collected, free_port, mfrpinp_cmd, wait_for
+from mfrpinp.apps.launcher import wait_port
 from mfrpinp.bus.bus import Bus
 from mfrpinp.config import ZenohConfig
-from mfrpinp.launcher import wait_port
 from mfrpinp.schemas import SUPPORTED_VERSIONS, Health, Keys, Weights, encode
 
 pytestmark = pytest.mark.slow
@@ -377,7 +377,7 @@ def test_up_stops_cleanly_after_the_faults(run):
 def test_supervisor_restarts_abnormal_exits_only(tmp_path):
     """The supervisor alone: a process that fails is restarted with back-off, a clean exit is
     left alone, and processes.json says so."""
-    from mfrpinp.launcher import ProcessSpec, Supervisor, _spawn
+    from mfrpinp.apps.launcher import ProcessSpec, Supervisor, _spawn
 
     specs = [ProcessSpec("fails", ("no-such-command",)), ProcessSpec("done", ("config",))]
     procs = {s.name: _spawn(s, [], tmp_path) for s in specs}

@@ -21,11 +21,11 @@ import numpy as np
 import pytest
 
 from conftest import free_port, mfrpinp_cmd, stop_process, wait_for
+from mfrpinp.apps.launcher import wait_port
 from mfrpinp.bus.bus import Bus
 from mfrpinp.core.conformal import sidak_z
 from mfrpinp.core.signing import Signer
 from mfrpinp.io.keys import load_private_key
-from mfrpinp.launcher import wait_port
 from mfrpinp.schemas import Estimate, FusedState, Keys, Quantile, Wheels, encode
 
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]  # what current clients offer
@@ -523,13 +523,13 @@ def test_up_with_foxglove_serves_the_running_system(tmp_path: Path):
 
 
 def test_the_shipped_layout_is_the_default_configs_and_names_real_fields():
-    from mfrpinp.config import load_config
-    from mfrpinp.liveview import (
+    from mfrpinp.apps.liveview import (
         CALIBRATION_SCHEMA,
         ESTIMATE_STATS_SCHEMA,
         layout_json,
         topic_names,
     )
+    from mfrpinp.config import load_config
 
     cfg = load_config(env={})
     shipped = Path(__file__).resolve().parent.parent / "docs" / "foxglove-layout.json"

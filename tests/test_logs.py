@@ -208,7 +208,7 @@ def test_plot_tells_run_outputs_from_logs(tmp_path):
     from mcap.writer import Writer
     from rosbag_writer import T0_NS, BagData, write
 
-    from mfrpinp.plot import is_run
+    from mfrpinp.apps.plot import is_run
 
     run = tmp_path / "run"
     run.mkdir()

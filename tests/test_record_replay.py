@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from conftest import WARTHOG_HEAD, wait_for
+from mfrpinp.apps.plot import coverage, load_run, plot_run
 from mfrpinp.config import load_config
 from mfrpinp.core.sim import simulate
 from mfrpinp.io.logs import open_log
@@ -28,7 +29,6 @@ from mfrpinp.io.mcap_record import (
     recording_counts,
     to_json,
 )
-from mfrpinp.plot import coverage, load_run, plot_run
 from mfrpinp.schemas import Estimate, FusedState, Keys, Weights
 
 KEYS = Keys("mfrpinp", "sim0")

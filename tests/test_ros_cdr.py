@@ -266,7 +266,7 @@ def test_core_system_needs_neither_rosbags_nor_mcap():
         "import sys; sys.modules['rosbags'] = None; sys.modules['mcap'] = None\n"
         "from mfrpinp.config import load_config\n"
         "from mfrpinp.services.sensors.service import load_source\n"
-        "import mfrpinp.services.inference.service, mfrpinp.cli, mfrpinp.launcher\n"
+        "import mfrpinp.services.inference.service, mfrpinp.cli, mfrpinp.apps.launcher\n"
         "print(load_source(load_config(env={}), 'sim', 1.0, 0).counts()['wheels'])\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

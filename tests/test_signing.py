@@ -14,6 +14,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from cryptography.hazmat.primitives.serialization import Encoding, NoEncryption, PrivateFormat
 
 from conftest import mfrpinp_cmd
+from mfrpinp.apps.launcher import ephemeral_key_sets, remove_ephemeral_key
 from mfrpinp.config import ConfigError, load_config
 from mfrpinp.core.signing import ModelGate, Signer, TrustedKeys, Verdict, public_key_id
 from mfrpinp.io.keys import (
@@ -24,7 +25,6 @@ from mfrpinp.io.keys import (
     load_trusted_keys,
     signer_from_config,
 )
-from mfrpinp.launcher import ephemeral_key_sets, remove_ephemeral_key
 from mfrpinp.schemas import DecodeError, Quantile, Weights, decode, encode, signed_bytes
 
 

@@ -63,9 +63,9 @@ def eval_(
     setup(None, None, log_level, "eval")  # logging only: the scenario builds its own config
     if labels not in ("ukf", "truth"):
         raise typer.BadParameter("use ukf or truth", param_hint="--labels")
-    from mfrpinp.evaluation.report import seed_summary
-    from mfrpinp.evaluation.runner import run_eval
-    from mfrpinp.evaluation.scenarios import build_scenario
+    from mfrpinp.apps.evaluation.report import seed_summary
+    from mfrpinp.apps.evaluation.runner import run_eval
+    from mfrpinp.apps.evaluation.scenarios import build_scenario
 
     reports = []  # a ScenarioError / EvalInputError (MfrpinpErrors) exits 2 with its message
     for k in range(seed, seed + seeds):
@@ -105,7 +105,7 @@ def bench(
     highest sustained sensor rate, training it/s at batch 2000, and the five services over
     Zenoh at 50 Hz while the trainer trains (sensor->estimate latency, resident memory)."""
     setup(None, None, log_level, "bench")
-    from mfrpinp.benchmark import SECTIONS, run_bench
+    from mfrpinp.apps.benchmark import SECTIONS, run_bench
 
     bad = [s for s in (only or []) if s not in SECTIONS]
     if bad:

@@ -102,7 +102,7 @@ def train(
     """Train the MFR-PINP model offline on logs; write a checkpoint, curves.csv and PNG plots."""
     if hf not in ("auto", "ukf", "truth"):
         raise typer.BadParameter("use auto, ukf or truth", param_hint="--hf")
-    from mfrpinp.training_run import run_training
+    from mfrpinp.apps.training_run import run_training
 
     s = run_training(cfg, log, out, iterations, seed, hf, progress)  # type: ignore[arg-type]
     f, b = s["final"], s["baselines"]
@@ -182,7 +182,7 @@ def plot(
 ) -> None:
     """A run: trajectory with uncertainty band, per-state error and coverage over time. A sensor
     log: its streams (wheel speeds, IMU yaw rate, ICP/VO/truth paths), one line each. To PNG."""
-    from mfrpinp.plot import PlotInputError, describe_log, is_run, plot_log, plot_run
+    from mfrpinp.apps.plot import PlotInputError, describe_log, is_run, plot_log, plot_run
 
     if not run.exists():
         raise PlotInputError(f"{run}: no such file or folder")

@@ -66,7 +66,7 @@ def topics(
     ] = False,
 ) -> None:
     """Show the keys being published, their rates and the services alive (like `ros2 topic hz`)."""
-    from mfrpinp.monitor import TopicMonitor, render_table
+    from mfrpinp.apps.monitor import TopicMonitor, render_table
 
     mon = TopicMonitor(cfg.zenoh, cfg.key_prefix, window)
     t0 = time.monotonic()
@@ -125,7 +125,7 @@ def foxglove_(
     In Foxglove: Open connection -> Foxglove WebSocket -> the URL (default ws://127.0.0.1:8765);
     docs/foxglove-layout.json is a ready layout. Needs the `viz` extra (foxglove-sdk).
     """
-    from mfrpinp.liveview import layout_json, run_foxglove
+    from mfrpinp.apps.liveview import layout_json, run_foxglove
 
     if layout is not None:
         try:
@@ -196,7 +196,7 @@ def up(
             raise typer.BadParameter("need 0 < LENGTH < PERIOD", param_hint="--deny-hf")
         set_ += [f"sim.deny_hf_period_s={period:g}", f"sim.deny_hf_s={length:g}"]
     cfg = setup(config, set_, log_level, "up")
-    from mfrpinp.launcher import run_up
+    from mfrpinp.apps.launcher import run_up
 
     if run_dir is None:
         run_dir = Path("runs") / time.strftime("%Y%m%d-%H%M%S")

@@ -36,7 +36,7 @@ from mfrpinp.errors import MfrpinpError
 SCENARIOS = ("sim-stationary", "sim-terrain-change", "sim-hf-denied", "warthog", "bag")
 # Scenarios that read a real log (``--log``); the others simulate theirs.
 LOG_SCENARIOS = ("warthog", "bag")
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 
 class ScenarioError(MfrpinpError):

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from mfrpinp.evaluation.report import LABELS
+from mfrpinp.apps.evaluation.report import LABELS
 
 
 def write_plots(

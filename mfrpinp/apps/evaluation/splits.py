@@ -10,9 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mfrpinp.apps.evaluation.scenarios import Scenario
 from mfrpinp.core.features import Samples
 from mfrpinp.core.units import NS
-from mfrpinp.evaluation.scenarios import Scenario
 
 # Staggered calibration denials (:func:`calib_segments`): for checkpoint selection, and for the
 # trajectory band. A denial's steps are one draw of its anchor's error and of the drift that

@@ -239,7 +239,7 @@ def run_up(
     from rich.console import Console
     from rich.live import Live
 
-    from mfrpinp.dashboard import SystemMonitor
+    from mfrpinp.apps.dashboard import SystemMonitor
     from mfrpinp.io.keys import KeyFileError, load_trusted_keys
 
     console = Console()

@@ -17,6 +17,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mfrpinp.apps.evaluation.prepare import EvalData, EvalInputError
+from mfrpinp.apps.evaluation.scenarios import Scenario
+from mfrpinp.apps.evaluation.splits import CALIB_STARTS, calib_segments, even
+from mfrpinp.apps.evaluation.trajectories import DenialReplay
 from mfrpinp.config import Config
 from mfrpinp.core.baselines import DkfTrainer, dkf_predictor
 from mfrpinp.core.conformal import (
@@ -33,10 +37,6 @@ from mfrpinp.core.model import Trainer, predict_states
 from mfrpinp.core.recursion_samples import denial_windows, recursion_samples
 from mfrpinp.core.stats import gaussian_nll, paper_rmse
 from mfrpinp.core.units import NS
-from mfrpinp.evaluation.prepare import EvalData, EvalInputError
-from mfrpinp.evaluation.scenarios import Scenario
-from mfrpinp.evaluation.splits import CALIB_STARTS, calib_segments, even
-from mfrpinp.evaluation.trajectories import DenialReplay
 from mfrpinp.io.checkpoint import save_checkpoint
 
 # × inference.process_noise_scale, tried on the calibration denials

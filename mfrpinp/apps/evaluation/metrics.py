@@ -1,5 +1,5 @@
 """The report's figures: one-step metrics on the held-out test samples, and the coverage and
-error figures of the HF-denied trajectories (:mod:`mfrpinp.evaluation.trajectories`).
+error figures of the HF-denied trajectories (:mod:`mfrpinp.apps.evaluation.trajectories`).
 
 Every array here is in the state order ``(x, y, θ, ẋ, ẏ, θ̇)`` [m, m, rad, m/s, m/s, rad/s];
 errors are :func:`~mfrpinp.core.features.state_error` (θ wrapped).
@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from mfrpinp.apps.evaluation.splits import Split
 from mfrpinp.config import Config
 from mfrpinp.core.conformal import (
     ConformalCalibrator,
@@ -31,12 +32,11 @@ from mfrpinp.core.stats import (
     paper_rmse,
     rmse_by_state,
 )
-from mfrpinp.evaluation.splits import Split
 from mfrpinp.io.tum import position_ape
 
 if TYPE_CHECKING:
-    from mfrpinp.evaluation.pipeline import Band
-    from mfrpinp.evaluation.trajectories import SegmentRuns
+    from mfrpinp.apps.evaluation.pipeline import Band
+    from mfrpinp.apps.evaluation.trajectories import SegmentRuns
 
 LEARNED = ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci", "dkf")
 ALL_MODELS = ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci", "dkf", "ukf_lf", "g1", "g2")

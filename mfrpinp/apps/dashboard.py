@@ -16,13 +16,13 @@ from typing import Any
 
 import numpy as np
 
+from mfrpinp.apps.monitor import TopicMonitor, render_table
 from mfrpinp.bus.bus import Bus
 from mfrpinp.config import Config
 from mfrpinp.core.conformal import residuals, sidak_z
 from mfrpinp.core.hf_drift import world_std
 from mfrpinp.core.signing import TrustedKeys, Verdict
 from mfrpinp.core.stats import box_coverage, latency_percentiles, paper_rmse
-from mfrpinp.monitor import TopicMonitor, render_table
 from mfrpinp.schemas import Estimate, FusedState, Health, Keys, Quantile
 
 WINDOW = 500  # estimates in the rolling figures

@@ -468,9 +468,9 @@ def _fresh_inference(
 
 def bench_system(seconds: float = 30.0, warmup_timeout_s: float = 240.0) -> dict[str, Any]:
     """The services over Zenoh at 50 Hz while the trainer trains (module docstring)."""
+    from mfrpinp.apps.launcher import ephemeral_key_sets, process_specs, stop_all, wait_port
     from mfrpinp.bus.bus import Bus
     from mfrpinp.config import load_config
-    from mfrpinp.launcher import ephemeral_key_sets, process_specs, stop_all, wait_port
     from mfrpinp.schemas import Estimate, Health
 
     with socket.socket() as so:

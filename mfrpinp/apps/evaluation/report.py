@@ -1,5 +1,5 @@
 """report.md of ``eval``: the paper's three tables for our run, and more (the PNGs:
-:mod:`mfrpinp.evaluation.plots`)."""
+:mod:`mfrpinp.apps.evaluation.plots`)."""
 
 from __future__ import annotations
 

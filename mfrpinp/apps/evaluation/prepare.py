@@ -8,6 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mfrpinp.apps.evaluation.scenarios import Scenario
+from mfrpinp.apps.evaluation.splits import Split, segments, split_samples, split_times
 from mfrpinp.config import Config
 from mfrpinp.core.conformal import ConformalCalibrator
 from mfrpinp.core.estimator_replay import ReplayStreams
@@ -17,8 +19,6 @@ from mfrpinp.core.hf_drift import travelled_m
 from mfrpinp.core.label_smoother import hf_label_states
 from mfrpinp.core.streams import FusedStream, SensorLog
 from mfrpinp.errors import MfrpinpError
-from mfrpinp.evaluation.scenarios import Scenario
-from mfrpinp.evaluation.splits import Split, segments, split_samples, split_times
 
 
 class EvalInputError(MfrpinpError):

@@ -18,6 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from mfrpinp.apps.evaluation.prepare import EvalData
+from mfrpinp.apps.evaluation.scenarios import Scenario
 from mfrpinp.config import Config
 from mfrpinp.core.estimator import Predict
 from mfrpinp.core.estimator_replay import EstimatorRun, replay_estimator
@@ -26,8 +28,6 @@ from mfrpinp.core.physics import g1, g2
 from mfrpinp.core.stats import paper_rmse
 from mfrpinp.core.streams import FusedStream, OdomStream, SensorLog
 from mfrpinp.core.units import NS
-from mfrpinp.evaluation.prepare import EvalData
-from mfrpinp.evaluation.scenarios import Scenario
 from mfrpinp.io.tum import write_tum
 
 ESTIMATORS = ("mfrpinp", "dkf", "filter_g2")  # run through the shipped OnlineEstimator
@@ -39,7 +39,7 @@ class DenialReplay:
 
     ``estimators[name]``: ``(model, predict)`` (``(None, None)``: the physics filter around
     g2); ``served_cfg[name]``: the config each is served with once its process-noise scale is
-    chosen (:func:`mfrpinp.evaluation.pipeline.calibrate_band`; before that, ``data.cfg``).
+    chosen (:func:`mfrpinp.apps.evaluation.pipeline.calibrate_band`; before that, ``data.cfg``).
     """
 
     sc: Scenario

@@ -59,10 +59,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from mfrpinp.core.conformal import sidak_z
-from mfrpinp.core.units import NS
-from mfrpinp.evaluation.goals import goals
-from mfrpinp.evaluation.metrics import (
+from mfrpinp.apps.evaluation.goals import goals
+from mfrpinp.apps.evaluation.metrics import (
     ALL_MODELS,
     HORIZONS_S,
     LEARNED,
@@ -72,7 +70,7 @@ from mfrpinp.evaluation.metrics import (
     trajectory_coverage,
     trajectory_models,
 )
-from mfrpinp.evaluation.pipeline import (
+from mfrpinp.apps.evaluation.pipeline import (
     PROCESS_NOISE_SCALES,
     Band,
     Trained,
@@ -81,16 +79,18 @@ from mfrpinp.evaluation.pipeline import (
     save_served_model,
     train_and_select,
 )
-from mfrpinp.evaluation.prepare import EvalData, EvalInputError, prepare
-from mfrpinp.evaluation.scenarios import Scenario
-from mfrpinp.evaluation.splits import CALIB_STARTS, Split, split_times
-from mfrpinp.evaluation.trajectories import (
+from mfrpinp.apps.evaluation.prepare import EvalData, EvalInputError, prepare
+from mfrpinp.apps.evaluation.scenarios import Scenario
+from mfrpinp.apps.evaluation.splits import CALIB_STARTS, Split, split_times
+from mfrpinp.apps.evaluation.trajectories import (
     ESTIMATORS,
     SegmentRuns,
     icp_reference,
     run_segments,
     trajectory_reference,
 )
+from mfrpinp.core.conformal import sidak_z
+from mfrpinp.core.units import NS
 
 # The names other code and tests import from here; the work is done in the modules above.
 __all__ = [
@@ -130,7 +130,7 @@ def run_eval(
     Raises:
         EvalInputError: the log is too short for a part, a segment or the band.
     """
-    from mfrpinp.evaluation.report import write_markdown
+    from mfrpinp.apps.evaluation.report import write_markdown
 
     torch.set_num_threads(1)  # comparable per-step latencies, and a fair share of the CPU
     torch.manual_seed(seed)
@@ -261,7 +261,7 @@ def _plots(
 ) -> None:
     """Plots: convergence, the first segment's trajectories with MFR-PINP+SC's band, and the
     rolling one-step coverage against the test samples' log time [s]."""
-    from mfrpinp.evaluation.plots import write_plots
+    from mfrpinp.apps.evaluation.plots import write_plots
 
     sig_first = None
     if runs.std["mfrpinp"]:
