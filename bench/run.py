@@ -290,8 +290,8 @@ def bench_inference(_: argparse.Namespace) -> None:
 
 
 def bench_suite(args: argparse.Namespace) -> None:
-    """The issue-#6 figures (`mfrpinp bench --out`): one source, mfrpinp/apps/benchmark.py."""
-    from mfrpinp.apps.benchmark import run_bench
+    """The issue-#6 figures (`mfrpinp bench --out`): one source, mfrpinp/apps/benchmark/."""
+    from mfrpinp.apps.benchmark.report import run_bench
 
     run_bench("bench.json", (), max(args.seconds, 10.0))
     print("suite: wrote bench.json")

@@ -4,7 +4,7 @@ nothing else would notice)."""
 
 from __future__ import annotations
 
-from mfrpinp.apps.benchmark import _briefly_trained, _setup, bench_forward
+from mfrpinp.apps.benchmark.compute import _briefly_trained, _setup, bench_forward
 
 
 def test_every_forward_engine_runs_and_agrees_with_eager():

@@ -105,7 +105,7 @@ def bench(
     highest sustained sensor rate, training it/s at batch 2000, and the five services over
     Zenoh at 50 Hz while the trainer trains (sensor->estimate latency, resident memory)."""
     setup(None, None, log_level, "bench")
-    from mfrpinp.apps.benchmark import SECTIONS, run_bench
+    from mfrpinp.apps.benchmark.report import SECTIONS, run_bench
 
     bad = [s for s in (only or []) if s not in SECTIONS]
     if bad:

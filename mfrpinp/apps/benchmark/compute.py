@@ -1,6 +1,4 @@
-"""``mfrpinp bench --out FILE.json``: the benchmark figures as one JSON document (not tests).
-
-Sections (``--only`` picks some):
+"""``mfrpinp bench``'s in-process compute sections (:mod:`mfrpinp.apps.benchmark`):
 
 * ``inference`` — per-step compute on one thread (``torch.set_num_threads(1)``), p50/p99 [ms]:
   MFR-PINP through the online estimator (:class:`~mfrpinp.core.estimator.OnlineEstimator`:
@@ -24,38 +22,17 @@ Sections (``--only`` picks some):
   compute (best of three runs) is below 1/R; R is doubled from 50 Hz until it does not, then
   bisected.
 * ``train`` — MFR-PINP (and DKF) training iterations/s at batch 2000, one thread.
-* ``system`` — the five services as separate processes through a router on a free loopback
-  port, the simulated robot at 50 Hz in real time: sensor-publish → estimate-received latency
-  (the wheel sample's stamp is its publish time; latency = receive time of the estimate for it
-  minus that stamp) p50/p99 over the window in which the trainer is training (its iteration
-  counter rising), each service's resident memory (VmRSS, MiB) at the end, and then the
-  start of a fresh inference process to its first estimate (and first learned one) [s].
-
-``goals`` compares the figures with issue 14's goals (measured / goal). The figures depend on
-the machine and its load; the JSON records the CPU count and the load average at the start and
-end of each section.
 """
 
 from __future__ import annotations
 
-import json
-import os
-import platform
-import socket
-import subprocess
-import sys
-import tempfile
-import threading
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from mfrpinp.core.stats import latency_percentiles
-
-SECTIONS = ("inference", "max_rate", "train", "system")
 
 
 def _pct(ms: list[float] | np.ndarray) -> dict[str, float | int | None]:
@@ -419,214 +396,4 @@ def bench_train(seconds: float = 10.0) -> dict[str, Any]:
             step()
             n += 1
         out[f"{name}_iterations_per_s"] = n / (time.perf_counter() - t0)
-    return out
-
-
-def _rss_mib(pid: int) -> float | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        return None
-    return None
-
-
-def _fresh_inference(
-    procs: dict[str, subprocess.Popen],
-    specs: list,
-    common: list[str],
-    tmp: Path,
-    lat: list[tuple[float, float, str]],
-    lock: threading.Lock,
-    timeout_s: float = 60.0,
-) -> dict[str, float | None]:
-    """Stop the inference service, start a fresh one (same command) and time its first
-    estimate, and its first learned one, from the start of the process [s] (the restart gap).
-    Estimates received in the first 50 ms are the old process's, still in flight."""
-    old = procs["inference"]
-    old.terminate()
-    old.wait(15)
-    spec = next(sp for sp in specs if sp.name == "inference")
-    t_spawn = time.monotonic()
-    with (tmp / "inference-fresh.log").open("ab") as fh:
-        procs["inference"] = subprocess.Popen(
-            [sys.executable, "-m", "mfrpinp", *spec.args, *common], stdout=fh, stderr=fh
-        )
-    first = first_learned = None
-    while time.monotonic() - t_spawn < timeout_s and first_learned is None:
-        with lock:
-            new = [(t, mode) for t, _, mode in lat if t > t_spawn + 0.05]
-        if new and first is None:
-            first = new[0][0] - t_spawn
-        learned = [t for t, mode in new if mode == "learned"]
-        if learned:
-            first_learned = learned[0] - t_spawn
-        time.sleep(0.02)  # polling the callback's list: the figure is 20 ms fine
-    return {"first_estimate": first, "first_learned_estimate": first_learned}
-
-
-def bench_system(seconds: float = 30.0, warmup_timeout_s: float = 240.0) -> dict[str, Any]:
-    """The services over Zenoh at 50 Hz while the trainer trains (module docstring)."""
-    from mfrpinp.apps.launcher import ephemeral_key_sets, process_specs, stop_all, wait_port
-    from mfrpinp.bus.bus import Bus
-    from mfrpinp.config import load_config
-    from mfrpinp.schemas import Estimate, Health
-
-    with socket.socket() as so:
-        so.bind(("127.0.0.1", 0))
-        port = so.getsockname()[1]
-    ep = f"tcp/127.0.0.1:{port}"
-    sets = [f'zenoh.connect=["{ep}"]', "trainer.warmup_samples=500"]
-    cfg = load_config(overrides=sets, env={})
-    tmp = Path(tempfile.mkdtemp(prefix="mfrpinp-bench-"))
-    sets += ephemeral_key_sets(cfg.security, tmp / "keys")  # signed, as `up` runs it
-    duration = warmup_timeout_s + seconds + 30
-    specs = process_specs(1.0, duration, True, ep, str(tmp / "trainer"))
-    common = ["--log-level", "warning"] + [a for s in sets for a in ("--set", s)]
-    procs: dict[str, subprocess.Popen] = {}
-    lat: list[tuple[float, float, str]] = []  # (receive monotonic, latency ms, mode)
-    iters: list[tuple[float, int]] = []
-    lock = threading.Lock()
-
-    def on_est(m: Estimate, _k: str) -> None:
-        with lock:
-            lat.append((time.monotonic(), (time.time_ns() - m.target_stamp_ns) * 1e-6, m.mode))
-
-    def on_health(m: Health, _k: str) -> None:
-        with lock:
-            iters.append((time.monotonic(), int(m.counters.get("trainer.iteration", 0))))
-
-    try:
-        for spec in specs:
-            if spec.name == "sensors":
-                bus = Bus(cfg.zenoh, "bench-system")
-                from mfrpinp.schemas.keys import Keys
-
-                keys = Keys(cfg.key_prefix, cfg.robot_id)
-                bus.subscribe(keys.estimate, Estimate, on_est)
-                bus.subscribe(keys.health("trainer"), Health, on_health)
-                time.sleep(1.0)
-            log_fh = (tmp / f"{spec.name}.log").open("ab")
-            procs[spec.name] = subprocess.Popen(
-                [sys.executable, "-m", "mfrpinp", *spec.args, *common],
-                stdout=log_fh,
-                stderr=subprocess.STDOUT,
-            )
-            if spec.name == "router" and not wait_port("127.0.0.1", port, 15.0, procs["router"]):
-                raise RuntimeError("the router did not start")
-        t_wait = time.monotonic()
-        while time.monotonic() - t_wait < warmup_timeout_s:
-            with lock:
-                training = len(iters) >= 2 and iters[-1][1] > 0
-            if training:
-                break
-            time.sleep(0.5)
-        else:
-            raise RuntimeError("the trainer did not start training in time")
-        t0 = time.monotonic()
-        time.sleep(seconds)
-        t1 = time.monotonic()
-        rss = {name: _rss_mib(p.pid) for name, p in procs.items()}
-        with lock:
-            window = [(ms, mode) for t, ms, mode in lat if t0 <= t <= t1]
-            it = [(t, i) for t, i in iters if t0 - 2 <= t <= t1 + 2]
-        restart = _fresh_inference(procs, specs, common, tmp, lat, lock)
-        bus.close()
-    finally:
-        codes = stop_all(procs)
-    a = [ms for ms, _ in window]
-    modes = {m: sum(1 for _, mm in window if mm == m) for m in ("learned", "physics")}
-    it_gain = (it[-1][1] - it[0][1]) if len(it) >= 2 else 0
-    return {
-        "sensor_to_estimate_ms": _pct(a) if a else None,
-        "estimates_in_window": len(a),
-        "estimates_per_s": len(a) / seconds,
-        "modes": modes,
-        "trainer_iterations_in_window": it_gain,
-        "trainer_was_training": it_gain > 0,
-        "window_s": seconds,
-        "rss_mib": rss,
-        "inference_start_to_first_estimate_s": restart,
-        "exit_codes": codes,
-        "logs": str(tmp),
-    }
-
-
-def run_bench(
-    out: str | Path, only: tuple[str, ...] = (), seconds: float = 30.0, echo: Callable = print
-) -> dict[str, Any]:
-    """Run the sections (all by default), write ``out`` (JSON) after each, return the dict."""
-    sections: dict[str, Callable[[], dict[str, Any]]] = {
-        "inference": lambda: bench_inference(min(seconds, 20.0)),
-        "max_rate": lambda: bench_max_rate(),
-        "train": lambda: bench_train(min(seconds, 10.0)),
-        "system": lambda: bench_system(seconds),
-    }
-    names = [s for s in SECTIONS if not only or s in only]
-    res: dict[str, Any] = {
-        "machine": {
-            "cpus": os.cpu_count(),
-            "load_average_at_start": list(os.getloadavg()),
-            "python": platform.python_version(),
-            "platform": platform.platform(),
-        },
-    }
-    out = Path(out)
-    for name in names:
-        t0, load0 = time.perf_counter(), os.getloadavg()[0]
-        try:
-            res[name] = sections[name]()
-        except Exception as exc:  # a benchmark that cannot run is reported, not fatal
-            res[name] = {"error": f"{type(exc).__name__}: {exc}"}
-        res[name]["seconds"] = time.perf_counter() - t0
-        res[name]["load_average_1min"] = [load0, os.getloadavg()[0]]  # at start, at end
-        echo(f"{name}: {json.dumps(res[name])}")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(res, indent=2) + "\n")
-    res["machine"]["load_average_at_end"] = list(os.getloadavg())
-    res["goals"] = goals(res)
-    echo(f"goals: {json.dumps(res['goals'])}")
-    out.write_text(json.dumps(res, indent=2) + "\n")
-    return res
-
-
-def _get(res: dict[str, Any], *path: str) -> float | None:
-    v: Any = res
-    for p in path:
-        if not isinstance(v, dict) or v.get(p) is None:
-            return None
-        v = v[p]
-    return float(v)
-
-
-# Issue 14's goals: (name, path into the results, goal, "max" | "min").
-GOALS: tuple[tuple[str, tuple[str, ...], float, str], ...] = (
-    ("on_wheels p50 [ms]", ("inference", "mfrpinp", "p50"), 0.3, "max"),
-    ("on_wheels p99 [ms]", ("inference", "mfrpinp", "p99"), 0.6, "max"),
-    ("eager / shipped on_wheels, p50", ("inference", "on_wheels_eager_over_numpy", "p50"), 4.0,
-     "min"),
-    ("highest sustained wheel rate [Hz]", ("max_rate", "sustained_hz"), 1500.0, "min"),
-    ("sensor -> estimate while training, p50 [ms]", ("system", "sensor_to_estimate_ms", "p50"),
-     2.0, "max"),
-    ("sensor -> estimate while training, p99 [ms]", ("system", "sensor_to_estimate_ms", "p99"),
-     5.0, "max"),
-    ("inference RSS [MiB]", ("system", "rss_mib", "inference"), 100.0, "max"),
-    ("inference start to first estimate [s]",
-     ("system", "inference_start_to_first_estimate_s", "first_estimate"), 1.0, "max"),
-    ("trainer it/s at batch 2000, one thread", ("train", "mfrpinp_iterations_per_s"), 2.0,
-     "min"),
-)  # fmt: skip
-
-
-def goals(res: dict[str, Any]) -> list[dict[str, Any]]:
-    """Each goal of issue 14 with the figure measured in ``res`` (None: section not run) and
-    whether it is met; ``by``: measured / goal (above 1 for a "max" goal means missed)."""
-    out = []
-    for name, path, goal, kind in GOALS:
-        v = _get(res, *path)
-        met = None if v is None else (v <= goal if kind == "max" else v >= goal)
-        by = None if v is None else v / goal
-        out.append({"measure": name, "goal": f"{'<=' if kind == 'max' else '>='} {goal:g}",
-                    "measured": v, "met": met, "measured_over_goal": by})  # fmt: skip
     return out
