@@ -523,7 +523,7 @@ def test_up_with_foxglove_serves_the_running_system(tmp_path: Path):
 
 
 def test_the_shipped_layout_is_the_default_configs_and_names_real_fields():
-    from mfrpinp.apps.liveview import (
+    from mfrpinp.apps.liveview.topics import (
         CALIBRATION_SCHEMA,
         ESTIMATE_STATS_SCHEMA,
         layout_json,

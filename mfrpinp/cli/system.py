@@ -125,7 +125,8 @@ def foxglove_(
     In Foxglove: Open connection -> Foxglove WebSocket -> the URL (default ws://127.0.0.1:8765);
     docs/foxglove-layout.json is a ready layout. Needs the `viz` extra (foxglove-sdk).
     """
-    from mfrpinp.apps.liveview import layout_json, run_foxglove
+    from mfrpinp.apps.liveview.server import run_foxglove
+    from mfrpinp.apps.liveview.topics import layout_json
 
     if layout is not None:
         try:

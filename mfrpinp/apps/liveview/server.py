@@ -1,34 +1,6 @@
-"""``mfrpinp foxglove``: the robot's keys, live, over the Foxglove WebSocket protocol.
-
-Subscribes (through the project's :class:`~mfrpinp.bus.bus.Bus`, so every payload is decoded
-and validated by the schemas, and a bad one is refused and counted) to the estimate, the
-ground truth, the simulator's truth and the quantile, and serves them with ``foxglove-sdk``
-(its WebSocket server; subprotocol ``foxglove.sdk.v1``, the current name of
-``foxglove.websocket.v1``). Topics (:func:`topic_names`), ``R`` = ``/<robot_id>``:
-
-- ``R/estimate/pose``: ``geometry_msgs/msg/PoseWithCovarianceStamped`` (cdr, ros2msg schema),
-  from ``state/estimate``;
-- ``R/groundtruth/pose``: the same type, from ``state/groundtruth`` (state and covariance);
-- ``R/truth/pose``: ``foxglove.PoseInFrame`` (protobuf), from ``sim/truth`` (sim only);
-- ``R/scene``: ``foxglove.SceneUpdate`` (protobuf), the three trajectories and the ellipse, at
-  ``foxglove.scene_hz`` while a client subscribes;
-- ``R/estimate/stats``: ``mfrpinp.EstimateStats`` (json), from ``state/estimate``;
-- ``R/calibration``: ``mfrpinp.Calibration`` (json), from ``model/quantile``;
-- ``R/foxglove/stats``: ``mfrpinp.ViewStats`` (json), this process's counters.
-
-The estimate's covariance is the ROS bridge's (:func:`mfrpinp.ros.cdr.estimate_covariances`:
-``q̂² · cov_raw`` plus the HF odometry's drift); the planar model fixes z, roll and pitch, so
-their variance is written as 0 here (the 3-D panel would otherwise draw a kilometre-tall
-ellipsoid). The scene holds the three 2-D trajectories (line strips; a point is added once the
-robot moved ``foxglove.trajectory_step_m``) and the *calibrated position ellipse* around the
-latest estimate: the published band on x and y (``std`` with the drift at the joint box's z,
-:func:`mfrpinp.core.hf_drift.world_std`, what the dashboard scores against truth) drawn as the
-ellipse of the model's x–y correlation whose bounding box is exactly that band. Quantiles are
-shown only when signed by a trusted key (as the dashboard and inference require).
-
-Nothing non-finite is sent: the schemas refuse NaN/Inf on the wire, and a derived value that
-overflows (a covariance squared past float range) drops that message, counted as
-``nonfinite_dropped``. The counters go out on ``R/foxglove/stats`` and in the health message.
+"""The live view's server (``mfrpinp foxglove``, :mod:`mfrpinp.apps.liveview`): subscribes to
+the robot's keys through the :class:`~mfrpinp.bus.bus.Bus` and serves them with
+``foxglove-sdk`` on the topics of :mod:`mfrpinp.apps.liveview.topics`.
 """
 
 from __future__ import annotations
@@ -43,6 +15,12 @@ from typing import Any
 
 import numpy as np
 
+from mfrpinp.apps.liveview.topics import (
+    CALIBRATION_SCHEMA,
+    ESTIMATE_STATS_SCHEMA,
+    VIEW_STATS_SCHEMA,
+    topic_names,
+)
 from mfrpinp.bus.bus import Bus
 from mfrpinp.config import Config
 from mfrpinp.core.conformal import sidak_z
@@ -53,47 +31,6 @@ from mfrpinp.core.units import NS
 from mfrpinp.schemas import Estimate, FusedState, Keys, Quantile
 
 log = logging.getLogger(__name__)
-
-SUBPROTOCOL = "foxglove.sdk.v1"
-
-ESTIMATE_STATS_SCHEMA: dict[str, Any] = {
-    "title": "mfrpinp.EstimateStats",
-    "type": "object",
-    "properties": {
-        "target_stamp_ns": {"type": "integer", "description": "stamp the estimate is for [ns]"},
-        "weights_version": {"type": "integer", "description": "model weights in use (0: none)"},
-        "quantile_version": {"type": "integer", "description": "quantile in use (0: none)"},
-        "q_hat": {"type": "number", "description": "conformal multiplier applied"},
-        "learned": {"type": "integer", "description": "1: learned model, 0: physics fallback"},
-        "latency_ms": {"type": "number", "description": "compute latency [ms]"},
-        "hf_age_s": {"type": ["number", "null"], "description": "since the last HF state [s]"},
-        "band_x_m": {"type": "number", "description": "calibrated band half-width, x [m]"},
-        "band_y_m": {"type": "number", "description": "calibrated band half-width, y [m]"},
-        "band_theta_rad": {"type": "number", "description": "calibrated band, θ [rad]"},
-    },
-}
-CALIBRATION_SCHEMA: dict[str, Any] = {
-    "title": "mfrpinp.Calibration",
-    "type": "object",
-    "properties": {
-        "version": {"type": "integer"},
-        "q_hat": {"type": "number", "description": "multiplier on std_raw"},
-        "coverage": {"type": ["number", "null"], "description": "empirical joint coverage"},
-        "target_coverage": {"type": "number", "description": "1 - alpha"},
-        "n": {"type": "integer", "description": "calibration samples"},
-        "mode": {"type": "string"},
-    },
-}
-VIEW_STATS_SCHEMA: dict[str, Any] = {
-    "title": "mfrpinp.ViewStats",
-    "type": "object",
-    "properties": {
-        "received": {"type": "integer", "description": "valid messages received"},
-        "rejected": {"type": "integer", "description": "payloads refused by the schemas"},
-        "nonfinite_dropped": {"type": "integer", "description": "derived non-finite, not sent"},
-        "quantiles_refused": {"type": "integer", "description": "not signed by a trusted key"},
-    },
-}
 
 
 # -- pure helpers ----------------------------------------------------------------------------
@@ -376,112 +313,6 @@ class LiveView:
             else:
                 self._drop("ellipse")
         return SceneUpdate(entities=entities)
-
-
-def topic_names(robot_id: str) -> dict[str, str]:
-    """The view's Foxglove topics by role (one place: the server and the layout use it)."""
-    root = f"/{robot_id}"
-    return {
-        "estimate_pose": f"{root}/estimate/pose",
-        "groundtruth_pose": f"{root}/groundtruth/pose",
-        "truth_pose": f"{root}/truth/pose",
-        "scene": f"{root}/scene",
-        "estimate_stats": f"{root}/estimate/stats",
-        "calibration": f"{root}/calibration",
-        "view_stats": f"{root}/foxglove/stats",
-    }
-
-
-def layout_json(cfg: Config) -> str:
-    """A Foxglove layout (JSON, ``foxglove.layouts``) for this config's topics: the 3-D panel
-    (poses with their covariance, the scene, following ``ros.frame_id``), plots of q-hat and
-    coverage, of the weights and quantile versions and of the band, and the view's counters.
-    docs/foxglove-layout.json is this for the default config (``mfrpinp foxglove --layout``)."""
-    import foxglove.layouts as fl
-
-    t = topic_names(cfg.robot_id)
-    est, cal = t["estimate_stats"], t["calibration"]
-
-    def pose(color: str) -> Any:
-        return fl.BaseRendererPoseTopicSettings(
-            visible=True, type="arrow", color=color, show_covariance=True, covariance_color=color
-        )
-
-    def plot(title: str, series: list[tuple[str, str]]) -> Any:
-        return fl.PlotPanel(
-            title=title,
-            config=fl.PlotConfig(
-                paths=[
-                    fl.PlotSeries(value=v, label=label, timestamp_method="receiveTime")
-                    for v, label in series
-                ],
-                show_legend=True,
-            ),
-        )
-
-    three_d = fl.ThreeDeePanel(
-        title=f"{cfg.robot_id}: estimate, ground truth, truth",
-        config=fl.ThreeDeeConfig(
-            follow_tf=cfg.ros.frame_id,
-            follow_mode="follow-none",
-            topics={
-                t["estimate_pose"]: pose("#1f77b4"),
-                t["groundtruth_pose"]: pose("#2ca02c"),
-                t["truth_pose"]: fl.BaseRendererPoseTopicSettings(
-                    visible=True, type="arrow", color="#e6e6e6"
-                ),
-                t["scene"]: fl.BaseRendererSceneUpdateTopicSettings(visible=True),
-            },
-        ),
-    )
-    side = fl.SplitContainer(
-        direction="column",
-        items=[
-            fl.SplitItem(
-                content=plot(
-                    "calibration",
-                    [
-                        (f"{est}.q_hat", "q-hat (in use)"),
-                        (f"{cal}.coverage", "coverage (calibrator)"),
-                        (f"{cal}.target_coverage", "target coverage"),
-                    ],
-                )
-            ),
-            fl.SplitItem(
-                content=plot(
-                    "versions",
-                    [
-                        (f"{est}.weights_version", "weights version"),
-                        (f"{est}.quantile_version", "quantile version"),
-                        (f"{est}.learned", "learned (1) / physics (0)"),
-                    ],
-                )
-            ),
-            fl.SplitItem(
-                content=plot(
-                    "band [m]",
-                    [(f"{est}.band_x_m", "band x"), (f"{est}.band_y_m", "band y")],
-                )
-            ),
-            fl.SplitItem(
-                proportion=0.6,
-                content=fl.RawMessagesPanel(
-                    title="live view counters",
-                    config=fl.RawMessagesConfig(topic_path=t["view_stats"], expansion="all"),
-                ),
-            ),
-        ],
-    )
-    layout = fl.Layout(
-        content=fl.SplitContainer(
-            direction="row",
-            items=[
-                fl.SplitItem(proportion=3, content=three_d),
-                fl.SplitItem(proportion=2, content=side),
-            ],
-        )
-    )
-    return json.dumps(json.loads(layout.to_json()), indent=2) + "\n"
 
 
 def _timestamp(stamp_ns: int) -> Any:
