@@ -351,7 +351,7 @@ def test_every_physics_step_says_why(log):
     guard rails (model_rejected); the reasons add up to the physics steps."""
     from mfrpinp.core.features import FeatureStats
     from mfrpinp.core.model.networks import MFRPINP
-    from mfrpinp.training_run import log_samples
+    from mfrpinp.core.log_samples import log_samples
 
     cfg = load_config(overrides=["model.context_len=4", "inference.max_gap_s=2"], env={})
     bare = OnlineEstimator(cfg)
