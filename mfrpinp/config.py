@@ -486,6 +486,13 @@ class TrainerServiceConfig(_Section):
     history_s: float = Field(
         5.0, gt=0, description="wheel/HF history kept for building samples [s]"
     )
+    hf_max_lag_s: float = Field(
+        30.0,
+        ge=0,
+        description="how far the HF states may arrive behind the wheels [s] (the ground-truth "
+        "service's reorder buffer and, on a loaded machine, its backlog): the wheels are kept "
+        "back to the newest HF state's history_s, up to this lag, so its labels still find them",
+    )
     threads: int = Field(1, ge=1, le=64, description="torch threads (leave cores to the robot)")
     nice: int = Field(
         10,

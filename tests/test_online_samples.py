@@ -162,3 +162,32 @@ def test_a_restarted_clock_builds_the_new_time_line_from_its_start(cfg, log):
     assert c["stale_wheels"] == c["stale_hf"] == c["stale_estimates"] == c["stale_imu"] == 0
     n_hf = sum(len(x) for x in hf1 + hf2)
     assert c["hf_samples"] == n_hf and c["lf_samples"] == sum(len(x) for x in lf1 + lf2)
+
+
+def test_hf_states_lagging_beyond_the_history_still_make_samples(cfg, log):
+    """HF states that arrive 3 s behind the wheels (more than history_s = 2 s; the ground truth's
+    reorder buffer and backlog on a loaded machine): the builder still labels the wheels they
+    belong to, and each sample equals the one built without the lag (before, the wheels had been
+    trimmed by the time their labels came, and no HF sample was built at all)."""
+    ref = F.Samples.concat(_feed(cfg, log)[0])
+    lag = 3 * NS
+    b = OnlineSampleBuilder(cfg)
+    w, tr, imu = log.wheels, log.truth, log.imu
+    pending = list(zip(tr.stamp_ns.tolist(), tr.state, strict=True))
+    out, i_next = [], 0
+    for t, u in zip(w.stamp_ns.tolist(), w.omega, strict=True):
+        while i_next < len(imu.stamp_ns) and imu.stamp_ns[i_next] <= t:
+            b.add_imu(int(imu.stamp_ns[i_next]), imu.gyro[i_next, 2], imu.accel[i_next, :2])
+            i_next += 1
+        while pending and pending[0][0] <= t - lag:
+            b.add_hf(*pending.pop(0))
+        h, _ = b.add_wheels(t, u)
+        out += [h] if h is not None else []
+    lagged = F.Samples.concat(out)
+    span_s = (w.stamp_ns[-1] - w.stamp_ns[0]) / NS
+    assert len(lagged) >= 0.7 * len(ref) * (span_s - 3.5) / span_s, (len(lagged), len(ref))
+    idx = np.searchsorted(ref.stamp_ns, lagged.stamp_ns)
+    assert np.array_equal(ref.stamp_ns[idx], lagged.stamp_ns)
+    for name in F.Samples.INPUTS + ("anchor", "label"):
+        a, r = getattr(lagged, name), getattr(ref.select(idx), name)
+        np.testing.assert_allclose(a, r, rtol=1e-12, atol=1e-12, err_msg=name)

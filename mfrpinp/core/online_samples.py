@@ -3,8 +3,9 @@
 The trainer service receives wheel samples, fused (HF) states and the inference's published
 estimates one by one. Every ``trainer.build_every`` wheel samples this builder runs the shared
 feature builder (:mod:`mfrpinp.core.features`, the code offline training and inference use) over
-the last ``trainer.history_s`` seconds and returns only the samples it has not returned before
-(each target stamp once):
+the last ``trainer.history_s`` seconds (for HF samples, of the newest HF state: HF states may
+arrive up to ``trainer.hf_max_lag_s`` behind the wheels) and returns only the samples it has not
+returned before (each target stamp once):
 
 * **HF samples** (``D^high``): anchors and labels are the HF states aligned to the wheel stamps
   (:func:`~mfrpinp.core.features.samples_from_hf`), read through the one label operator
@@ -116,7 +117,16 @@ class OnlineSampleBuilder:
         return c
 
     def _trim(self, now_ns: int) -> None:
-        horizon = now_ns - int(self.cfg.trainer.history_s * NS)
+        tc = self.cfg.trainer
+        keep = int(tc.history_s * NS)
+        horizon = now_ns - keep
+        if len(self.hf):
+            # The HF states arrive behind the wheels (the ground truth's reorder buffer, its
+            # backlog under load): trimmed by the newest wheel alone, a lag beyond history_s left
+            # no wheel for any label and the trainer got no HF sample (seen under CI load, ~10 s
+            # of lag). Keep the history of the newest HF state too, up to hf_max_lag_s.
+            floor = now_ns - int(tc.hf_max_lag_s * NS) - keep
+            horizon = max(floor, min(horizon, self.hf.items[-1][0] - keep))
         for s in (self.wheels, self.hf, self.est, self.imu):
             s.trim(horizon)
 
@@ -176,6 +186,10 @@ class OnlineSampleBuilder:
         mc = self.cfg.model
         e_t, e_x = self.est.arrays()
         w_t, w_u = self._wheels_until(int(e_t[-1]))
+        # Only the last history_s of them (the wheels may reach further back for lagging HF
+        # states, see _trim; the estimates do not lag like that).
+        first = int(np.searchsorted(w_t, int(e_t[-1]) - int(self.cfg.trainer.history_s * NS)))
+        w_t, w_u = w_t[first:], w_u[first:]
         # Estimates are stamped exactly at wheel stamps: age 0 (a tolerance of 1 ms).
         anchors, valid = align_states(w_t, e_t, e_x, 1e-3)
         none = np.zeros(valid.shape, dtype=bool)
