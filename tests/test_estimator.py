@@ -350,8 +350,8 @@ def test_every_physics_step_says_why(log):
     context ring still filling after a (re)start, a step longer than model.max_step_s, or the
     guard rails (model_rejected); the reasons add up to the physics steps."""
     from mfrpinp.core.features import FeatureStats
-    from mfrpinp.core.model.networks import MFRPINP
     from mfrpinp.core.log_samples import log_samples
+    from mfrpinp.core.model.networks import MFRPINP
 
     cfg = load_config(overrides=["model.context_len=4", "inference.max_gap_s=2"], env={})
     bare = OnlineEstimator(cfg)
