@@ -348,7 +348,7 @@ def test_a_denial_publishes_at_least_the_fused_velocity_covariance(log):
 def test_every_physics_step_says_why(log):
     """A step taken by the physics fallback is counted under its reason: no model yet, the
     context ring still filling after a (re)start, a step longer than model.max_step_s, or the
-    guard rails (model_rejected); the reasons add up to the physics steps."""
+    guard rails (model_rejected); the reasons add up to the steps that were not learned."""
     from mfrpinp.core.features import FeatureStats
     from mfrpinp.core.log_samples import log_samples
     from mfrpinp.core.model.networks import MFRPINP
@@ -375,4 +375,4 @@ def test_every_physics_step_says_why(log):
     c = est.counters
     assert c["physics_filling"] == 2 * N
     reasons = ("physics_no_model", "physics_filling", "physics_long_step", "model_rejected")
-    assert c["physics"] == sum(c[r] for r in reasons)
+    assert c["steps"] - c["learned"] == sum(c[r] for r in reasons)  # physics or non-finite

@@ -201,8 +201,19 @@ def test_on_wheels_outputs_equal_the_recorded_run(ref, drive, variant, jacobian)
     # The recording predates the IMU stream's own restart counter (the stream clock): the run's
     # IMU clock restarts once, with the wheels'; every recorded counter is held as it was, and
     # every counter the recording lacks (it predates all counters existing from the start) is 0.
+    # The reasons why a step is not the model's came later still: with the guard rails'
+    # refusals they add up to the recorded steps that were not learned (physics or refused as
+    # non-finite), none of them for want of a model when one is set.
+    got_counters = json.loads(str(got["counters"]))
+    why = {k: got_counters.pop(k) for k in ("physics_no_model", "physics_filling",
+                                            "physics_long_step")}  # fmt: skip
+    not_learned = counters["steps"] - counters["learned"]
+    assert sum(why.values()) + counters.get("model_rejected", 0) == not_learned, why
+    assert (why["physics_no_model"] == 0) == (model is not None), why
     want_counters = {**dict.fromkeys(COUNTERS, 0), **counters, "imu_clock_resets": 1}
-    assert json.loads(str(got["counters"])) == want_counters
+    for k in why:
+        del want_counters[k]
+    assert got_counters == want_counters
     for k in ("none", "stamp_ns", "from_stamp_ns", "mode"):
         np.testing.assert_array_equal(got[k], want[k], err_msg=k)
     atol = ATOL[jacobian] if variant == "physics" else max(ATOL[jacobian], LEARNED_ATOL)

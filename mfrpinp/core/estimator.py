@@ -162,10 +162,11 @@ _H_BIAS = np.array([0.0, 0, 0, 0, 0, 0, 1])
 COUNTERS: tuple[str, ...] = (
     "steps",  # wheel steps predicted
     "learned",  # ... by the model
-    "physics",  # ... by the physics fallback (g2), for one of the reasons below or a guard
-    "physics_no_model",  # ... because no model has been set yet
-    "physics_filling",  # ... because the context ring is not full yet (after a (re)start)
-    "physics_long_step",  # ... because the step is longer than model.max_step_s
+    "physics",  # ... by the physics fallback (g2)
+    # Why a step was not the model's (with model_rejected: every step not learned)
+    "physics_no_model",  # ... no model has been set yet
+    "physics_filling",  # ... the context ring is not full yet (after a (re)start)
+    "physics_long_step",  # ... the step is longer than model.max_step_s
     "reanchors",  # HF states fused
     "restarts",  # recursions restarted after a wheel gap > max_gap_s
     "clock_resets",  # wheel source restarts (stamps jumped back)
