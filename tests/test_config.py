@@ -77,3 +77,23 @@ def test_trainer_priority_fields_are_validated():
         load_config(None, ["trainer.cpus=[1, 1]"])
     with pytest.raises(ConfigError, match="nice"):
         load_config(None, ["trainer.nice=25"])
+
+
+def test_fingerprint_is_stable():
+    # The fingerprint travels with weights (checkpoints, weights messages): a refactor of the
+    # config code must not change it. These values were computed before mfrpinp/config.py was
+    # split into the mfrpinp/config/ package (issue #15); a change here orphans every saved
+    # checkpoint, so only update them on purpose, for a real change of the config's content.
+    assert Config().fingerprint() == "6b958623c6292584"
+    assert Config().fingerprint("robot", "model") == "4576d6ae5ad607ac"
+    cases = {
+        ("robot.m=12.5",): ("dd9c0753aa3591c7", "1365490cbbf9b0f3"),
+        ("rates.imu_hz=200",): ("f9ffb40d3a7598b4", "4576d6ae5ad607ac"),
+        ("ukf.alpha=0.5",): ("85c93a12097c796c", "4576d6ae5ad607ac"),
+        ("sim.seed=7", "robot_id=r2"): ("84eb11e5feeacd8b", "4576d6ae5ad607ac"),
+        ("model.hidden=32",): ("9fd051364ce3a292", "ae453f3b31b012a7"),
+        ("model.context_len=5", "robot.r_w=0.04"): ("4008af28293831aa", "c17c46aa5d6abe96"),
+    }
+    for overrides, (whole, weights) in cases.items():
+        cfg = load_config(overrides=list(overrides), env={})
+        assert (cfg.fingerprint(), cfg.fingerprint("robot", "model")) == (whole, weights)
