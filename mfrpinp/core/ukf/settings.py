@@ -57,7 +57,7 @@ def _std_vector(**stds: float) -> tuple[float, ...]:
 
 
 class _Section(BaseModel):
-    # Mirrors mfrpinp.config._Section: unknown keys are typos, values are immutable.
+    # Mirrors mfrpinp.config.base._Section: unknown keys are typos, values are immutable.
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
 
 
