@@ -231,7 +231,8 @@ def bench_train(_: argparse.Namespace) -> None:
     import torch
 
     from mfrpinp.config import Config, TrainConfig
-    from mfrpinp.core.features import FeatureStats, samples_from_hf
+    from mfrpinp.core.feature_stats import FeatureStats
+    from mfrpinp.core.features import samples_from_hf
     from mfrpinp.core.model import Trainer
     from mfrpinp.core.sim import simulate
 
@@ -260,7 +261,8 @@ def bench_inference(_: argparse.Namespace) -> None:
 
     from mfrpinp.config import Config
     from mfrpinp.core.estimator import OnlineEstimator
-    from mfrpinp.core.features import FeatureStats, samples_from_hf
+    from mfrpinp.core.feature_stats import FeatureStats
+    from mfrpinp.core.features import samples_from_hf
     from mfrpinp.core.model import Trainer
     from mfrpinp.core.sim import simulate
 

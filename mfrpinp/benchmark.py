@@ -69,7 +69,8 @@ def _setup(seconds: float):
 
     from mfrpinp.config import Config
     from mfrpinp.core.baselines import DkfTrainer
-    from mfrpinp.core.features import FeatureStats, log_imu_features, samples_from_hf
+    from mfrpinp.core.feature_stats import FeatureStats
+    from mfrpinp.core.features import log_imu_features, samples_from_hf
     from mfrpinp.core.model import Trainer
     from mfrpinp.core.sim import simulate
 
@@ -154,7 +155,8 @@ def _jit_predictor(model: Any, sample: Any) -> Callable:
     as a :data:`~mfrpinp.core.estimator.Predict`; compared in the bench, not shipped."""
     import torch
 
-    from mfrpinp.core.features import Samples, from_increment
+    from mfrpinp.core.features import Samples
+    from mfrpinp.core.increments import from_increment
     from mfrpinp.core.model import to_tensors
     from mfrpinp.core.model.batch import Batch
 
@@ -195,7 +197,7 @@ def bench_forward(cfg: Any, model: Any, samples: Any, n: int = 2000) -> dict[str
     one for one) and the shipped one (``numpy``: its fused one-row plan).
     ``max_abs_diff_vs_eager``: over (μ, σ_inc)."""
     from mfrpinp.core.estimator import eager_predictor, mfrpinp_predictor
-    from mfrpinp.core.features import from_increment_one
+    from mfrpinp.core.increments import from_increment_one
     from mfrpinp.core.serving import NumpyMFRPINP
 
     ref = NumpyMFRPINP(model.cfg, {k: v.detach().numpy() for k, v in model.state_dict().items()})

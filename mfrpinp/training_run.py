@@ -24,13 +24,8 @@ from typing import Any, Literal
 import numpy as np
 
 from mfrpinp.config import Config
-from mfrpinp.core.features import (
-    FeatureStats,
-    Samples,
-    log_imu_features,
-    samples_from_hf,
-    split_heldout,
-)
+from mfrpinp.core.feature_stats import FeatureStats
+from mfrpinp.core.features import Samples, log_imu_features, samples_from_hf, split_heldout
 from mfrpinp.core.groundtruth import fuse_log
 from mfrpinp.core.label_smoother import hf_label_states
 from mfrpinp.core.streams import SensorLog

@@ -14,7 +14,8 @@ def random_weights(cfg: Config, version: int, seed: int = 0) -> Weights:
     0.1), stamped now."""
     import torch
 
-    from mfrpinp.core.features import F_DIM, RES_DIM, STATE_DIM, X_DIM, FeatureStats
+    from mfrpinp.core.feature_stats import FeatureStats
+    from mfrpinp.core.features import F_DIM, RES_DIM, STATE_DIM, X_DIM
     from mfrpinp.core.model.networks import MFRPINP
     from mfrpinp.io.checkpoint import model_to_weights
 

@@ -97,6 +97,7 @@ def test_coverage_of_a_trained_model_on_a_simulated_stream():
 
     from mfrpinp.config import Config, ModelConfig, TrainConfig
     from mfrpinp.core import features as F  # noqa: N812
+    from mfrpinp.core.feature_stats import FeatureStats
     from mfrpinp.core.groundtruth import fuse_log
     from mfrpinp.core.model import Trainer
     from mfrpinp.core.model.trainer import predict_states
@@ -112,7 +113,7 @@ def test_coverage_of_a_trained_model_on_a_simulated_stream():
     )  # fmt: skip
     s = s.select(s.has_label)
     train, held = F.split_heldout(s, 0.7)
-    tr = Trainer(cfg.model, TrainConfig(batch_size=500, seed=0), F.FeatureStats.fit(train))
+    tr = Trainer(cfg.model, TrainConfig(batch_size=500, seed=0), FeatureStats.fit(train))
     tr.add(train)
     for _ in range(60):
         tr.step()

@@ -26,9 +26,7 @@ from mfrpinp.schemas import Quantile
 from mfrpinp.schemas.codec import decode, encode
 
 EDGES = (0.0, 1.0, 5.0, 10.0)
-CFG = load_config(
-    overrides=["calibrator.denial_s=6", "calibrator.denial_warm_s=2"], env={}
-)
+CFG = load_config(overrides=["calibrator.denial_s=6", "calibrator.denial_warm_s=2"], env={})
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,7 @@ import torch
 from mfrpinp.config import Config, DkfConfig, ModelConfig, TrainConfig
 from mfrpinp.core import features as F  # noqa: N812
 from mfrpinp.core.baselines import DeepKalmanFilter, DkfTrainer
+from mfrpinp.core.feature_stats import FeatureStats
 from mfrpinp.core.model import evaluate, predict_states, to_tensors
 from mfrpinp.core.sim import simulate
 
@@ -25,7 +26,7 @@ def split():
     w, tr = log.wheels, log.truth
     s = F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, 4, 0.05)
     train, held = F.split_heldout(s, 0.25)
-    return train, held, F.FeatureStats.fit(train)
+    return train, held, FeatureStats.fit(train)
 
 
 def _trainer(stats, seed: int = 5) -> DkfTrainer:

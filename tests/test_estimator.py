@@ -165,7 +165,7 @@ def test_every_counter_exists_from_construction_and_no_key_appears_later(log):
     """Health consumers see one fixed set of counter names from the first message: each starts
     at 0, and driving the estimator through what it counts adds no key."""
     from mfrpinp.core.estimator import COUNTERS
-    from mfrpinp.core.features import FeatureStats
+    from mfrpinp.core.feature_stats import FeatureStats
     from mfrpinp.core.model.networks import MFRPINP
     from mfrpinp.training_run import log_samples
 
@@ -256,7 +256,7 @@ def test_guard_rails_refuse_a_velocity_correction_far_beyond_the_training_scale(
     ``max_velocity_correction_scales`` × out_scale (body frame) is refused; one within it, and
     any when no out_scale is known, passes; non-finite or σ ≤ 0 never does."""
     from mfrpinp.core.estimator import plausible_step
-    from mfrpinp.core.features import from_increment, to_increment
+    from mfrpinp.core.increments import from_increment, to_increment
     from mfrpinp.core.physics import g1
 
     x = np.array([1.0, 2.0, 0.7, 0.3, 0.25, 0.2])  # heading 0.7: body ≠ inertial axes
@@ -281,7 +281,7 @@ def test_guard_rails_refuse_a_velocity_correction_far_beyond_the_training_scale(
 
 
 def test_the_estimator_takes_the_correction_scale_from_the_model(log):
-    from mfrpinp.core.features import FeatureStats
+    from mfrpinp.core.feature_stats import FeatureStats
     from mfrpinp.core.model.networks import MFRPINP
     from mfrpinp.training_run import log_samples
 
@@ -349,7 +349,7 @@ def test_every_physics_step_says_why(log):
     """A step taken by the physics fallback is counted under its reason: no model yet, the
     context ring still filling after a (re)start, a step longer than model.max_step_s, or the
     guard rails (model_rejected); the reasons add up to the physics steps."""
-    from mfrpinp.core.features import FeatureStats
+    from mfrpinp.core.feature_stats import FeatureStats
     from mfrpinp.core.model.networks import MFRPINP
     from mfrpinp.training_run import log_samples
 

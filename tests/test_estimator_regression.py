@@ -138,6 +138,7 @@ def _record() -> None:
     """Train the tiny models and record the runs (needs torch; run on main's estimator)."""
     from mfrpinp.config import TrainConfig
     from mfrpinp.core import features as F  # noqa: N812
+    from mfrpinp.core.feature_stats import FeatureStats
     from mfrpinp.core.model import Trainer
 
     train_log = simulate(Config(), 20.0, seed=5)
@@ -151,7 +152,7 @@ def _record() -> None:
         s = F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot,
                               mc.context_len, 0.05, imu=imu)  # fmt: skip
         tc = TrainConfig(batch_size=256, freeze_every=5, seed=1, multistep_k=1)  # as recorded
-        t = Trainer(mc, tc, F.FeatureStats.fit(s))
+        t = Trainer(mc, tc, FeatureStats.fit(s))
         t.add(s)
         for _ in range(60):
             t.step()

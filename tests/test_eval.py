@@ -91,6 +91,7 @@ def test_cli_sim_stationary_end_to_end(tmp_path):
     # evaluated ones).
     seg = [s for s in report["segments"]]
     assert len(seg) >= 1
+
     def pooled_ape(ref: str, name: str) -> float:
         """Position RMSE of ``name`` against ``ref`` over every segment's TUM files."""
         pairs = [

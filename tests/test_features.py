@@ -9,6 +9,9 @@ import pytest
 
 from mfrpinp.config import Config, RobotParams
 from mfrpinp.core import features as F  # noqa: N812
+from mfrpinp.core.feature_stats import FeatureStats
+from mfrpinp.core.feature_stream import FeatureStream
+from mfrpinp.core.increments import from_increment, std_from_increment, to_increment
 from mfrpinp.core.sim import simulate
 
 P = RobotParams()
@@ -37,8 +40,8 @@ def test_increment_round_trip_and_rigid_invariance():
     anchor[:, 2] = rng.uniform(-math.pi, math.pi, 50)
     state = anchor + rng.normal(scale=0.3, size=(50, 6))
     state[:, 2] = F.wrap_angle(state[:, 2])
-    inc = F.to_increment(state, anchor)
-    np.testing.assert_allclose(F.from_increment(inc, anchor), state, atol=1e-12)
+    inc = to_increment(state, anchor)
+    np.testing.assert_allclose(from_increment(inc, anchor), state, atol=1e-12)
     # The same motion seen after moving and turning the whole world: identical increments.
     phi, t = 1.3, np.array([5.0, -2.0])
     c, s = math.cos(phi), math.sin(phi)
@@ -52,19 +55,19 @@ def test_increment_round_trip_and_rigid_invariance():
         y[:, 4] = s * x[:, 3] + c * x[:, 4]
         return y
 
-    np.testing.assert_allclose(F.to_increment(move(state), move(anchor)), inc, atol=1e-12)
+    np.testing.assert_allclose(to_increment(move(state), move(anchor)), inc, atol=1e-12)
 
 
 def test_heading_difference_is_wrapped():
     a = np.array([0, 0, math.pi - 0.01, 0, 0, 0.0])
     x = np.array([0, 0, -math.pi + 0.01, 0, 0, 0.0])
-    assert F.to_increment(x, a)[2] == pytest.approx(0.02)
+    assert to_increment(x, a)[2] == pytest.approx(0.02)
 
 
 def test_std_from_increment_rotates_variances():
     anchor = np.array([0, 0, math.pi / 2, 0, 0, 0.0])
     std = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
-    out = F.std_from_increment(std, anchor)
+    out = std_from_increment(std, anchor)
     # A quarter turn swaps the body x/y axes onto inertial y/x.
     np.testing.assert_allclose(out, [2.0, 1.0, 3.0, 5.0, 4.0, 6.0], atol=1e-12)
 
@@ -106,7 +109,7 @@ def test_priors_and_label_match_the_physics(log):
     k = s.index
     dt = (w.stamp_ns[k + 1] - w.stamp_ns[k]) * 1e-9
     p1 = F.g1(tr.state[k], w.omega[k], dt, P)
-    np.testing.assert_allclose(F.from_increment(s.prior_g1, s.anchor), p1, atol=1e-9)
+    np.testing.assert_allclose(from_increment(s.prior_g1, s.anchor), p1, atol=1e-9)
     np.testing.assert_allclose(s.label_state(), tr.state[k + 1], atol=1e-9)
 
 
@@ -157,7 +160,7 @@ def test_streaming_equals_batch(log):
     w, tr = log.wheels, log.truth
     batch = _build(w.stamp_ns, w.omega, tr.stamp_ns, tr.state)
     anchors, _ = F.align_states(w.stamp_ns, tr.stamp_ns, tr.state, MAX_AGE)
-    fs = F.FeatureStream(P, N)
+    fs = FeatureStream(P, N)
     seen = 0
     for k in range(len(w.stamp_ns) - 1):
         fs.push(int(w.stamp_ns[k]), w.omega[k], anchors[k])
@@ -173,7 +176,7 @@ def test_streaming_equals_batch(log):
 
 
 def test_stream_resets_on_bad_input():
-    fs = F.FeatureStream(P, 2)
+    fs = FeatureStream(P, 2)
     for k in range(3):
         fs.push(k * 20_000_000, np.ones(2), np.zeros(6))
     assert fs.ready
@@ -222,19 +225,19 @@ def test_split_heldout_leaves_a_gap(log):
 
 def test_feature_stats_round_trip_and_validation(log):
     w, tr = log.wheels, log.truth
-    st = F.FeatureStats.fit(_build(w.stamp_ns, w.omega, tr.stamp_ns, tr.state))
-    back = F.FeatureStats.from_dict(st.to_dict())
+    st = FeatureStats.fit(_build(w.stamp_ns, w.omega, tr.stamp_ns, tr.state))
+    back = FeatureStats.from_dict(st.to_dict())
     for name, v in st.to_dict().items():
         np.testing.assert_array_equal(getattr(back, name), v)
     assert np.all(st.out_scale > 0)
     bad = st.to_dict()
     bad["out_scale"] = [-1.0] * 6
     with pytest.raises(ValueError, match="out_scale"):
-        F.FeatureStats.from_dict(bad)
+        FeatureStats.from_dict(bad)
     bad = st.to_dict()
     bad["x_std"] = [1.0, 2.0]
     with pytest.raises(ValueError, match="x_std"):
-        F.FeatureStats.from_dict(bad)
+        FeatureStats.from_dict(bad)
 
 
 def test_long_gaps_are_not_steps_in_batch_and_stream_alike(log):
@@ -250,7 +253,7 @@ def test_long_gaps_are_not_steps_in_batch_and_stream_alike(log):
     assert np.all(batch.ctx_x[..., 2] <= max_step)
     assert len(full) - len(batch) == (N + 2) + (N + 1)  # the gaps at 100/101 overlap
     anchors, _ = F.align_states(wns, hns, tr.state, MAX_AGE)
-    fs = F.FeatureStream(P, N, max_step_s=max_step)
+    fs = FeatureStream(P, N, max_step_s=max_step)
     got = []
     for k in range(len(wns) - 1):
         fs.push(int(wns[k]), w.omega[k], anchors[k])
@@ -311,7 +314,7 @@ def test_streaming_equals_batch_with_imu(log):
     batch = F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, P, N, MAX_AGE,
                               imu=_imu_feats(log))  # fmt: skip
     anchors, _ = F.align_states(w.stamp_ns, tr.stamp_ns, tr.state, MAX_AGE)
-    fs = F.FeatureStream(P, N, imu_max_age_s=IMU_AGE)
+    fs = FeatureStream(P, N, imu_max_age_s=IMU_AGE)
     i_next, seen = 0, 0
     for k in range(len(w.stamp_ns) - 1):
         # IMU samples arrive in stamp order, each before the next wheel sample after it.
@@ -374,7 +377,7 @@ def test_one_step_stream_is_bit_for_bit_the_batch_across_gaps_resets_and_late_im
     imu_s = type(imu)(stamp_ns=imu_ns, gyro=imu.gyro, accel=imu.accel)
     feats = F.log_imu_features(wns, imu_s, age)
     batch = F.build_samples(wns, w.omega, anchors, valid, P, N, max_step_s=max_step, imu=feats)
-    fs = F.FeatureStream(P, N, max_step_s=max_step, imu_max_age_s=age)
+    fs = FeatureStream(P, N, max_step_s=max_step, imu_max_age_s=age)
     first = _stream_rows(fs, wns, w.omega, anchors, imu_s, 15_000_000, reanchor=False)
     # The clock reset: the same log again from its start, re-anchored this time.
     fs.reset(imu=True)
@@ -394,7 +397,7 @@ def test_a_returned_sample_is_not_changed_by_later_pushes(log):
     """The one-step rings are reused; a sample must own its arrays."""
     w, tr = log.wheels, log.truth
     anchors, _ = F.align_states(w.stamp_ns, tr.stamp_ns, tr.state, MAX_AGE)
-    fs = F.FeatureStream(P, N, imu_max_age_s=IMU_AGE)
+    fs = FeatureStream(P, N, imu_max_age_s=IMU_AGE)
     for k in range(N + 1):
         fs.push(int(w.stamp_ns[k]), w.omega[k], anchors[k])
     one = fs.sample(int(w.stamp_ns[N + 1]))

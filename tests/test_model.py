@@ -13,6 +13,7 @@ import torch
 
 from mfrpinp.config import Config, ModelConfig, TrainConfig
 from mfrpinp.core import features as F  # noqa: N812
+from mfrpinp.core.feature_stats import FeatureStats
 from mfrpinp.core.model import MFRPINP, Trainer, evaluate, physics_baselines, to_tensors
 from mfrpinp.core.model.networks import LossParts
 from mfrpinp.core.sim import simulate
@@ -56,7 +57,7 @@ def samples(log):
 
 @pytest.fixture(scope="module")
 def stats(samples):
-    return F.FeatureStats.fit(samples)
+    return FeatureStats.fit(samples)
 
 
 def _rest(p: LossParts) -> list[torch.Tensor]:
@@ -76,7 +77,7 @@ def _model(stats, cfg: ModelConfig = TINY, seed: int = 0) -> MFRPINP:
 def test_shapes_dtypes_and_positive_sigma(log, n_ctx, batch):
     s = _samples(log, n_ctx).select(slice(0, batch))
     cfg = TINY.model_copy(update={"context_len": n_ctx})
-    model = _model(F.FeatureStats.fit(_samples(log, n_ctx)), cfg)
+    model = _model(FeatureStats.fit(_samples(log, n_ctx)), cfg)
     b = to_tensors(s)
     p = model.predict(b)
     for name in ("mu_low", "sigma_low", "mu_res", "sigma_res", "mu", "var", "sigma"):
@@ -189,7 +190,7 @@ def test_training_beats_physics_baselines_on_held_out_data():
     imu = F.log_imu_features(w.stamp_ns, sim.imu, mc.imu_age)
     s = F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, 5, 0.05, imu=imu)
     train, held = F.split_heldout(s, 0.2)
-    t = Trainer(mc, TrainConfig(batch_size=1000, seed=0), F.FeatureStats.fit(train))
+    t = Trainer(mc, TrainConfig(batch_size=1000, seed=0), FeatureStats.fit(train))
     t.add(train)
     m0 = t.evaluate(held)
     for _ in range(300):
@@ -544,7 +545,7 @@ def test_a_stale_imu_sample_does_not_blow_up_the_prediction(log):
     stale case: with the target's IMU hidden, held-out predictions stay better than g2's."""
     s = _samples(log)
     train, held = F.split_heldout(s, 0.2)
-    stats = F.FeatureStats.fit(train)
+    stats = FeatureStats.fit(train)
     assert stats.x_mean[-1] == 0.5 and stats.x_std[-1] == 0.5  # flag 1 -> +1, 0 -> -1
     t = Trainer(TINY, SMALL_TRAIN, stats)
     t.add(train)
@@ -562,7 +563,7 @@ def test_a_log_with_perfectly_regular_steps_does_not_make_a_late_step_blow_up(sa
     a["ctx_x"], a["tgt_x"] = a["ctx_x"].copy(), a["tgt_x"].copy()
     a["ctx_x"][..., 2] = a["tgt_x"][:, 2] = 0.02
     regular = F.Samples(**a)
-    stats = F.FeatureStats.fit(regular)
+    stats = FeatureStats.fit(regular)
     assert stats.x_std[2] >= 0.002
     late = to_tensors(regular.select(slice(0, 4)))
     late["tgt_x"][:, 2] = 0.04

@@ -11,6 +11,7 @@ import torch
 from mfrpinp.config import Config, DkfConfig, ModelConfig, TrainConfig
 from mfrpinp.core import features as F  # noqa: N812
 from mfrpinp.core.baselines import DeepKalmanFilter, DkfTrainer, dkf_predictor
+from mfrpinp.core.feature_stats import FeatureStats
 from mfrpinp.core.model import (
     MFRPINP,
     Batch,
@@ -47,7 +48,7 @@ def data():
     imu = F.log_imu_features(w.stamp_ns, log.imu, TINY.imu_age)
     s = F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, CTX, 0.05, imu=imu)
     train, held = F.split_heldout(s, 0.25)
-    return train, held, F.FeatureStats.fit(train)
+    return train, held, FeatureStats.fit(train)
 
 
 def _trainers(stats, train_cfg: TrainConfig = TRAIN, **dkf_kw) -> dict[str, TrainingLoop]:

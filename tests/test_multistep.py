@@ -11,6 +11,7 @@ import torch
 
 from mfrpinp.config import Config, ModelConfig
 from mfrpinp.core import features as F  # noqa: N812
+from mfrpinp.core.feature_stats import FeatureStats
 from mfrpinp.core.model.networks import MFRPINP
 from mfrpinp.core.model.trainer import ReplayBuffer, Trainer, multistep_nll
 from mfrpinp.core.sim import simulate
@@ -114,7 +115,7 @@ def test_multistep_nll_scores_the_summed_world_error():
 
 def test_trainer_optimises_the_multistep_term_and_reports_it(samples):
     mc = ModelConfig(context_len=CTX, hidden=16, latent_dim=4, heads=2)
-    stats = F.FeatureStats.fit(samples)
+    stats = FeatureStats.fit(samples)
     on = Config(train={"multistep_k": 5, "multistep_windows": 32, "batch_size": 64}).train
     off = on.model_copy(update={"multistep_k": 1})
     tr_on = Trainer(mc, on, stats, seed=1)
@@ -134,7 +135,7 @@ def test_trainer_optimises_the_multistep_term_and_reports_it(samples):
 
 def test_chains_are_served_as_a_recursion_past_their_first_step(samples, monkeypatch):
     mc = ModelConfig(context_len=CTX, hidden=16, latent_dim=4, heads=2)
-    stats = F.FeatureStats.fit(samples)
+    stats = FeatureStats.fit(samples)
     seen: list[torch.Tensor] = []
     for as_rec, want_first, want_rest in ((True, 1.0, 0.0), (False, 1.0, 1.0)):
         # 8 chains: given, or by default batch_size // K (as many rows as the one-step batch).

@@ -7,6 +7,7 @@ import pytest
 
 from mfrpinp.config import load_config
 from mfrpinp.core import features as F  # noqa: N812
+from mfrpinp.core.increments import to_increment
 from mfrpinp.core.online_samples import OnlineSampleBuilder
 from mfrpinp.core.sim import simulate
 from mfrpinp.core.units import NS
@@ -127,7 +128,7 @@ def test_lf_samples_are_anchored_on_the_estimates_without_labels(cfg, log):
     from mfrpinp.core.physics import g1
 
     dt = s.tgt_x[:, 2]
-    g = F.to_increment(g1(s.anchor, s.tgt_x[:, :2], dt, cfg.robot), s.anchor)
+    g = to_increment(g1(s.anchor, s.tgt_x[:, :2], dt, cfg.robot), s.anchor)
     np.testing.assert_allclose(s.prior_g1, g, atol=1e-12)
 
 

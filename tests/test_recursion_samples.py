@@ -9,7 +9,8 @@ import pytest
 
 from mfrpinp.config import load_config
 from mfrpinp.core.estimator_replay import ReplayStreams
-from mfrpinp.core.features import align_states, to_increment
+from mfrpinp.core.features import align_states
+from mfrpinp.core.increments import to_increment
 from mfrpinp.core.label_smoother import hf_label_states
 from mfrpinp.core.recursion_samples import (
     RecentStreams,

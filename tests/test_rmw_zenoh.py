@@ -120,7 +120,9 @@ def test_legacy_77_byte_attachment_is_accepted():
     att = rz.Attachment.decode(raw)
     assert len(raw) == rz.LEGACY_ATTACHMENT_SIZE == 77
     assert (att.sequence_number, att.source_timestamp_ns, att.gid.hex()) == (
-        a["sequence_number"], a["source_timestamp_ns"], a["gid_hex"]
+        a["sequence_number"],
+        a["source_timestamp_ns"],
+        a["gid_hex"],
     )
     assert att.encode_legacy() == raw and len(att.encode()) == 33
     bad_key = raw.replace(b"source_gid", b"source_gix")

@@ -98,6 +98,7 @@ def test_the_model_runs_with_its_imu_features_masked_on_a_log_without_imu(tmp_pa
     from mfrpinp.config import ModelConfig, TrainConfig
     from mfrpinp.core import features as F  # noqa: N812
     from mfrpinp.core.estimator_replay import ReplayStreams, replay_estimator
+    from mfrpinp.core.feature_stats import FeatureStats
     from mfrpinp.core.model import Trainer
 
     mc = ModelConfig(context_len=4, hidden=16, heads=2, latent_dim=4, embed_layers=1,
@@ -107,7 +108,7 @@ def test_the_model_runs_with_its_imu_features_masked_on_a_log_without_imu(tmp_pa
     imu = F.log_imu_features(w.stamp_ns, sim_log.imu, mc.imu_age)
     s = F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, CFG.robot,
                           mc.context_len, 0.05, imu=imu)  # fmt: skip
-    t = Trainer(mc, TrainConfig(batch_size=256, freeze_every=5, seed=1), F.FeatureStats.fit(s))
+    t = Trainer(mc, TrainConfig(batch_size=256, freeze_every=5, seed=1), FeatureStats.fit(s))
     t.add(s)
     for _ in range(40):
         t.step()

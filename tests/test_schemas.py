@@ -166,8 +166,13 @@ def test_envelope_layout() -> None:
         "t": "Wheels",
         "v": SCHEMA_VERSION,
         # twist/twist_cov: a wheel odometry's own body twist (optional, None here).
-        "d": {"stamp_ns": 20_000_000, "seq": 1, "omega": [1.5, -2.25], "twist": None,
-              "twist_cov": None},
+        "d": {
+            "stamp_ns": 20_000_000,
+            "seq": 1,
+            "omega": [1.5, -2.25],
+            "twist": None,
+            "twist_cov": None,
+        },
     }
 
 

@@ -21,6 +21,7 @@ from mfrpinp.config import Config, ModelConfig, TrainConfig
 from mfrpinp.core import features as F  # noqa: N812
 from mfrpinp.core.estimator import eager_predictor, mfrpinp_predictor
 from mfrpinp.core.estimator_replay import ReplayStreams, replay_estimator
+from mfrpinp.core.feature_stats import FeatureStats
 from mfrpinp.core.model import MFRPINP, Trainer, to_tensors
 from mfrpinp.core.model.networks import Prediction
 from mfrpinp.core.serving import NumpyMFRPINP, architecture, numpy_predictor
@@ -59,7 +60,7 @@ def _samples(log, mc: ModelConfig) -> F.Samples:
 
 def _trained(log, mc: ModelConfig, iterations: int = 40) -> tuple[MFRPINP, F.Samples]:
     s = _samples(log, mc)
-    t = Trainer(mc, TrainConfig(batch_size=256, freeze_every=5, seed=1), F.FeatureStats.fit(s))
+    t = Trainer(mc, TrainConfig(batch_size=256, freeze_every=5, seed=1), FeatureStats.fit(s))
     t.add(s)
     for _ in range(iterations):
         t.step()
@@ -82,7 +83,7 @@ def trained(request, log):
 )  # fmt: skip
 def test_architecture_names_the_torch_state_dict(update):
     mc = TINY.model_copy(update=update)
-    stats = F.FeatureStats.fit(_samples(simulate(Config(), 3.0, seed=0), mc))
+    stats = FeatureStats.fit(_samples(simulate(Config(), 3.0, seed=0), mc))
     sd = MFRPINP(mc, stats).state_dict()
     assert {k: tuple(v.shape) for k, v in sd.items()} == architecture(mc)
 

@@ -81,9 +81,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mfrpinp.config import Config
-from mfrpinp.core.features import FeatureStream, from_increment_one, to_increment_one
+from mfrpinp.core.feature_stream import FeatureStream
 from mfrpinp.core.gyro_bias import HeadingWindowBias
 from mfrpinp.core.hf_drift import Odometer, drift_std
+from mfrpinp.core.increments import from_increment_one, to_increment_one
 from mfrpinp.core.kalman import (
     increment_covariance,
     kalman_update,

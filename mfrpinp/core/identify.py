@@ -35,9 +35,10 @@ from typing import Any, Literal
 import numpy as np
 
 from mfrpinp.config import RobotParams
-from mfrpinp.core.features import NS, align_states
+from mfrpinp.core.features import align_states
 from mfrpinp.core.geometry import wrap_angle
 from mfrpinp.core.physics import body_velocity, g2
+from mfrpinp.core.units import NS
 from mfrpinp.errors import MfrpinpError
 
 PARAMS = ("r_w", "L", "C_t", "C_alpha", "I_z")

@@ -6,7 +6,7 @@ followed by extra filter states (the gyro bias). θ differences are always wrapp
 * :func:`numeric_jacobian` — ``∂f/∂x`` of a vectorised step function by central differences
   (one batched call; the robot side has no autograd).
 * :func:`increment_covariance` — a diagonal Gaussian over a body-frame increment (the model's
-  output space, :func:`mfrpinp.core.features.to_increment`) mapped to the inertial state: the
+  output space, :func:`mfrpinp.core.increments.to_increment`) mapped to the inertial state: the
   rotation by the anchor heading makes the (x, y) and (ẋ, ẏ) blocks full.
 * :func:`kalman_update` — the Joseph-form update ``P ← (I−KH) P (I−KH)ᵀ + K R Kᵀ`` with the
   innovation covariance ``S = H P Hᵀ + R`` (robot_localization's issue #711 drops R: not here),

@@ -32,16 +32,10 @@ import collections
 import numpy as np
 
 from mfrpinp.config import Config
-from mfrpinp.core.features import (
-    NS,
-    Samples,
-    align_imu,
-    align_states,
-    build_samples,
-    samples_from_hf,
-)
+from mfrpinp.core.features import Samples, align_imu, align_states, build_samples, samples_from_hf
 from mfrpinp.core.label_smoother import hf_label_states, label_lag_s
 from mfrpinp.core.stream_clock import StreamClock, Tick, reset_ns
+from mfrpinp.core.units import NS
 
 
 class _Series:

@@ -26,15 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from mfrpinp.config import ModelConfig
-from mfrpinp.core.features import (
-    F_DIM,
-    RES_DIM,
-    STATE_DIM,
-    X_DIM,
-    FeatureStats,
-    Samples,
-    from_increment_one,
-)
+from mfrpinp.core.feature_stats import FeatureStats
+from mfrpinp.core.features import F_DIM, RES_DIM, STATE_DIM, X_DIM, Samples
+from mfrpinp.core.increments import from_increment_one
 from mfrpinp.core.serving_fused import FusedOneRow
 
 # torch.nn.LayerNorm's default eps (the model's LayerNorm uses it) and torch's softplus

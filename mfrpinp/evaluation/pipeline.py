@@ -28,7 +28,8 @@ from mfrpinp.core.conformal import (
     split_conformal_quantile,
 )
 from mfrpinp.core.denial_calibration import denial_scores
-from mfrpinp.core.features import FeatureStats, state_error
+from mfrpinp.core.feature_stats import FeatureStats
+from mfrpinp.core.features import state_error
 from mfrpinp.core.model import Trainer, predict_states
 from mfrpinp.core.recursion_samples import denial_windows, recursion_samples
 from mfrpinp.core.stats import gaussian_nll, paper_rmse

@@ -37,7 +37,7 @@ from safetensors.torch import save as st_save
 
 from mfrpinp import __version__
 from mfrpinp.config import Config, ModelConfig, RobotParams
-from mfrpinp.core.features import FeatureStats
+from mfrpinp.core.feature_stats import FeatureStats
 from mfrpinp.core.model.networks import MFRPINP
 
 # The wire's facts live in the torch-free module (the robot side reads weights without torch).

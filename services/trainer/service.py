@@ -37,7 +37,8 @@ from pydantic import ValidationError
 from mfrpinp.bus.qos import BULK, SENSOR
 from mfrpinp.bus.service import ServiceRuntime
 from mfrpinp.config import Config
-from mfrpinp.core.features import FeatureStats, Samples
+from mfrpinp.core.feature_stats import FeatureStats
+from mfrpinp.core.features import Samples
 from mfrpinp.core.model.trainer import Trainer
 from mfrpinp.core.online_samples import OnlineSampleBuilder
 from mfrpinp.core.recursion_samples import RecentStreams, online_recursion_samples

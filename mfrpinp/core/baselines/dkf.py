@@ -8,7 +8,7 @@ tokens, ``S = 6`` state, ``M = 3`` measurement, ``D = DkfConfig.d_model``.
 
 Inputs are the project's one feature builder's :class:`~mfrpinp.core.features.Samples` (the
 same samples, anchors and labels MFR-PINP trains on), so the comparison is on equal data. The
-state is the body-frame *increment* from the anchor ``x̂_k`` (:func:`~mfrpinp.core.features.
+state is the body-frame *increment* from the anchor ``x̂_k`` (:func:`~mfrpinp.core.increments.
 to_increment`); inside the filter it is divided by ``s = FeatureStats.out_scale`` (the g2 prior's
 RMS one-step error per state) so that all six components are O(1).
 
@@ -53,7 +53,8 @@ from torch import nn
 from torch.nn import functional
 
 from mfrpinp.config import DkfConfig, ModelConfig, TrainConfig
-from mfrpinp.core.features import STATE_DIM, X_DIM, FeatureStats, Samples
+from mfrpinp.core.feature_stats import FeatureStats
+from mfrpinp.core.features import STATE_DIM, X_DIM, Samples
 from mfrpinp.core.model.batch import Batch
 from mfrpinp.core.model.inference import predictor
 from mfrpinp.core.model.loop import TrainingLoop, seeded_model

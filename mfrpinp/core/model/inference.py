@@ -17,12 +17,8 @@ import numpy as np
 import torch
 
 from mfrpinp.config import RobotParams
-from mfrpinp.core.features import (
-    Samples,
-    from_increment,
-    state_error,
-    std_from_increment,
-)
+from mfrpinp.core.features import Samples, state_error
+from mfrpinp.core.increments import from_increment, std_from_increment
 from mfrpinp.core.model.batch import Batch
 from mfrpinp.core.model.interface import StateModel
 from mfrpinp.core.physics import g1, g2

@@ -7,7 +7,7 @@ dropout, non-finite skip and restore, clipping and Adam for every model), one
 estimator serve any of them.
 
 Notation: ``B`` batch; increments are the body-frame change from the anchor ``x̂_k``
-(:func:`~mfrpinp.core.features.to_increment`) in physical units (m, rad, m/s, rad/s).
+(:func:`~mfrpinp.core.increments.to_increment`) in physical units (m, rad, m/s, rad/s).
 """
 
 from __future__ import annotations

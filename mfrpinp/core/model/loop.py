@@ -34,7 +34,8 @@ from typing import Any, TypeVar
 import torch
 
 from mfrpinp.config import TrainConfig
-from mfrpinp.core.features import IMU_DIM, X_DIM, FeatureStats, Samples
+from mfrpinp.core.feature_stats import FeatureStats
+from mfrpinp.core.features import IMU_DIM, X_DIM, Samples
 from mfrpinp.core.model.batch import Batch
 from mfrpinp.core.model.buffer import ReplayBuffer
 from mfrpinp.core.model.inference import Metrics, evaluate

@@ -4,8 +4,8 @@ Notation: ``B`` batch, ``N`` context points, ``W`` width (``ModelConfig.hidden``
 size, ``X = 8`` (``[ω_L, ω_R, Δ, τ]`` and the IMU's ``[g_z, a_x, a_y, valid]``), ``F = 3`` (g2
 forces), ``S = 6`` (state increments). All features come from :mod:`mfrpinp.core.features`
 (raw, physical); :class:`MFRPINP` standardises them with its
-:class:`~mfrpinp.core.features.FeatureStats` buffers, computes in float32 and returns increments
-in physical units (body frame of the anchor, see :func:`~mfrpinp.core.features.to_increment`).
+:class:`~mfrpinp.core.feature_stats.FeatureStats` buffers, computes in float32, returns increments
+in physical units (body frame of the anchor, see :func:`~mfrpinp.core.increments.to_increment`).
 
 Choices the paper leaves open, made here (and why):
 
@@ -76,7 +76,8 @@ from torch import nn
 from torch.nn import functional
 
 from mfrpinp.config import ModelConfig
-from mfrpinp.core.features import F_DIM, RES_DIM, STATE_DIM, X_DIM, FeatureStats
+from mfrpinp.core.feature_stats import FeatureStats
+from mfrpinp.core.features import F_DIM, RES_DIM, STATE_DIM, X_DIM
 from mfrpinp.core.model.batch import Batch, to_tensors
 
 __all__ = [

@@ -24,7 +24,8 @@ from typing import Any
 import numpy as np
 
 from mfrpinp.config import ModelConfig, TrainConfig
-from mfrpinp.core.features import FeatureStats, Samples
+from mfrpinp.core.feature_stats import FeatureStats
+from mfrpinp.core.features import Samples
 from mfrpinp.core.model.buffer import CHAIN, ReplayBuffer
 from mfrpinp.core.model.inference import (
     HeadMetrics,
