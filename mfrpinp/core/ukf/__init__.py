@@ -3,7 +3,10 @@
 * :mod:`.engine` — :class:`UnscentedKalmanFilter` (Merwe sigma points, pluggable angle-aware
   mean/residual/add, ``Q`` as a rate × dt, ``P −= K S Kᵀ`` with ``S = Pzz + R``, SPD repair).
 * :mod:`.planar` — :class:`PlanarUkf`: robot_localization-style per-sensor fusion with a stated
-  input policy, gating, timeouts, counters, and the paper's inertial 6-state as output.
+  input policy, gating, timeouts, counters, and the paper's inertial 6-state as output;
+  :mod:`.planar_model` its state and process model (RK4 motion, inertial output map),
+  :mod:`.planar_measurements` its measurement side (outcomes, per-sensor state, covariances,
+  relative and differential poses).
 * :mod:`.settings` — :class:`UkfConfig` / :class:`SensorFusionConfig` (pydantic).
 """
 
@@ -18,14 +21,9 @@ from mfrpinp.core.ukf.engine import (
     ensure_pd,
     unscented_transform,
 )
-from mfrpinp.core.ukf.planar import (
-    OUTPUT_NAMES,
-    REJECT_REASONS,
-    STATE_NAMES,
-    FusionOutcome,
-    InertialEstimate,
-    PlanarUkf,
-)
+from mfrpinp.core.ukf.planar import InertialEstimate, PlanarUkf
+from mfrpinp.core.ukf.planar_measurements import REJECT_REASONS, FusionOutcome
+from mfrpinp.core.ukf.planar_model import OUTPUT_NAMES, STATE_NAMES
 from mfrpinp.core.ukf.settings import (
     RL_COMPONENTS,
     PlanarStateValues,

@@ -1,24 +1,16 @@
 """Planar ground-truth UKF for a skid-steer / differential-drive robot (pure numpy, no I/O).
 
-Internal state ``s = [x, y, θ, u, v, r, a_x, a_y]`` (8): inertial position [m], yaw θ [rad]
-wrapped to (−π, π], body-frame velocity ``u`` forward / ``v`` left [m/s], yaw rate ``r``
-[rad/s], and the robot's *inertial* acceleration expressed in body axes ``a_x, a_y`` [m/s²] —
-what a level accelerometer at the reference point reads once gravity (on z) is removed.
+:class:`PlanarUkf` is the fuser: it owns the filter (an
+:class:`~mfrpinp.core.ukf.engine.UnscentedKalmanFilter` over the 8-state of
+:mod:`~mfrpinp.core.ukf.planar_model`, whose process model it predicts with), the per-sensor
+input policy (stamps, validation, gating, timeouts, counters) and the update. How one
+measurement is read (covariances, relative and differential poses) and what its outcome is:
+:mod:`~mfrpinp.core.ukf.planar_measurements`.
 
-Motion model (integrated with RK4 sub-steps of at most ``max_substep_s``)::
-
-    ẋ = u cosθ − v sinθ      u̇ = a_x + v r        ȧ_x = −a_x / τ
-    ẏ = u sinθ + v cosθ      v̇ = a_y − u r        ȧ_y = −a_y / τ
-    θ̇ = r                    ṙ = 0
-
-The ``± v r, ∓ u r`` transport terms are what robot_localization leaves out (it integrates body
-accelerations as if the body frame did not rotate): with them a robot on a circle, whose
-accelerometer reads the centripetal ``a_y = u r``, keeps ``v = 0`` instead of skidding outward.
-``τ = accel_time_constant_s`` makes unobserved accelerations a bounded Gauss–Markov process
-(``None``: constant acceleration). Process noise ``Q = diag(process_noise) · dt``.
-
-The published output is the paper's inertial 6-state ``[x, y, θ, ẋ, ẏ, θ̇]`` and its 6×6
-covariance, obtained by an unscented transform of the internal sigma points through
+Internal state ``s = [x, y, θ, u, v, r, a_x, a_y]`` (8; m, rad, m/s, rad/s, m/s², body-frame
+velocities and accelerations). Process noise ``Q = diag(process_noise) · dt``. The published
+output is the paper's inertial 6-state ``[x, y, θ, ẋ, ẏ, θ̇]`` and its 6×6 covariance, obtained
+by an unscented transform of the internal sigma points through
 ``[x, y, θ, u cosθ − v sinθ, u sinθ + v cosθ, r]`` (:meth:`PlanarUkf.estimate`).
 """
 
@@ -26,8 +18,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any, Literal
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -40,36 +32,26 @@ from mfrpinp.core.ukf.engine import (
     angle_residual_fn,
     unscented_transform,
 )
-from mfrpinp.core.ukf.settings import (
-    PLANAR_COMPONENTS,
-    RL_COMPONENTS,
-    SensorFusionConfig,
-    UkfConfig,
+from mfrpinp.core.ukf.planar_measurements import (
+    DIFF_MAP,
+    POSE,
+    FusionOutcome,
+    SensorState,
+    Status,
+    check_stamp,
+    counter_report,
+    cov_block,
+    differential_measurement,
+    floor_variance,
+    health_report,
+    imu_measurement,
+    refresh_health,
+    relative_measurement,
+    validate,
 )
+from mfrpinp.core.ukf.planar_model import STATE_INDEX, STATE_NAMES, YAW, propagate, to_inertial
+from mfrpinp.core.ukf.settings import RL_COMPONENTS, UkfConfig
 from mfrpinp.core.units import NS as _NS
-
-#: Internal state component names, in order (velocities and accelerations in the body frame).
-STATE_NAMES: tuple[str, ...] = PLANAR_COMPONENTS  # ("x","y","yaw","vx","vy","vyaw","ax","ay")
-STATE_INDEX: dict[str, int] = {c: i for i, c in enumerate(STATE_NAMES)}
-YAW = STATE_INDEX["yaw"]
-#: Names of the published inertial 6-state.
-OUTPUT_NAMES: tuple[str, ...] = ("x", "y", "yaw", "xdot", "ydot", "yawdot")
-
-REJECT_REASONS: tuple[str, ...] = (
-    "nonfinite_value",
-    "nonfinite_variance",
-    "negative_variance",
-    "not_psd",
-    "duplicate_stamp",
-    "out_of_order",
-    "too_old",
-    "numerical",
-)
-_POSE = ("x", "y", "yaw")
-_DIFF_MAP = {"x": "vx", "y": "vy", "yaw": "vyaw"}
-_MAX_SUBSTEPS = 1000
-
-Status = Literal["fused", "initialised", "reset", "seeded", "gated", "rejected", "ignored"]
 
 
 @dataclass(frozen=True)
@@ -87,65 +69,6 @@ class InertialEstimate:
     mean: np.ndarray
     cov: np.ndarray
     initialized: dict[str, bool]
-
-
-@dataclass(frozen=True)
-class FusionOutcome:
-    """What happened to one measurement.
-
-    ``status``: ``fused`` (Kalman update), ``initialised`` (first measurement of some component
-    set it, possibly together with an update of the others), ``reset`` (re-initialised after
-    ``reset_after_gated`` consecutive gated ones), ``seeded`` (a relative sensor's anchor or a
-    differential sensor's first pose: nothing to fuse yet), ``gated`` (Mahalanobis test failed),
-    ``rejected`` (input policy, see ``reason``), ``ignored`` (no configured component present).
-    """
-
-    status: Status
-    reason: str | None = None
-    mahalanobis: float | None = None
-
-    @property
-    def used(self) -> bool:
-        """True if the measurement changed the state."""
-        return self.status in ("fused", "initialised", "reset")
-
-
-@dataclass
-class _Sensor:
-    cfg: SensorFusionConfig
-    last_stamp_ns: int | None = None  # last measurement that passed validation
-    last_ok_ns: int | None = None  # last one fused, initialised or seeded (liveness)
-    stale: bool = False
-    consecutive_gated: int = 0
-    anchor: np.ndarray | None = None  # relative mode: SE(2) sensor frame -> filter frame
-    prev_pose: tuple[int, np.ndarray, np.ndarray] | None = None  # differential: (t, pose, cov)
-    counts: dict[str, int] = field(default_factory=dict)
-    rejected: dict[str, int] = field(default_factory=lambda: dict.fromkeys(REJECT_REASONS, 0))
-
-    def bump(self, key: str, n: int = 1) -> None:
-        self.counts[key] = self.counts.get(key, 0) + n
-
-
-def _se2_compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return np.array(
-        [a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], float(wrap_angle(a[2] + b[2]))]
-    )
-
-
-def _se2_inverse(a: np.ndarray) -> np.ndarray:
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return np.array([-c * a[0] - s * a[1], s * a[0] - c * a[1], -a[2]])
-
-
-def _rot_block(theta: float, comps: Sequence[str]) -> np.ndarray:
-    """Jacobian [k, k] rotating the (x, y) pair of ``comps`` by ``theta`` (identity elsewhere)."""
-    J = np.eye(len(comps))
-    if "x" in comps and "y" in comps:
-        i, j = comps.index("x"), comps.index("y")
-        c, s = math.cos(theta), math.sin(theta)
-        J[i, i], J[i, j], J[j, i], J[j, j] = c, -s, s, c
-    return J
 
 
 class PlanarUkf:
@@ -213,49 +136,17 @@ class PlanarUkf:
         self._init = np.zeros(len(STATE_NAMES), dtype=bool)
         self._t_ns: int | None = None
         self._late_ns = round(cfg.late_tolerance_s * _NS)
-        self._sensors = {name: _Sensor(s) for name, s in cfg.sensors.items()}
+        self._sensors = {name: SensorState(s) for name, s in cfg.sensors.items()}
         self._predictions = 0
-
-    # ------------------------------------------------------------------ motion model
-
-    def _deriv(self, s: np.ndarray) -> np.ndarray:
-        th, u, v, r, ax, ay = s[:, 2], s[:, 3], s[:, 4], s[:, 5], s[:, 6], s[:, 7]
-        c, sn = np.cos(th), np.sin(th)
-        d = np.empty_like(s)
-        d[:, 0] = u * c - v * sn
-        d[:, 1] = u * sn + v * c
-        d[:, 2] = r
-        d[:, 3] = ax + v * r
-        d[:, 4] = ay - u * r
-        d[:, 5] = 0.0
-        if self._tau is None:
-            d[:, 6:8] = 0.0
-        else:
-            d[:, 6] = -ax / self._tau
-            d[:, 7] = -ay / self._tau
-        return d
-
-    def _fx(self, sigmas: np.ndarray, dt: float) -> np.ndarray:
-        """Motion model on sigma points ``[N, 8]`` over ``dt`` seconds (RK4, yaw wrapped)."""
-        s = np.array(sigmas, dtype=float)
-        if dt <= 0:
-            return s
-        m = min(_MAX_SUBSTEPS, max(1, math.ceil(dt / self.config.max_substep_s - 1e-9)))
-        h = dt / m
-        for _ in range(m):
-            k1 = self._deriv(s)
-            k2 = self._deriv(s + 0.5 * h * k1)
-            k3 = self._deriv(s + 0.5 * h * k2)
-            k4 = self._deriv(s + h * k3)
-            s = s + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-        s[:, YAW] = wrap_angle(s[:, YAW])
-        return s
 
     def motion(self, states: np.ndarray, dt: float) -> np.ndarray:
         """The motion model the prediction applies to each sigma point: states ``[N, 8]``
         (:data:`STATE_NAMES` order) advanced ``dt`` [s] → ``[N, 8]`` (a new array; the filter
         is untouched)."""
         return self._fx(states, dt)
+
+    def _fx(self, sigmas: np.ndarray, dt: float) -> np.ndarray:
+        return propagate(sigmas, dt, self._tau, self.config.max_substep_s)
 
     # ------------------------------------------------------------------ time and output
 
@@ -290,7 +181,7 @@ class PlanarUkf:
         self._ukf._commit(x, P)
         self._init[:] = initialized
         if t_ns is not None:
-            self._t_ns = self._stamp(t_ns)
+            self._t_ns = check_stamp(t_ns)
 
     def _advance_to(self, t_ns: int) -> None:
         if self._t_ns is None:
@@ -308,12 +199,12 @@ class PlanarUkf:
         for outputs at a fixed rate while slower sensors lag, prefer :meth:`peek`. A ``t_ns``
         before the filter time changes nothing and the estimate carries the filter time.
         """
-        self._advance_to(self._stamp(t_ns))
+        self._advance_to(check_stamp(t_ns))
         return self.estimate()
 
     def peek(self, t_ns: int) -> InertialEstimate:
         """The estimate predicted to ``t_ns`` without changing the filter (for 50 Hz output)."""
-        t = self._stamp(t_ns)
+        t = check_stamp(t_ns)
         if self._t_ns is None or t <= self._t_ns:
             return self.estimate()
         saved = (self._ukf.x, self._ukf.P, self._ukf.sigmas_f, self._ukf.pd_repairs)
@@ -332,11 +223,8 @@ class PlanarUkf:
     def estimate(self, stamp_ns: int | None = None) -> InertialEstimate:
         """Inertial 6-state ``[x, y, θ, ẋ, ẏ, θ̇]`` and 6×6 covariance at the filter time."""
         sig = self._ukf.sigma_points()
-        th, u, v = sig[:, 2], sig[:, 3], sig[:, 4]
-        c, s = np.cos(th), np.sin(th)
-        out = np.stack([sig[:, 0], sig[:, 1], th, u * c - v * s, u * s + v * c, sig[:, 5]], 1)
         m, C = unscented_transform(
-            out,
+            to_inertial(sig),
             self._ukf.Wm,
             self._ukf.Wc,
             mean_fn=angle_mean_fn([2]),
@@ -348,33 +236,17 @@ class PlanarUkf:
     # ------------------------------------------------------------------ health and counters
 
     def _refresh_health(self, now_ns: int) -> None:
-        for st in self._sensors.values():
-            if st.last_ok_ns is None or st.stale:
-                continue
-            if now_ns - st.last_ok_ns > st.cfg.timeout_s * _NS:
-                st.stale = True
-                st.bump("stale_events")
+        refresh_health(self._sensors, now_ns)
 
     def sensor_health(self, t_ns: int | None = None) -> dict[str, dict[str, Any]]:
         """Per sensor: ``state`` ('never' | 'ok' | 'stale'), ``last_ok_ns``, ``age_s``.
 
         Evaluated at ``t_ns`` (default: the filter time).
         """
-        now = self._t_ns if t_ns is None else self._stamp(t_ns)
+        now = self._t_ns if t_ns is None else check_stamp(t_ns)
         if now is not None:
             self._refresh_health(now)
-        out: dict[str, dict[str, Any]] = {}
-        for name, st in self._sensors.items():
-            if st.last_ok_ns is None:
-                out[name] = {"state": "never", "last_ok_ns": None, "age_s": None}
-            else:
-                age = (now - st.last_ok_ns) / _NS if now is not None else 0.0
-                out[name] = {
-                    "state": "stale" if st.stale else "ok",
-                    "last_ok_ns": st.last_ok_ns,
-                    "age_s": age,
-                }
-        return out
+        return health_report(self._sensors, now)
 
     def counters(self) -> dict[str, Any]:
         """Counters as a plain dict: ``{sensor: {...}, "_filter": {...}}``.
@@ -384,27 +256,7 @@ class PlanarUkf:
         out_of_order or too_old), ``stale_events, recoveries`` and ``rejected`` (reason -> n,
         reasons in :data:`REJECT_REASONS`). ``_filter``: ``predictions, pd_repairs``.
         """
-        keys = (
-            "received",
-            "accepted",
-            "fused",
-            "initialised",
-            "seeded",
-            "gated",
-            "gate_resets",
-            "clamped",
-            "late_fused",
-            "ignored",
-            "stale_events",
-            "recoveries",
-        )
-        out: dict[str, Any] = {}
-        for name, st in self._sensors.items():
-            d: dict[str, Any] = {k: st.counts.get(k, 0) for k in keys}
-            d["out_of_order"] = st.rejected["out_of_order"] + st.rejected["too_old"]
-            d["rejected"] = dict(st.rejected)
-            d["rejected_total"] = sum(st.rejected.values())
-            out[name] = d
+        out: dict[str, Any] = counter_report(self._sensors)
         out["_filter"] = {"predictions": self._predictions, "pd_repairs": self._ukf.pd_repairs}
         return out
 
@@ -418,7 +270,7 @@ class PlanarUkf:
         Honours the sensor's ``relative`` / ``differential`` mode (e.g. ICP absolute, VO
         differential).
         """
-        return self.update(sensor, t_ns, _POSE, pose, cov)
+        return self.update(sensor, t_ns, POSE, pose, cov)
 
     def update_twist(
         self, sensor: str, t_ns: int, twist: Sequence[float], cov: Any = None
@@ -472,55 +324,12 @@ class PlanarUkf:
         if sensor not in self._sensors:
             raise KeyError(f"unknown sensor {sensor!r}")
         std = self._sensors[sensor].cfg.noise_std
-        comps: list[str] = []
-        vals: list[float] = []
-        blocks: list[np.ndarray] = []
-        for names, v, c in (
-            (("vroll", "vpitch", "vyaw"), gyro, gyro_cov),
-            (("ax", "ay", "az"), accel, accel_cov),
-            (("yaw",), None if yaw is None else [yaw], None if yaw_var is None else [yaw_var]),
-        ):
-            if v is None:
-                continue
-            arr = np.asarray(v, dtype=float).reshape(-1)
-            if arr.shape != (len(names),):
-                raise ValueError(f"IMU block {names} needs {len(names)} values, got {arr.shape}")
-            comps += names
-            vals += list(arr)
-            blocks.append(self._cov_block(names, c, std))
-        if not comps:
-            raise ValueError("update_imu needs at least one of gyro, accel, yaw")
-        k = len(comps)
-        C = np.zeros((k, k))
-        i = 0
-        for b in blocks:
-            C[i : i + len(b), i : i + len(b)] = b
-            i += len(b)
+        comps, vals, C = imu_measurement(std, gyro, accel, yaw, gyro_cov, accel_cov, yaw_var)
         return self.update(sensor, t_ns, comps, vals, C)
-
-    @staticmethod
-    def _cov_block(names: Sequence[str], cov: Any, std: Sequence[float]) -> np.ndarray:
-        k = len(names)
-        if cov is None:
-            return np.diag([std[RL_COMPONENTS.index(c)] ** 2 for c in names])
-        a = np.asarray(cov, dtype=float)
-        if a.shape == (k,):
-            return np.diag(a)
-        if a.shape == (k, k):
-            return a
-        raise ValueError(
-            f"covariance for {tuple(names)} must be [{k}] or [{k}, {k}], got {a.shape}"
-        )
 
     # ------------------------------------------------------------------ the generic update
 
-    @staticmethod
-    def _stamp(t_ns: Any) -> int:
-        if isinstance(t_ns, bool) or not isinstance(t_ns, int | np.integer):
-            raise TypeError(f"stamps are integer nanoseconds, got {type(t_ns).__name__}")
-        return int(t_ns)
-
-    def _reject(self, st: _Sensor, reason: str) -> FusionOutcome:
+    def _reject(self, st: SensorState, reason: str) -> FusionOutcome:
         st.rejected[reason] += 1
         return FusionOutcome("rejected", reason)
 
@@ -548,7 +357,7 @@ class PlanarUkf:
             raise KeyError(f"unknown sensor {sensor!r}; configured: {sorted(self._sensors)}")
         st = self._sensors[sensor]
         cfg = st.cfg
-        t = self._stamp(t_ns)
+        t = check_stamp(t_ns)
         comps = list(components)
         bad = [c for c in comps if c not in RL_COMPONENTS]
         if bad or len(set(comps)) != len(comps):
@@ -556,7 +365,7 @@ class PlanarUkf:
         v = np.asarray(values, dtype=float).reshape(-1)
         if v.shape != (len(comps),):
             raise ValueError(f"{len(comps)} components but values has shape {v.shape}")
-        C = self._cov_block(comps, cov, cfg.noise_std)
+        C = cov_block(comps, cov, cfg.noise_std)
         st.bump("received")
 
         # -- stamps
@@ -568,17 +377,17 @@ class PlanarUkf:
 
         # -- which components: selected by the fuse vector (planar only), plus the whole
         #    provided pose when a relative/differential transform needs it.
-        pose_given = [c for c in _POSE if c in comps]
+        pose_given = [c for c in POSE if c in comps]
         if cfg.differential:
             if len(pose_given) != 3:
                 raise ValueError(f"differential sensor {sensor!r} needs x, y and yaw")
-            selected = [c for c in comps if c not in _POSE and cfg.fused(c)]
+            selected = [c for c in comps if c not in POSE and cfg.fused(c)]
             selected = [c for c in selected if c in STATE_INDEX]
-            diff_sel = [c for c in _POSE if cfg.fused(c)]
+            diff_sel = [c for c in POSE if cfg.fused(c)]
         else:
             selected = [c for c in comps if cfg.fused(c) and c in STATE_INDEX]
             diff_sel = []
-        need_pose = cfg.differential or (cfg.relative and any(c in selected for c in _POSE))
+        need_pose = cfg.differential or (cfg.relative and any(c in selected for c in POSE))
         if cfg.relative and need_pose and (("x" in pose_given) != ("y" in pose_given)):
             raise ValueError(f"relative sensor {sensor!r}: give both x and y, or neither")
         check = list(dict.fromkeys((pose_given if need_pose else []) + selected))
@@ -589,16 +398,9 @@ class PlanarUkf:
         v, C = v[ci], C[np.ix_(ci, ci)]
 
         # -- validation
-        if not np.all(np.isfinite(v)):
-            return self._reject(st, "nonfinite_value")
-        if not np.all(np.isfinite(C)):
-            return self._reject(st, "nonfinite_variance")
-        if np.any(np.diag(C) < 0):
-            return self._reject(st, "negative_variance")
-        C = 0.5 * (C + C.T) * cfg.covariance_scale
-        w = np.linalg.eigvalsh(C)
-        if w[0] < -1e-6 * max(float(np.max(np.abs(w))), 1e-300):
-            return self._reject(st, "not_psd")
+        reason, C = validate(v, C, cfg.covariance_scale)
+        if reason is not None:
+            return self._reject(st, reason)
         if "yaw" in check:
             v[check.index("yaw")] = wrap_angle(v[check.index("yaw")])
 
@@ -611,16 +413,16 @@ class PlanarUkf:
         seeded = False
         init_only: list[str] | None = None
         if cfg.differential:
-            check, v, C, seeded = self._differential(st, t, check, v, C)
-            selected = selected + [_DIFF_MAP[c] for c in diff_sel]
+            check, v, C, seeded = differential_measurement(st, t, check, v, C)
+            selected = selected + [DIFF_MAP[c] for c in diff_sel]
         elif cfg.relative and need_pose:
-            v, C, first = self._relative(st, check, v, C)
+            v, C, first = relative_measurement(st, self._ukf.x, check, v, C)
             if first:  # the anchor carries no information on the pose: only initialise
-                init_only = [c for c in _POSE if c in check and not self._init[STATE_INDEX[c]]]
+                init_only = [c for c in POSE if c in check and not self._init[STATE_INDEX[c]]]
         if seeded:
-            keep = [c for c in selected if c not in _DIFF_MAP.values()]
+            keep = [c for c in selected if c not in DIFF_MAP.values()]
         elif init_only is not None:
-            keep = [c for c in selected if c not in _POSE or c in init_only]
+            keep = [c for c in selected if c not in POSE or c in init_only]
         else:
             keep = selected
         if not keep:
@@ -631,72 +433,23 @@ class PlanarUkf:
         z, R = v[ki], C[np.ix_(ki, ki)]
 
         # -- variance floor (eigenvalue clip: for a diagonal R this is a plain clamp)
-        w, V = np.linalg.eigh(R)
-        if w[0] < cfg.min_variance:
-            R = (V * np.maximum(w, cfg.min_variance)) @ V.T
-            R = 0.5 * (R + R.T)
+        R, clamped = floor_variance(R, cfg.min_variance)
+        if clamped:
             st.bump("clamped")
         return self._fuse(st, t, keep, z, R)
 
-    # ------------------------------------------------------------------ modes
+    # ------------------------------------------------------------------ liveness
 
-    def _alive(self, st: _Sensor, t: int) -> None:
+    def _alive(self, st: SensorState, t: int) -> None:
         if st.stale:
             st.stale = False
             st.bump("recoveries")
         st.last_ok_ns = t if st.last_ok_ns is None else max(st.last_ok_ns, t)
 
-    def _relative(
-        self, st: _Sensor, comps: list[str], v: np.ndarray, C: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, bool]:
-        has_pos, has_yaw = "x" in comps, "yaw" in comps
-        m = np.array(
-            [
-                v[comps.index("x")] if has_pos else 0.0,
-                v[comps.index("y")] if has_pos else 0.0,
-                v[comps.index("yaw")] if has_yaw else 0.0,
-            ]
-        )
-        first = st.anchor is None
-        if first:
-            f = self._ukf.x[:3].copy()
-            if not has_yaw:
-                f[2] = 0.0
-            st.anchor = _se2_compose(f, _se2_inverse(m))
-        mt = _se2_compose(st.anchor, m)
-        v = v.copy()
-        for i, c in enumerate(_POSE):
-            if c in comps:
-                v[comps.index(c)] = mt[i]
-        J = _rot_block(float(st.anchor[2]), comps)
-        return v, J @ C @ J.T, first
-
-    def _differential(
-        self, st: _Sensor, t: int, comps: list[str], v: np.ndarray, C: np.ndarray
-    ) -> tuple[list[str], np.ndarray, np.ndarray, bool]:
-        pi = [comps.index(c) for c in _POSE]
-        pose, pcov = v[pi].copy(), C[np.ix_(pi, pi)].copy()
-        prev, st.prev_pose = st.prev_pose, (t, pose, pcov)
-        out = [_DIFF_MAP.get(c, c) for c in comps]
-        if prev is None or (t - prev[0]) > st.cfg.timeout_s * _NS or t <= prev[0]:
-            return out, v, C, True
-        dt = (t - prev[0]) / _NS
-        delta = _se2_compose(_se2_inverse(prev[1]), pose)
-        J = _rot_block(-float(prev[1][2]), list(_POSE))
-        # Consecutive poses' errors are treated as independent: conservative for odometry.
-        tw_cov = J @ (prev[2] + pcov) @ J.T / dt**2
-        v, C = v.copy(), C.copy()
-        v[pi] = delta / dt
-        C[np.ix_(pi, pi)] = tw_cov
-        others = [i for i in range(len(comps)) if i not in pi]
-        C[np.ix_(pi, others)] = 0.0
-        C[np.ix_(others, pi)] = 0.0
-        return out, v, C, False
-
     # ------------------------------------------------------------------ fusion
 
     def _fuse(
-        self, st: _Sensor, t: int, comps: list[str], z: np.ndarray, R: np.ndarray
+        self, st: SensorState, t: int, comps: list[str], z: np.ndarray, R: np.ndarray
     ) -> FusionOutcome:
         cfg = st.cfg
         idx = [STATE_INDEX[c] for c in comps]
