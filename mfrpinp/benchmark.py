@@ -196,8 +196,8 @@ def bench_forward(cfg: Any, model: Any, samples: Any, n: int = 2000) -> dict[str
     trace+freeze, the numpy reference forward (``NumpyMFRPINP.predict``, torch's operations
     one for one) and the shipped one (``numpy``: its fused one-row plan).
     ``max_abs_diff_vs_eager``: over (μ, σ_inc)."""
-    from mfrpinp.core.estimator import eager_predictor, mfrpinp_predictor
     from mfrpinp.core.increments import from_increment_one
+    from mfrpinp.core.predictors import eager_predictor, mfrpinp_predictor
     from mfrpinp.core.serving import NumpyMFRPINP
 
     ref = NumpyMFRPINP(model.cfg, {k: v.detach().numpy() for k, v in model.state_dict().items()})
@@ -244,7 +244,7 @@ def bench_swap_build(cfg: Any, model: Any, n: int = 20) -> dict[str, Any]:
     """What a weights swap costs the inference service [ms]: decode the message, verify it and
     build the serving forward and its predictor (``numpy``), vs rebuilding the torch model
     (``torch``, what it did before)."""
-    from mfrpinp.core.estimator import mfrpinp_predictor
+    from mfrpinp.core.predictors import mfrpinp_predictor
     from mfrpinp.io.checkpoint import model_from_weights, model_to_weights
     from mfrpinp.io.weights import forward_from_weights
     from mfrpinp.schemas.codec import decode, encode
@@ -305,8 +305,8 @@ def _briefly_trained(cfg: Any, samples: Any, stats: Any) -> Any:
 
 def bench_inference(seconds: float = 20.0) -> dict[str, Any]:
     from mfrpinp.core.baselines import dkf_predictor
-    from mfrpinp.core.estimator import eager_predictor, mfrpinp_predictor
     from mfrpinp.core.groundtruth import GroundTruthFuser
+    from mfrpinp.core.predictors import eager_predictor, mfrpinp_predictor
     from mfrpinp.core.streams import merged_events
 
     cfg, log, s, mf, dk = _setup(seconds)

@@ -19,7 +19,7 @@ from typing import Any
 
 from mfrpinp.bus.bus import RateLimitedLog
 from mfrpinp.config import Config
-from mfrpinp.core.estimator import mfrpinp_predictor
+from mfrpinp.core.predictors import mfrpinp_predictor
 from mfrpinp.core.signing import ModelGate, TrustedKeys, Verdict
 from mfrpinp.io.keys import load_trusted_keys
 from mfrpinp.io.weights import CheckpointError, forward_from_weights

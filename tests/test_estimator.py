@@ -255,7 +255,7 @@ def test_guard_rails_refuse_a_velocity_correction_far_beyond_the_training_scale(
     """A learned step whose velocity correction to the g2 step exceeds
     ``max_velocity_correction_scales`` × out_scale (body frame) is refused; one within it, and
     any when no out_scale is known, passes; non-finite or σ ≤ 0 never does."""
-    from mfrpinp.core.estimator import plausible_step
+    from mfrpinp.core.guard_rails import plausible_step
     from mfrpinp.core.increments import from_increment, to_increment
     from mfrpinp.core.physics import g1
 

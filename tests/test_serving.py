@@ -19,11 +19,11 @@ import torch
 
 from mfrpinp.config import Config, ModelConfig, TrainConfig
 from mfrpinp.core import features as F  # noqa: N812
-from mfrpinp.core.estimator import eager_predictor, mfrpinp_predictor
 from mfrpinp.core.estimator_replay import ReplayStreams, replay_estimator
 from mfrpinp.core.feature_stats import FeatureStats
 from mfrpinp.core.model import MFRPINP, Trainer, to_tensors
 from mfrpinp.core.model.networks import Prediction
+from mfrpinp.core.predictors import eager_predictor, mfrpinp_predictor
 from mfrpinp.core.serving import NumpyMFRPINP, architecture, numpy_predictor
 from mfrpinp.core.sim import simulate
 from mfrpinp.io.checkpoint import model_to_weights

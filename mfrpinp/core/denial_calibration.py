@@ -22,10 +22,10 @@ import numpy as np
 
 from mfrpinp.config import Config
 from mfrpinp.core.conformal import residuals
-from mfrpinp.core.estimator import Predict
 from mfrpinp.core.estimator_replay import EstimatorRun, ReplayStreams, replay_estimator
 from mfrpinp.core.features import align_states
 from mfrpinp.core.label_smoother import hf_label_states
+from mfrpinp.core.predictors import Predict
 from mfrpinp.core.recursion_samples import RecentStreams
 from mfrpinp.core.units import NS
 

@@ -1,6 +1,7 @@
 """The online estimator (DESIGN §3 "Estimator semantics"): a Kalman filter around the learned
 step. Pure: no bus, no clock, no torch (the model is called through ``predict``; MFR-PINP's
-default is the numpy serving forward, :mod:`mfrpinp.core.serving`).
+default is the numpy serving forward, :mod:`mfrpinp.core.serving`, through
+:func:`~mfrpinp.core.predictors.mfrpinp_predictor`).
 
 State: the planar mean ``[x, y, θ, ẋ, ẏ, θ̇]`` plus the gyro's yaw-rate bias ``b`` (7 states),
 with a 7×7 covariance P. What is published is the first six and their 6×6 block.
@@ -57,14 +58,9 @@ with a 7×7 covariance P. What is published is the first six and their 6×6 bloc
 * A wheel gap longer than ``max_gap_s`` restarts the context window; one longer than
   ``model.max_step_s`` (the longest step the model was trained on) is stepped with g2 and
   restarts the window too (the same samples the trainer leaves out).
-* Guard rails, because a young model inside a recursion can diverge: a learned estimate that is
-  non-finite, has σ ≤ 0, strays more than ``max_step_deviation_m`` from the g2 position for
-  the same step, or whose velocity / yaw rate differ from the wheel kinematics (g1, which does
-  not depend on the anchor, so a diverging recursion cannot vouch for itself) by more than
-  ``max_velocity_deviation_m_s`` / ``max_yaw_rate_deviation_rad_s``, or whose velocity
-  correction to the g2 step (body frame) exceeds ``max_velocity_correction_scales`` times the
-  model's ``out_scale`` (the RMS one-step g2 error it was trained on) is replaced by the g2
-  step (counted as ``model_rejected``). All of this is :func:`plausible_step`.
+* Guard rails, because a young model inside a recursion can diverge: a learned estimate that
+  :func:`~mfrpinp.core.guard_rails.plausible_step` refuses (non-finite, too far from the g2
+  step or the wheel kinematics) is replaced by the g2 step (counted as ``model_rejected``).
   If even that is non-finite, nothing is published for the step and the recursion keeps its
   last good state (``nonfinite_step``); P is kept symmetric PSD (:func:`kalman.sanitize`).
   Nothing non-finite ever leaves this class.
@@ -75,13 +71,13 @@ from __future__ import annotations
 import collections
 import contextlib
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from mfrpinp.config import Config
 from mfrpinp.core.feature_stream import FeatureStream
+from mfrpinp.core.guard_rails import plausible_step
 from mfrpinp.core.gyro_bias import HeadingWindowBias
 from mfrpinp.core.hf_drift import Odometer, drift_std
 from mfrpinp.core.increments import from_increment_one, to_increment_one
@@ -94,43 +90,10 @@ from mfrpinp.core.kalman import (
     velocity_floor,
 )
 from mfrpinp.core.physics import g1_one, g2, g2_jacobian, g2_one
-from mfrpinp.core.serving import NumpyMFRPINP, numpy_predictor
+from mfrpinp.core.predictors import Predict, mfrpinp_predictor
 from mfrpinp.core.stream_clock import StreamClock, Tick
 from mfrpinp.core.ukf.settings import RL_COMPONENTS
 from mfrpinp.core.units import NS
-
-
-def plausible_step(
-    mean: np.ndarray,
-    std: np.ndarray,
-    phys: np.ndarray,
-    kin: np.ndarray,
-    anchor: np.ndarray,
-    cfg: Config,
-    out_scale: np.ndarray | None = None,
-) -> bool:
-    """The guard rails (module docstring) for one learned step ``mean``/``std`` ``[6]`` from
-    ``anchor`` ``[6]``, given the g2 (``phys``) and g1 (``kin``) steps from the same anchor.
-    ``out_scale`` ``[6]``: the model's correction unit (None: that check is skipped, e.g. for
-    a model without one)."""
-    ic = cfg.inference
-    # One step's six numbers: Python floats (numpy's per-call cost dominates on arrays this
-    # small); the same operations as on arrays (np.hypot: math.hypot can differ in the last bit).
-    m, sd = np.asarray(mean, dtype=float).tolist(), np.asarray(std, dtype=float).tolist()
-    if not (all(map(math.isfinite, m)) and all(map(math.isfinite, sd)) and min(sd) > 0):
-        return False
-    ph, kn = np.asarray(phys, dtype=float).tolist(), np.asarray(kin, dtype=float).tolist()
-    ok = (
-        np.hypot(m[0] - ph[0], m[1] - ph[1]) <= ic.max_step_deviation_m
-        and np.hypot(m[3] - kn[3], m[4] - kn[4]) <= ic.max_velocity_deviation_m_s
-        and abs(m[5] - kn[5]) <= ic.max_yaw_rate_deviation_rad_s
-    )
-    if ok and out_scale is not None:
-        a = np.asarray(anchor, dtype=float).tolist()
-        inc_m, inc_p = to_increment_one(m, a), to_increment_one(ph, a)
-        lim = (ic.max_velocity_correction_scales * out_scale[3:5]).tolist()
-        ok = abs(inc_m[3] - inc_p[3]) <= lim[0] and abs(inc_m[4] - inc_p[4]) <= lim[1]
-    return bool(ok)
 
 
 @dataclass(frozen=True)
@@ -148,9 +111,6 @@ class StepEstimate:
     # [3] world-frame std of the HF odometry's own drift in [x, y, θ] (kept apart from cov)
     drift_std: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
-
-# (μ [6], σ_inc [6]) of one step from a one-row sample; ``observed``: newest residual observed.
-Predict = Callable[[object, bool], tuple[np.ndarray, np.ndarray]]
 
 N_STATE = 7  # [x, y, θ, ẋ, ẏ, θ̇, gyro bias]
 _H_HF = np.eye(6, N_STATE)
@@ -183,27 +143,6 @@ COUNTERS: tuple[str, ...] = (
     "bias_gated",  # bias-window measurements gated out
     "bias_updates",  # bias-window measurements fused
 )
-
-
-def mfrpinp_predictor(model) -> Predict:
-    """The shipped :data:`Predict` of an MFR-PINP model: the numpy serving forward
-    (:mod:`mfrpinp.core.serving`), the same one the inference service builds from a weights
-    message. ``model``: a :class:`~mfrpinp.core.serving.NumpyMFRPINP`, or a torch ``MFRPINP``
-    whose weights are read *now* (a snapshot: call again after training it further)."""
-    if not isinstance(model, NumpyMFRPINP):
-        sd = {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}
-        model = NumpyMFRPINP(model.cfg, sd)
-    return numpy_predictor(model)
-
-
-def eager_predictor(model) -> Predict:
-    """The :data:`Predict` of a torch MFR-PINP model through its eager torch forward (the
-    training path; the benchmark's and the parity tests' reference). Reads the live model.
-    The one torch predictor (:func:`mfrpinp.core.model.inference.predictor`), imported here
-    lazily: the robot side never imports torch."""
-    from mfrpinp.core.model.inference import predictor
-
-    return predictor(model)
 
 
 class OnlineEstimator:
@@ -276,8 +215,8 @@ class OnlineEstimator:
     def set_model(self, model, version: int, predict: Predict | None = None) -> None:
         """Swap the model (between two steps: the caller serialises calls). ``predict``: how to
         run it (default: an MFR-PINP model — torch or numpy — through the numpy serving
-        forward, :func:`mfrpinp_predictor`; building it is the costly part of a swap, so a
-        service builds it before taking the lock and passes it here)."""
+        forward, :func:`~mfrpinp.core.predictors.mfrpinp_predictor`; building it is the costly
+        part of a swap, so a service builds it before taking the lock and passes it here)."""
         self.model, self.model_version = model, int(version)
         scale = getattr(model, "out_scale", None)
         if scale is not None and hasattr(scale, "detach"):  # a torch buffer

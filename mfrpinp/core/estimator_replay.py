@@ -15,7 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from mfrpinp.config import Config
-from mfrpinp.core.estimator import OnlineEstimator, Predict
+from mfrpinp.core.estimator import OnlineEstimator
+from mfrpinp.core.predictors import Predict
 from mfrpinp.core.streams import ImuStream
 
 _IMU, _WHEELS, _HF = 0, 1, 2

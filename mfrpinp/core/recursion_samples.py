@@ -28,11 +28,11 @@ import copy
 import numpy as np
 
 from mfrpinp.config import Config
-from mfrpinp.core.estimator import Predict
 from mfrpinp.core.estimator_replay import ReplayStreams, replay_estimator
 from mfrpinp.core.features import Samples, align_states, build_samples, log_imu_features
 from mfrpinp.core.increments import to_increment
 from mfrpinp.core.label_smoother import hf_label_states
+from mfrpinp.core.predictors import Predict
 from mfrpinp.core.stream_clock import StreamClock, Tick
 from mfrpinp.core.streams import ImuStream
 from mfrpinp.core.units import NS

@@ -19,10 +19,10 @@ import numpy as np
 import torch
 
 from mfrpinp.config import Config
-from mfrpinp.core.estimator import Predict
 from mfrpinp.core.estimator_replay import EstimatorRun, replay_estimator
 from mfrpinp.core.features import align_states
 from mfrpinp.core.physics import g1, g2
+from mfrpinp.core.predictors import Predict
 from mfrpinp.core.stats import paper_rmse
 from mfrpinp.core.streams import FusedStream, OdomStream, SensorLog
 from mfrpinp.core.units import NS

@@ -78,7 +78,7 @@ def predict_states(
 
 
 def predictor(model: StateModel) -> Callable[[Samples, bool], tuple[np.ndarray, np.ndarray]]:
-    """The online estimator's ``predict`` (:data:`mfrpinp.core.estimator.Predict`) around a
+    """The online estimator's ``predict`` (:data:`mfrpinp.core.predictors.Predict`) around a
     torch model's eager forward: a one-row sample and whether its newest residual was
     observed → its inertial mean ``[6]`` and its σ in increment space ``[6]``. It reads the
     live model (no snapshot), so it follows further training."""
