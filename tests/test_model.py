@@ -655,7 +655,7 @@ def test_batch_first_attention_is_torchs_multihead_attention(self_attention):
     under the same names as ``nn.MultiheadAttention(batch_first=True)`` — checkpoints, wire
     weights and the numpy serving forward read them by name — and computes the same outputs
     and gradients, for self-attention (one packed projection) and cross-attention."""
-    from mfrpinp.core.model.networks import Attention
+    from mfrpinp.core.model.layers import Attention
 
     torch.manual_seed(3)
     ref = torch.nn.MultiheadAttention(32, 4, batch_first=True)

@@ -5,12 +5,13 @@ the same computation as :meth:`MFRPINP.predict` (latent means, no sampling) writ
 float32 arrays, so the robot needs no torch and a one-row step is not dominated by torch's
 per-module dispatch (issue 14 measured ~1.0 ms eager vs ~0.36 ms for a numpy forward of the
 same network). A parity test holds the two to each other on trained weights
-(``tests/test_serving.py``); every operation here mirrors one in ``networks.py`` in the same
-order and dtype (float32), so they differ only in the summation order of matrix products.
+(``tests/test_serving.py``); every operation here mirrors one in ``networks.py`` (and
+``layers.py``) in the same order and dtype (float32), so they differ only in the summation order
+of matrix products.
 
 Notation as in ``networks.py``: ``B`` batch, ``N`` context points, ``W`` width, ``Z`` latent
 size, ``H`` heads, ``X = 8``, ``F = 3``, ``S = 6``. Inputs are :class:`Samples` (raw, physical,
-float64; cast to float32 like :func:`~mfrpinp.core.model.networks.to_tensors`); outputs are
+float64; cast to float32 like :func:`~mfrpinp.core.model.batch.to_tensors`); outputs are
 increments in the anchor's body frame in physical units, ``[B, 6]`` float32.
 
 Pure: no I/O, no torch. Weights arrive as the names and shapes of the torch model's state dict
@@ -43,7 +44,7 @@ Shapes = dict[str, tuple[int, ...]]
 
 
 def _mlp_shapes(prefix: str, n_in: int, width: int, n_hidden: int, n_out: int) -> Shapes:
-    """Names/shapes of ``networks.mlp``: Linear layers at even indices of an ``nn.Sequential``
+    """Names/shapes of ``layers.mlp``: Linear layers at even indices of an ``nn.Sequential``
     (ReLUs at the odd ones hold no weights)."""
     out: Shapes = {}
     d = n_in
@@ -118,7 +119,7 @@ class _Linear:
 
 @dataclass(frozen=True)
 class _MLP:
-    """``networks.mlp``: ReLU after every layer but the last."""
+    """``layers.mlp``: ReLU after every layer but the last."""
 
     layers: tuple[_Linear, ...]
 

@@ -54,7 +54,7 @@ def _t(a: np.ndarray) -> np.ndarray:
 
 
 class _Chain:
-    """Linear layers with a ReLU between them (``networks.mlp`` past its first layer, which
+    """Linear layers with a ReLU between them (``layers.mlp`` past its first layer, which
     the plan computes itself): ``(wt [in, out], b [out])`` pairs."""
 
     def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]]) -> None:

@@ -4,7 +4,8 @@
   and the DKF comparator (:mod:`mfrpinp.core.baselines.dkf`) both implement.
 * :mod:`.batch` — :class:`Batch`, the typed tensors of a batch of samples; :func:`to_tensors`.
 * :mod:`.networks` — :class:`LowFidelityNP`, :class:`ResidualNP`, :class:`MFRPINP` (fusion,
-  frozen LF decoder, ELBO loss, inference-time :meth:`MFRPINP.predict`).
+  frozen LF decoder, ELBO loss, inference-time :meth:`MFRPINP.predict`); their building blocks
+  (MLPs, batch-first attention, :class:`Gaussian`) are :mod:`.layers`.
 * :mod:`.buffer` — :class:`ReplayBuffer` (with the chains the multi-step loss draws).
 * :mod:`.loop` — :class:`TrainingLoop`, the one training iteration for any model (IMU dropout,
   non-finite skip and restore, clipping, Adam); :class:`StepRecord`.
@@ -26,15 +27,9 @@ from mfrpinp.core.model.inference import (
     predictor,
 )
 from mfrpinp.core.model.interface import LossTerms, OneStep, StateModel
+from mfrpinp.core.model.layers import Gaussian
 from mfrpinp.core.model.loop import StepRecord, TrainingLoop
-from mfrpinp.core.model.networks import (
-    MFRPINP,
-    Gaussian,
-    LossParts,
-    LowFidelityNP,
-    Prediction,
-    ResidualNP,
-)
+from mfrpinp.core.model.networks import MFRPINP, LossParts, LowFidelityNP, Prediction, ResidualNP
 from mfrpinp.core.model.trainer import Trainer
 
 __all__ = [
