@@ -7,8 +7,16 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-LIBRARY = ["mfrpinp/core", "mfrpinp/bus", "mfrpinp/io", "mfrpinp/ros", "schemas", "services"]
-LIBRARY_MODULES = ["mfrpinp/config.py", "mfrpinp/errors.py", "mfrpinp/priority.py"]
+LIBRARY = [
+    "mfrpinp/core",
+    "mfrpinp/config",
+    "mfrpinp/bus",
+    "mfrpinp/io",
+    "mfrpinp/ros",
+    "schemas",
+    "services",
+]
+LIBRARY_MODULES = ["mfrpinp/errors.py", "mfrpinp/priority.py"]
 
 
 def _imports(path: Path) -> set[str]:

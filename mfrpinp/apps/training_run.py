@@ -24,7 +24,8 @@ from typing import Any
 import numpy as np
 
 from mfrpinp.config import Config
-from mfrpinp.core.features import FeatureStats, Samples, split_heldout
+from mfrpinp.core.feature_stats import FeatureStats
+from mfrpinp.core.features import Samples, split_heldout
 from mfrpinp.core.log_samples import HfMode, TrainingInputError, log_samples
 from mfrpinp.core.streams import SensorLog
 

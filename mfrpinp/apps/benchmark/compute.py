@@ -46,7 +46,8 @@ def _setup(seconds: float):
 
     from mfrpinp.config import Config
     from mfrpinp.core.baselines import DkfTrainer
-    from mfrpinp.core.features import FeatureStats, log_imu_features, samples_from_hf
+    from mfrpinp.core.feature_stats import FeatureStats
+    from mfrpinp.core.features import log_imu_features, samples_from_hf
     from mfrpinp.core.model import Trainer
     from mfrpinp.core.sim import simulate
 
@@ -131,7 +132,8 @@ def _jit_predictor(model: Any, sample: Any) -> Callable:
     as a :data:`~mfrpinp.core.estimator.Predict`; compared in the bench, not shipped."""
     import torch
 
-    from mfrpinp.core.features import Samples, from_increment
+    from mfrpinp.core.features import Samples
+    from mfrpinp.core.increments import from_increment
     from mfrpinp.core.model import to_tensors
     from mfrpinp.core.model.batch import Batch
 
@@ -171,8 +173,8 @@ def bench_forward(cfg: Any, model: Any, samples: Any, n: int = 2000) -> dict[str
     trace+freeze, the numpy reference forward (``NumpyMFRPINP.predict``, torch's operations
     one for one) and the shipped one (``numpy``: its fused one-row plan).
     ``max_abs_diff_vs_eager``: over (μ, σ_inc)."""
-    from mfrpinp.core.estimator import eager_predictor, mfrpinp_predictor
-    from mfrpinp.core.features import from_increment_one
+    from mfrpinp.core.increments import from_increment_one
+    from mfrpinp.core.predictors import eager_predictor, mfrpinp_predictor
     from mfrpinp.core.serving import NumpyMFRPINP
 
     ref = NumpyMFRPINP(model.cfg, {k: v.detach().numpy() for k, v in model.state_dict().items()})
@@ -219,7 +221,7 @@ def bench_swap_build(cfg: Any, model: Any, n: int = 20) -> dict[str, Any]:
     """What a weights swap costs the inference service [ms]: decode the message, verify it and
     build the serving forward and its predictor (``numpy``), vs rebuilding the torch model
     (``torch``, what it did before)."""
-    from mfrpinp.core.estimator import mfrpinp_predictor
+    from mfrpinp.core.predictors import mfrpinp_predictor
     from mfrpinp.io.checkpoint import model_from_weights, model_to_weights
     from mfrpinp.io.weights import forward_from_weights
     from mfrpinp.schemas.codec import decode, encode
@@ -280,8 +282,8 @@ def _briefly_trained(cfg: Any, samples: Any, stats: Any) -> Any:
 
 def bench_inference(seconds: float = 20.0) -> dict[str, Any]:
     from mfrpinp.core.baselines import dkf_predictor
-    from mfrpinp.core.estimator import eager_predictor, mfrpinp_predictor
     from mfrpinp.core.groundtruth import GroundTruthFuser
+    from mfrpinp.core.predictors import eager_predictor, mfrpinp_predictor
     from mfrpinp.core.streams import merged_events
 
     cfg, log, s, mf, dk = _setup(seconds)

@@ -17,12 +17,8 @@ import numpy as np
 import torch
 
 from mfrpinp.config import RobotParams
-from mfrpinp.core.features import (
-    Samples,
-    from_increment,
-    state_error,
-    std_from_increment,
-)
+from mfrpinp.core.features import Samples, state_error
+from mfrpinp.core.increments import from_increment, std_from_increment
 from mfrpinp.core.model.batch import Batch
 from mfrpinp.core.model.interface import StateModel
 from mfrpinp.core.physics import g1, g2
@@ -82,7 +78,7 @@ def predict_states(
 
 
 def predictor(model: StateModel) -> Callable[[Samples, bool], tuple[np.ndarray, np.ndarray]]:
-    """The online estimator's ``predict`` (:data:`mfrpinp.core.estimator.Predict`) around a
+    """The online estimator's ``predict`` (:data:`mfrpinp.core.predictors.Predict`) around a
     torch model's eager forward: a one-row sample and whether its newest residual was
     observed → its inertial mean ``[6]`` and its σ in increment space ``[6]``. It reads the
     live model (no snapshot), so it follows further training."""
