@@ -171,8 +171,13 @@ class LiveView:
         return True
 
     def _on_estimate(self, m: Estimate, _key: str) -> None:
-        with np.errstate(over="ignore", invalid="ignore"):  # overflow is checked, not raised
+        try:
+            # A covariance that overflows (q̂² · cov_raw) is refused there as non_finite.
             pose_cov, _ = self._cdr.estimate_covariances(m, unknown_variance=0.0)
+        except self._cdr.CdrError:
+            self._drop("estimate")
+            return
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow is checked, not raised
             band = self._band(m)
         if not _finite(band):
             self._drop("estimate")
