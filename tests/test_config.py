@@ -83,18 +83,19 @@ def test_fingerprint_is_stable():
     # The fingerprint travels with weights (checkpoints, weights messages): a refactor of the
     # config code must not change it. These values were computed before mfrpinp/config.py was
     # split into the mfrpinp/config/ package (issue #15), on mfrpinp/config.py with the fields
-    # main had gained meanwhile (trainer.hf_max_lag_s, ros.topics.groundtruth, lyrical); the
-    # weights' fingerprint ("robot", "model") did not change. A change here orphans every saved
+    # main had gained meanwhile (trainer.hf_max_lag_s, ros.topics.groundtruth, lyrical), and
+    # updated on purpose for ros.topics.sim_truth (a new field: the whole config's fingerprint
+    # moves); the weights' fingerprint ("robot", "model") did not change. A change here orphans every saved
     # checkpoint, so only update them on purpose, for a real change of the config's content.
-    assert Config().fingerprint() == "dd3d3e911f7dbf3c"
+    assert Config().fingerprint() == "d25a0032d765f3c5"
     assert Config().fingerprint("robot", "model") == "4576d6ae5ad607ac"
     cases = {
-        ("robot.m=12.5",): ("ce098f67c326e5b0", "1365490cbbf9b0f3"),
-        ("rates.imu_hz=200",): ("ac0be7f60b1f1a95", "4576d6ae5ad607ac"),
-        ("ukf.alpha=0.5",): ("c6ec390e57b37bf2", "4576d6ae5ad607ac"),
-        ("sim.seed=7", "robot_id=r2"): ("1226cf5d8a46de7c", "4576d6ae5ad607ac"),
-        ("model.hidden=32",): ("41e17966929f0b1c", "ae453f3b31b012a7"),
-        ("model.context_len=5", "robot.r_w=0.04"): ("742357e828223194", "c17c46aa5d6abe96"),
+        ("robot.m=12.5",): ("ce10dbeaa8773169", "1365490cbbf9b0f3"),
+        ("rates.imu_hz=200",): ("702c88a8cb9da060", "4576d6ae5ad607ac"),
+        ("ukf.alpha=0.5",): ("3948783b7aceb753", "4576d6ae5ad607ac"),
+        ("sim.seed=7", "robot_id=r2"): ("d94853e0fb9a9f0d", "4576d6ae5ad607ac"),
+        ("model.hidden=32",): ("ea4ca29d28af470d", "ae453f3b31b012a7"),
+        ("model.context_len=5", "robot.r_w=0.04"): ("3c883614c435ddd5", "c17c46aa5d6abe96"),
     }
     for overrides, (whole, weights) in cases.items():
         cfg = load_config(overrides=list(overrides), env={})

@@ -293,8 +293,9 @@ def test_record_option_on_a_service_captures_its_whole_output(router, spawn, tmp
 @pytest.mark.slow
 def test_ros2_profile_recording_opens_in_rosbags_and_replays(router, spawn, collector, tmp_path):
     """`service sensors --record-ros2` and `record --ros2`: ros2-profile MCAPs that rosbags (the
-    rosbag2 tools' format) opens, with every sensor sample as its ROS type and the estimate as
-    nav_msgs/Odometry; `--source` reads it back to the streams that were replayed."""
+    rosbag2 tools' format) opens, with every sensor sample as its ROS type, the simulator's
+    truth and the estimate as nav_msgs/Odometry; `--source` reads it back to the streams that
+    were replayed."""
     from rosbags.highlevel import AnyReader
 
     from mfrpinp.io.simlog import save_log
@@ -330,6 +331,7 @@ def test_ros2_profile_recording_opens_in_rosbags_and_replays(router, spawn, coll
             t.imu: ("sensor_msgs/msg/Imu", len(sim.imu.stamp_ns)),
             t.icp: ("nav_msgs/msg/Odometry", len(sim.icp.stamp_ns)),
             t.vo: ("nav_msgs/msg/Odometry", len(sim.vo.stamp_ns)),
+            t.sim_truth: ("nav_msgs/msg/Odometry", len(sim.truth.stamp_ns)),
         }
         imu_conn = [c for c in r.connections if c.topic == t.imu]
         first = next(iter(r.messages(connections=imu_conn)))
@@ -359,9 +361,10 @@ def test_ros2_profile_file_has_ros_types_schemas_and_the_propagated_covariance(t
     type it names; the estimate is nav_msgs/Odometry carrying the propagated covariance
     (``cov_raw`` · q̂², pose block in the pose slots), deserialised by rosbags; a ground-truth
     state is nav_msgs/Odometry on ``ros.topics.groundtruth`` with its mean (yaw wrapped, as a
-    z quaternion) and covariance, read back by rosbags' AnyReader. Not written, and counted: the
-    simulator's truth (no ROS form), a fused state whose covariance overflows to inf in the
-    body-frame rotation, and a NaN payload (rejected before anything is written)."""
+    z quaternion) and covariance, read back by rosbags' AnyReader; the simulator's truth the
+    same on ``ros.topics.sim_truth``. Not written, and counted: a health message (no ROS form),
+    a fused state whose covariance overflows to inf in the body-frame rotation, and a NaN
+    payload (rejected before anything is written)."""
     from mcap.reader import make_reader
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import get_types_from_msg
@@ -370,7 +373,7 @@ def test_ros2_profile_file_has_ros_types_schemas_and_the_propagated_covariance(t
     from mfrpinp.bus.qos import SENSOR_LOSSLESS
     from mfrpinp.core.geometry import quaternion_to_yaw
     from mfrpinp.ros import cdr
-    from mfrpinp.schemas import Imu, Wheels, encode
+    from mfrpinp.schemas import Health, Imu, Wheels, encode
 
     cfg = load_config(env={}, overrides=[f'zenoh.connect=["{router.endpoint}"]'])
     rng = np.random.default_rng(3)
@@ -398,16 +401,21 @@ def test_ros2_profile_file_has_ros_types_schemas_and_the_propagated_covariance(t
     with Bus(cfg.zenoh, name="test-pub") as bus, Recorder(cfg, path, ros2=True) as rec:
         pubs = {k: bus.publisher(k, SENSOR_LOSSLESS)
                 for k in (KEYS.imu, KEYS.wheels, KEYS.estimate, KEYS.groundtruth,
-                          KEYS.sim_truth)}  # fmt: skip
+                          KEYS.sim_truth, KEYS.health("sensors"))}  # fmt: skip
         wait_for(lambda: pubs[KEYS.imu].put(imu) or rec.snapshot(), 10, "the recorder")
         pubs[KEYS.wheels].put(wheels)
         pubs[KEYS.estimate].put(est)
-        pubs[KEYS.sim_truth].put(gt.model_copy(update={"source": "sim-truth"}))
+        truth = FusedState(stamp_ns=1_400_000_000, seq=7, mean=(-2.0, 0.5, -0.25, 0, 0, 0),
+                           cov=np.zeros((6, 6)), source="sim")  # fmt: skip
+        pubs[KEYS.sim_truth].put(truth)
+        health = Health(stamp_ns=1, seq=0, service="sensors", status="ok", uptime_s=1.0)
+        pubs[KEYS.health("sensors")].put(health)
         pubs[KEYS.groundtruth].put(overflow)
         bus.session.put(KEYS.groundtruth, nan_gt)
         pubs[KEYS.groundtruth].put(gt)
         wait_for(lambda: rec.snapshot().get(t.estimate, 0) == 1
-                 and rec.snapshot().get(t.groundtruth, 0) == 1 and rec.not_ros >= 1
+                 and rec.snapshot().get(t.groundtruth, 0) == 1
+                 and rec.snapshot().get(t.sim_truth, 0) == 1 and rec.not_ros >= 1
                  and rec.non_finite == 1 and rec.counters.get(f"rejected:{KEYS.all()}") == 1,
                  10, "the estimate, the ground truth and the refusals")  # fmt: skip
     assert rec.counters.get("record_non_finite") == 1
@@ -417,8 +425,9 @@ def test_ros2_profile_file_has_ros_types_schemas_and_the_propagated_covariance(t
         assert reader.get_header().profile == "ros2"
         summary = reader.get_summary()
         chans = {c.topic: c for c in summary.channels.values()}
-        assert set(chans) == {t.imu, t.wheels, t.estimate, t.groundtruth}
+        assert set(chans) == {t.imu, t.wheels, t.estimate, t.groundtruth, t.sim_truth}
         assert chans[t.groundtruth].metadata == {"derived_from": KEYS.groundtruth}
+        assert chans[t.sim_truth].metadata == {"derived_from": KEYS.sim_truth}
         for c in chans.values():
             schema = summary.schemas[c.schema_id]
             assert (c.message_encoding, schema.encoding) == ("cdr", "ros2msg")
@@ -473,3 +482,16 @@ def test_ros2_profile_file_has_ros_types_schemas_and_the_propagated_covariance(t
         np.fill_diagonal(others, False)
         assert not full[others].any()
     assert tc[0, 5] == tc[1, 5] == 0.0  # as the estimate's: no (u, v)–θ̇ cross terms
+
+    # The simulator's truth: the same mapping, on its own topic, its zero covariance kept.
+    assert msgs[t.sim_truth].log_time == truth.stamp_ns
+    with AnyReader([path]) as r:
+        conns = [c for c in r.connections if c.topic == t.sim_truth]
+        assert [(c.msgtype, c.msgcount) for c in conns] == [("nav_msgs/msg/Odometry", 1)]
+        [(conn, _t, raw)] = list(r.messages(connections=conns))
+        st = r.deserialize(raw, conn.msgtype)
+    assert (st.pose.pose.position.x, st.pose.pose.position.y) == (-2.0, 0.5)
+    q = st.pose.pose.orientation
+    assert quaternion_to_yaw(q.x, q.y, q.z, q.w) == pytest.approx(-0.25, abs=1e-12)
+    sc = np.asarray(st.pose.covariance).reshape(6, 6)
+    assert np.all(sc[np.ix_(ix, ix)] == 0.0) and sc[2, 2] == uv

@@ -125,6 +125,8 @@ class RosTopics(_Section):
     UKF's fused states (``state/groundtruth``) as ``nav_msgs/Odometry``, with their covariance;
     the live bridge does not publish it, and no bag is read from it (``--source`` replays the
     sensors and the groundtruth service fuses them again), so its ``bag_topics`` entry is unused.
+    ``sim_truth``: the same for the simulator's true state (``sim/truth``, simulated runs
+    only; its covariance is zero, the truth is exact), so ROS tools can compare against it.
     """
 
     imu: RosTopic | Literal[""] = "/imu/data"
@@ -134,6 +136,7 @@ class RosTopics(_Section):
     tf_static: RosTopic | Literal[""] = "/tf_static"
     estimate: RosTopic | Literal[""] = "/mfrpinp/odom"
     groundtruth: RosTopic | Literal[""] = "/mfrpinp/groundtruth"
+    sim_truth: RosTopic | Literal[""] = "/mfrpinp/sim/truth"
 
 
 class ImuMountConfig(_Section):

@@ -21,11 +21,13 @@ wheels (``nav_msgs/Odometry`` wheel odometry, or ``sensor_msgs/JointState`` with
 (``nav_msgs/Odometry`` with its published covariance, stamped with its target step) and the
 ground-truth UKF's fused states (``state/groundtruth`` on ``ros.topics.groundtruth``,
 ``nav_msgs/Odometry`` by the estimate's mapping: pose, body twist, the state covariance in the
-ROS 6×6 slots). ``sensors --source`` reads only the sensor topics back (the groundtruth service
-fuses them again). Other messages (health, model, the simulator's ``sim/truth``) have no ROS
-form there and are counted (``not_ros``), not written. ``log_time`` is the message's stamp, as
-rosbag2 records. A ROS form whose covariance is not finite (overflows on the way) is not
-written either, in both modes, and counted (``non_finite``, ``record_non_finite``).
+ROS 6×6 slots), and in a simulated run the simulator's true state (``sim/truth`` on
+``ros.topics.sim_truth``, the same mapping, covariance zero). ``sensors --source`` reads only
+the sensor topics back (the groundtruth service fuses them again). Other messages (health,
+weights, quantiles) have no ROS form there and are counted (``not_ros``), not written.
+``log_time`` is the message's stamp, as rosbag2 records. A ROS form whose covariance is not
+finite (overflows on the way) is not written either, in both modes, and counted
+(``non_finite``, ``record_non_finite``).
 
 Only valid schema messages are recorded: every payload is decoded and validated first; malformed
 ones are rejected and counted. Replay validates every message again (nothing is
@@ -239,9 +241,14 @@ class Recorder:
         if isinstance(msg, Estimate) and t.estimate:
             data = cdr.estimate_to_cdr(msg, r.frame_id, r.child_frame_id, r.unknown_variance)
             return t.estimate, cdr.ODOMETRY, data, msg.target_stamp_ns
-        if isinstance(msg, FusedState) and key == self.keys.groundtruth and t.groundtruth:
-            data = cdr.fused_state_to_cdr(msg, r.frame_id, r.child_frame_id, r.unknown_variance)
-            return t.groundtruth, cdr.ODOMETRY, data, msg.stamp_ns
+        if isinstance(msg, FusedState):
+            states = {self.keys.groundtruth: t.groundtruth, self.keys.sim_truth: t.sim_truth}
+            topic = states.get(key)
+            if topic:
+                data = cdr.fused_state_to_cdr(
+                    msg, r.frame_id, r.child_frame_id, r.unknown_variance
+                )
+                return topic, cdr.ODOMETRY, data, msg.stamp_ns
         return None
 
     def _non_finite(self, key: str, exc: Exception) -> None:
