@@ -448,13 +448,18 @@ def test_ros2_profile_file_has_ros_types_schemas_and_the_propagated_covariance(t
     i = cdr.typestore().deserialize_cdr(msgs[t.imu].data, "sensor_msgs/msg/Imu")
     assert i.angular_velocity.z == 0.2
 
-    # The fused state, through rosbags' own reader and deserialiser (the file's definitions).
+    def read_back(topic: str):
+        """The one message on ``topic``, through rosbags' own reader and deserialiser (the
+        file's definitions)."""
+        with AnyReader([path]) as r:
+            conns = [c for c in r.connections if c.topic == topic]
+            assert [(c.msgtype, c.msgcount) for c in conns] == [("nav_msgs/msg/Odometry", 1)]
+            [(conn, _t, raw)] = list(r.messages(connections=conns))
+            return r.deserialize(raw, conn.msgtype)
+
+    # The fused state.
     assert msgs[t.groundtruth].log_time == gt.stamp_ns
-    with AnyReader([path]) as r:
-        conns = [c for c in r.connections if c.topic == t.groundtruth]
-        assert [(c.msgtype, c.msgcount) for c in conns] == [("nav_msgs/msg/Odometry", 1)]
-        [(conn, _t, raw)] = list(r.messages(connections=conns))
-        g = r.deserialize(raw, conn.msgtype)
+    g = read_back(t.groundtruth)
     assert g.header.stamp.sec * 1_000_000_000 + g.header.stamp.nanosec == gt.stamp_ns
     assert (g.header.frame_id, g.child_frame_id) == (cfg.ros.frame_id, cfg.ros.child_frame_id)
     p, q = g.pose.pose.position, g.pose.pose.orientation
@@ -485,11 +490,7 @@ def test_ros2_profile_file_has_ros_types_schemas_and_the_propagated_covariance(t
 
     # The simulator's truth: the same mapping, on its own topic, its zero covariance kept.
     assert msgs[t.sim_truth].log_time == truth.stamp_ns
-    with AnyReader([path]) as r:
-        conns = [c for c in r.connections if c.topic == t.sim_truth]
-        assert [(c.msgtype, c.msgcount) for c in conns] == [("nav_msgs/msg/Odometry", 1)]
-        [(conn, _t, raw)] = list(r.messages(connections=conns))
-        st = r.deserialize(raw, conn.msgtype)
+    st = read_back(t.sim_truth)
     assert (st.pose.pose.position.x, st.pose.pose.position.y) == (-2.0, 0.5)
     q = st.pose.pose.orientation
     assert quaternion_to_yaw(q.x, q.y, q.z, q.w) == pytest.approx(-0.25, abs=1e-12)
