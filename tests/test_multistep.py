@@ -8,22 +8,20 @@ import math
 import numpy as np
 import pytest
 import torch
+from sim_data import hf_samples
 
 from mfrpinp.config import Config, ModelConfig
 from mfrpinp.core import features as F  # noqa: N812
 from mfrpinp.core.feature_stats import FeatureStats
 from mfrpinp.core.model.networks import MFRPINP
 from mfrpinp.core.model.trainer import ReplayBuffer, Trainer, multistep_nll
-from mfrpinp.core.sim import simulate
 
 CTX = 4
 
 
 @pytest.fixture(scope="module")
 def samples() -> F.Samples:
-    log = simulate(Config(), 6.0, seed=3)
-    w, tr = log.wheels, log.truth
-    return F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, Config().robot, CTX, 0.05)
+    return hf_samples(6.0, seed=3, ctx=CTX)
 
 
 def _steps(buf: ReplayBuffer, k: int, n: int = 400) -> np.ndarray:

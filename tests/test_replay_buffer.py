@@ -5,11 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 from safetensors.torch import save_file
+from sim_data import hf_samples
 
-from mfrpinp.config import Config
 from mfrpinp.core import features as F  # noqa: N812
 from mfrpinp.core.model.trainer import ReplayBuffer
-from mfrpinp.core.sim import simulate
 from mfrpinp.io.checkpoint import CheckpointError
 from mfrpinp.io.replay import load_replay, save_replay
 
@@ -18,9 +17,7 @@ CTX = 4
 
 @pytest.fixture(scope="module")
 def samples() -> F.Samples:
-    log = simulate(Config(), 6.0, seed=3)
-    w, tr = log.wheels, log.truth
-    return F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, Config().robot, CTX, 0.05)
+    return hf_samples(6.0, seed=3, ctx=CTX)
 
 
 def _anchors(s: F.Samples) -> torch.Tensor:
