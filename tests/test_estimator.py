@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from sim_data import biased_gyro_log
 
 from mfrpinp.config import load_config
 from mfrpinp.core.estimator import OnlineEstimator
@@ -127,16 +128,7 @@ def test_an_hf_state_is_fused_by_its_covariance_not_snapped(log):
 
 def test_the_gyro_bias_is_learned_while_hf_arrives_and_held_in_a_denial():
     bias = 0.03  # rad/s, constant
-    cfg = load_config(
-        overrides=[
-            "model.context_len=4",
-            "sim.noise.gyro_bias_init_rad_s=0",
-            "sim.noise.gyro_bias_rw_rad_s2=0",
-        ],
-        env={},
-    )
-    sl = simulate(cfg, 30.0, seed=3)
-    sl.imu.gyro[:, 2] += bias
+    cfg, sl = biased_gyro_log(bias, 30.0)
     est = OnlineEstimator(cfg)
     outs = _drive(est, sl, until_s=25.0)
     assert abs(est.gyro_bias - bias) < 0.3 * bias

@@ -6,11 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from sim_data import biased_gyro_log
 
-from mfrpinp.config import load_config
 from mfrpinp.core.estimator import OnlineEstimator
 from mfrpinp.core.gyro_bias import HeadingWindowBias
-from mfrpinp.core.sim import simulate
 from mfrpinp.core.units import NS
 
 HZ = 50
@@ -110,16 +109,7 @@ def _drive(est: OnlineEstimator, sl, hf_every: int = 1) -> None:
 
 def test_the_estimator_learns_the_bias_from_an_odometry_that_follows_the_raw_gyro():
     bias = 0.02
-    cfg = load_config(
-        overrides=[
-            "model.context_len=4",
-            "sim.noise.gyro_bias_init_rad_s=0",
-            "sim.noise.gyro_bias_rw_rad_s2=0",
-        ],
-        env={},
-    )
-    sl = simulate(cfg, 60.0, seed=3)
-    sl.imu.gyro[:, 2] += bias
+    cfg, sl = biased_gyro_log(bias, 60.0)
     windowed = OnlineEstimator(cfg)
     _drive(windowed, sl)
     per_state = OnlineEstimator(
