@@ -5,13 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from sim_data import heldout_split
 
-from mfrpinp.config import Config, DkfConfig, ModelConfig, TrainConfig
+from mfrpinp.config import DkfConfig, ModelConfig, TrainConfig
 from mfrpinp.core import features as F  # noqa: N812
 from mfrpinp.core.baselines import DeepKalmanFilter, DkfTrainer
-from mfrpinp.core.feature_stats import FeatureStats
 from mfrpinp.core.model import evaluate, predict_states, to_tensors
-from mfrpinp.core.sim import simulate
 
 SMALL = DkfConfig(d_model=16, heads=2, layers=1, ff=32)
 MODEL = ModelConfig(context_len=4)
@@ -21,12 +20,7 @@ TRAIN = TrainConfig(batch_size=256, seed=5)
 @pytest.fixture(scope="module")
 def split():
     torch.set_num_threads(1)
-    cfg = Config()
-    log = simulate(cfg, 40.0, seed=21)
-    w, tr = log.wheels, log.truth
-    s = F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, 4, 0.05)
-    train, held = F.split_heldout(s, 0.25)
-    return train, held, FeatureStats.fit(train)
+    return heldout_split(40.0, seed=21, ctx=4)
 
 
 def _trainer(stats, seed: int = 5) -> DkfTrainer:

@@ -7,11 +7,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from sim_data import heldout_split
 
-from mfrpinp.config import Config, DkfConfig, ModelConfig, TrainConfig
+from mfrpinp.config import DkfConfig, ModelConfig, TrainConfig
 from mfrpinp.core import features as F  # noqa: N812
 from mfrpinp.core.baselines import DeepKalmanFilter, DkfTrainer, dkf_predictor
-from mfrpinp.core.feature_stats import FeatureStats
 from mfrpinp.core.model import (
     MFRPINP,
     Batch,
@@ -26,7 +26,6 @@ from mfrpinp.core.model import (
     predict_states,
     to_tensors,
 )
-from mfrpinp.core.sim import simulate
 from mfrpinp.core.stats import paper_rmse
 
 CTX = 4
@@ -42,13 +41,7 @@ IMU = slice(F.X_DIM - F.IMU_DIM, None)  # [g_z, a_x, a_y, flag] of ctx_x / tgt_x
 def data():
     """Samples with IMU features (the flag is 1 wherever a fresh IMU sample was there), split."""
     torch.set_num_threads(1)
-    cfg = Config()
-    log = simulate(cfg, 20.0, seed=8)
-    w, tr = log.wheels, log.truth
-    imu = F.log_imu_features(w.stamp_ns, log.imu, TINY.imu_age)
-    s = F.samples_from_hf(w.stamp_ns, w.omega, tr.stamp_ns, tr.state, cfg.robot, CTX, 0.05, imu=imu)
-    train, held = F.split_heldout(s, 0.25)
-    return train, held, FeatureStats.fit(train)
+    return heldout_split(20.0, seed=8, ctx=CTX, imu_age=TINY.imu_age)
 
 
 def _trainers(stats, train_cfg: TrainConfig = TRAIN, **dkf_kw) -> dict[str, TrainingLoop]:
