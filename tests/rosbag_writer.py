@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -80,6 +81,17 @@ def _planar36(c3: np.ndarray | None, unknown: float = 1e6) -> np.ndarray:
         idx = (0, 1, 5)
         full[np.ix_(idx, idx)] = c3
     return full.reshape(36)
+
+
+def _write_messages(w: Any, msgs: list[tuple[str, str, int, bytes]], ts: Any) -> None:
+    """Write ``msgs`` (``(topic, type, stamp_ns, payload)``, in stamp order) through a rosbags
+    ROS 1 or rosbag2 writer ``w``: both take one connection per topic, added the first time the
+    topic is written."""
+    conns: dict[str, Any] = {}
+    for topic, typ, t, payload in msgs:
+        if topic not in conns:
+            conns[topic] = w.add_connection(topic, typ, typestore=ts)
+        w.write(conns[topic], t, payload)
 
 
 def write(path: Path, data: BagData, kind: str = "sqlite3") -> Path:
@@ -175,19 +187,11 @@ def write(path: Path, data: BagData, kind: str = "sqlite3") -> Path:
 
         path = path.with_suffix(".bag")
         with Writer1(path) as w:
-            conns = {}
-            for topic, typ, t, payload in msgs:
-                if topic not in conns:
-                    conns[topic] = w.add_connection(topic, typ, typestore=ts)
-                w.write(conns[topic], t, payload)
+            _write_messages(w, msgs, ts)
         return path
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     plugin = StoragePlugin.MCAP if kind == "mcap" else StoragePlugin.SQLITE3
     with Writer(path, version=9, storage_plugin=plugin) as w:
-        conns = {}
-        for topic, typ, t, payload in msgs:
-            if topic not in conns:
-                conns[topic] = w.add_connection(topic, typ, typestore=ts)
-            w.write(conns[topic], t, payload)
+        _write_messages(w, msgs, ts)
     return path
