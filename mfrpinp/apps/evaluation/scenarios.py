@@ -136,21 +136,45 @@ def _check_duration(d: float, minimum: float, name: str) -> None:
         raise ScenarioError(f"{name}: a {d:g} s log is too short (need >= {minimum:g} s)")
 
 
+def _sim_scenario(
+    name: str,
+    description: str,
+    cfg: Config,
+    duration: float,
+    seed: int,
+    segment_s: float,
+    terrain_change_s: float | None = None,
+) -> Scenario:
+    """A simulated scenario: ``duration`` s simulated from ``cfg``, split at
+    ``SIM_TRAIN_END``/``SIM_CALIB_END``, ICP and VO withheld on the ``segment_s`` test segments,
+    judged against the simulator's truth (what every ``sim-*`` scenario shares; each builder
+    only chooses its terrain, duration and segment length)."""
+    return Scenario(
+        name,
+        description,
+        cfg,
+        _sim(cfg, duration, seed),
+        SIM_TRAIN_END,
+        SIM_CALIB_END,
+        segment_s,
+        ("icp", "vo"),
+        "truth",
+        terrain_change_s=terrain_change_s,
+    )
+
+
 def _stationary(seed, quick, log, overrides, config, duration) -> Scenario:
     d = duration or (60.0 if quick else 400.0)
     _check_duration(d, 30.0, "sim-stationary")
     cfg = _cfg(config, ["sim.plant.terrain=[{duration_s: 100000, friction: 1.0}]", *overrides])
     seg = 10.0 if quick else 30.0
-    return Scenario(
+    return _sim_scenario(
         "sim-stationary",
         "simulated robot, one terrain (friction 1.0); ICP/VO withheld on the trajectory segments",
         cfg,
-        _sim(cfg, d, seed),
-        SIM_TRAIN_END,
-        SIM_CALIB_END,
+        d,
+        seed,
         seg,
-        ("icp", "vo"),
-        "truth",
     )
 
 
@@ -161,16 +185,13 @@ def _terrain_change(seed, quick, log, overrides, config, duration) -> Scenario:
     terrain = f"[{{duration_s: {change}, friction: 1.0}}, {{duration_s: 100000, friction: 0.5}}]"
     cfg = _cfg(config, [f"sim.plant.terrain={terrain}", *overrides])
     seg = 10.0 if quick else 30.0
-    return Scenario(
+    return _sim_scenario(
         "sim-terrain-change",
         f"simulated robot; friction 1.0 -> 0.5 at t = {change:g} s, mid test part",
         cfg,
-        _sim(cfg, d, seed),
-        SIM_TRAIN_END,
-        SIM_CALIB_END,
+        d,
+        seed,
         seg,
-        ("icp", "vo"),
-        "truth",
         terrain_change_s=change,
     )
 
@@ -181,16 +202,13 @@ def _hf_denied(seed, quick, log, overrides, config, duration) -> Scenario:
     d = duration or (60.0 if quick else 800.0)
     _check_duration(d, 30.0, "sim-hf-denied")
     cfg = _cfg(config, ["sim.plant.terrain=[{duration_s: 100000, friction: 1.0}]", *overrides])
-    return Scenario(
+    return _sim_scenario(
         "sim-hf-denied",
         f"simulated robot; LiDAR ICP and VO withheld for {seg:g} s test segments",
         cfg,
-        _sim(cfg, d, seed),
-        SIM_TRAIN_END,
-        SIM_CALIB_END,
+        d,
+        seed,
         seg,
-        ("icp", "vo"),
-        "truth",
     )
 
 
