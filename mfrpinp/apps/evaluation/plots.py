@@ -10,6 +10,16 @@ import numpy as np
 
 from mfrpinp.apps.evaluation.report import LABELS
 
+# One colour per comparator, the same in every plot (a reader matches the lines across PNGs).
+COLOURS = {
+    "mfrpinp": "tab:blue",
+    "mfrpinp_sc": "tab:green",
+    "mfrpinp_aci": "tab:purple",
+    "dkf": "tab:red",
+    "ukf_lf": "tab:orange",
+    "g2": "grey",
+}
+
 
 def write_plots(
     out: Path,
@@ -38,38 +48,46 @@ def write_plots(
     _plot_rolling(plt, out, rolling, rolling_t, alpha, change_s)
 
 
+def _label(ax: Any, xlabel: str, ylabel: str, legend_fontsize: int, **legend: Any) -> None:
+    """Axis labels, the light grid and the legend every eval plot's axes carry."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=legend_fontsize, **legend)
+
+
+def _save(plt: Any, fig: Any, path: Path) -> None:
+    """Lay out, write (the same resolution for every PNG) and close ``fig``: a closed figure
+    frees its memory, which matters when ``eval`` runs several scenarios in one process."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _plot_convergence(plt: Any, out: Path, curves: dict[str, list]) -> None:
     """convergence_rmse.png and convergence_nll.png: the calibration-split curves."""
     it = curves["iteration"]
     fig, ax = plt.subplots(figsize=(7, 4.2))
     ax.plot(it, curves["mfrpinp_rmse"], "o-", ms=3, label="MFR-PINP (SC has the same mean)")
-    ax.plot(it, curves["dkf_rmse"], "s-", ms=3, c="tab:red", label="DKF")
+    ax.plot(it, curves["dkf_rmse"], "s-", ms=3, c=COLOURS["dkf"], label="DKF")
     ax.set_yscale("log")
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("held-out one-step RMSE (6 states)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "convergence_rmse.png", dpi=110)
-    plt.close(fig)
+    _label(ax, "iteration", "held-out one-step RMSE (6 states)", 8)
+    _save(plt, fig, out / "convergence_rmse.png")
 
     fig, ax = plt.subplots(figsize=(7, 4.2))
-    ax.plot(it, curves["mfrpinp_sc_nll"], "o-", ms=3, c="tab:green", label="MFR-PINP+SC")
-    ax.plot(it, curves["mfrpinp_nll"], "o-", ms=3, c="tab:blue", label="MFR-PINP (uncalibrated)")
-    ax.plot(it, curves["dkf_nll"], "s-", ms=3, c="tab:red", label="DKF")
+    ax.plot(it, curves["mfrpinp_sc_nll"], "o-", ms=3, c=COLOURS["mfrpinp_sc"], label="MFR-PINP+SC")
+    ax.plot(
+        it, curves["mfrpinp_nll"], "o-", ms=3, c=COLOURS["mfrpinp"], label="MFR-PINP (uncalibrated)"
+    )
+    ax.plot(it, curves["dkf_nll"], "s-", ms=3, c=COLOURS["dkf"], label="DKF")
     allv = np.concatenate([curves[k] for k in ("mfrpinp_sc_nll", "mfrpinp_nll", "dkf_nll")])
     allv = allv[np.isfinite(allv)]
     if allv.size:
         lo, hi = float(allv.min()), float(np.percentile(allv, 80))
         pad = 0.1 * (hi - lo) + 1e-9
         ax.set_ylim(lo - pad, hi + pad)
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("held-out Gaussian NLL")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "convergence_nll.png", dpi=110)
-    plt.close(fig)
+    _label(ax, "iteration", "held-out Gaussian NLL", 8)
+    _save(plt, fig, out / "convergence_nll.png")
 
 
 def _plot_trajectory(
@@ -79,7 +97,7 @@ def _plot_trajectory(
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 5))
     a1.plot(ref[:, 0], ref[:, 1], c="tab:green", lw=2, label="reference")
     m = traj["mfrpinp"]
-    a1.plot(m[:, 0], m[:, 1], c="tab:blue", label="MFR-PINP")
+    a1.plot(m[:, 0], m[:, 1], c=COLOURS["mfrpinp"], label="MFR-PINP")
     r = None
     if sigma is not None and sigma.shape[0] == m.shape[0]:
         # The published band: q̂ × the filter's propagated σ (a radius over x and y).
@@ -92,38 +110,27 @@ def _plot_trajectory(
         a1.fill(
             poly[:, 0],
             poly[:, 1],
-            color="tab:blue",
+            color=COLOURS["mfrpinp"],
             alpha=0.15,
             lw=0,
             label="MFR-PINP+SC published band (q̂·σ of the filter's P)",
         )
-    for k, c in (("dkf", "tab:red"), ("ukf_lf", "tab:orange"), ("g2", "grey")):
+    for k in ("dkf", "ukf_lf", "g2"):
         if k in traj:
-            a1.plot(traj[k][:, 0], traj[k][:, 1], c=c, lw=1, label=LABELS[k])
+            a1.plot(traj[k][:, 0], traj[k][:, 1], c=COLOURS[k], lw=1, label=LABELS[k])
     a1.set_aspect("equal", adjustable="datalim")
-    a1.set_xlabel("x [m]")
-    a1.set_ylabel("y [m]")
-    a1.legend(fontsize=7)
-    a1.grid(alpha=0.3)
+    _label(a1, "x [m]", "y [m]", 7)
     t = np.arange(ref.shape[0])
-    for k, c in (
-        ("mfrpinp", "tab:blue"),
-        ("dkf", "tab:red"),
-        ("ukf_lf", "tab:orange"),
-        ("g2", "grey"),
-    ):
+    for k in ("mfrpinp", "dkf", "ukf_lf", "g2"):
         if k in traj:
             e = np.linalg.norm(traj[k][:, :2] - ref[:, :2], axis=1)
-            a2.plot(t, e, c=c, label=LABELS[k])
+            a2.plot(t, e, c=COLOURS[k], label=LABELS[k])
     if r is not None:
-        a2.fill_between(t, 0, r, color="tab:blue", alpha=0.15, label="published band (radius)")
-    a2.set_xlabel("step in the first test segment")
-    a2.set_ylabel("position error [m]")
-    a2.legend(fontsize=7)
-    a2.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "trajectory.png", dpi=110)
-    plt.close(fig)
+        a2.fill_between(
+            t, 0, r, color=COLOURS["mfrpinp"], alpha=0.15, label="published band (radius)"
+        )
+    _label(a2, "step in the first test segment", "position error [m]", 7)
+    _save(plt, fig, out / "trajectory.png")
 
 
 def _plot_rolling(
@@ -136,25 +143,21 @@ def _plot_rolling(
 ) -> None:
     """rolling_coverage.png: the rolling one-step joint coverage of the learned models."""
     fig, ax = plt.subplots(figsize=(8, 4.2))
-    for k, c in (
-        ("mfrpinp_aci", "tab:purple"),
-        ("mfrpinp_sc", "tab:green"),
-        ("mfrpinp", "tab:blue"),
-        ("dkf", "tab:red"),
-    ):
+    for k in ("mfrpinp_aci", "mfrpinp_sc", "mfrpinp", "dkf"):
         v = rolling.get(k)
         if v is not None and v.size:
             tt = rolling_t[: v.size] if rolling_t.size >= v.size else np.arange(v.size)
-            ax.plot(tt, v, c=c, lw=1, label=LABELS[k])
+            ax.plot(tt, v, c=COLOURS[k], lw=1, label=LABELS[k])
     ax.axhline(1 - alpha, c="k", ls="--", lw=1, label=f"target {1 - alpha:.2f}")
     ax.axhline(0.85, c="k", ls=":", lw=1, label="0.85")
     if change_s is not None:
         ax.axvline(change_s, c="brown", lw=1, label="terrain change")
     ax.set_ylim(0, 1.02)
-    ax.set_xlabel("log time [s] (end of the 200-step window)")
-    ax.set_ylabel("rolling joint coverage")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower left")
-    fig.tight_layout()
-    fig.savefig(out / "rolling_coverage.png", dpi=110)
-    plt.close(fig)
+    _label(
+        ax,
+        "log time [s] (end of the 200-step window)",
+        "rolling joint coverage",
+        7,
+        loc="lower left",
+    )
+    _save(plt, fig, out / "rolling_coverage.png")
