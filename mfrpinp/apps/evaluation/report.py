@@ -35,6 +35,23 @@ def _f(v: Any, fmt: str = ".4g") -> str:
     return format(float(v), fmt)
 
 
+def _row(cells: list[str]) -> str:
+    """One markdown table row of ``cells``."""
+    return "| " + " | ".join(cells) + " |"
+
+
+def _table_head(columns: list[str]) -> list[str]:
+    """A markdown table's header row and its separator, one ``---`` per column (the tables whose
+    columns are built per state or per horizon: the count follows the columns)."""
+    return [_row(columns), "|" + "---|" * len(columns)]
+
+
+def _table_section(title: str, text: str, columns: list[str]) -> list[str]:
+    """The opening of a report section that is one table: its heading, the paragraph that says
+    how to read the table, and the table's head (the caller appends the rows)."""
+    return ["", f"## {title}", "", text, "", *_table_head(columns)]
+
+
 def headline(r: dict[str, Any]) -> str:
     """The three paper tables for this run (markdown)."""
     m = r["models"]
@@ -170,31 +187,32 @@ def _md_intro(r: dict[str, Any]) -> list[str]:
 def _md_coverage(r: dict[str, Any]) -> list[str]:
     """One-step coverage and interval width of the learned models on the test part."""
     m = r["models"]
-    L = [
-        "",
-        "## Coverage and interval width (one-step, test part)",
-        "",
+    L = _table_section(
+        "Coverage and interval width (one-step, test part)",
         "Intervals: MFR-PINP and DKF Gaussian boxes (Šidák z per state for a joint 1−α); "
         "SC: μ ± q̂σ with q̂ from the calibration part; ACI: μ ± q̂_t σ, q̂_t adapted online over "
         "the test stream (DtACI: ACI experts over step sizes 0.001-0.128). Rolling coverage "
         "over 200 steps.",
-        "",
-        "| model | joint | min rolling | "
-        + " | ".join(f"cov {s}" for s in STATES)
-        + " | "
-        + " | ".join(f"width {s}" for s in STATES)
-        + " |",
-        "|---|---|---|" + "---|" * 12,
-    ]
+        [
+            "model",
+            "joint",
+            "min rolling",
+            *(f"cov {s}" for s in STATES),
+            *(f"width {s}" for s in STATES),
+        ],
+    )
     for k in ("mfrpinp", "mfrpinp_sc", "mfrpinp_aci", "dkf"):
         v = m[k]
         L.append(
-            f"| {LABELS[k]} | {_f(v['coverage_joint'], '.3f')} | "
-            f"{_f(v.get('rolling_coverage_min'), '.3f')} | "
-            + " | ".join(_f(c, ".3f") for c in v["coverage_per_state"])
-            + " | "
-            + " | ".join(_f(c, ".3g") for c in v["mean_interval_width"])
-            + " |"
+            _row(
+                [
+                    LABELS[k],
+                    _f(v["coverage_joint"], ".3f"),
+                    _f(v.get("rolling_coverage_min"), ".3f"),
+                    *(_f(c, ".3f") for c in v["coverage_per_state"]),
+                    *(_f(c, ".3g") for c in v["mean_interval_width"]),
+                ]
+            )
         )
     return L
 
@@ -202,32 +220,18 @@ def _md_coverage(r: dict[str, Any]) -> list[str]:
 def _md_per_state(r: dict[str, Any]) -> list[str]:
     """One-step and trajectory RMSE per state of every comparator."""
     m = r["models"]
-    L = [
-        "",
-        "## Per-state errors",
-        "",
+    L = _table_section(
+        "Per-state errors",
         "One-step RMSE per state (test samples) and trajectory RMSE per state (test segments).",
-        "",
-        "| model | "
-        + " | ".join(f"1-step {s}" for s in STATES)
-        + " | "
-        + " | ".join(f"traj {s}" for s in STATES)
-        + " |",
-        "|---|" + "---|" * 12,
-    ]
+        ["model", *(f"1-step {s}" for s in STATES), *(f"traj {s}" for s in STATES)],
+    )
     for k, lab in LABELS.items():
         if k == "mfrpinp_sc" or k == "mfrpinp_aci" or k not in m:
             continue
         v = m[k]
         one = v.get("rmse_one_step_per_state") or [None] * 6
         tr = v.get("trajectory_rmse_per_state") or [None] * 6
-        L.append(
-            f"| {lab} | "
-            + " | ".join(_f(c, ".3g") for c in one)
-            + " | "
-            + " | ".join(_f(c, ".3g") for c in tr)
-            + " |"
-        )
+        L.append(_row([lab, *(_f(c, ".3g") for c in one), *(_f(c, ".3g") for c in tr)]))
     return L
 
 
@@ -246,10 +250,8 @@ def _md_band(r: dict[str, Any]) -> list[str]:
         r["reference"],
         "the full-sensor UKF (encoders, IMU, ICP) — it fuses the same wheels and gyro",
     )
-    L = [
-        "",
-        "## The published band through an HF denial (trajectory segments)",
-        "",
+    L = _table_section(
+        "The published band through an HF denial (trajectory segments)",
         f"Each segment is an HF denial run by the shipped estimator; reference: {ref}. The band "
         "is μ ± mult·σ of the filter's propagated covariance: q̂ per horizon bin (MFR-PINP+SC, "
         "split conformal over denials in the calibration part against the fused states, one "
@@ -257,12 +259,15 @@ def _md_band(r: dict[str, Any]) -> list[str]:
         "z (the others). Coverage: share of steps whose reference lies inside the box on all "
         "six states (joint) or on x and y; by horizon: steps whose time into the denial lies "
         "in (previous, h] seconds.",
-        "",
-        "| model | mult | joint | position | "
-        + " | ".join(f"≤{h} s" for h in ("1", "5", "10", "30", "60"))
-        + " | selected iteration |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
+        [
+            "model",
+            "mult",
+            "joint",
+            "position",
+            *(f"≤{h} s" for h in ("1", "5", "10", "30", "60")),
+            "selected iteration",
+        ],
+    )
     for k in ("mfrpinp", "mfrpinp_sc", "dkf", "filter_g2"):
         v = m.get(k, {})
         if "trajectory_coverage_joint" not in v:
@@ -271,11 +276,16 @@ def _md_band(r: dict[str, Any]) -> list[str]:
         qh = v.get("q_hat_by_horizon") if k == "mfrpinp_sc" else None
         mult = "/".join(_f(q, ".2g") for q in qh.values()) if qh else "z"
         L.append(
-            f"| {LABELS.get(k, k)} | {mult} | "
-            f"{_f(v['trajectory_coverage_joint'], '.3f')} | "
-            f"{_f(v['trajectory_coverage_position'], '.3f')} | "
-            + " | ".join(_f(by.get(h), ".3f") for h in ("1", "5", "10", "30", "60"))
-            + f" | {_f(v.get('selected_iteration'))} |"
+            _row(
+                [
+                    LABELS.get(k, k),
+                    mult,
+                    _f(v["trajectory_coverage_joint"], ".3f"),
+                    _f(v["trajectory_coverage_position"], ".3f"),
+                    *(_f(by.get(h), ".3f") for h in ("1", "5", "10", "30", "60")),
+                    _f(v.get("selected_iteration")),
+                ]
+            )
         )
     return L
 
