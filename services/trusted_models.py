@@ -73,16 +73,25 @@ class TrustedModels:
         )  # fmt: skip
         return False
 
+    def _admissible(self, m: Weights | Quantile, kind: str, gate: ModelGate) -> bool:
+        """The rule weights and quantiles share, in its order: the signature check, then the
+        gate's — the message in use arriving again (asked after a reconnect: nothing new) is
+        counted ``<kind>_in_use``, one the gate would not take ``<kind>_stale``. True: the
+        message may replace the one in use (the gate is not moved here)."""
+        if not self.trusted(m, kind):
+            return False
+        if gate.is_current(m):
+            self._inc(f"{kind}_in_use")
+            return False
+        if not gate.is_newer(m):
+            self._inc(f"{kind}_stale")
+            return False
+        return True
+
     def weights(self, m: Weights) -> tuple[Any, Any] | None:
         """``(forward, predict)`` for a weights message that passes every check (the gate
         then moves to it), else None. The forward is built here, outside any estimator step."""
-        if not self.trusted(m, "weights"):
-            return None
-        if self.weights_gate.is_current(m):  # asked again after a reconnect: nothing new
-            self._inc("weights_in_use")
-            return None
-        if not self.weights_gate.is_newer(m):
-            self._inc("weights_stale")
+        if not self._admissible(m, "weights", self.weights_gate):
             return None
         try:
             model = forward_from_weights(m, self.cfg)
@@ -97,13 +106,7 @@ class TrustedModels:
     def quantile(self, m: Quantile) -> bool:
         """True for a quantile that passes the signature check and the version rule (the gate
         then moves to it)."""
-        if not self.trusted(m, "quantile"):
-            return False
-        if self.quantile_gate.is_current(m):  # asked again after a reconnect: nothing new
-            self._inc("quantile_in_use")
-            return False
-        if not self.quantile_gate.is_newer(m):
-            self._inc("quantile_stale")
+        if not self._admissible(m, "quantile", self.quantile_gate):
             return False
         self.quantile_gate.accept(m)
         self._inc("quantile_accepted")
