@@ -1,31 +1,32 @@
 """The one wire contract: message models, the msgpack codec and the key expressions.
 
 Import as ``from mfrpinp.schemas import Wheels, Keys, encode, decode, DecodeError``.
-See :mod:`.messages` (fields, units, shapes), :mod:`.codec` (wire format, error kinds) and
+See :mod:`.messages` (fields, units, shapes; with :mod:`.model_messages` and :mod:`.fields`),
+:mod:`.codec` (wire format, error kinds) and
 :mod:`.keys` (key layout).
 """
 
 from .codec import DEFAULT_MAX_BYTES, DecodeError, DecodeErrorKind, decode, encode
+from .fields import SCHEMA_VERSION, SUPPORTED_VERSIONS, Message
 from .keys import MESSAGE_FOR_KEY, Keys, message_type_for_suffix
 from .messages import (
     MESSAGE_TYPES,
     ODOM_SOURCES,
-    SCHEMA_VERSION,
-    SIGNED_KINDS,
-    SUPPORTED_VERSIONS,
-    DType,
     Estimate,
     FusedState,
     Health,
     Imu,
-    Message,
-    NamedArray,
     Odometry,
     OdomSource,
+    Wheels,
+)
+from .model_messages import (
+    SIGNED_KINDS,
+    DType,
+    NamedArray,
     Quantile,
     Signature,
     Weights,
-    Wheels,
     key_id,
     signed_bytes,
     weights_sha256,

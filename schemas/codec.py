@@ -22,7 +22,7 @@ which class of fault it is (checked in this order):
 ``wrong_type``      envelope ``t`` is unknown, or is not the ``expected`` type
 ``non_finite``      a NaN or ±Inf anywhere in the payload (including Weights float arrays)
 ``bad_shape``       a vector/matrix/array has the wrong length or shape
-``bad_hash``        a :class:`~mfrpinp.schemas.messages.Weights` whose ``sha256`` does not
+``bad_hash``        a :class:`~mfrpinp.schemas.model_messages.Weights` whose ``sha256`` does not
                     match its arrays (only when ``verify=True``, the default)
 
 When one payload has several faults, the field ones win: ``bad_field`` > ``non_finite`` >
@@ -40,7 +40,9 @@ from pydantic import ValidationError
 
 from mfrpinp.errors import MfrpinpError
 
-from .messages import MESSAGE_TYPES, SUPPORTED_VERSIONS, Message, Weights
+from .fields import SUPPORTED_VERSIONS, Message
+from .messages import MESSAGE_TYPES
+from .model_messages import Weights
 
 M = TypeVar("M", bound=Message)
 

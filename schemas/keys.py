@@ -24,18 +24,9 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from .messages import (
-    ODOM_SOURCES,
-    Estimate,
-    FusedState,
-    Health,
-    Imu,
-    Message,
-    Odometry,
-    Quantile,
-    Weights,
-    Wheels,
-)
+from .fields import Message
+from .messages import ODOM_SOURCES, Estimate, FusedState, Health, Imu, Odometry, Wheels
+from .model_messages import Quantile, Weights
 
 _CHUNK = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}")
 

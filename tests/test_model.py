@@ -355,8 +355,8 @@ def test_checkpoint_rejects_tampering_and_mismatch(tmp_path, trained):
 
 
 def test_weights_message_round_trip(trained, samples, no_pickle):
+    from mfrpinp.schemas import Weights
     from mfrpinp.schemas.codec import decode, encode
-    from mfrpinp.schemas.messages import Weights
 
     cfg = _cfg()
     msg = model_to_weights(trained.model, cfg, version=7)

@@ -27,8 +27,16 @@ from mfrpinp.bus.session import zenoh_config
 from mfrpinp.config import Config, ConfigError, ZenohConfig, load_config
 from mfrpinp.core.signing import Signer
 from mfrpinp.io.keys import load_private_key
-from mfrpinp.schemas import FusedState, Health, Quantile, Weights, Wheels, encode
-from mfrpinp.schemas.messages import NamedArray, weights_sha256
+from mfrpinp.schemas import (
+    FusedState,
+    Health,
+    NamedArray,
+    Quantile,
+    Weights,
+    Wheels,
+    encode,
+    weights_sha256,
+)
 
 pytestmark = pytest.mark.slow
 

@@ -28,8 +28,8 @@ from mfrpinp.core.serving import NumpyMFRPINP, architecture, numpy_predictor
 from mfrpinp.core.sim import simulate
 from mfrpinp.io.checkpoint import model_to_weights
 from mfrpinp.io.weights import CheckpointError, forward_from_weights
+from mfrpinp.schemas import Weights
 from mfrpinp.schemas.codec import decode, encode
-from mfrpinp.schemas.messages import Weights
 
 TINY = ModelConfig(
     context_len=4, hidden=16, heads=2, latent_dim=4, embed_layers=1, decoder_layers=2
@@ -244,7 +244,7 @@ def test_the_robot_side_runs_without_torch(tmp_path, log, trained):
         from mfrpinp.core.estimator import OnlineEstimator, mfrpinp_predictor
         from mfrpinp.io.weights import forward_from_weights
         from mfrpinp.schemas.codec import decode
-        from mfrpinp.schemas.messages import Weights
+        from mfrpinp.schemas import Weights
 
         d = Path({str(tmp_path)!r})
         cfg = Config(model=ModelConfig.model_validate_json({model.cfg.model_dump_json()!r}))

@@ -1,7 +1,7 @@
 """Ed25519 signatures on model messages, and which signed message may replace the one in use.
 
 Pure: keys come in as ``cryptography`` objects (files are read by :mod:`mfrpinp.io.keys`).
-What a signature covers is the wire contract's :func:`mfrpinp.schemas.messages.signed_bytes`.
+What a signature covers is the wire contract's :func:`mfrpinp.schemas.model_messages.signed_bytes`.
 
 A SHA-256 over the weights is a checksum: anyone can recompute it. A forged or replayed
 message must never replace the model or its quantile, nor lock the real trainer out by
@@ -22,13 +22,13 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 from cryptography.hazmat.primitives.serialization import Encoding, PublicFormat
 
-from mfrpinp.schemas.messages import Quantile, Signature, Weights, key_id, signed_bytes
+from mfrpinp.schemas import Quantile, Signature, Weights, key_id, signed_bytes
 
 M = TypeVar("M", Weights, Quantile)
 
 
 def public_key_id(pub: Ed25519PublicKey) -> str:
-    """The :func:`~mfrpinp.schemas.messages.key_id` of a public key."""
+    """The :func:`~mfrpinp.schemas.model_messages.key_id` of a public key."""
     return key_id(pub.public_bytes(Encoding.Raw, PublicFormat.Raw))
 
 

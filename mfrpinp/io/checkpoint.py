@@ -250,7 +250,7 @@ def model_to_weights(
     meta: dict[str, str | int | float] | None = None,
 ) -> Any:
     """The model as a ``Weights`` message: named float32 arrays + config as JSON strings."""
-    from mfrpinp.schemas.messages import Weights
+    from mfrpinp.schemas import Weights
 
     if model.cfg != cfg.model:
         raise CheckpointError("model was built with a different model config than cfg.model")

@@ -224,8 +224,8 @@ def bench_swap_build(cfg: Any, model: Any, n: int = 20) -> dict[str, Any]:
     from mfrpinp.core.predictors import mfrpinp_predictor
     from mfrpinp.io.checkpoint import model_from_weights, model_to_weights
     from mfrpinp.io.weights import forward_from_weights
+    from mfrpinp.schemas import Weights
     from mfrpinp.schemas.codec import decode, encode
-    from mfrpinp.schemas.messages import Weights
 
     blob = encode(model_to_weights(model, cfg, version=1))
     builds = {
