@@ -21,14 +21,8 @@ from mfrpinp.apps.plot import coverage, load_run, plot_run
 from mfrpinp.config import load_config
 from mfrpinp.core.sim import simulate
 from mfrpinp.io.logs import open_log
-from mfrpinp.io.mcap_record import (
-    Recorder,
-    RecordingError,
-    from_json,
-    read_recording,
-    recording_counts,
-    to_json,
-)
+from mfrpinp.io.mcap_record import Recorder, RecordingError, to_json
+from mfrpinp.io.mcap_replay import from_json, read_recording, recording_counts
 from mfrpinp.schemas import Estimate, FusedState, Keys, Weights
 
 KEYS = Keys("mfrpinp", "sim0")

@@ -113,7 +113,7 @@ def _load_csv(path: Path) -> RunData:
 
 
 def _load_mcap(path: Path) -> RunData:
-    from mfrpinp.io.mcap_record import read_recording
+    from mfrpinp.io.mcap_replay import read_recording
     from mfrpinp.schemas import Estimate, FusedState
 
     est: list[Estimate] = []

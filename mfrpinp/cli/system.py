@@ -295,8 +295,8 @@ def replay(
     ] = False,
 ) -> None:
     """Play an MCAP recording back into the system, paced as recorded, stamps kept."""
-    from mfrpinp.io.mcap_record import DEFAULT_REPLAY
-    from mfrpinp.io.mcap_record import replay as play
+    from mfrpinp.io.mcap_replay import DEFAULT_REPLAY
+    from mfrpinp.io.mcap_replay import replay as play
 
     patterns = ["sensors/*", "sim/*", "state/*", "model/*"] if all_ else topic or DEFAULT_REPLAY
     if not recording.is_file():
