@@ -348,6 +348,17 @@ class OnlineEstimator:
             P[6, 6] = 1e-12
         self._x, self._P = x, P
 
+    def _taken(self, state: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The filter state ``[7]`` and covariance ``[7, 7]`` that take an HF ``state`` ``[6]``
+        as it is (its covariance ``R`` ``[6, 6]``, no cross terms), keeping the bias and its
+        variance: a new frame, not a measurement."""
+        x = np.concatenate([state, self._x[6:]])
+        P = self._P.copy()
+        P[:6, :] = 0.0
+        P[:, :6] = 0.0
+        P[:6, :6] = R
+        return x, P
+
     def on_hf(
         self,
         t_ns: int,
@@ -371,12 +382,7 @@ class OnlineEstimator:
         R = 0.5 * (R + R.T) + np.eye(6) * 1e-12
         if self._t is None:
             # First HF state: it defines the frame we estimate in.
-            x = np.concatenate([state, self._x[6:]])
-            P = self._P.copy()
-            P[:6, :] = 0.0
-            P[:, :6] = 0.0
-            P[:6, :6] = R
-            self._set(x, P)
+            self._set(*self._taken(state, R))
             self._x_phys = state.copy()
             return
         t_ns = int(t_ns)
@@ -408,11 +414,7 @@ class OnlineEstimator:
         reset = self._hf_t is None or d2 > self.cfg.inference.hf_reset_d2
         if reset:
             # The first HF state defines the frame; a far one means we diverged: take it.
-            xf = np.concatenate([x, self._x[6:]])
-            Pf = self._P.copy()
-            Pf[:6, :] = 0.0
-            Pf[:, :6] = 0.0
-            Pf[:6, :6] = R
+            xf, Pf = self._taken(x, R)
             if self._hf_t is not None:
                 self.counters["hf_resets"] += 1
         self._set(xf, Pf)
