@@ -251,6 +251,29 @@ def test_compose_test_says_when_it_is_skipped_and_refuses_unknown_arguments(tmp_
     assert r.returncode == 2 and "unknown argument --bogus" in r.stderr
 
 
+def test_compose_test_packages_only_installs_nothing_when_told_not_to_start(tmp_path):
+    """--packages-only (what scripts/test runs before pytest, so that pytest's engine tests
+    find dockerd on a fresh machine) on a machine without Docker — a PATH without docker,
+    dockerd, docker-compose, debootstrap or apt-get — and MFRPINP_DOCKER_NO_START=1: it tries
+    to install nothing (else it would fail for the lack of apt-get) and says it is done. Without
+    MFRPINP_DOCKER_NO_START it does try, and says what it could not install."""
+    left_out = {"docker", "dockerd", "docker-compose", "debootstrap", "apt-get"}
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    for d in ("/usr/local/bin", "/usr/bin", "/bin", "/usr/sbin", "/sbin"):
+        for exe in sorted(Path(d).glob("*")) if Path(d).is_dir() else []:
+            link = bin_dir / exe.name
+            if exe.name not in left_out and not link.exists() and os.access(exe, os.X_OK):
+                link.symlink_to(exe)
+    r = _compose_test(tmp_path, "--packages-only", PATH=str(bin_dir), MFRPINP_DOCKER_NO_START="1")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "compose-test: packages ready"
+    assert not (tmp_path / "cache" / "docker.pid").exists()
+    r = _compose_test(tmp_path, "--packages-only", PATH=str(bin_dir))
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "FAILED at engine" in r.stderr and "docker.io" in r.stderr, r.stderr
+
+
 @pytest.mark.skipif(shutil.which("dockerd") is None, reason="needs dockerd installed")
 def test_compose_test_fails_loudly_when_the_engine_does_not_start(tmp_path):
     """A storage driver dockerd cannot use: the script names the step, shows dockerd's own
