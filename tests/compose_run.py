@@ -103,6 +103,7 @@ class Project:
         for f in files:
             self.base += ["-f", f]
         self.started = False
+        self.stop_notes: list[str] = []  # from down_checked: why a container did not stop well
 
     def compose(
         self, *args: str, timeout: float = 120, what: str = "", check: bool = True
@@ -192,15 +193,10 @@ class Project:
         )
         time.sleep(0.5)  # `docker events` gives no sign that it is subscribed; let it attach
         try:
-            self.compose(
-                "down",
-                "-v",
-                "--remove-orphans",
-                timeout=timeout_s,
-                what=f"{self.name}: compose down",
-            )
-            self.started = False
-            time.sleep(0.5)  # the last die events reach the events stream just after `down`
+            # stop, then read the stopped containers' logs, then down: `down` alone removes the
+            # logs that say why a container outlived its grace period.
+            self.compose("stop", timeout=timeout_s, what=f"{self.name}: compose stop")
+            time.sleep(0.5)  # the last die events reach the events stream just after `stop`
         finally:
             ev.terminate()
             out, _ = ev.communicate(timeout=10)
@@ -208,6 +204,19 @@ class Project:
         for line in out.splitlines():
             name, _, code = line.rpartition(" ")
             codes[name] = code
+        self.stop_notes = []
+        for name, code in codes.items():
+            r = sh(["docker", "logs", "--tail", "60", name], 30, "docker logs", check=False)
+            tail = r.stdout + r.stderr
+            if code != "0":
+                self.stop_notes.append(f"\n--- last log lines of {name} (exit {code}) ---\n"
+                                       f"{tail[-6000:]}")  # fmt: skip
+            elif "did not close within" in tail:  # ServiceRuntime.close gave up on the bus
+                self.stop_notes.append(f"{name}: its bus close hung and was cut off")
+        self.compose(
+            "down", "-v", "--remove-orphans", timeout=timeout_s, what=f"{self.name}: compose down"
+        )
+        self.started = False
         return codes
 
     def remove(self) -> None:
@@ -480,8 +489,14 @@ def _laptop_checks(p: Project, probe: Probe, t0: float, t_healthy: float) -> dic
     took = time.monotonic() - t_d
     bad = {n: c for n, c in codes.items() if c != "0"}
     if len(codes) < len(LAPTOP_SERVICES) or bad:
-        raise StepError(f"laptop: down: exit codes {codes} (want {len(LAPTOP_SERVICES)} zeros)")
-    print(f"compose-test: laptop: down in {took:.1f} s, all {len(codes)} containers exited 0")
+        raise StepError(
+            f"laptop: down: exit codes {codes} (want {len(LAPTOP_SERVICES)} zeros)"
+            + "".join(p.stop_notes)
+        )
+    hung = f" ({'; '.join(p.stop_notes)})" if p.stop_notes else ""
+    print(
+        f"compose-test: laptop: down in {took:.1f} s, all {len(codes)} containers exited 0{hung}"
+    )
     fig["down_s"] = took
     return fig
 
@@ -628,7 +643,9 @@ def split(work: Path, tag: str, projects: list[Project], networks: list[str]) ->
     for prj in (robot, ws):
         codes = prj.down_checked(timeout_s=300)
         if any(c != "0" for c in codes.values()):
-            raise StepError(f"{prj.name}: down: exit codes {codes}")
+            raise StepError(f"{prj.name}: down: exit codes {codes}" + "".join(prj.stop_notes))
+        if prj.stop_notes:
+            print(f"compose-test: {prj.name}: {'; '.join(prj.stop_notes)}")
     sh(["docker", "network", "rm", net], 30, "docker network rm (link)")
     networks.remove(net)
     return {"hz_cut": hz_cut, "weights_after_s": took}

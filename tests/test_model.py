@@ -679,3 +679,21 @@ def test_batch_first_attention_is_torchs_multihead_attention(self_attention):
         torch.testing.assert_close(g_mine, g_ref, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="no attention weights"):
         mine(q, kv, kv, need_weights=True)
+
+
+def test_an_untrained_model_is_exactly_the_g2_prior(samples, stats):
+    # train.zero_init_corrections: the decoders' mean corrections start at 0, so the fused mean
+    # of a fresh model is g2's step (random initial corrections made it worse than g2 there).
+    base = physics_baselines(Config().robot, samples)["g2"]
+    fresh = Trainer(TINY, SMALL_TRAIN, stats).evaluate(samples)
+    assert fresh.rmse == pytest.approx(base["rmse"], rel=1e-4)
+    np.testing.assert_allclose(fresh.rmse_per_state, base["rmse_per_state"], rtol=1e-3, atol=1e-9)
+    random_start = TrainConfig(**{**SMALL_TRAIN.model_dump(), "zero_init_corrections": False})
+    other = Trainer(TINY, random_start, stats).evaluate(samples)
+    assert abs(other.rmse - base["rmse"]) > 0.01 * base["rmse"]
+    # ...and it learns from there: the zeroed rows get gradients through the hidden layers.
+    t = Trainer(TINY, SMALL_TRAIN, stats)
+    t.add(samples)
+    for _ in range(5):
+        t.step()
+    assert float(t.model.res.decoder[-1].weight[:6].detach().abs().sum()) > 0

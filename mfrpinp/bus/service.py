@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import faulthandler
 import logging
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -20,7 +22,7 @@ class ServiceRuntime:
 
     ``stop`` is set by SIGINT/SIGTERM (when ``install_signals``) or by :meth:`request_stop`;
     the service's main loop waits on it, then :meth:`close` undeclares everything and closes the
-    session, so the process exits 0 well within 2 s.
+    session (bounded by ``zenoh.close_timeout_s``), so the process exits 0 well within 2 s.
     """
 
     def __init__(self, cfg: Config, name: str, install_signals: bool = True) -> None:
@@ -83,11 +85,29 @@ class ServiceRuntime:
             except Exception:  # noqa: BLE001 - health must never take the service down
                 log.exception("%s: publishing health failed", self.name)
 
-    def close(self) -> None:
+    def close(self) -> bool:
+        """Stop the health beacon and close the bus within ``zenoh.close_timeout_s``.
+
+        Returns False when the bus's close did not end in time: its threads' stacks are then
+        written to stderr and the close is left behind (it runs on a daemon thread), so that a
+        transport that hangs cannot keep the process past its launcher's grace period.
+        """
         self.status = "stopping"
         self.stop.set()
         self._health_thread.join(timeout=1.0)
-        self.bus.close()
+        closer = threading.Thread(target=self.bus.close, name=f"{self.name}-close", daemon=True)
+        closer.start()
+        closer.join(self.cfg.zenoh.close_timeout_s)
+        if not closer.is_alive():
+            return True
+        log.error(
+            "%s: the bus did not close within %.1f s (zenoh.close_timeout_s); every thread's "
+            "stack follows on stderr; exiting without it",
+            self.name,
+            self.cfg.zenoh.close_timeout_s,
+        )
+        faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+        return False
 
     def __enter__(self) -> ServiceRuntime:
         return self

@@ -4,9 +4,12 @@ compose start). The robot-side ones (``sensors``, ``inference``) import no torch
 from __future__ import annotations
 
 import contextlib
+import logging
+import os
+import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, NoReturn
 
 import typer
 
@@ -69,7 +72,7 @@ def service_sensors(
         fail(f"--source {source!r}: no such file (use 'sim' or a log path)")
     with _recording(cfg, record, record_ros2):
         code = run(cfg, source, speed, duration, seed, loop, restamp, lossless)
-    raise typer.Exit(code)
+    _exit_process(code)
 
 
 @service_app.command("groundtruth")
@@ -86,7 +89,8 @@ def service_groundtruth(
     from mfrpinp.services.groundtruth.service import run
 
     with _recording(cfg, record, record_ros2):
-        raise typer.Exit(run(cfg))
+        code = run(cfg)
+    _exit_process(code)
 
 
 @service_app.command("calibrator")
@@ -103,7 +107,8 @@ def service_calibrator(
     from mfrpinp.services.calibrator.service import run
 
     with _recording(cfg, record, record_ros2):
-        raise typer.Exit(run(cfg))
+        code = run(cfg)
+    _exit_process(code)
 
 
 @service_app.command("trainer")
@@ -137,7 +142,8 @@ def service_trainer(
     except LogFormatError as exc:
         fail(f"--seed-log: {exc}")
     with _recording(cfg, record, record_ros2):
-        raise typer.Exit(run(cfg, state_dir, seed_logs=seeds))
+        code = run(cfg, state_dir, seed_logs=seeds)
+    _exit_process(code)
 
 
 @service_app.command("inference")
@@ -151,7 +157,23 @@ def service_inference(
     from mfrpinp.services.inference.service import run
 
     with _recording(cfg, record, record_ros2):
-        raise typer.Exit(run(cfg))
+        code = run(cfg)
+    _exit_process(code)
+
+
+def _exit_process(code: int) -> NoReturn:
+    """End the service process with ``code`` now, skipping the interpreter's teardown.
+
+    The service has stopped: its bus is closed (or given up on, see ``ServiceRuntime.close``),
+    its recordings and checkpoints are written. What teardown would still do is drop Zenoh's
+    native objects while their threads may wait for the GIL, a known way for such a process to
+    hang at exit (zenoh-python #434) and so to outlive its launcher's grace period.
+    """
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)
 
 
 @contextlib.contextmanager

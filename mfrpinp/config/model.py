@@ -97,6 +97,12 @@ class TrainConfig(_Section):
         0.02, gt=0, le=1, description="Adam lr of the residual NP's per-state gains alpha, beta"
     )
     weight_decay: float = Field(5e-7, ge=0, le=1)
+    zero_init_corrections: bool = Field(
+        True,
+        description="start both decoders' mean corrections at exactly 0, so that an untrained "
+        "model is the g2 prior (random initial corrections made it worse than g2, and the "
+        "checkpoint selection sometimes keeps iteration 0)",
+    )
     freeze_every: int = Field(
         100, ge=1, description="iterations between refreshes of the frozen LF decoder copy"
     )

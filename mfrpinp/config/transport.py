@@ -48,6 +48,14 @@ class ZenohConfig(_Section):
     reconnect_max_ms: int = Field(
         4_000, ge=100, le=600_000, description="longest wait between two reconnection attempts"
     )
+    close_timeout_s: float = Field(
+        3.0,
+        gt=0.0,
+        le=60.0,
+        description="longest wait for the session to close when a service stops; past it the "
+        "service logs its threads' stacks and exits without it (a close that hung kept a "
+        "container past its 10 s grace period once, which the engine then SIGKILLed)",
+    )
     drop_wait_ms: float = Field(
         20.0,
         ge=0.0,

@@ -28,7 +28,8 @@ Choices the paper leaves open, made here (and why):
   g2 residual (transition ``k−1 → k``, from the context). ``α`` (init 1, ``residual_skip``) and
   ``β`` (init 0, ``residual_persistence``) are learned per state, with their own Adam learning
   rate ``TrainConfig.gain_lr`` (they are O(1) scalars; at lr 1e-3 they barely move in a few
-  hundred iterations). At initialisation the fused mean is therefore ≈ the g2 prior. The β term
+  hundred iterations). At initialisation the fused mean is therefore the g2 prior — exactly
+  with ``train.zero_init_corrections`` (the decoders' mean rows start at 0). The β term
   is the learned analogue of a Kalman filter's acceleration state — "g2's error persists over
   one step" — and, being linear, it extrapolates to disturbances larger than any in training
   (pushes), which the ReLU decoder alone did not (without it the held-out RMSE was 2.6–2.8×
@@ -237,6 +238,18 @@ class MFRPINP(nn.Module):
         self.set_stats(stats)
 
     # -- statistics ------------------------------------------------------------------------
+
+    def zero_corrections(self) -> None:
+        """Set the mean rows of both decoders' output layers to 0 (weights and biases), and
+        refresh the frozen copy: the model's mean is then exactly the g2 prior (``μ_low = g1``,
+        ``r̂ = g2 − g1``, ``α = 1``, ``β = γ = 0``) until training moves them. The σ rows keep
+        their random start; gradients reach the zeroed rows through the hidden activations."""
+        with torch.no_grad():
+            for decoder in (self.low.decoder, self.res.decoder):
+                out = decoder[-1]
+                out.weight[:STATE_DIM].zero_()
+                out.bias[:STATE_DIM].zero_()
+        self.refresh_frozen()
 
     def set_stats(self, stats: FeatureStats) -> None:
         """(Re)place the normalisation buffers (saved in the state dict)."""

@@ -83,7 +83,13 @@ class Trainer(TrainingLoop):
     ) -> None:
         self.model_cfg = model_cfg
         seed = train_cfg.seed if seed is None else int(seed)
-        model = seeded_model(model, stats, seed, lambda st: MFRPINP(model_cfg, st))
+        def build(st: FeatureStats) -> MFRPINP:
+            fresh = MFRPINP(model_cfg, st)
+            if train_cfg.zero_init_corrections:
+                fresh.zero_corrections()
+            return fresh
+
+        model = seeded_model(model, stats, seed, build)
         gains = {id(p) for p in model.gain_parameters()}
         rest = [p for p in model.trainable() if id(p) not in gains]
         groups: list[dict[str, Any]] = [{"params": rest}]
