@@ -24,6 +24,12 @@ services:
     command: ["router", "--config", "config/zenoh/robot-router.yaml",
               "--listen", "tcp/0.0.0.0:7447",
               "--connect", "tls/${MFRPINP_WORKSTATION:?set MFRPINP_WORKSTATION to the workstation's address}:7448"]
+    # A dial to the workstation started while the link is down waits on the kernel's SYN
+    # retransmissions, which back off exponentially (after 4 linear ones on Linux >= 6.5): with
+    # the default 6 retries the link that returned was used up to ~4 s late (the next SYN); with 1
+    # a dial gives up within 3 s and Zenoh dials afresh (at most zenoh.reconnect_max_ms later).
+    sysctls:
+      net.ipv4.tcp_syn_retries: 1
     volumes:
       - ./config:/app/config:ro
       - ./certs:/app/certs:ro

@@ -23,6 +23,7 @@ Environment: ``COMPOSE`` (``docker compose`` or ``docker-compose``), ``DOCKER_HO
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shlex
@@ -535,6 +536,38 @@ networks:
 """
 
 
+class HostForwarding:
+    """This host's IPv4 forwarding, switched off for the link cut and restored after.
+
+    The engine runs without iptables, so nothing stops the host from routing between its
+    bridges: with the robot cut from the link network, its router's next dial reached the
+    workstation through the host (src on the robot's own network, "Successfully connected"
+    3 s into the cut, in Zenoh's debug log), and that connection died a lease after the link
+    returned. Two hosts on a dropped radio have no such path; with forwarding off, neither
+    has this one. Same-bridge traffic and the engine's published ports need no forwarding.
+    """
+
+    PATH = Path("/proc/sys/net/ipv4/ip_forward")
+
+    def __init__(self) -> None:
+        self.before: str | None = None
+
+    def off(self) -> None:
+        try:
+            self.before = self.PATH.read_text().strip()
+            if self.before != "0":
+                self.PATH.write_text("0\n")
+        except OSError as exc:  # not root: the cut may leak; say so
+            self.before = None
+            print(f"compose-test: split: could not switch IPv4 forwarding off ({exc}); the "
+                  "host may route around the cut")  # fmt: skip
+
+    def restore(self) -> None:
+        if self.before not in (None, "0"):
+            self.PATH.write_text(self.before + "\n")
+        self.before = None
+
+
 def split(work: Path, tag: str, projects: list[Project], networks: list[str]) -> dict:
     net = f"mfrpinp-ct-link-{tag}"
     # A private range of this engine's own (its pool for compose networks is 10.232.0.0/16).
@@ -591,6 +624,7 @@ def split(work: Path, tag: str, projects: list[Project], networks: list[str]) ->
         ],
         stdin_file=PROBE,
     )
+    stack = contextlib.ExitStack()
     try:
         probe.wait(
             lambda d: d["model_version"] > 0 and d["weights_version"] > 0,
@@ -601,6 +635,9 @@ def split(work: Path, tag: str, projects: list[Project], networks: list[str]) ->
         router = robot.cid("router")
         v_cut = probe.last()["weights_version"]
         t_cut = time.monotonic()
+        forwarding = HostForwarding()  # off while cut: else the host routes around the cut
+        stack.callback(forwarding.restore)
+        forwarding.off()
         sh(["docker", "network", "disconnect", net, router], 30, "docker network disconnect")
         hz_cut, a, b = probe.rate(CUT_S - 0.5)
         during = [g for g in b["gaps"] if g not in a["gaps"]]
@@ -608,9 +645,13 @@ def split(work: Path, tag: str, projects: list[Project], networks: list[str]) ->
         wait_until(lambda: time.monotonic() - t_cut >= CUT_S, CUT_S + 5, "the 10 s cut")
         t_up = time.monotonic()
         sh(["docker", "network", "connect", net, router], 30, "docker network connect")
-        # Issue #16 asks for lease + 2 s (SPEC). Measured after the labels and the inbox
-        # changed (d5c4d3e..752b348): 5.28 and 6.23 s, against 3.76-4.72 s before; not yet
-        # understood. The run fails beyond lease + 4 s and reports the spec's verdict.
+        # Issue #16 asks for lease + 2 s (SPEC). Where the time goes (Zenoh's debug log of the
+        # robot router, RUST_LOG): a dial that began while the link was down carries a source
+        # address the workstation cannot answer once the link is back, so it runs until the
+        # kernel gives up on its SYNs (3 s with the robot router's tcp_syn_retries 1); the next
+        # dial connects at once, then ~1.4 s pass until the declarations, the liveliness token
+        # and the weights query have crossed. The run fails beyond lease + 4 s and reports the
+        # spec's verdict.
         spec = LEASE_S + 2.0
         budget = LEASE_S + 4.0
         d = probe.wait(
@@ -623,6 +664,7 @@ def split(work: Path, tag: str, projects: list[Project], networks: list[str]) ->
         took = t_new - t_up
         no_errors(d, "split (robot)")
     finally:
+        stack.close()
         probe.close()
     print(
         f"compose-test: split: robot estimates {hz0:.1f} Hz before the cut, {hz_cut:.1f} Hz "

@@ -7,11 +7,12 @@ import os
 import signal
 import threading
 
-from mfrpinp.bus.session import open_session
+import zenoh
+
+from mfrpinp.bus.session import close_within, open_session
 from mfrpinp.config import Config, ConfigError
 
 log = logging.getLogger(__name__)
-CLOSE_TIMEOUT_S = 5.0
 
 
 def run_router(cfg: Config, listen: list[str], connect: list[str] | None = None) -> int:
@@ -21,6 +22,8 @@ def run_router(cfg: Config, listen: list[str], connect: list[str] | None = None)
     is retried for ever and re-dialled after a partition. TLS, usrpwd and access control come
     from ``cfg.zenoh`` (see :func:`mfrpinp.bus.session.zenoh_config`).
     """
+    # Zenoh's own log (link lost, dialled, established) only when RUST_LOG asks for it.
+    zenoh.try_init_log_from_env()
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -46,11 +49,7 @@ def run_router(cfg: Config, listen: list[str], connect: list[str] | None = None)
     finally:
         # A router holds no state; a close that hangs (clients vanishing mid-close) must not
         # keep the process alive until something SIGKILLs it.
-        closer = threading.Thread(target=session.close, daemon=True)
-        closer.start()
-        closer.join(CLOSE_TIMEOUT_S)
-        if closer.is_alive():
-            log.warning("router session close hung for %.0f s; exiting anyway", CLOSE_TIMEOUT_S)
+        if not close_within(session.close, zc.close_timeout_s, "the router's session"):
             logging.shutdown()
             os._exit(0)
     return 0

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import faulthandler
 import logging
 import signal
-import sys
 import threading
 import time
 from collections.abc import Callable
 
 from mfrpinp.bus.bus import BULK, Bus
+from mfrpinp.bus.session import close_within
 from mfrpinp.config import Config
 from mfrpinp.schemas import Health, Keys
 
@@ -95,19 +94,7 @@ class ServiceRuntime:
         self.status = "stopping"
         self.stop.set()
         self._health_thread.join(timeout=1.0)
-        closer = threading.Thread(target=self.bus.close, name=f"{self.name}-close", daemon=True)
-        closer.start()
-        closer.join(self.cfg.zenoh.close_timeout_s)
-        if not closer.is_alive():
-            return True
-        log.error(
-            "%s: the bus did not close within %.1f s (zenoh.close_timeout_s); every thread's "
-            "stack follows on stderr; exiting without it",
-            self.name,
-            self.cfg.zenoh.close_timeout_s,
-        )
-        faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
-        return False
+        return close_within(self.bus.close, self.cfg.zenoh.close_timeout_s, f"{self.name}: the bus")
 
     def __enter__(self) -> ServiceRuntime:
         return self

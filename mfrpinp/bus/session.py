@@ -1,13 +1,21 @@
-"""Zenoh session factory: the only place that turns our config into a ``zenoh.Config``."""
+"""Zenoh session factory: the only place that turns our config into a ``zenoh.Config``; and the
+bounded close every process uses to end its session."""
 
 from __future__ import annotations
 
+import faulthandler
 import json
+import logging
+import sys
+import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
 
 from mfrpinp.config import ConfigError, ZenohConfig
+
+log = logging.getLogger(__name__)
 
 
 def _read(field: str, path: str) -> str:
@@ -101,3 +109,25 @@ def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
 def open_session(zc: ZenohConfig) -> zenoh.Session:
     """Open a session; the caller must ``close()`` it (a leaked session hangs interpreter exit)."""
     return zenoh.open(zenoh_config(zc))
+
+
+def close_within(close: Callable[[], None], timeout_s: float, what: str) -> bool:
+    """Run ``close`` on a daemon thread and wait for it at most ``timeout_s`` seconds.
+
+    Returns False when it did not end in time: every thread's stack is then written to stderr
+    (where it hangs) and the close is left running, so that a transport that hangs cannot keep
+    a process past its launcher's grace period. ``what`` names it in the log.
+    """
+    closer = threading.Thread(target=close, name=f"{what}-close", daemon=True)
+    closer.start()
+    closer.join(timeout_s)
+    if not closer.is_alive():
+        return True
+    log.error(
+        "%s did not close within %.1f s (zenoh.close_timeout_s); every thread's stack follows "
+        "on stderr; going on without it",
+        what,
+        timeout_s,
+    )
+    faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+    return False
