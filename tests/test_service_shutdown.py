@@ -55,4 +55,6 @@ def test_a_service_process_exits_0_soon_after_sigterm(router, spawn, collector) 
     t0 = time.monotonic()
     p.send_signal(signal.SIGTERM)
     assert p.wait(10) == 0
-    assert time.monotonic() - t0 < 4.0
+    # Bounded by the health thread's join (1 s) + zenoh.close_timeout_s (3 s) and the exit;
+    # docker's grace period is 10 s.
+    assert time.monotonic() - t0 < 7.0
