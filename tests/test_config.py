@@ -85,9 +85,9 @@ def test_fingerprint_is_stable():
     # split into the mfrpinp/config/ package (issue #15), on mfrpinp/config.py with the fields
     # main had gained meanwhile (trainer.hf_max_lag_s, ros.topics.groundtruth, lyrical), and
     # updated on purpose for ros.topics.sim_truth (a new field: the whole config's fingerprint
-    # moves), and for zenoh.close_timeout_s and train.zero_init_corrections (same: the weights'
-    # sections unchanged); the weights' fingerprint ("robot", "model") did not change. A change here orphans
-    # every saved checkpoint, so only update them on purpose, for a real change of the content.
+    # moves), and for zenoh.close_timeout_s and train.zero_init_corrections (same); the
+    # weights' fingerprint ("robot", "model") did not change. A change here orphans every
+    # saved checkpoint, so only update them on purpose, for a real change of the content.
     assert Config().fingerprint() == "cd75d8bab487e457"
     assert Config().fingerprint("robot", "model") == "4576d6ae5ad607ac"
     cases = {
