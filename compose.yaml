@@ -151,8 +151,9 @@ services:
 
   # The live view in Foxglove (`mfrpinp foxglove`), in its own small image (no torch). Opt in:
   #   docker compose --profile viz up --build
-  # then in Foxglove: Open connection -> Foxglove WebSocket -> ws://127.0.0.1:8765. Published on
-  # the host's loopback only, like the router: whoever reaches it sees every estimate.
+  # then in Foxglove: Open connection -> Foxglove WebSocket -> ws://127.0.0.1:8765 (the host
+  # port is MFRPINP_FOXGLOVE_PORT, default 8765). Published on the host's loopback only, like
+  # the router: whoever reaches it sees every estimate.
   foxglove:
     build: {context: ., args: {EXTRAS: viz}}
     image: mfrpinp-viz:0.1.0
@@ -170,7 +171,7 @@ services:
       - ./config:/app/config:ro
       - ./keys/model.pub:/app/keys/model.pub:ro
     ports:
-      - "127.0.0.1:8765:8765/tcp"
+      - "127.0.0.1:${MFRPINP_FOXGLOVE_PORT:-8765}:8765/tcp"
     healthcheck:
       test: ["CMD", "mfrpinp", "health", "foxglove", "--timeout", "3"]
       interval: 15s

@@ -1,10 +1,12 @@
 """The run phase of scripts/compose-test: the compose deployments on a real Docker engine.
 
-Laptop (compose.yaml): ``up`` -> five services healthy, estimates >= 45 Hz over 10 s, weights
-and quantiles flowing, nothing non-finite; ``kill -9`` the inference service -> the engine
-restarts it (``restart: unless-stopped``), estimates resume, the gap is measured; ``restart
-trainer`` -> it resumes from its checkpoint in the named volume (weights version does not go
-back, replay buffer restored); ``down`` -> every container exits 0 within its grace period.
+Laptop (compose.yaml, with the ``viz`` profile): ``up`` -> five services and the live view
+healthy, estimates >= 45 Hz over 10 s, weights and quantiles flowing, nothing non-finite; the
+``foxglove`` service's WebSocket on the host's loopback advertises the live view's channels and
+serves the estimate poses equal to the estimates on Zenoh; ``kill -9`` the inference service ->
+the engine restarts it (``restart: unless-stopped``), estimates resume, the gap is measured;
+``restart trainer`` -> it resumes from its checkpoint in the named volume (weights version does
+not go back, replay buffer restored); ``down`` -> every container exits 0 within its grace period.
 
 Split (compose.workstation.yaml + compose.robot.yaml, two compose projects on this host): the
 robot's router dials the workstation's over mutual TLS (certificates from scripts/gen-certs)
@@ -41,6 +43,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PROBE = ROOT / "tests" / "compose_probe.py"
 LAPTOP_SERVICES = ("router", "groundtruth", "trainer", "calibrator", "inference", "sensors")
+LAPTOP_VIZ = ("foxglove",)  # compose.yaml's opt-in profile "viz": the live view
 ROBOT_SERVICES = ("router", "sensors", "inference")
 WS_SERVICES = ("router", "groundtruth", "trainer", "calibrator")
 MIN_HZ = 45.0
@@ -97,14 +100,26 @@ def free_port() -> int:
 class Project:
     """One compose project (``-p NAME``) run from ``work`` with the given compose files."""
 
-    def __init__(self, name: str, work: Path, files: list[str], env: dict[str, str]) -> None:
+    def __init__(
+        self,
+        name: str,
+        work: Path,
+        files: list[str],
+        env: dict[str, str],
+        profiles: tuple[str, ...] = (),
+    ) -> None:
         self.name, self.work, self.files = name, work, files
         self.env = {**os.environ, **env}
         self.base = [*shlex.split(os.environ["COMPOSE"]), "-p", name]
         for f in files:
             self.base += ["-f", f]
+        for prof in profiles:  # a top-level option in both v1 (>= 1.28) and v2
+            self.base += ["--profile", prof]
         self.started = False
         self.stop_notes: list[str] = []  # from down_checked: why a container did not stop well
+        # ... and the log lines behind a note on a container that exited 0 all the same (a bus
+        # close cut off: the stacks of its threads), printed after the run's own line.
+        self.stop_details: list[str] = []
 
     def compose(
         self, *args: str, timeout: float = 120, what: str = "", check: bool = True
@@ -205,7 +220,7 @@ class Project:
         for line in out.splitlines():
             name, _, code = line.rpartition(" ")
             codes[name] = code
-        self.stop_notes = []
+        self.stop_notes, self.stop_details = [], []
         for name, code in codes.items():
             r = sh(["docker", "logs", "--tail", "60", name], 30, "docker logs", check=False)
             tail = r.stdout + r.stderr
@@ -214,6 +229,11 @@ class Project:
                                        f"{tail[-6000:]}")  # fmt: skip
             elif "did not close within" in tail:  # ServiceRuntime.close gave up on the bus
                 self.stop_notes.append(f"{name}: its bus close hung and was cut off")
+                # `down` removes the container and its log: keep what says where it hung.
+                self.stop_details.append(
+                    f"--- {name}: its log from the cut-off close on ---\n"
+                    + tail[max(0, tail.index("did not close within") - 200) :][-6000:]
+                )
         self.compose(
             "down", "-v", "--remove-orphans", timeout=timeout_s, what=f"{self.name}: compose down"
         )
@@ -372,24 +392,28 @@ def prepare(work: Path, image: str, robot_image: str) -> None:
 
 
 def laptop(work: Path, tag: str, projects: list[Project]) -> dict:
-    port = free_port()
-    p = Project(f"mfrpinp-ct-{tag}", work, ["compose.yaml"], {"MFRPINP_PORT": str(port)})
+    port, fox_port = free_port(), free_port()
+    env = {"MFRPINP_PORT": str(port), "MFRPINP_FOXGLOVE_PORT": str(fox_port)}
+    p = Project(f"mfrpinp-ct-{tag}", work, ["compose.yaml"], env, profiles=("viz",))
     projects.append(p)
     t0 = time.monotonic()
     p.up()
-    t_healthy = p.wait_healthy(LAPTOP_SERVICES, 300)
-    print(f"compose-test: laptop: six containers up and healthy in {time.monotonic() - t0:.0f} s")
+    t_healthy = p.wait_healthy(LAPTOP_SERVICES + LAPTOP_VIZ, 300)
+    n = len(LAPTOP_SERVICES + LAPTOP_VIZ)
+    print(f"compose-test: laptop: {n} containers up and healthy in {time.monotonic() - t0:.0f} s")
     # The bus as a user sees it: through the router's port published on this host's loopback.
     probe = Probe(
         [sys.executable, str(PROBE), "--connect", f"tcp/127.0.0.1:{port}", "--duration", "900"]
     )
     try:
-        return _laptop_checks(p, probe, t0, t_healthy)
+        return _laptop_checks(p, probe, t0, t_healthy, port, fox_port)
     finally:
         probe.close()
 
 
-def _laptop_checks(p: Project, probe: Probe, t0: float, t_healthy: float) -> dict:
+def _laptop_checks(
+    p: Project, probe: Probe, t0: float, t_healthy: float, port: int, fox_port: int
+) -> dict:
     fig: dict = {"healthy_s": t_healthy}
     d = probe.wait(
         lambda d: d["model_version"] > 0 and d["quantile_version"] > 0,
@@ -419,6 +443,7 @@ def _laptop_checks(p: Project, probe: Probe, t0: float, t_healthy: float) -> dic
         30,
         "new weights (laptop)",
     )
+    fig["foxglove_hz"] = foxglove_check(f"ws://127.0.0.1:{fox_port}", f"tcp/127.0.0.1:{port}")
 
     # kill -9 the inference service: the engine starts its container again (restart:
     # unless-stopped).
@@ -489,17 +514,119 @@ def _laptop_checks(p: Project, probe: Probe, t0: float, t_healthy: float) -> dic
     codes = p.down_checked(timeout_s=300)
     took = time.monotonic() - t_d
     bad = {n: c for n, c in codes.items() if c != "0"}
-    if len(codes) < len(LAPTOP_SERVICES) or bad:
+    if len(codes) < len(LAPTOP_SERVICES + LAPTOP_VIZ) or bad:
         raise StepError(
-            f"laptop: down: exit codes {codes} (want {len(LAPTOP_SERVICES)} zeros)"
+            f"laptop: down: exit codes {codes} (want {len(LAPTOP_SERVICES + LAPTOP_VIZ)} zeros)"
             + "".join(p.stop_notes)
         )
     hung = f" ({'; '.join(p.stop_notes)})" if p.stop_notes else ""
-    print(
-        f"compose-test: laptop: down in {took:.1f} s, all {len(codes)} containers exited 0{hung}"
-    )
+    print(f"compose-test: laptop: down in {took:.1f} s, all {len(codes)} containers exited 0{hung}")
+    for detail in p.stop_details:
+        print(detail)
     fig["down_s"] = took
     return fig
+
+
+FOX_TOPICS = (  # what `mfrpinp foxglove` advertises for one robot (mfrpinp/apps/liveview)
+    "estimate/pose",
+    "estimate/stats",
+    "scene",
+    "groundtruth/pose",
+    "truth/pose",
+    "calibration",
+)
+
+
+def foxglove_check(url: str, connect: str, robot: str = "sim0", n_poses: int = 250) -> float:
+    """The compose ``foxglove`` service as a Foxglove app on this host sees it: its WebSocket
+    (``url``, published on the loopback) advertises the live view's channels and serves them;
+    every estimate pose it sends is the estimate the bus carried (``connect``: the router's
+    published port) with the same stamp: position, heading and covariance (the ROS bridge's,
+    :func:`mfrpinp.ros.cdr.estimate_covariances`). Returns the pose rate [Hz]."""
+    import numpy as np
+    from foxglove_client import FoxgloveClient, yaw
+
+    from mfrpinp.bus.session import open_session
+    from mfrpinp.config import ZenohConfig
+    from mfrpinp.ros.cdr import estimate_covariances
+    from mfrpinp.schemas import DecodeError, Estimate, Keys, decode
+
+    on_bus: dict[int, Estimate] = {}
+    lock = threading.Lock()
+
+    def on_sample(sample) -> None:  # a Zenoh callback
+        try:
+            m = decode(sample.payload.to_bytes())
+        except DecodeError:  # the probe counts those (no_errors)
+            return
+        if isinstance(m, Estimate):
+            with lock:
+                on_bus[m.target_stamp_ns] = m
+
+    topics = {k: f"/{robot}/{k}" for k in FOX_TOPICS}
+    session = open_session(ZenohConfig(connect=(connect,)))
+    try:
+        sub = session.declare_subscriber(Keys("mfrpinp", robot).estimate, on_sample)
+        with FoxgloveClient(url) as c:
+            c.wait_advertised(list(topics.values()), 30.0)
+            c.subscribe(list(topics.values()))
+            t0 = time.monotonic()
+
+            def enough() -> bool:
+                c.pump(0.1)
+                return len(c.messages(topics["estimate/pose"])) >= n_poses and all(
+                    c.messages(t) for t in topics.values()
+                )
+
+            wait_until(enough, 60, f"{n_poses} estimate poses and every topic (foxglove)", 0)
+            hz = len(c.messages(topics["estimate/pose"])) / (time.monotonic() - t0)
+            poses = list(c.messages(topics["estimate/pose"]))
+            stats = c.messages(topics["estimate/stats"])[-1]
+            n_ch = len(c.channels)
+        sub.undeclare()
+    except StepError:
+        raise
+    except Exception as exc:  # the client's own checks (AssertionError), a refused connection
+        raise StepError(f"laptop: foxglove at {url}: {type(exc).__name__}: {exc}") from None
+    finally:
+        session.close()
+    matched = 0
+    for pose in poses:
+        stamp = pose.header.stamp.sec * 1_000_000_000 + pose.header.stamp.nanosec
+        with lock:
+            e = on_bus.get(stamp)
+        if e is None:
+            continue  # sent before this host's subscriber reached the router
+        matched += 1
+        o = pose.pose.pose.orientation
+        got = (pose.pose.pose.position.x, pose.pose.pose.position.y, yaw(o.x, o.y, o.z, o.w))
+        want_cov, _ = estimate_covariances(e, unknown_variance=0.0)
+        d_yaw = (got[2] - e.mean[2] + np.pi) % (2 * np.pi) - np.pi
+        if (
+            abs(got[0] - e.mean[0]) > 1e-9
+            or abs(got[1] - e.mean[1]) > 1e-9
+            or abs(d_yaw) > 1e-9
+            or not np.allclose(np.asarray(pose.pose.covariance), want_cov, rtol=1e-12, atol=0)
+        ):
+            raise StepError(
+                f"laptop: foxglove: the pose stamped {stamp} is not the estimate on the bus: "
+                f"x, y, yaw {got} vs {tuple(e.mean[:3])}; covariance diagonal "
+                f"{np.asarray(pose.pose.covariance)[::7]} vs {want_cov[::7]}"
+            )
+    if matched < 0.9 * len(poses):
+        raise StepError(
+            f"laptop: foxglove: only {matched} of {len(poses)} poses match an estimate on the bus"
+        )
+    if stats["weights_version"] < 1 or not stats["q_hat"] > 0:
+        raise StepError(f"laptop: foxglove: estimate stats without weights or q-hat: {stats}")
+    print(
+        f"compose-test: laptop: Foxglove WebSocket {url}: {n_ch} channels advertised; "
+        f"{len(poses)} estimate poses at {hz:.1f} Hz, {matched} matched by stamp to the estimates "
+        f"on Zenoh and equal to them (position, heading, covariance); scene, ground truth, "
+        f"truth, calibration flowing; weights v{stats['weights_version']}, "
+        f"q-hat {stats['q_hat']:.2f} in its stats"
+    )
+    return hz
 
 
 # -- split -------------------------------------------------------------------------------------
@@ -688,6 +815,8 @@ def split(work: Path, tag: str, projects: list[Project], networks: list[str]) ->
             raise StepError(f"{prj.name}: down: exit codes {codes}" + "".join(prj.stop_notes))
         if prj.stop_notes:
             print(f"compose-test: {prj.name}: {'; '.join(prj.stop_notes)}")
+        for detail in prj.stop_details:
+            print(detail)
     sh(["docker", "network", "rm", net], 30, "docker network rm (link)")
     networks.remove(net)
     return {"hz_cut": hz_cut, "weights_after_s": took}

@@ -96,7 +96,9 @@ def test_foxglove_service_runs_the_live_view_of_up(compose):
     assert cfg.security.signing_key is None
     assert "./keys/model.pub:/app/keys/model.pub:ro" in svc["volumes"]
     host, port = cfg.foxglove.host_port()
-    assert host == "0.0.0.0" and svc["ports"] == [f"127.0.0.1:{port}:{port}/tcp"]
+    # The host port is the user's to pick (the compose test runs it on a free one).
+    assert host == "0.0.0.0"
+    assert svc["ports"] == [f"127.0.0.1:${{MFRPINP_FOXGLOVE_PORT:-{port}}}:{port}/tcp"]
     extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     extras = extras["optional-dependencies"]
     assert svc["build"]["args"]["EXTRAS"] == "viz"
