@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import logging
-import os
 import signal
 import threading
 
 import zenoh
 
 from mfrpinp.bus.session import close_within, open_session
+from mfrpinp.bus.teardown import exit_process
 from mfrpinp.config import Config, ConfigError
 
 log = logging.getLogger(__name__)
@@ -50,6 +50,5 @@ def run_router(cfg: Config, listen: list[str], connect: list[str] | None = None)
         # A router holds no state; a close that hangs (clients vanishing mid-close) must not
         # keep the process alive until something SIGKILLs it.
         if not close_within(session.close, zc.close_timeout_s, "the router's session"):
-            logging.shutdown()
-            os._exit(0)
+            exit_process(0)
     return 0

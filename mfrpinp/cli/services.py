@@ -4,15 +4,13 @@ compose start). The robot-side ones (``sensors``, ``inference``) import no torch
 from __future__ import annotations
 
 import contextlib
-import logging
-import os
-import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated, Any, NoReturn
+from typing import Annotated, Any
 
 import typer
 
+from mfrpinp.bus.teardown import exit_process
 from mfrpinp.cli.common import Commands, RecordOpt, RecordRos2Opt, configured, fail, lf_only_sets
 from mfrpinp.config import Config
 
@@ -72,7 +70,7 @@ def service_sensors(
         fail(f"--source {source!r}: no such file (use 'sim' or a log path)")
     with _recording(cfg, record, record_ros2):
         code = run(cfg, source, speed, duration, seed, loop, restamp, lossless)
-    _exit_process(code)
+    exit_process(code)
 
 
 @service_app.command("groundtruth")
@@ -90,7 +88,7 @@ def service_groundtruth(
 
     with _recording(cfg, record, record_ros2):
         code = run(cfg)
-    _exit_process(code)
+    exit_process(code)
 
 
 @service_app.command("calibrator")
@@ -108,7 +106,7 @@ def service_calibrator(
 
     with _recording(cfg, record, record_ros2):
         code = run(cfg)
-    _exit_process(code)
+    exit_process(code)
 
 
 @service_app.command("trainer")
@@ -143,7 +141,7 @@ def service_trainer(
         fail(f"--seed-log: {exc}")
     with _recording(cfg, record, record_ros2):
         code = run(cfg, state_dir, seed_logs=seeds)
-    _exit_process(code)
+    exit_process(code)
 
 
 @service_app.command("inference")
@@ -158,22 +156,7 @@ def service_inference(
 
     with _recording(cfg, record, record_ros2):
         code = run(cfg)
-    _exit_process(code)
-
-
-def _exit_process(code: int) -> NoReturn:
-    """End the service process with ``code`` now, skipping the interpreter's teardown.
-
-    The service has stopped: its bus is closed (or given up on, see ``ServiceRuntime.close``),
-    its recordings and checkpoints are written. What teardown would still do is drop Zenoh's
-    native objects while their threads may wait for the GIL, a known way for such a process to
-    hang at exit (zenoh-python #434) and so to outlive its launcher's grace period.
-    """
-    logging.shutdown()
-    for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(Exception):
-            stream.flush()
-    os._exit(code)
+    exit_process(code)
 
 
 @contextlib.contextmanager

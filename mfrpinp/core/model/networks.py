@@ -239,18 +239,6 @@ class MFRPINP(nn.Module):
 
     # -- statistics ------------------------------------------------------------------------
 
-    def zero_corrections(self) -> None:
-        """Set the mean rows of both decoders' output layers to 0 (weights and biases), and
-        refresh the frozen copy: the model's mean is then exactly the g2 prior (``μ_low = g1``,
-        ``r̂ = g2 − g1``, ``α = 1``, ``β = γ = 0``) until training moves them. The σ rows keep
-        their random start; gradients reach the zeroed rows through the hidden activations."""
-        with torch.no_grad():
-            for decoder in (self.low.decoder, self.res.decoder):
-                out = decoder[-1]
-                out.weight[:STATE_DIM].zero_()
-                out.bias[:STATE_DIM].zero_()
-        self.refresh_frozen()
-
     def set_stats(self, stats: FeatureStats) -> None:
         """(Re)place the normalisation buffers (saved in the state dict)."""
         for name, value in stats.to_dict().items():
@@ -264,6 +252,20 @@ class MFRPINP(nn.Module):
         return FeatureStats.from_dict(
             {n: self._buffers[n].double().tolist() for n in FeatureStats.__dataclass_fields__}
         )
+
+    # -- parameters ------------------------------------------------------------------------
+
+    def zero_corrections(self) -> None:
+        """Set the mean rows of both decoders' output layers to 0 (weights and biases), and
+        refresh the frozen copy: the model's mean is then exactly the g2 prior (``μ_low = g1``,
+        ``r̂ = g2 − g1``, ``α = 1``, ``β = γ = 0``) until training moves them. The σ rows keep
+        their random start; gradients reach the zeroed rows through the hidden activations."""
+        with torch.no_grad():
+            for decoder in (self.low.decoder, self.res.decoder):
+                out = decoder[-1]
+                out.weight[:STATE_DIM].zero_()
+                out.bias[:STATE_DIM].zero_()
+        self.refresh_frozen()
 
     def refresh_frozen(self) -> None:
         """Copy the current LF decoder into ``Θ_low^(F)``."""
