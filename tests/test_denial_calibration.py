@@ -12,6 +12,7 @@ from mfrpinp.core.conformal import (
     horizon_bins,
     horizon_quantiles,
     joint_scores,
+    sidak_z,
     split_conformal_quantile,
 )
 from mfrpinp.core.denial_calibration import denial_scores, online_denial_scores
@@ -115,9 +116,38 @@ def test_denial_scores_are_the_propagated_band_against_the_hf_states(log):
     ref, ok = align_states(w.stamp_ns, tr.stamp_ns, lab, CFG.model.hf_max_age_s)
     pos = np.searchsorted(r.index, ds.index)
     want = joint_scores(ref[ds.index], r.mean[pos], r.std[pos])
-    np.testing.assert_allclose(ds.scores, want, rtol=1e-12)
+    np.testing.assert_allclose(ds.raw, want, rtol=1e-12)
+    # The score the band is calibrated on: at least the anchor floor (z · the largest share of
+    # σ that is the last fused state's own error, which the HF references share).
+    share = np.max(np.minimum(r.anchor_std[pos] / r.std[pos], 1.0), axis=1)
+    floor = sidak_z(CFG.calibrator.alpha) * share
+    np.testing.assert_allclose(ds.scores, np.maximum(want, floor), rtol=1e-12)
     # The recursion's error grows in a denial, and so do the scores of a σ that lags it.
     assert np.median(ds.ratio[ds.horizon_s > 6, :2]) > np.median(ds.ratio[ds.horizon_s < 1, :2])
+
+
+def test_the_anchor_floor_lifts_the_first_seconds_of_a_denial_only(log):
+    """Against HF states that share the anchor's error, the start of a denial scores near 0:
+    the floor lifts it to about the Gaussian z there; late in the denial, where the estimate's
+    own error dominates σ, the floor rarely binds. Off, the scores are raw."""
+    w, tr = log.wheels, log.truth
+    hc = np.tile(np.diag([4e-4, 4e-4, 1e-4, 4e-3, 4e-3, 1e-3]), (len(tr.stamp_ns), 1, 1))
+    t0 = int(w.stamp_ns[0]) + 4 * NS
+    streams = ReplayStreams(w.stamp_ns, w.omega, log.imu, tr.stamp_ns, tr.state, hc)
+    on = denial_scores(CFG, streams, t0, t0 + 8 * NS, 2.0)
+    off_cfg = load_config(
+        overrides=["calibrator.denial_s=6", "calibrator.denial_warm_s=2",
+                   "calibrator.anchor_floor=false"], env={},
+    )  # fmt: skip
+    off = denial_scores(off_cfg, streams, t0, t0 + 8 * NS, 2.0)
+    np.testing.assert_array_equal(off.scores, off.raw)
+    np.testing.assert_allclose(on.raw, off.raw, rtol=1e-12)
+    z = sidak_z(CFG.calibrator.alpha)
+    early, late = on.horizon_s < 0.2, on.horizon_s > 6.0
+    assert np.median(on.raw[early]) < 0.5 * z  # what the HF references see
+    assert np.median(on.scores[early]) > 0.8 * z  # the anchor's own error, at z
+    lifted = on.scores > on.raw
+    assert lifted[early].all() and lifted[late].mean() < 0.5
 
 
 def test_the_online_denial_is_the_offline_one_over_the_same_window(log):

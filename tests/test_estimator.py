@@ -337,6 +337,31 @@ def test_a_denial_publishes_at_least_the_fused_velocity_covariance(log):
     assert mins[False] < -1e-4
 
 
+def test_the_anchor_part_of_sigma_is_the_fused_states_own_error_propagated(log):
+    """``anchor_std``: the last fused state's R on its fused rows right after it (velocity at
+    least R_vv), carried through F in a denial, never above the published σ; while the
+    estimate's own error grows, its share of σ falls."""
+    R = np.diag([4e-4, 4e-4, 1e-4, 4e-3, 4e-3, 1e-3])
+    est = OnlineEstimator(CFG)
+    w, tr = log.wheels, log.truth
+    for i in range(100):
+        est.on_wheels(int(w.stamp_ns[i]), w.omega[i])
+        est.on_hf(int(tr.stamp_ns[i]), tr.state[i], R)
+    shares = []
+    for i in range(100, 400):  # 6 s without HF
+        o = est.on_wheels(int(w.stamp_ns[i]), w.omega[i])
+        assert o is not None and np.all(np.isfinite(o.anchor_std))
+        assert np.all(o.anchor_std <= o.std_raw * (1 + 1e-12))
+        if i == 100:  # one step after the fused state: its R, moved by one step's F
+            rows = [0, 1, 2, 3, 4]  # inference.hf_update_states' default: x, y, θ, ẋ, ẏ
+            assert len(CFG.inference.hf_update_states) == 5
+            np.testing.assert_allclose(o.anchor_std[rows], np.sqrt(np.diag(R))[rows], rtol=0.05)
+            assert o.anchor_std[5] == 0.0  # the yaw rate is not fused
+            assert np.all(o.anchor_std[3:5] >= np.sqrt(R[3, 3]) * (1 - 1e-12))
+        shares.append(o.anchor_std[0] / o.std_raw[0])
+    assert shares[0] > 0.5 and shares[-1] < 0.5 * shares[0]
+
+
 def test_every_physics_step_says_why(log):
     """A step taken by the physics fallback is counted under its reason: no model yet, the
     context ring still filling after a (re)start, a step longer than model.max_step_s, or the

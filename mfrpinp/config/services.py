@@ -215,6 +215,13 @@ class CalibratorConfig(_Section):
         description="scores kept per horizon bin: many denials, not the newest one (a 30 s "
         "denial puts 1000 steps into one bin; its steps are one draw of the driving)",
     )
+    anchor_floor: bool = Field(
+        True,
+        description="a denial step's score is at least the multiplier that makes its band cover "
+        "the last fused HF state's own (propagated) error at the Gaussian z: the HF states the "
+        "steps are scored against share that error early in a denial, so the score alone "
+        "cannot see it (mfrpinp.core.denial_calibration)",
+    )
     horizon_edges_s: tuple[float, ...] = Field(
         (0.0, 1.0, 5.0, 10.0, 30.0),
         min_length=1,

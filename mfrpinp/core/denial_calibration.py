@@ -11,6 +11,18 @@ state (by the training label operator, :func:`~mfrpinp.core.features.align_state
 the joint-box score on its raw propagated σ, at its horizon ``hf_age_s``. The eval's band
 and the calibrator service both use this, so they calibrate one thing.
 
+The HF states a denial is scored against are not the truth: early in a denial they share the
+error of the HF state the estimator last fused (the anchor) — the fused odometry's error
+decorrelates only over its own correction time. Against them the first second of a denial
+looks almost exact, and a q̂ fitted there shrinks the band below the anchor's own
+uncertainty (measured, sim-hf-denied seed 1: q̂ 1.2 in the ≤ 1 s bin against the Gaussian
+z 2.38, coverage of the truth 0.69 there, 0.98 with z alone). So, with
+``calibrator.anchor_floor``, a step's score is at least ``z · max_j (anchor_std_j / σ_j)``:
+the multiplier that makes its box cover the anchor's own propagated σ
+(``StepEstimate.anchor_std``, the last fused state's R through F) at the Gaussian z. Where
+the score already exceeds that (later in a denial, where the estimate's own error dominates
+and the reference no longer shares the anchor's) it is unchanged.
+
 Pure: no I/O.
 """
 
@@ -21,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mfrpinp.config import Config
-from mfrpinp.core.conformal import residuals
+from mfrpinp.core.conformal import residuals, sidak_z
 from mfrpinp.core.estimator_replay import EstimatorRun, ReplayStreams, replay_estimator
 from mfrpinp.core.features import align_states
 from mfrpinp.core.label_smoother import hf_label_states
@@ -35,11 +47,15 @@ class DenialScores:
     """One counterfactual denial, scored step by step (``K`` steps inside it).
 
     ``horizon_s [K]``: the estimate's ``hf_age_s`` (time since the last HF state it fused);
-    ``scores [K]``: ``max_j |y_j − μ_j| / σ_j`` on the raw propagated σ; ``ratio [K, 6]``:
-    ``|y − μ| / σ`` per state; ``index [K]`` wheel rows; ``run``: the whole replay."""
+    ``scores [K]``: ``max_j |y_j − μ_j| / σ_j`` on the raw propagated σ, at least the anchor
+    floor (module doc) when ``calibrator.anchor_floor`` — what the band is calibrated on;
+    ``raw [K]``: the same without the floor (how well σ follows the error the reference sees);
+    ``ratio [K, 6]``: ``|y − μ| / σ`` per state; ``index [K]`` wheel rows; ``run``: the whole
+    replay."""
 
     horizon_s: np.ndarray
     scores: np.ndarray
+    raw: np.ndarray
     ratio: np.ndarray
     index: np.ndarray
     run: EstimatorRun
@@ -79,10 +95,12 @@ def denial_scores(
     std = r.std[m]
     good = np.all(std > 0, axis=1) & np.all(np.isfinite(r.mean[m]), axis=1)
     ratio = np.abs(residuals(ref[idx[good]], r.mean[m][good])) / std[good]
-    return DenialScores(
-        r.hf_age_s[m][good], np.max(ratio, axis=1) if len(ratio) else np.zeros(0), ratio,
-        idx[good], r,
-    )  # fmt: skip
+    raw = np.max(ratio, axis=1) if len(ratio) else np.zeros(0)
+    scores = raw
+    if cfg.calibrator.anchor_floor and r.anchor_std is not None and len(ratio):
+        share = np.minimum(r.anchor_std[m][good] / std[good], 1.0)
+        scores = np.maximum(raw, sidak_z(cfg.calibrator.alpha) * np.max(share, axis=1))
+    return DenialScores(r.hf_age_s[m][good], scores, raw, ratio, idx[good], r)
 
 
 def online_denial_scores(

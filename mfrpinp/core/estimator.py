@@ -110,6 +110,10 @@ class StepEstimate:
     gyro_bias: float = 0.0  # the filter's yaw-rate bias estimate [rad/s]
     # [3] world-frame std of the HF odometry's own drift in [x, y, θ] (kept apart from cov)
     drift_std: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # [6] the part of std_raw that is the last fused HF state's own error (P_hf's diagonal, its
+    # velocity at least that state's R): shared with every later HF state for a while, so a
+    # score against them cannot see it (see mfrpinp.core.denial_calibration). <= std_raw.
+    anchor_std: np.ndarray = field(default_factory=lambda: np.zeros(6))
 
 
 N_STATE = 7  # [x, y, θ, ẋ, ẏ, θ̇, gyro bias]
@@ -540,8 +544,10 @@ class OnlineEstimator:
         self._P_hf = F6 @ self._P_hf @ F6.T
         self._P_hf = 0.5 * (self._P_hf + self._P_hf.T)
         P6 = self._P[:6, :6] + self._P_hf
+        anchor = np.diag(self._P_hf).copy()
         if self._R_vel is not None and self.cfg.inference.hf_velocity_floor:
             P6 = velocity_floor(P6, self._R_vel)
+            anchor[3:5] = np.maximum(anchor[3:5], np.diag(self._R_vel))
         return StepEstimate(
             t_ns,
             self._x[:6].copy(),
@@ -554,4 +560,5 @@ class OnlineEstimator:
             None if self._hf_t is None else (t_ns - self._hf_t) / NS,
             float(self._x[6]),
             drift_std(self._odo.distance_m, self.cfg),
+            np.sqrt(np.maximum(anchor, 0.0)),
         )

@@ -51,7 +51,8 @@ class EstimatorRun:
     ``hf_age_s [K]`` (NaN before any HF state), ``denied_s [K]`` time since the denial began
     (NaN outside a denial), ``ms [K]`` compute per step, ``gyro_bias [K]`` the filter's bias
     estimate [rad/s], ``drift_std [K, 3]`` the HF odometry's drift std in ``[x, y, θ]``
-    (:mod:`mfrpinp.core.hf_drift`), and the estimator's counters.
+    (:mod:`mfrpinp.core.hf_drift`), ``anchor_std [K, 6]`` the part of ``std`` that is the last
+    fused HF state's own error (``StepEstimate.anchor_std``), and the estimator's counters.
     """
 
     index: np.ndarray
@@ -64,6 +65,7 @@ class EstimatorRun:
     gyro_bias: np.ndarray
     counters: dict[str, int]
     drift_std: np.ndarray | None = None
+    anchor_std: np.ndarray | None = None
 
     @property
     def std(self) -> np.ndarray:
@@ -128,13 +130,14 @@ def replay_estimator(
             age = np.nan if out.hf_age_s is None else out.hf_age_s
             rows.append(
                 (i, out.mean, out.cov, out.mode == "learned", age, den, ms, out.gyro_bias,
-                 out.drift_std)
+                 out.drift_std, out.anchor_std)
             )  # fmt: skip
     if not rows:
         z = np.zeros((0, 6))
         return EstimatorRun(
             np.zeros(0, np.int64), z, np.zeros((0, 6, 6)), np.zeros(0, bool), np.zeros(0),
             np.zeros(0), np.zeros(0), np.zeros(0), dict(est.counters), np.zeros((0, 3)),
+            np.zeros((0, 6)),
         )  # fmt: skip
     cols = list(zip(*rows, strict=True))
     return EstimatorRun(
@@ -148,4 +151,5 @@ def replay_estimator(
         gyro_bias=np.asarray(cols[7], dtype=float),
         counters=dict(est.counters),
         drift_std=np.stack(cols[8]),
+        anchor_std=np.stack(cols[9]),
     )

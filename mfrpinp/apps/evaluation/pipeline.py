@@ -342,12 +342,15 @@ def _band_quantiles(
         )
         parts.append(part)
     scores = np.concatenate([p.scores for p in parts]) if parts else np.zeros(0)
+    raw = np.concatenate([p.raw for p in parts]) if parts else np.zeros(0)
     hor = np.concatenate([p.horizon_s for p in parts]) if parts else np.zeros(0)
     if scores.size < ConformalCalibrator(alpha).min_scores:
         raise EvalInputError(f"{sc.name}: too few calibration steps for the trajectory band")
     qh = horizon_quantiles(scores, hor, d.cfg.calibrator.horizon_edges_s, alpha)
     assert qh is not None  # the pooled q̂ exists, so at least one bin has enough
-    return split_conformal_quantile(scores, alpha), qh
+    # The pooled q̂ judges σ (the process-noise scale): on the raw scores, without the anchor
+    # floor, which is about the reference, not about σ's growth.
+    return split_conformal_quantile(raw, alpha), qh
 
 
 def save_served_model(
