@@ -20,8 +20,10 @@ z 2.38, coverage of the truth 0.69 there, 0.98 with z alone). So, with
 ``calibrator.anchor_floor``, a step's score is at least ``z · max_j (anchor_std_j / σ_j)``:
 the multiplier that makes its box cover the anchor's own propagated σ
 (``StepEstimate.anchor_std``, the last fused state's R through F) at the Gaussian z. Where
-the score already exceeds that (later in a denial, where the estimate's own error dominates
-and the reference no longer shares the anchor's) it is unchanged.
+the score already exceeds that it is unchanged. It binds wherever the anchor's share of σ
+stays large, not only in the first second (same run: the 5 s and 30 s bins' q̂ 2.2 / 2.1 →
+2.4, coverage 0.96–1.00 in every bin): whether the fused state's R is itself too wide, no
+score against the HF states can tell.
 
 Pure: no I/O.
 """
