@@ -85,18 +85,19 @@ def test_fingerprint_is_stable():
     # split into the mfrpinp/config/ package (issue #15), on mfrpinp/config.py with the fields
     # main had gained meanwhile (trainer.hf_max_lag_s, ros.topics.groundtruth, lyrical), and
     # updated on purpose for ros.topics.sim_truth (a new field: the whole config's fingerprint
-    # moves), and for zenoh.close_timeout_s and train.zero_init_corrections (same); the
-    # weights' fingerprint ("robot", "model") did not change. A change here orphans every
-    # saved checkpoint, so only update them on purpose, for a real change of the content.
-    assert Config().fingerprint() == "cd75d8bab487e457"
+    # moves), and for zenoh.close_timeout_s, train.zero_init_corrections and
+    # calibrator.anchor_floor (same); the weights' fingerprint ("robot", "model") did not
+    # change. A change here orphans every saved checkpoint, so only update them on purpose, for
+    # a real change of the content.
+    assert Config().fingerprint() == "a70a0065461c0bb1"
     assert Config().fingerprint("robot", "model") == "4576d6ae5ad607ac"
     cases = {
-        ("robot.m=12.5",): ("1d62dcba1058c744", "1365490cbbf9b0f3"),
-        ("rates.imu_hz=200",): ("f885c31c7ad7099c", "4576d6ae5ad607ac"),
-        ("ukf.alpha=0.5",): ("57e23692a91c746a", "4576d6ae5ad607ac"),
-        ("sim.seed=7", "robot_id=r2"): ("2845650652097c1f", "4576d6ae5ad607ac"),
-        ("model.hidden=32",): ("c08b000ea04d1420", "ae453f3b31b012a7"),
-        ("model.context_len=5", "robot.r_w=0.04"): ("c17199a94871f2b1", "c17c46aa5d6abe96"),
+        ("robot.m=12.5",): ("4e014f9fa39999ef", "1365490cbbf9b0f3"),
+        ("rates.imu_hz=200",): ("22788653146720dd", "4576d6ae5ad607ac"),
+        ("ukf.alpha=0.5",): ("17e5b30c6571fbca", "4576d6ae5ad607ac"),
+        ("sim.seed=7", "robot_id=r2"): ("ec0be8cdf204923b", "4576d6ae5ad607ac"),
+        ("model.hidden=32",): ("073304cf16b281bd", "ae453f3b31b012a7"),
+        ("model.context_len=5", "robot.r_w=0.04"): ("c4d936d917c2a88b", "c17c46aa5d6abe96"),
     }
     for overrides, (whole, weights) in cases.items():
         cfg = load_config(overrides=list(overrides), env={})
